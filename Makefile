@@ -1,0 +1,31 @@
+# Two commands do everything on a fresh machine: `make train` and `make test`.
+PYTHON ?= python3
+VENV ?= .venv
+TORCH ?= torch==2.13.0
+ARGS ?=
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+
+.PHONY: setup train test bench clean
+
+# One set-up target shared by `train` and `test`: idempotent, re-run only when the metadata changes.
+setup: $(STAMP)
+
+$(STAMP): setup.cfg pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet "$(TORCH)"
+	$(PY) -m pip install --quiet -e '.[test]'
+	touch $(STAMP)
+
+train: setup
+	OMP_NUM_THREADS=$${OMP_NUM_THREADS:-2} $(PY) train.py $(ARGS)
+
+test: setup
+	OMP_NUM_THREADS=1 $(PY) -m pytest -q $(ARGS)
+
+bench: setup
+	$(PY) -m pytest -q -m benchmark $(ARGS)
+
+clean:
+	rm -rf $(VENV) outputs multirun

@@ -1,0 +1,1 @@
+"""The SparseMAAC paper's environments (Rover-Tower, CTC, Grouped CTC) as PettingZoo envs."""

@@ -1,0 +1,1 @@
+"""SparseMAAC as a TorchRL plugin: attention normalizers, the attention critic, the MAAC loss."""
