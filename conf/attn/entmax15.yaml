@@ -1,0 +1,9 @@
+# 1.5-entmax attention weights (Peters et al., 2019): sparse, smoother than sparsemax.
+defaults:
+  - attn_schema
+  - _self_
+
+# Attention normalizer.
+normalizer: entmax15
+# Unused by entmax15.
+gamma: 1.0

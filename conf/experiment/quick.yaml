@@ -1,0 +1,20 @@
+# @package _global_
+# A short run that learns clearly on Rover-Tower within 10 minutes on a 2-core machine.
+# Typed by TrainConfig.experiment (ExperimentConfig): unknown keys fail at compose time.
+experiment:
+  # Training episodes (summed over the parallel worlds).
+  episodes: 3000
+  # Evaluate every this many episodes.
+  eval_every_episodes: 500
+  # Episodes per evaluation (greedy and sampled each).
+  eval_episodes: 24
+  # A log row every this many episodes.
+  log_every_episodes: 120
+  # Checkpoint after every this many updates (at the next episode boundary).
+  checkpoint_every_updates: 1000
+  # Save attention weights every this many episodes.
+  attention_every_episodes: 500
+  # Buffer samples whose attention weights are saved.
+  attention_samples: 256
+  # Keep the replay buffer in checkpoints (exact resume).
+  checkpoint_buffer: true

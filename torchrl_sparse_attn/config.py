@@ -1,0 +1,284 @@
+"""Typed configuration schemas for ``train.py``, registered in Hydra's ConfigStore.
+
+Every YAML file under ``conf/`` starts from one of these dataclasses (its ``defaults`` list names
+the schema), so Hydra rejects an unknown key or a value of the wrong type while composing, before
+anything is built. Constraints that a type cannot express (``gamma > 0``, a batch no larger than
+the buffer, ...) are checked by :func:`validate_config`, which ``train.py`` calls right after
+composing and which names the offending key.
+
+Example:
+    >>> from hydra import compose, initialize_config_dir
+    >>> import os
+    >>> register_configs()
+    >>> conf_dir = os.path.join(os.path.dirname(__file__), os.pardir, "conf")
+    >>> with initialize_config_dir(os.path.abspath(conf_dir), version_base="1.3"):
+    ...     cfg = compose("config", overrides=["attn=sparsemax", "attn.gamma=0.1"])
+    >>> validate_config(cfg)
+    >>> cfg.attn.normalizer.name, cfg.attn.gamma
+    ('sparsemax', 0.1)
+"""
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field
+from typing import Any, Dict, List, Optional
+
+from omegaconf import MISSING, DictConfig, OmegaConf
+
+__all__ = [
+    "AlgoConfig",
+    "AttentionConfig",
+    "Backend",
+    "ConfigError",
+    "EnvConfig",
+    "EnvName",
+    "ExperimentConfig",
+    "Normalizer",
+    "TrainConfig",
+    "register_configs",
+    "validate_config",
+]
+
+
+class EnvName(enum.Enum):
+    """The paper's environments, by their ``make_env`` names."""
+
+    rover_tower = "rover_tower"
+    treasure_collection = "treasure_collection"
+    grouped_treasure_collection = "grouped_treasure_collection"
+
+
+class Backend(enum.Enum):
+    """How the batched TorchRL environment is built."""
+
+    pettingzoo = "pettingzoo"
+    vectorized = "vectorized"
+
+
+class Normalizer(enum.Enum):
+    """Attention normalizers accepted by :func:`torchrl_sparse_attn.make_normalizer`."""
+
+    softmax = "softmax"
+    sparsemax = "sparsemax"
+    entmax15 = "entmax15"
+
+
+@dataclass
+class EnvConfig:
+    """Schema of ``conf/env/*.yaml``."""
+
+    # Environment name passed to make_torchrl_env (rover_tower | treasure_collection | grouped_treasure_collection).
+    name: EnvName = MISSING
+    # pettingzoo: each world is the ParallelEnv through TorchRL's PettingZooWrapper; vectorized: native batched env.
+    backend: Backend = Backend.pettingzoo
+    # Number of parallel worlds used for collection (MAAC: 12).
+    num_envs: int = 12
+    # Steps per episode; every episode is truncated here (Rover-Tower 25, CTC and GCTC 100).
+    episode_length: int = 25
+    # Group whose mean return is "the" return (the paper averages over rovers / collectors).
+    report_group: str = MISSING
+    # Extra scenario options forwarded to the environment constructor (e.g. n_collectors for CTC).
+    options: Dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class AttentionConfig:
+    """Schema of ``conf/attn/*.yaml``."""
+
+    # Attention normalizer of the critic: softmax (MAAC), sparsemax (SparseMAAC), entmax15.
+    normalizer: Normalizer = Normalizer.softmax
+    # Temperature of gamma-sparsemax, sparsemax(z / gamma); ignored by softmax and entmax15. Must be > 0.
+    gamma: float = 1.0
+
+
+@dataclass
+class AlgoConfig:
+    """Schema of ``conf/algo/*.yaml``: MAAC's hyperparameters (defaults from the reference code)."""
+
+    # Replay buffer capacity in transitions (one transition = one world step, all agents).
+    buffer_size: int = 1_000_000
+    # Transitions per gradient update.
+    batch_size: int = 1024
+    # Collected transitions between two rounds of updates.
+    steps_per_update: int = 100
+    # Updates per round (each: critic step, policy step, target update).
+    num_updates: int = 4
+    # Discount factor of the critic target.
+    discount: float = 0.99
+    # Polyak factor of the target networks (target <- (1 - tau) target + tau online).
+    tau: float = 0.001
+    # Adam learning rate of the policies.
+    policy_lr: float = 1e-3
+    # Adam learning rate of the critic.
+    critic_lr: float = 1e-3
+    # Adam weight decay of the critic.
+    critic_weight_decay: float = 1e-3
+    # Entropy temperature alpha (MAAC: 1 / reward_scale = 1 / 100).
+    alpha: float = 0.01
+    # Coefficient of the attention-logit regularizer in the critic loss.
+    attention_reg: float = 1e-3
+    # Coefficient of the policy-logit regularizer in the policy loss.
+    policy_logit_reg: float = 1e-3
+    # Hidden width of the critic encoders and Q heads.
+    critic_hidden_dim: int = 128
+    # Hidden width of the policies.
+    policy_hidden_dim: int = 128
+    # Attention heads of the critic (hidden width must be divisible by it).
+    attention_heads: int = 4
+    # The critic's gradient norm is clipped at this value times the number of agents.
+    critic_grad_clip_per_agent: float = 10.0
+    # Each policy's gradient norm is clipped at this value.
+    policy_grad_clip: float = 0.5
+    # Scale the critic's shared parameters' gradients by 1 / number of agents, as MAAC does.
+    scale_shared_grads: bool = True
+    # BatchNorm(affine=False) on the inputs of the critic and policies, as MAAC.
+    input_norm: bool = True
+    # Share critic encoders and Q heads across the agents of a group (for large homogeneous teams).
+    share_critic_params: bool = False
+    # Share policy networks across the agents of a group.
+    share_policy_params: bool = False
+    # Standardize rewards per agent over the buffer's contents at every sample, as MAAC.
+    standardize_rewards: bool = True
+
+
+@dataclass
+class ExperimentConfig:
+    """Schema of ``conf/experiment/*.yaml``: the budget and how often to evaluate, log and save."""
+
+    # Training episodes in total, summed over the parallel worlds (the paper: 50,000).
+    episodes: int = 50_000
+    # Evaluate every this many training episodes (0 = only at the end).
+    eval_every_episodes: int = 1_000
+    # Episodes per evaluation, for each of the greedy and the sampled policy.
+    eval_episodes: int = 12
+    # Write a log row every this many training episodes.
+    log_every_episodes: int = 120
+    # Save a checkpoint at the first episode boundary after every this many updates (0 = only at the end).
+    checkpoint_every_updates: int = 2_000
+    # Save the critic's attention weights every this many training episodes (0 = never).
+    attention_every_episodes: int = 1_000
+    # Number of buffer samples whose attention weights are saved each time.
+    attention_samples: int = 256
+    # Keep the replay buffer in checkpoints (needed for an exact resume; large for CTC).
+    checkpoint_buffer: bool = True
+
+
+@dataclass
+class TrainConfig:
+    """Schema of ``conf/config.yaml``, the root of the composition."""
+
+    env: EnvConfig = MISSING
+    attn: AttentionConfig = MISSING
+    algo: AlgoConfig = MISSING
+    experiment: ExperimentConfig = MISSING
+    # Run seed: torch and numpy are seeded with it, world k of the collection env with seed + 1000 k.
+    seed: int = 0
+    # Device of the learner (networks, losses, replay storage); environments always run on the CPU.
+    device: str = "cpu"
+    # Torch threads of this job; 0 picks one from the cores and the number of jobs run at once.
+    num_threads: int = 0
+    # A previous run directory to continue from its last checkpoint.
+    resume: Optional[str] = None
+    # Loggers besides the always-written metrics.csv: any of csv, tensorboard, wandb.
+    loggers: List[str] = field(default_factory=lambda: ["csv"])
+    # Show a progress bar.
+    progress: bool = True
+
+
+class ConfigError(ValueError):
+    """A configuration value that its type admits but the training does not."""
+
+
+_SCHEMAS = {
+    "env": EnvConfig,
+    "attn": AttentionConfig,
+    "algo": AlgoConfig,
+    "experiment": ExperimentConfig,
+}
+
+_LOGGERS = ("csv", "tensorboard", "wandb")
+
+
+def register_configs() -> None:
+    """Register the schemas in Hydra's ConfigStore (idempotent).
+
+    Each group's YAML files name their schema in their defaults list (``env_schema``,
+    ``attn_schema``, ``algo_schema``, ``experiment_schema``), and ``config.yaml`` names
+    ``train_schema``.
+    """
+    from hydra.core.config_store import ConfigStore
+
+    cs = ConfigStore.instance()
+    cs.store(name="train_schema", node=TrainConfig)
+    for group, schema in _SCHEMAS.items():
+        cs.store(group=group, name=f"{group}_schema", node=schema)
+
+
+def _positive(cfg: DictConfig, key: str, *, strict: bool = True) -> None:
+    value = OmegaConf.select(cfg, key)
+    if value is None or value < 0 or (strict and value == 0) or value != value or value == float("inf"):
+        expected = "> 0" if strict else ">= 0"
+        raise ConfigError(f"{key}={value!r} is invalid: expected a finite value {expected}.")
+
+
+def validate_config(cfg: DictConfig) -> None:
+    """Check the constraints the schema types cannot express.
+
+    Args:
+        cfg (DictConfig): the composed configuration.
+
+    Raises:
+        ConfigError: naming the first invalid key, its value and what was expected.
+    """
+    for key in (
+        "attn.gamma",
+        "algo.buffer_size",
+        "algo.batch_size",
+        "algo.steps_per_update",
+        "algo.num_updates",
+        "algo.policy_lr",
+        "algo.critic_lr",
+        "algo.critic_hidden_dim",
+        "algo.policy_hidden_dim",
+        "algo.attention_heads",
+        "algo.critic_grad_clip_per_agent",
+        "algo.policy_grad_clip",
+        "env.num_envs",
+        "env.episode_length",
+        "experiment.episodes",
+        "experiment.eval_episodes",
+        "experiment.log_every_episodes",
+        "experiment.attention_samples",
+    ):
+        _positive(cfg, key)
+    for key in (
+        "algo.alpha",
+        "algo.attention_reg",
+        "algo.policy_logit_reg",
+        "algo.critic_weight_decay",
+        "experiment.eval_every_episodes",
+        "experiment.checkpoint_every_updates",
+        "experiment.attention_every_episodes",
+        "num_threads",
+    ):
+        _positive(cfg, key, strict=False)
+    if not 0.0 <= cfg.algo.discount <= 1.0:
+        raise ConfigError(f"algo.discount={cfg.algo.discount!r} is invalid: expected a value in [0, 1].")
+    if not 0.0 < cfg.algo.tau <= 1.0:
+        raise ConfigError(f"algo.tau={cfg.algo.tau!r} is invalid: expected a value in (0, 1].")
+    if cfg.algo.batch_size > cfg.algo.buffer_size:
+        raise ConfigError(
+            f"algo.batch_size={cfg.algo.batch_size} is larger than algo.buffer_size="
+            f"{cfg.algo.buffer_size}: a batch cannot be drawn from a buffer smaller than itself."
+        )
+    if cfg.algo.critic_hidden_dim % cfg.algo.attention_heads:
+        raise ConfigError(
+            f"algo.critic_hidden_dim={cfg.algo.critic_hidden_dim} is not divisible by "
+            f"algo.attention_heads={cfg.algo.attention_heads}."
+        )
+    unknown = [name for name in cfg.loggers if name not in _LOGGERS]
+    if unknown:
+        raise ConfigError(f"loggers={list(cfg.loggers)} has unknown entries {unknown}: expected any of {list(_LOGGERS)}.")
+    device = str(cfg.device)
+    if not (device == "cpu" or device.startswith("cuda") or device.startswith("mps")):
+        raise ConfigError(f"device={device!r} is invalid: expected 'cpu', 'cuda', 'cuda:N' or 'mps'.")
