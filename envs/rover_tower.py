@@ -1,0 +1,184 @@
+"""Rover-Tower (MAAC's ``multi_speaker_listener``), batched over worlds.
+
+Four rovers move but see no landmark; four towers see their rover and its goal landmark but
+cannot move; each tower broadcasts one of five symbols to the rover it is paired with. Pairs are
+drawn at reset and rewarded independently.
+"""
+from __future__ import annotations
+
+from typing import Mapping, Optional
+
+import numpy as np
+
+from .physics import ParticlePhysics
+from .scenario import BatchedScenario, check_count
+from .streams import RandomStreams
+
+__all__ = ["RoverTowerScenario"]
+
+N_PAIRS = 4
+N_LANDMARKS = 6
+N_SYMBOLS = 5
+AGENT_SIZE = 0.075
+LANDMARK_SIZE = 0.04
+# The original compares the *squared* distance with this radius-like number.
+GOAL_THRESHOLD = (AGENT_SIZE + LANDMARK_SIZE) * 1.5
+GOAL_BONUS = 10.0
+
+
+class RoverTowerScenario(BatchedScenario):
+    """Rover-Tower as a batched scenario (groups ``rover`` and ``tower``).
+
+    State fields (per world): ``agent_pos``, ``agent_vel`` ``(8, 2)``, ``agent_comm`` ``(8, 5)``
+    float64; ``landmark_pos`` ``(6, 2)`` float64; ``tower_rover``, ``tower_goal`` ``(4,)`` int64
+    (tower ``i``'s rover, a permutation, and its goal landmark).
+
+    Observations: rover (13) = one-hot index of its tower (4) | that tower's message (5) | own
+    position (2) | own velocity (2). Tower (8) = one-hot index of its rover (4) | rover position
+    (2) | goal landmark position (2). Rover and tower of a pair both receive
+    ``-d2 + 10 * [d2 < 0.1725]`` with ``d2`` the squared rover-goal distance.
+
+    Args:
+        episode_length: default steps per episode (MAAC: 25).
+
+    Example:
+        >>> import numpy as np
+        >>> from envs.streams import RandomStreams
+        >>> sc = RoverTowerScenario()
+        >>> state, streams = sc.new_state(2), RandomStreams([0, 1000])
+        >>> sc.reset_worlds(state, streams)
+        >>> state, obs, rew = sc.step(state, np.zeros((2, 8), dtype=np.int64), streams)
+        >>> rew.shape, bool((rew[:, :4].sum(1) == rew[:, 4:].sum(1)).all())
+        ((2, 8), True)
+    """
+
+    name = "rover_tower"
+
+    def __init__(self, episode_length: int = 25) -> None:
+        self.episode_length = check_count("episode_length", episode_length)
+        rovers = tuple(f"rover_{i}" for i in range(N_PAIRS))
+        towers = tuple(f"tower_{i}" for i in range(N_PAIRS))
+        self.agents = rovers + towers
+        self.groups = {"rover": rovers, "tower": towers}
+        self.obs_dims = {"rover": N_PAIRS + N_SYMBOLS + 4, "tower": N_PAIRS + 4}
+        self.n_actions = {"rover": 5, "tower": N_SYMBOLS}
+        n = 2 * N_PAIRS
+        self.state_fields = {
+            "agent_pos": ((n, 2), np.float64),
+            "agent_vel": ((n, 2), np.float64),
+            "agent_comm": ((n, N_SYMBOLS), np.float64),
+            "landmark_pos": ((N_LANDMARKS, 2), np.float64),
+            "tower_rover": ((N_PAIRS,), np.int64),
+            "tower_goal": ((N_PAIRS,), np.int64),
+        }
+        self.physics = ParticlePhysics(
+            size=[AGENT_SIZE] * n,
+            mass=1.0,
+            accel=1.5,
+            max_speed=[1.0] * N_PAIRS + [np.inf] * N_PAIRS,
+            movable=[True] * N_PAIRS + [False] * N_PAIRS,
+            collide=False,
+        )
+        self._eye_pairs = np.eye(N_PAIRS)
+        self._eye_symbols = np.eye(N_SYMBOLS)
+
+    def _check_values(self, ws: dict[str, np.ndarray]) -> None:
+        if sorted(ws["tower_rover"].tolist()) != list(range(N_PAIRS)):
+            raise ValueError(
+                f"world_state field 'tower_rover' must be a permutation of 0..{N_PAIRS - 1}, "
+                f"got {ws['tower_rover'].tolist()}"
+            )
+        if ws["tower_goal"].min() < 0 or ws["tower_goal"].max() >= N_LANDMARKS:
+            raise ValueError(
+                f"world_state field 'tower_goal' must be landmark indices in 0..{N_LANDMARKS - 1},"
+                f" got {ws['tower_goal'].tolist()}"
+            )
+
+    def reset_worlds(
+        self,
+        state: dict[str, np.ndarray],
+        streams: RandomStreams,
+        which: Optional[np.ndarray] = None,
+    ) -> None:
+        """See :meth:`BatchedScenario.reset_worlds`.
+
+        Each reset world takes 36 uniforms from its stream: 4 for the pairing permutation (their
+        argsort), 4 for the goals, 16 for agent positions and 12 for landmark positions.
+        """
+        n_worlds = state["agent_pos"].shape[0]
+        which = np.ones(n_worlds, bool) if which is None else np.asarray(which, dtype=bool)
+        if not which.any():
+            return
+        n = 2 * N_PAIRS
+        u = streams.uniform_rows(which, 2 * N_PAIRS + 2 * n + 2 * N_LANDMARKS)[which]
+        perm = np.argsort(u[:, :N_PAIRS], axis=1, kind="stable")
+        goal = np.minimum((u[:, N_PAIRS : 2 * N_PAIRS] * N_LANDMARKS).astype(np.int64),
+                          N_LANDMARKS - 1)
+        pos = u[:, 2 * N_PAIRS : 2 * N_PAIRS + 2 * n].reshape(-1, n, 2) * 2.0 - 1.0
+        lm = u[:, 2 * N_PAIRS + 2 * n :].reshape(-1, N_LANDMARKS, 2) * 2.0 - 1.0
+        state["agent_pos"][which] = pos
+        state["agent_vel"][which] = 0.0
+        state["agent_comm"][which] = 0.0
+        state["landmark_pos"][which] = lm
+        state["tower_rover"][which] = perm
+        state["tower_goal"][which] = goal
+
+    def _pairs(self, state: Mapping[str, np.ndarray]):
+        rows = np.arange(state["agent_pos"].shape[0])[:, None]
+        tower_rover = state["tower_rover"]
+        rover_pos = state["agent_pos"][rows, tower_rover]  # [B, pair, 2], pair = tower index
+        goal_pos = state["landmark_pos"][rows, state["tower_goal"]]
+        return rows, tower_rover, rover_pos, goal_pos
+
+    def observe(self, state: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """See :meth:`BatchedScenario.observe`."""
+        rows, tower_rover, rover_pos, goal_pos = self._pairs(state)
+        return self._observe(state, rows, tower_rover, rover_pos, goal_pos)
+
+    def _observe(self, state, rows, tower_rover, rover_pos, goal_pos):
+        rover_tower = np.argsort(tower_rover, axis=1)  # inverse permutation
+        comm = state["agent_comm"][rows, N_PAIRS + rover_tower]
+        rover_obs = np.concatenate(
+            [
+                self._eye_pairs[rover_tower],
+                comm,
+                state["agent_pos"][:, :N_PAIRS],
+                state["agent_vel"][:, :N_PAIRS],
+            ],
+            axis=2,
+        )
+        tower_obs = np.concatenate([self._eye_pairs[tower_rover], rover_pos, goal_pos], axis=2)
+        return {"rover": rover_obs, "tower": tower_obs}
+
+    def step(
+        self, state: dict[str, np.ndarray], actions: np.ndarray, streams: RandomStreams
+    ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray], np.ndarray]:
+        """See :meth:`BatchedScenario.step`. Rover actions move; tower action ``s`` sets the
+        tower's message to one-hot ``s``. Draws no random numbers."""
+        actions = np.asarray(actions)
+        state["agent_pos"], state["agent_vel"] = self.physics.step(
+            state["agent_pos"], state["agent_vel"], actions
+        )
+        comm = np.zeros_like(state["agent_comm"])
+        comm[:, N_PAIRS:] = self._eye_symbols[actions[:, N_PAIRS:]]
+        state["agent_comm"] = comm
+
+        rows, tower_rover, rover_pos, goal_pos = self._pairs(state)
+        obs = self._observe(state, rows, tower_rover, rover_pos, goal_pos)
+        diff = rover_pos - goal_pos
+        d2 = np.einsum("bpk,bpk->bp", diff, diff)
+        pair_reward = -d2 + GOAL_BONUS * (d2 < GOAL_THRESHOLD)
+        rewards = np.empty((d2.shape[0], 2 * N_PAIRS))
+        rewards[:, N_PAIRS:] = pair_reward
+        rewards[rows, tower_rover] = pair_reward
+        return state, obs, rewards
+
+    def relevance(self, state: Mapping[str, np.ndarray]) -> np.ndarray:
+        """Each rover's relevant agent is its tower and each tower's is its rover."""
+        n_worlds = state["tower_rover"].shape[0]
+        out = np.zeros((n_worlds, 2 * N_PAIRS, 2 * N_PAIRS), dtype=bool)
+        rows = np.arange(n_worlds)[:, None]
+        towers = N_PAIRS + np.arange(N_PAIRS)[None, :]
+        out[rows, towers, state["tower_rover"]] = True
+        out[rows, state["tower_rover"], towers] = True
+        return out
