@@ -48,7 +48,7 @@ class RoverTowerScenario(BatchedScenario):
         >>> state, streams = sc.new_state(2), RandomStreams([0, 1000])
         >>> sc.reset_worlds(state, streams)
         >>> state, obs, rew = sc.step(state, np.zeros((2, 8), dtype=np.int64), streams)
-        >>> rew.shape, bool((rew[:, :4].sum(1) == rew[:, 4:].sum(1)).all())
+        >>> rew.shape, bool(np.allclose(np.sort(rew[:, :4]), np.sort(rew[:, 4:])))
         ((2, 8), True)
     """
 
