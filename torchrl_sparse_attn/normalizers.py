@@ -1,0 +1,651 @@
+"""Attention normalizers: softmax, (γ-)sparsemax and 1.5-entmax, each over one dimension.
+
+Every normalizer maps the scores ``z`` along ``dim`` onto the probability simplex:
+
+* :func:`masked_softmax` -- ``softmax(z)``, dense.
+* :func:`gamma_sparsemax` -- ``sparsemax(z / gamma)``, the Euclidean projection of ``z / gamma``
+  onto the simplex (Martins & Astudillo, 2016; the SparseMAAC critic).  Smaller ``gamma`` is
+  sparser: the output is one-hot once ``gamma`` is at most the gap between the two largest
+  scores.  :func:`sparsemax` is the ``gamma = 1`` case.
+* :func:`entmax15` -- 1.5-entmax (Peters, Niculae & Martins, 2019),
+  ``p_i = [z_i / 2 - tau]_+ ** 2`` with ``tau`` chosen so that ``sum(p) = 1``.
+
+Conventions shared by all of them:
+
+* ``mask`` (boolean, broadcastable to ``z``; True = may be attended) and ``-inf`` scores both
+  mean "not attendable": such entries get exactly 0 and a zero gradient.  A row with nothing
+  attendable returns all zeros (never NaN) with a zero gradient.
+* NaN or ``+inf`` in an attendable entry, and a ``gamma`` that is not a finite positive number,
+  raise :class:`ValueError`.  These checks read tensor values, which a ``torch.vmap`` batch
+  cannot do from Python; they therefore live inside the custom ``autograd.Function`` forward,
+  which (thanks to an explicit ``vmap`` rule that forwards the physical batch to the same
+  Function) always runs on plain tensors.  So the checks also hold inside ``torch.vmap`` and
+  ``torch.func`` transforms.
+* ``float64`` is computed in ``float64``; ``float32``, ``bfloat16`` and ``float16`` in
+  ``float32``; the result has the input dtype.
+* Gradients are closed form (no autograd through a sort or an iteration).  The Jacobians
+  are symmetric: ``(diag(s) - s s^T / |s|) / gamma`` for γ-sparsemax (``s`` = support
+  indicator) and ``diag(r) - r r^T / sum(r)`` with ``r = sqrt(p)`` for 1.5-entmax.  Forward-mode
+  (``torch.func.jvp``/``jacfwd``) is implemented too.
+
+γ-sparsemax does not sort.  ``tau`` is found by Michelot's support-shrinking iteration (Newton's
+method on the piecewise-linear ``f(tau) = sum(max(u - tau, 0)) - 1`` started below the root),
+which reaches the exact root in at most ``K`` steps and in practice in two or three.  The loop
+stops when no row's support changed in the last step, at which point ``tau`` is the exact
+closed-form value ``(sum_{support} u - 1) / |support|``.  For the critic's small rows (``K = N - 1``)
+this is a handful of elementwise passes, much cheaper than a sort.  1.5-entmax uses the exact
+sort-based algorithm of Peters et al.
+
+Use :func:`make_normalizer` to pick one from a config name.
+"""
+from __future__ import annotations
+
+import math
+import numbers
+from typing import Callable, Optional, Union
+
+import torch
+
+__all__ = ["gamma_sparsemax", "sparsemax", "entmax15", "masked_softmax", "make_normalizer"]
+
+GammaLike = Union[float, torch.Tensor]
+
+
+# --------------------------------------------------------------------------------------------
+# shared helpers
+
+
+def _compute_dtype(dtype: torch.dtype) -> torch.dtype:
+    # Half types lose the support decision and the prefix sums; float32 is enough and float64
+    # inputs keep their precision.
+    return torch.float64 if dtype == torch.float64 else torch.float32
+
+
+def _check_scores(z: torch.Tensor, name: str) -> None:
+    if not isinstance(z, torch.Tensor):
+        raise TypeError(f"{name}: z must be a torch.Tensor, got {type(z).__name__}")
+    if not z.is_floating_point():
+        raise TypeError(f"{name}: z must have a floating dtype, got {z.dtype}")
+    if z.dim() == 0:
+        raise ValueError(f"{name}: z must have at least one dimension, got a 0-d tensor")
+
+
+def _normalize_dim(dim: int, ndim: int, name: str) -> int:
+    if isinstance(dim, bool) or not isinstance(dim, numbers.Integral):
+        raise TypeError(f"{name}: dim must be an int, got {type(dim).__name__}")
+    dim = int(dim)
+    if not -ndim <= dim < ndim:
+        raise IndexError(
+            f"{name}: dim {dim} is out of range for a tensor with {ndim} dimension(s)"
+        )
+    # Negative dims stay valid when a vmap rule prepends the batch dimension.
+    return dim - ndim if dim >= 0 else dim
+
+
+def _apply_mask(z: torch.Tensor, mask: Optional[torch.Tensor], name: str) -> torch.Tensor:
+    if mask is None:
+        return z
+    if not isinstance(mask, torch.Tensor) or mask.dtype != torch.bool:
+        got = mask.dtype if isinstance(mask, torch.Tensor) else type(mask).__name__
+        raise TypeError(f"{name}: mask must be a bool tensor (True = may be attended), got {got}")
+    try:
+        shape = torch.broadcast_shapes(mask.shape, z.shape)
+    except RuntimeError:
+        shape = None
+    if shape != z.shape:
+        raise ValueError(
+            f"{name}: mask of shape {tuple(mask.shape)} does not broadcast to z of shape "
+            f"{tuple(z.shape)}"
+        )
+    # -inf is the in-band "not attendable" marker every normalizer already honours; `where`
+    # also routes a zero gradient to the masked scores.
+    return torch.where(mask, z, float("-inf"))
+
+
+def _raise_bad_scores(m: torch.Tensor, name: str) -> None:
+    """Raise the precise error for rows whose maximum is NaN or +inf (slow path only)."""
+    if bool(torch.isnan(m).any()):
+        raise ValueError(f"{name}: z contains NaN in an unmasked entry")
+    if bool(torch.isposinf(m).any()):
+        raise ValueError(f"{name}: z contains +inf in an unmasked entry")
+
+
+def _row_max(z: torch.Tensor, dim: int, name: str) -> torch.Tensor:
+    """Row maximum with -inf (all-masked) rows mapped to a finite value, after validation.
+
+    NaN propagates through ``amax`` and +inf becomes the maximum, so checking the row maxima
+    (``K`` times smaller than ``z``) detects every bad unmasked entry.
+    """
+    m = z.amax(dim, keepdim=True)
+    lowest = torch.finfo(m.dtype).min
+    m = m.clamp_min_(lowest)  # NaN survives clamp; an all -inf row now subtracts to -inf
+    total = float(m.sum())
+    if not math.isfinite(total):
+        # Either a bad entry, or a harmless overflow of the sum of huge finite maxima.
+        _raise_bad_scores(m, name)
+    return m
+
+
+def _check_gamma_float(gamma: float, name: str) -> float:
+    if isinstance(gamma, bool) or not isinstance(gamma, numbers.Real):
+        raise TypeError(
+            f"{name}: gamma must be a float or a tensor, got {type(gamma).__name__}"
+        )
+    gamma = float(gamma)
+    if not math.isfinite(gamma):
+        raise ValueError(f"{name}: gamma must be finite, got {gamma}")
+    if gamma <= 0:
+        raise ValueError(f"{name}: gamma must be > 0, got {gamma}")
+    return gamma
+
+
+def _check_gamma_tensor(gamma: torch.Tensor, z: torch.Tensor, dim: int, name: str) -> None:
+    if not gamma.is_floating_point():
+        raise TypeError(f"{name}: gamma must have a floating dtype, got {gamma.dtype}")
+    if not bool(torch.isfinite(gamma).all()):
+        raise ValueError(f"{name}: gamma must be finite, got a tensor with non-finite entries")
+    if bool((gamma <= 0).any()):
+        raise ValueError(
+            f"{name}: gamma must be > 0, got a tensor with min {float(gamma.min())}"
+        )
+    try:
+        shape = torch.broadcast_shapes(gamma.shape, z.shape)
+    except RuntimeError:
+        shape = None
+    along = gamma.shape[dim] if gamma.dim() >= -dim else 1
+    if shape != z.shape or along != 1:
+        raise ValueError(
+            f"{name}: gamma of shape {tuple(gamma.shape)} must broadcast to z of shape "
+            f"{tuple(z.shape)} with size 1 along dim {dim} (one gamma per row)"
+        )
+
+
+def _vmap_move(info, in_dims, z, gamma):
+    """Physical tensors of a vmap rule with the batch dimension first (shared by all rules)."""
+    z_bdim, gamma_bdim = in_dims[0], in_dims[1]
+    z_logical_ndim = z.dim() - (0 if z_bdim is None else 1)
+    if z_bdim is None:
+        z = z.unsqueeze(0).expand(info.batch_size, *z.shape)
+    else:
+        z = z.movedim(z_bdim, 0)
+    if isinstance(gamma, torch.Tensor) and gamma_bdim is not None:
+        gamma = gamma.movedim(gamma_bdim, 0)
+        # Pad the logical part of gamma so that it still broadcasts from the right against z.
+        pad = z_logical_ndim - (gamma.dim() - 1)
+        if pad > 0:
+            gamma = gamma.reshape(gamma.shape[0], *([1] * pad), *gamma.shape[1:])
+    return z, gamma
+
+
+# --------------------------------------------------------------------------------------------
+# γ-sparsemax
+
+
+def _sparsemax_forward(z: torch.Tensor, gamma: GammaLike, dim: int, name: str) -> torch.Tensor:
+    m = _row_max(z, dim, name)
+    u = z - m
+    if isinstance(gamma, torch.Tensor) or gamma != 1.0:
+        u.div_(gamma)
+    k = u.shape[dim]
+    # Any subset S gives a lower bound (sum_S u - 1) / |S| of tau; the full row and the top
+    # entry alone (u = 0 there) are free.  Newton from below only moves up, shrinking the
+    # support, and never overshoots.
+    tau = u.sum(dim, keepdim=True).sub_(1.0).div_(k).clamp_min_(-1.0)
+    r = (u - tau).clamp_min_(0.0)
+    cnt = torch.count_nonzero(r, dim).unsqueeze(dim)
+    for _ in range(k + 1):
+        step = r.sum(dim, keepdim=True).sub_(1.0).div_(cnt.clamp_min(1))
+        tau = tau + step
+        r = torch.sub(u, tau, out=r).clamp_min_(0.0)
+        new_cnt = torch.count_nonzero(r, dim).unsqueeze(dim)
+        # An unchanged support means the last tau was computed on the final support, which is
+        # the exact closed form.
+        if torch.equal(new_cnt, cnt):
+            break
+        cnt = new_cnt
+    return r
+
+
+def _sparsemax_backward_z(p: torch.Tensor, g: torch.Tensor, dim: int):
+    supp = p > 0
+    cnt = supp.sum(dim, keepdim=True).clamp_min_(1)
+    gs = torch.where(supp, g, 0.0)
+    gbar = gs.sum(dim, keepdim=True).div_(cnt)
+    dz = torch.where(supp, g - gbar, 0.0)
+    return dz, gbar, cnt
+
+
+class _GammaSparsemaxFn(torch.autograd.Function):
+    @staticmethod
+    def forward(z, gamma, dim, name):
+        cdt = _compute_dtype(z.dtype)
+        if isinstance(gamma, torch.Tensor):
+            _check_gamma_tensor(gamma, z, dim, name)
+            gamma = gamma.to(cdt)
+        p = _sparsemax_forward(z.to(cdt), gamma, dim, name)
+        return p.to(z.dtype)
+
+    @staticmethod
+    def setup_context(ctx, inputs, output):
+        _, gamma, dim, _ = inputs
+        ctx.dim = dim
+        ctx.gamma_is_tensor = isinstance(gamma, torch.Tensor)
+        if ctx.gamma_is_tensor:
+            ctx.gamma_shape = gamma.shape
+            ctx.gamma_dtype = gamma.dtype
+            ctx.save_for_backward(output, gamma)
+            ctx.save_for_forward(output, gamma)
+        else:
+            ctx.gamma = gamma
+            ctx.save_for_backward(output)
+            ctx.save_for_forward(output)
+
+    @staticmethod
+    def backward(ctx, grad):
+        if ctx.gamma_is_tensor:
+            p, gamma = ctx.saved_tensors
+        else:
+            (p,), gamma = ctx.saved_tensors, ctx.gamma
+        cdt = _compute_dtype(p.dtype)
+        pc, g = p.to(cdt), grad.to(cdt)
+        if isinstance(gamma, torch.Tensor):
+            gamma = gamma.to(cdt)
+        dz, gbar, _ = _sparsemax_backward_z(pc, g, ctx.dim)
+        if isinstance(gamma, torch.Tensor) or gamma != 1.0:
+            dz = dz / gamma
+        dgamma = None
+        if ctx.needs_input_grad[1]:
+            # dL/dgamma = -(1/gamma) sum_i (g_i - gbar) u_i over the support, and u_i = p_i + tau
+            # there with sum(g_i - gbar) = 0, so the huge or -inf scores never enter.
+            per_row = (g * pc).sum(ctx.dim, keepdim=True).sub_(gbar).div_(gamma).neg_()
+            dgamma = per_row.sum_to_size(ctx.gamma_shape).to(ctx.gamma_dtype)
+        return dz.to(p.dtype), dgamma, None, None
+
+    @staticmethod
+    def jvp(ctx, z_t, gamma_t, _dim_t, _name_t):
+        if ctx.gamma_is_tensor:
+            p, gamma = ctx.saved_tensors
+        else:
+            (p,), gamma = ctx.saved_tensors, ctx.gamma
+        cdt = _compute_dtype(p.dtype)
+        pc = p.to(cdt)
+        if isinstance(gamma, torch.Tensor):
+            gamma = gamma.to(cdt)
+        dim = ctx.dim
+        supp = pc > 0
+        cnt = supp.sum(dim, keepdim=True).clamp_min_(1)
+        if z_t is None:
+            out = torch.zeros_like(pc)
+        else:
+            zt = torch.where(supp, z_t.to(cdt), 0.0)
+            out = torch.where(supp, zt - zt.sum(dim, keepdim=True) / cnt, 0.0) / gamma
+        if gamma_t is not None and ctx.gamma_is_tensor:
+            # dp/dgamma = -(p - s / |s|) / gamma, the same identity as in backward.
+            centred = pc - torch.where(supp, 1.0 / cnt, 0.0)
+            out = out - centred * (gamma_t.to(cdt) / gamma)
+        return out.to(p.dtype)
+
+    @staticmethod
+    def vmap(info, in_dims, z, gamma, dim, name):
+        z, gamma = _vmap_move(info, in_dims, z, gamma)
+        return _GammaSparsemaxFn.apply(z, gamma, dim, name), 0
+
+
+def gamma_sparsemax(
+    z: torch.Tensor,
+    gamma: GammaLike = 1.0,
+    dim: int = -1,
+    mask: Optional[torch.Tensor] = None,
+) -> torch.Tensor:
+    """γ-sparsemax: ``sparsemax(z / gamma)`` along ``dim``.
+
+    The Euclidean projection of ``z / gamma`` onto the probability simplex: ``p_i =
+    max(z_i / gamma - tau, 0)`` with ``tau`` such that ``sum(p) = 1``.  Smaller ``gamma`` is
+    sparser (one-hot once ``gamma`` is at most the gap between the two largest scores); large
+    ``gamma`` approaches the affine regime ``1/K + (z - mean(z)) / (K gamma)``.
+
+    Args:
+        z: Scores, any floating dtype and shape (at least one dimension).
+        gamma: Temperature, a positive finite float or a tensor that broadcasts against ``z``
+            with size 1 along ``dim`` (one value per row), e.g. a learnable or annealed γ.
+            Gradients flow to a tensor ``gamma``.
+        dim: Dimension to normalize over.
+        mask: Optional bool tensor broadcastable to ``z``; False entries are excluded (exactly
+            0 with zero gradient).  A row with nothing left returns zeros.
+
+    Returns:
+        A tensor of the shape and dtype of ``z`` whose rows along ``dim`` lie on the simplex
+        (or are all zero for fully masked rows).
+
+    Raises:
+        ValueError: ``gamma`` is not finite or not > 0; ``z`` has NaN or +inf in an unmasked
+            entry; ``mask`` or ``gamma`` does not broadcast.
+        TypeError: ``z``, ``mask`` or ``gamma`` has the wrong type.
+
+    Example:
+        >>> import torch
+        >>> z = torch.tensor([[1.0, 0.5, -1.0]])
+        >>> gamma_sparsemax(z, gamma=1.0)
+        tensor([[0.7500, 0.2500, 0.0000]])
+        >>> gamma_sparsemax(z, gamma=0.5)
+        tensor([[1., 0., 0.]])
+        >>> gamma_sparsemax(z, mask=torch.tensor([[False, True, True]]))
+        tensor([[0., 1., 0.]])
+    """
+    name = "gamma_sparsemax"
+    _check_scores(z, name)
+    dim = _normalize_dim(dim, z.dim(), name)
+    if not isinstance(gamma, torch.Tensor):
+        gamma = _check_gamma_float(gamma, name)
+    z = _apply_mask(z, mask, name)
+    if z.numel() == 0:
+        return torch.zeros_like(z)
+    return _GammaSparsemaxFn.apply(z, gamma, dim, name)
+
+
+def sparsemax(
+    z: torch.Tensor, dim: int = -1, mask: Optional[torch.Tensor] = None
+) -> torch.Tensor:
+    """Sparsemax (Martins & Astudillo, 2016): the Euclidean projection of ``z`` onto the simplex.
+
+    Same as :func:`gamma_sparsemax` with ``gamma = 1``.
+
+    Args:
+        z: Scores, any floating dtype and shape (at least one dimension).
+        dim: Dimension to normalize over.
+        mask: Optional bool tensor broadcastable to ``z``; False entries get exactly 0.
+
+    Returns:
+        A tensor like ``z`` whose rows along ``dim`` lie on the simplex (zeros if fully masked).
+
+    Raises:
+        ValueError: ``z`` has NaN or +inf in an unmasked entry, or ``mask`` does not broadcast.
+
+    Example:
+        >>> import torch
+        >>> sparsemax(torch.tensor([0.2, 0.1, -2.0]))
+        tensor([0.5500, 0.4500, 0.0000])
+        >>> sparsemax(torch.tensor([[3.0], [1.0]]), dim=0)
+        tensor([[1.],
+                [0.]])
+    """
+    name = "sparsemax"
+    _check_scores(z, name)
+    dim = _normalize_dim(dim, z.dim(), name)
+    z = _apply_mask(z, mask, name)
+    if z.numel() == 0:
+        return torch.zeros_like(z)
+    return _GammaSparsemaxFn.apply(z, 1.0, dim, name)
+
+
+# --------------------------------------------------------------------------------------------
+# 1.5-entmax
+
+
+def _entmax15_forward(z: torch.Tensor, dim: int, name: str) -> torch.Tensor:
+    m = _row_max(z, dim, name)
+    # x = z/2 - max(z/2).  tau >= -1 always (the top entry alone already has mass 0 - tau <= 1),
+    # so entries below -1 never enter the support; clamping them to -2 changes nothing but
+    # turns -inf into a finite number and keeps the prefix variances free of cancellation.
+    x = (z - m).mul_(0.5).clamp_min_(-2.0)
+    xs, _ = torch.sort(x, dim=dim, descending=True)
+    k = xs.shape[dim]
+    shape = [1] * xs.dim()
+    shape[dim] = k
+    ks = torch.arange(1, k + 1, dtype=xs.dtype, device=xs.device).view(shape)
+    csum = xs.cumsum(dim)
+    mean = csum / ks
+    # sum over the top k of (x - mean)^2, then the root of sum_{top k} (x - tau)^2 = 1 below mean
+    ss = (xs * xs).cumsum(dim) - csum * mean
+    delta = (1.0 - ss) / ks
+    tau_k = mean - delta.clamp_min_(0.0).sqrt_()
+    support = (tau_k <= xs).sum(dim, keepdim=True)
+    tau = tau_k.gather(dim, support - 1)
+    p = (x - tau).clamp_min_(0.0)
+    p = p * p
+    # An all-masked row was clamped to a constant and would come out uniform.
+    dead = m <= torch.finfo(m.dtype).min
+    if bool(dead.any()):
+        p = p.masked_fill(dead, 0.0)
+    return p
+
+
+class _Entmax15Fn(torch.autograd.Function):
+    @staticmethod
+    def forward(z, dim):
+        cdt = _compute_dtype(z.dtype)
+        return _entmax15_forward(z.to(cdt), dim, "entmax15").to(z.dtype)
+
+    @staticmethod
+    def setup_context(ctx, inputs, output):
+        ctx.dim = inputs[1]
+        ctx.save_for_backward(output)
+        ctx.save_for_forward(output)
+
+    @staticmethod
+    def _jacobian_product(ctx, v):
+        (p,) = ctx.saved_tensors
+        cdt = _compute_dtype(p.dtype)
+        r = p.to(cdt).sqrt()
+        rv = r * v.to(cdt)
+        rsum = r.sum(ctx.dim, keepdim=True).clamp_min_(torch.finfo(cdt).tiny)
+        out = rv - r * (rv.sum(ctx.dim, keepdim=True) / rsum)
+        return out.to(p.dtype)
+
+    @staticmethod
+    def backward(ctx, grad):
+        return _Entmax15Fn._jacobian_product(ctx, grad), None
+
+    @staticmethod
+    def jvp(ctx, z_t, _dim_t):
+        return _Entmax15Fn._jacobian_product(ctx, z_t)
+
+    @staticmethod
+    def vmap(info, in_dims, z, dim):
+        z, _ = _vmap_move(info, (in_dims[0], None), z, None)
+        return _Entmax15Fn.apply(z, dim), 0
+
+
+def entmax15(
+    z: torch.Tensor, dim: int = -1, mask: Optional[torch.Tensor] = None
+) -> torch.Tensor:
+    """1.5-entmax (Peters, Niculae & Martins, 2019), exact, sort-based.
+
+    ``p_i = [(alpha - 1) z_i - tau]_+ ** (1 / (alpha - 1))`` with ``alpha = 1.5``, i.e.
+    ``p_i = max(z_i / 2 - tau, 0) ** 2`` with ``tau`` such that ``sum(p) = 1``.  Between softmax
+    (alpha = 1) and sparsemax (alpha = 2): sparse, but smoother than sparsemax.
+
+    Args:
+        z: Scores, any floating dtype and shape (at least one dimension).
+        dim: Dimension to normalize over.
+        mask: Optional bool tensor broadcastable to ``z``; False entries get exactly 0.
+
+    Returns:
+        A tensor like ``z`` whose rows along ``dim`` lie on the simplex (zeros if fully masked).
+
+    Raises:
+        ValueError: ``z`` has NaN or +inf in an unmasked entry, or ``mask`` does not broadcast.
+
+    Example:
+        >>> import torch
+        >>> entmax15(torch.tensor([2.0, 0.0, -4.0]))
+        tensor([1., 0., 0.])
+        >>> p = entmax15(torch.tensor([0.5, 0.0, -4.0]))
+        >>> p
+        tensor([0.6740, 0.3260, 0.0000])
+        >>> float(p.sum())
+        1.0
+    """
+    name = "entmax15"
+    _check_scores(z, name)
+    dim = _normalize_dim(dim, z.dim(), name)
+    z = _apply_mask(z, mask, name)
+    if z.numel() == 0:
+        return torch.zeros_like(z)
+    return _Entmax15Fn.apply(z, dim)
+
+
+# --------------------------------------------------------------------------------------------
+# softmax
+
+
+def _softmax_forward(z: torch.Tensor, dim: int, name: str) -> torch.Tensor:
+    p = torch.softmax(z, dim)
+    # p lies in [0, 1], so its sum is NaN exactly when some row went NaN: a bad entry, or a row
+    # with nothing attendable (softmax of all -inf).  One reduction keeps the good case cheap.
+    if not math.isfinite(float(p.sum())):
+        m = z.amax(dim, keepdim=True)
+        _raise_bad_scores(m, name)
+        dead = m == float("-inf")
+        p = torch.softmax(z.masked_fill(dead, 0.0), dim).masked_fill_(dead, 0.0)
+    return p
+
+
+class _SoftmaxFn(torch.autograd.Function):
+    @staticmethod
+    def forward(z, dim):
+        cdt = _compute_dtype(z.dtype)
+        return _softmax_forward(z.to(cdt), dim, "masked_softmax").to(z.dtype)
+
+    @staticmethod
+    def setup_context(ctx, inputs, output):
+        ctx.dim = inputs[1]
+        ctx.save_for_backward(output)
+        ctx.save_for_forward(output)
+
+    @staticmethod
+    def _jacobian_product(ctx, v):
+        (p,) = ctx.saved_tensors
+        cdt = _compute_dtype(p.dtype)
+        pc = p.to(cdt)
+        pv = pc * v.to(cdt)
+        return (pv - pc * pv.sum(ctx.dim, keepdim=True)).to(p.dtype)
+
+    @staticmethod
+    def backward(ctx, grad):
+        return _SoftmaxFn._jacobian_product(ctx, grad), None
+
+    @staticmethod
+    def jvp(ctx, z_t, _dim_t):
+        return _SoftmaxFn._jacobian_product(ctx, z_t)
+
+    @staticmethod
+    def vmap(info, in_dims, z, dim):
+        z, _ = _vmap_move(info, (in_dims[0], None), z, None)
+        return _SoftmaxFn.apply(z, dim), 0
+
+
+def masked_softmax(
+    z: torch.Tensor, dim: int = -1, mask: Optional[torch.Tensor] = None
+) -> torch.Tensor:
+    """Softmax along ``dim`` that honours a mask and returns zeros for fully masked rows.
+
+    Plain ``torch.softmax`` gives NaN for a row of ``-inf``; this one gives zeros with a zero
+    gradient, and rejects NaN or +inf scores like the sparse normalizers do.
+
+    Args:
+        z: Scores, any floating dtype and shape (at least one dimension).
+        dim: Dimension to normalize over.
+        mask: Optional bool tensor broadcastable to ``z``; False entries get exactly 0.
+
+    Returns:
+        A tensor like ``z`` whose rows along ``dim`` lie on the simplex (zeros if fully masked).
+
+    Raises:
+        ValueError: ``z`` has NaN or +inf in an unmasked entry, or ``mask`` does not broadcast.
+
+    Example:
+        >>> import torch
+        >>> masked_softmax(torch.tensor([0.0, 0.0, 5.0]), mask=torch.tensor([True, True, False]))
+        tensor([0.5000, 0.5000, 0.0000])
+        >>> masked_softmax(torch.zeros(2), mask=torch.zeros(2, dtype=torch.bool))
+        tensor([0., 0.])
+    """
+    name = "masked_softmax"
+    _check_scores(z, name)
+    dim = _normalize_dim(dim, z.dim(), name)
+    z = _apply_mask(z, mask, name)
+    if z.numel() == 0:
+        return torch.zeros_like(z)
+    return _SoftmaxFn.apply(z, dim)
+
+
+# --------------------------------------------------------------------------------------------
+# config entry point
+
+
+class _Normalizer:
+    """A named normalizer ``(z, dim=-1, mask=None) -> p`` as returned by :func:`make_normalizer`."""
+
+    def __init__(self, name: str, fn: Callable, gamma: Optional[GammaLike] = None):
+        self.name = name
+        self.gamma = gamma
+        self._fn = fn
+
+    def __call__(
+        self, z: torch.Tensor, dim: int = -1, mask: Optional[torch.Tensor] = None
+    ) -> torch.Tensor:
+        if self.gamma is None:
+            return self._fn(z, dim=dim, mask=mask)
+        return self._fn(z, gamma=self.gamma, dim=dim, mask=mask)
+
+    def __repr__(self) -> str:
+        if self.gamma is None:
+            return f"make_normalizer({self.name!r})"
+        gamma = self.gamma if not isinstance(self.gamma, torch.Tensor) else "<tensor>"
+        return f"make_normalizer({self.name!r}, gamma={gamma})"
+
+
+_NORMALIZERS = {
+    "softmax": (masked_softmax, ()),
+    "sparsemax": (gamma_sparsemax, ("gamma",)),
+    "entmax15": (entmax15, ()),
+}
+
+
+def make_normalizer(name: str, **kwargs) -> Callable[..., torch.Tensor]:
+    """Build a normalizer ``f(z, dim=-1, mask=None)`` from a config name.
+
+    Args:
+        name: ``"softmax"`` (MAAC), ``"sparsemax"`` (SparseMAAC; accepts ``gamma``, default 1.0)
+            or ``"entmax15"``.  Case-insensitive.
+        **kwargs: Only ``gamma`` for ``"sparsemax"``: a positive finite float or a tensor (see
+            :func:`gamma_sparsemax`).
+
+    Returns:
+        A callable ``f(z, dim=-1, mask=None) -> torch.Tensor``.
+
+    Raises:
+        ValueError: Unknown ``name`` (the message lists the valid names) or a bad ``gamma``.
+        TypeError: A keyword argument the chosen normalizer does not take.
+
+    Example:
+        >>> import torch
+        >>> f = make_normalizer("sparsemax", gamma=0.5)
+        >>> f
+        make_normalizer('sparsemax', gamma=0.5)
+        >>> f(torch.tensor([1.0, 0.8, -1.0]))
+        tensor([0.7000, 0.3000, 0.0000])
+        >>> make_normalizer("softmax")(torch.zeros(4))
+        tensor([0.2500, 0.2500, 0.2500, 0.2500])
+    """
+    valid = ", ".join(repr(n) for n in _NORMALIZERS)
+    if not isinstance(name, str):
+        raise ValueError(f"normalizer name must be a string, one of {valid}; got {name!r}")
+    key = name.strip().lower()
+    if key not in _NORMALIZERS:
+        raise ValueError(f"unknown normalizer {name!r}; valid names: {valid}")
+    fn, accepted = _NORMALIZERS[key]
+    unknown = sorted(set(kwargs) - set(accepted))
+    if unknown:
+        takes = ", ".join(accepted) if accepted else "no keyword arguments"
+        raise TypeError(
+            f"normalizer {key!r} got unexpected keyword argument(s) {', '.join(unknown)}; "
+            f"it takes {takes}"
+        )
+    if key == "sparsemax":
+        gamma = kwargs.get("gamma", 1.0)
+        if not isinstance(gamma, torch.Tensor):
+            gamma = _check_gamma_float(gamma, "make_normalizer('sparsemax')")
+        return _Normalizer(key, fn, gamma)
+    return _Normalizer(key, fn)
