@@ -1,0 +1,370 @@
+"""MAAC's decentralized discrete policies, one TorchRL actor for all agent groups.
+
+References:
+    - Iqbal, S. and Sha, F. *Actor-Attention-Critic for Multi-Agent Reinforcement Learning.*
+      ICML 2019. https://arxiv.org/abs/1810.02912
+"""
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping, Sequence
+
+import torch
+from tensordict.nn import TensorDictModule, TensorDictSequential
+from tensordict.utils import NestedKey
+from torch import nn
+from torch.nn import functional as F
+from torchrl.data import Categorical, OneHot
+from torchrl.modules import OneHotCategorical, ProbabilisticActor
+
+from torchrl_sparse_attn.critic import (
+    _make_norm,
+    _per_group_flags,
+    _StackedLinear,
+    AttentionCriticGroupSpec,
+    group_specs_from_env,
+)
+
+__all__ = ["MAACActor", "MAACActorGroupSpec", "make_maac_actor"]
+
+
+@dataclasses.dataclass
+class MAACActorGroupSpec:
+    """Sizes and tensordict keys of one agent group for :class:`MAACActor`.
+
+    Keys left to ``None`` are filled in from the group name ``g``.
+
+    Args:
+        n_agents (int): number of agents in the group.
+        obs_dim (int): size of each agent's (flat) observation.
+        n_actions (int): number of discrete actions of each agent.
+        obs_key (NestedKey, optional): observations ``[*B, n_agents, obs_dim]``.
+            Defaults to ``(g, "observation")``.
+        action_key (NestedKey, optional): where the action is written. Defaults to
+            ``(g, "action")``.
+        logits_key (NestedKey, optional): where the logits ``[*B, n_agents, n_actions]`` are
+            written. Defaults to ``(g, "logits")``.
+        log_prob_key (NestedKey, optional): where ``log π(a | o)`` ``[*B, n_agents]`` is
+            written. Defaults to ``(g, "action_log_prob")``.
+        one_hot (bool): write one-hot actions ``[*B, n_agents, n_actions]`` instead of
+            int64 indices ``[*B, n_agents]``. Defaults to ``False``.
+
+    Examples:
+        >>> MAACActorGroupSpec(n_agents=2, obs_dim=84, n_actions=5).resolve("deposit").logits_key
+        ('deposit', 'logits')
+    """
+
+    n_agents: int
+    obs_dim: int
+    n_actions: int
+    obs_key: NestedKey | None = None
+    action_key: NestedKey | None = None
+    logits_key: NestedKey | None = None
+    log_prob_key: NestedKey | None = None
+    one_hot: bool = False
+
+    def resolve(self, group: str) -> MAACActorGroupSpec:
+        """Returns a copy with every default key filled in for the group named ``group``."""
+        defaults = {
+            "obs_key": (group, "observation"),
+            "action_key": (group, "action"),
+            "logits_key": (group, "logits"),
+            "log_prob_key": (group, "action_log_prob"),
+        }
+        filled = {k: v for k, v in defaults.items() if getattr(self, k) is None}
+        return dataclasses.replace(self, **filled)
+
+    def action_spec(self) -> Categorical | OneHot:
+        """The TorchRL spec of one group's action, per the ``one_hot`` layout."""
+        if self.one_hot:
+            return OneHot(self.n_actions, shape=(self.n_agents, self.n_actions), dtype=torch.int64)
+        return Categorical(self.n_actions, shape=(self.n_agents,), dtype=torch.int64)
+
+
+class _MAACPolicyNet(nn.Module):
+    """``BN(o_i) → Linear(·, h) → LeakyReLU → Linear(h, h) → LeakyReLU → Linear(h, |A|)`` per agent.
+
+    Maps ``[*B, n_agents, obs_dim]`` to logits ``[*B, n_agents, n_actions]`` with one batched
+    matmul per layer over the agents (or one GEMM when the parameters are shared, in which case
+    the agent's one-hot index is appended to its normalized observation).
+    """
+
+    def __init__(
+        self,
+        n_agents: int,
+        obs_dim: int,
+        n_actions: int,
+        *,
+        hidden_dim: int,
+        shared: bool,
+        input_norm: bool,
+        negative_slope: float,
+        norm_kwargs: dict,
+        device: torch.device | str | None,
+    ) -> None:
+        super().__init__()
+        self.n_agents = n_agents
+        self.obs_dim = obs_dim
+        self.n_actions = n_actions
+        self.shared = shared
+        self.negative_slope = negative_slope
+        id_dim = n_agents if shared else 0
+        self.norm = _make_norm(input_norm, n_agents, obs_dim, device=device, **norm_kwargs)
+        self.fc1 = _StackedLinear(n_agents, obs_dim + id_dim, hidden_dim, shared=shared, device=device)
+        self.fc2 = _StackedLinear(n_agents, hidden_dim, hidden_dim, shared=shared, device=device)
+        self.fc3 = _StackedLinear(n_agents, hidden_dim, n_actions, shared=shared, device=device)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        n, d = self.n_agents, self.obs_dim
+        if obs.ndim < 2 or tuple(obs.shape[-2:]) != (n, d):
+            raise ValueError(
+                f"Expected observations of shape [*B, {n}, {d}], got {tuple(obs.shape)}."
+            )
+        lead = obs.shape[:-2]
+        x = self.norm(obs.reshape(-1, n, d).transpose(0, 1))  # agent-major [n, M, d]
+        if self.shared:
+            m = x.shape[1]
+            ids = torch.eye(n, dtype=x.dtype, device=x.device).unsqueeze(1).expand(n, m, n)
+            x = torch.cat([x, ids], dim=-1)
+        x = F.leaky_relu(self.fc1(x), self.negative_slope)
+        x = F.leaky_relu(self.fc2(x), self.negative_slope)
+        logits = self.fc3(x)
+        return logits.transpose(0, 1).reshape(*lead, n, self.n_actions)
+
+
+def _as_actor_spec(name: str, spec) -> MAACActorGroupSpec:
+    if isinstance(spec, MAACActorGroupSpec):
+        return spec.resolve(name)
+    if isinstance(spec, AttentionCriticGroupSpec):
+        # Reuse the critic's layout so that one set of group specs can build both modules.
+        return MAACActorGroupSpec(
+            n_agents=spec.n_agents,
+            obs_dim=spec.obs_dim,
+            n_actions=spec.n_actions,
+            obs_key=spec.obs_key,
+            action_key=spec.action_key,
+        ).resolve(name)
+    raise TypeError(
+        f"group_specs[{name!r}] must be a MAACActorGroupSpec or an AttentionCriticGroupSpec, "
+        f"got {type(spec).__name__}."
+    )
+
+
+class MAACActor(TensorDictSequential):
+    """MAAC's discrete policies for every agent group, as one TorchRL actor.
+
+    One :class:`~torchrl.modules.ProbabilisticActor` per group, run in sequence. Each agent's
+    policy is ``BN(o_i) → Linear(·, h) → LeakyReLU → Linear(h, h) → LeakyReLU → Linear(h, |A_i|)``
+    (``BN`` = ``BatchNorm1d(affine=False)``, per agent), with its own parameters or, with
+    ``share_params``, shared by the agents of its group (then fed the agent's one-hot index).
+    The logits parametrize a categorical distribution: actions are sampled under
+    ``ExplorationType.RANDOM`` (collectors set it) and are the argmax under
+    ``ExplorationType.DETERMINISTIC`` (and when no exploration type is set, TorchRL's default
+    for probabilistic actors).
+
+    Args:
+        group_specs (Mapping[str, MAACActorGroupSpec | AttentionCriticGroupSpec]): group name ->
+            sizes and keys.
+
+    Keyword Args:
+        hidden_dim (int): width of both hidden layers. Defaults to ``128``.
+        share_params (bool or Mapping[str, bool]): share each group's network across its agents
+            (all groups, or per group name). Defaults to ``False``.
+        input_norm (bool): MAAC's input ``BatchNorm1d(affine=False)``. Defaults to ``True``.
+        negative_slope (float): slope of the LeakyReLUs. Defaults to ``0.01``.
+        norm_momentum (float): momentum of the running statistics. Defaults to ``0.1``.
+        norm_track_running_stats (bool): keep running statistics for eval mode; ``False``
+            always uses batch statistics. Defaults to ``True``.
+        action_specs (Mapping[str, TensorSpec], optional): per group, the env's action spec,
+            used instead of one built from the group spec. Defaults to ``None``.
+        device (torch.device, optional): where the parameters are created. Defaults to ``None``.
+
+    Keys:
+        Reads ``obs_key``; writes ``logits_key`` ``[*B, n_g, A_g]``, ``action_key`` (int64
+        ``[*B, n_g]``, or one-hot ``[*B, n_g, A_g]`` with ``one_hot=True``) and
+        ``log_prob_key`` ``[*B, n_g]``, for every group ``g``.
+
+    .. note::
+        In train mode the input normalization uses the statistics of the batch it is given
+        (one sample falls back to the running statistics). MAAC collects experience with its
+        policies in eval mode, so call ``actor.eval()`` before collecting and ``actor.train()``
+        before the policy update to reproduce it.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl.envs.utils import ExplorationType, set_exploration_type
+        >>> from torchrl_sparse_attn.actor import MAACActor, MAACActorGroupSpec
+        >>> actor = MAACActor({
+        ...     "collector": MAACActorGroupSpec(n_agents=6, obs_dim=86, n_actions=5),
+        ...     "deposit": MAACActorGroupSpec(n_agents=2, obs_dim=84, n_actions=5),
+        ... })
+        >>> td = TensorDict({"collector": {"observation": torch.randn(10, 6, 86)},
+        ...                  "deposit": {"observation": torch.randn(10, 2, 84)}}, batch_size=[10])
+        >>> with set_exploration_type(ExplorationType.RANDOM):
+        ...     td = actor(td)
+        >>> td["collector", "action"].shape, td["collector", "action"].dtype
+        (torch.Size([10, 6]), torch.int64)
+        >>> td["deposit", "logits"].shape, td["deposit", "action_log_prob"].shape
+        (torch.Size([10, 2, 5]), torch.Size([10, 2]))
+    """
+
+    def __init__(
+        self,
+        group_specs: Mapping[str, MAACActorGroupSpec | AttentionCriticGroupSpec],
+        *,
+        hidden_dim: int = 128,
+        share_params: bool | Mapping[str, bool] = False,
+        input_norm: bool = True,
+        negative_slope: float = 0.01,
+        norm_momentum: float = 0.1,
+        norm_track_running_stats: bool = True,
+        action_specs: Mapping | None = None,
+        device: torch.device | str | None = None,
+    ) -> None:
+        if not isinstance(group_specs, Mapping) or not group_specs:
+            raise ValueError("group_specs must be a non-empty mapping of group name -> spec.")
+        if hidden_dim < 1:
+            raise ValueError(f"hidden_dim must be >= 1, got {hidden_dim}.")
+        resolved = {name: _as_actor_spec(name, spec) for name, spec in group_specs.items()}
+        for name, spec in resolved.items():
+            for field in ("n_agents", "obs_dim", "n_actions"):
+                if int(getattr(spec, field)) < 1:
+                    raise ValueError(f"group_specs[{name!r}].{field} must be >= 1.")
+        action_specs = dict(action_specs or {})
+        unknown = sorted(set(action_specs) - set(resolved))
+        if unknown:
+            raise ValueError(f"action_specs names unknown group(s) {unknown}.")
+        shared = _per_group_flags(share_params, list(resolved), "share_params")
+        norm_kwargs = {"momentum": norm_momentum, "track_running_stats": norm_track_running_stats}
+        actors = []
+        for (name, spec), share in zip(resolved.items(), shared):
+            net = _MAACPolicyNet(
+                spec.n_agents,
+                spec.obs_dim,
+                spec.n_actions,
+                hidden_dim=hidden_dim,
+                shared=share,
+                input_norm=input_norm,
+                negative_slope=negative_slope,
+                norm_kwargs=norm_kwargs,
+                device=device,
+            )
+            logits_module = TensorDictModule(net, in_keys=[spec.obs_key], out_keys=[spec.logits_key])
+            actors.append(
+                ProbabilisticActor(
+                    logits_module,
+                    in_keys={"logits": spec.logits_key},
+                    out_keys=[spec.action_key],
+                    spec=action_specs.get(name, spec.action_spec()),
+                    distribution_class=OneHotCategorical if spec.one_hot else torch.distributions.Categorical,
+                    return_log_prob=True,
+                    log_prob_key=spec.log_prob_key,
+                )
+            )
+        super().__init__(*actors)
+        self._group_specs = resolved
+
+    @property
+    def group_specs(self) -> dict[str, MAACActorGroupSpec]:
+        """The groups' specs with every key resolved."""
+        return dict(self._group_specs)
+
+    @property
+    def group_names(self) -> list[str]:
+        """The group names, in the order the actors run."""
+        return list(self._group_specs)
+
+    def group_actor(self, group: str) -> ProbabilisticActor:
+        """The :class:`~torchrl.modules.ProbabilisticActor` of one group (e.g. for ``get_dist``)."""
+        if group not in self._group_specs:
+            raise ValueError(f"Unknown group {group!r}; the groups are {self.group_names}.")
+        return self.module[self.group_names.index(group)]
+
+    @classmethod
+    def from_env(
+        cls,
+        env,
+        *,
+        groups: Sequence[str] | None = None,
+        obs_key: str = "observation",
+        action_key: str = "action",
+        **kwargs,
+    ) -> MAACActor:
+        """Builds the actor from a TorchRL multi-agent env's specs.
+
+        Groups come from ``env.group_map``; the action layout (indices or one-hot) and spec
+        from each group's ``(g, action_key)`` action spec.
+
+        Args:
+            env (EnvBase): a TorchRL env with a ``group_map`` and discrete actions.
+
+        Keyword Args:
+            groups (sequence of str, optional): a subset of the env's groups. Defaults to all.
+            obs_key (str): the observation entry inside each group. Defaults to ``"observation"``.
+            action_key (str): the action entry inside each group. Defaults to ``"action"``.
+            **kwargs: forwarded to :class:`MAACActor`.
+
+        Examples:
+            >>> actor = MAACActor.from_env(env)  # doctest: +SKIP
+        """
+        critic_specs = group_specs_from_env(
+            env, groups=groups, obs_key=obs_key, action_key=action_key, mask_key=None
+        )
+        action_spec_tree = env.full_action_spec_unbatched
+        specs, action_specs = {}, {}
+        for g, cs in critic_specs.items():
+            a_spec = action_spec_tree[g, action_key]
+            specs[g] = MAACActorGroupSpec(
+                n_agents=cs.n_agents,
+                obs_dim=cs.obs_dim,
+                n_actions=cs.n_actions,
+                obs_key=cs.obs_key,
+                action_key=cs.action_key,
+                one_hot=isinstance(a_spec, OneHot),
+            ).resolve(g)
+            action_specs[g] = a_spec.clone()
+        return cls(specs, action_specs=action_specs, **kwargs)
+
+
+def make_maac_actor(
+    env_or_group_specs,
+    *,
+    hidden_dim: int = 128,
+    share_params: bool | Mapping[str, bool] = False,
+    input_norm: bool = True,
+    **kwargs,
+) -> MAACActor:
+    """MAAC's policies for every group of an env (or of explicit group specs), as one actor.
+
+    Args:
+        env_or_group_specs (EnvBase or Mapping[str, MAACActorGroupSpec |
+            AttentionCriticGroupSpec]): a TorchRL multi-agent env (read with
+            :meth:`MAACActor.from_env`) or group name -> spec.
+
+    Keyword Args:
+        hidden_dim (int): width of both hidden layers. Defaults to ``128``.
+        share_params (bool or Mapping[str, bool]): share each group's network across its
+            agents. Defaults to ``False``.
+        input_norm (bool): MAAC's input ``BatchNorm1d(affine=False)``. Defaults to ``True``.
+        **kwargs: forwarded to :class:`MAACActor` (or :meth:`MAACActor.from_env`).
+
+    Returns:
+        MAACActor: a :class:`~tensordict.nn.TensorDictSequential` of one
+        :class:`~torchrl.modules.ProbabilisticActor` per group.
+
+    Examples:
+        >>> from torchrl_sparse_attn.actor import MAACActorGroupSpec, make_maac_actor
+        >>> actor = make_maac_actor({"agent": MAACActorGroupSpec(3, 10, 5)}, share_params=True)
+        >>> actor.group_names
+        ['agent']
+    """
+    common = {"hidden_dim": hidden_dim, "share_params": share_params, "input_norm": input_norm}
+    if isinstance(env_or_group_specs, Mapping):
+        return MAACActor(env_or_group_specs, **common, **kwargs)
+    if hasattr(env_or_group_specs, "group_map"):
+        return MAACActor.from_env(env_or_group_specs, **common, **kwargs)
+    raise TypeError(
+        "make_maac_actor expects a TorchRL multi-agent env or a mapping of group specs, "
+        f"got {type(env_or_group_specs).__name__}."
+    )
