@@ -28,8 +28,6 @@ from torchrl_sparse_attn.normalizers import make_normalizer
 
 __all__ = ["AttentionCriticGroupSpec", "SparseAttentionCritic"]
 
-_NORMALIZER_NAMES = ("softmax", "sparsemax", "entmax15")
-
 Normalizer = Callable[..., torch.Tensor]
 
 
@@ -87,16 +85,12 @@ class AttentionCriticGroupSpec:
 
 
 def _resolve_normalizer(normalizer: str | Normalizer, gamma: float) -> Normalizer:
-    if not isinstance(gamma, (int, float)) or isinstance(gamma, bool) or not gamma > 0:
+    if isinstance(gamma, bool) or not isinstance(gamma, (int, float)) or not gamma > 0:
         raise ValueError(f"gamma must be a positive number, got {gamma!r}.")
     if callable(normalizer):
         return normalizer
-    if normalizer not in _NORMALIZER_NAMES:
-        raise ValueError(
-            f"Unknown normalizer {normalizer!r}; expected one of {_NORMALIZER_NAMES} "
-            "or a callable f(z, dim=-1, mask=None)."
-        )
-    if normalizer == "sparsemax":
+    # make_normalizer owns the list of names (and rejects unknown ones with the valid list).
+    if isinstance(normalizer, str) and normalizer.strip().lower() == "sparsemax":
         return make_normalizer(normalizer, gamma=float(gamma))
     return make_normalizer(normalizer)
 
