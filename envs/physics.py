@@ -141,9 +141,17 @@ class ParticlePhysics:
         coef = np.where(both & self.movable[:, None], coef, 0.0)
         self._contact_coef = coef
         self._contact_radius = self.size[:, None] + self.size[None, :]
+        # contact_force * k folded into the pair coefficient: F = coef * cf * k * L / d * delta.
+        self._contact_scale = coef * (self.contact_force * self.contact_margin)
         self._has_contacts = bool(coef.any())
+        self._all_movable = bool(self.movable.all())
         self._limited = bool(np.isfinite(self.max_speed[self.movable]).any())
+        # A cheap squared-speed pre-filter, a hair loose so that it never misses a body whose
+        # rounded speed exceeds the limit; the exact test follows on the few that pass.
+        self._max_speed_sq = np.where(self.movable, self.max_speed**2 * (1.0 - 1e-12), np.inf)
         self._keep = np.where(self.movable, 1.0 - self.damping, 1.0)[None, :, None]
+        self._dt_over_mass = (self.dt / self.mass)[None, :, None]
+        self._pos_step = (self.dt * self.movable)[None, :, None]
 
     def contact_forces(self, pos: np.ndarray) -> np.ndarray:
         """Contact force on every body, from the positions ``pos`` (``[B, E, 2]``).
@@ -156,10 +164,9 @@ class ParticlePhysics:
         if not self._has_contacts:
             return np.zeros_like(pos)
         delta, dist = pairwise_delta(pos, pos)
-        k = self.contact_margin
-        pen = k * np.logaddexp(0.0, -(dist - self._contact_radius) / k)
-        safe = np.where(dist > 0.0, dist, 1.0)
-        scale = np.where(dist > 0.0, self._contact_coef * (self.contact_force * pen / safe), 0.0)
+        # -(d - r) / k == (r - d) / k exactly; the tiny floor only matters where delta is 0.
+        soft = np.logaddexp(0.0, (self._contact_radius - dist) / self.contact_margin)
+        scale = self._contact_scale * soft / np.maximum(dist, 1e-300)
         return np.einsum("bij,bijk->bik", scale, delta)
 
     def step(
@@ -176,16 +183,19 @@ class ParticlePhysics:
         Returns:
             ``(new_pos, new_vel)``, new arrays; the inputs are not modified.
         """
-        dv = self._move_dv[self._body_index, actions]
+        vel = vel * self._keep
+        vel += self._move_dv[self._body_index, actions]
         if self._has_contacts:
-            dv = dv + self.contact_forces(pos) / self.mass[None, :, None] * self.dt
-        vel = vel * self._keep + dv
+            vel += self.contact_forces(pos) * self._dt_over_mass
         if self._limited:
-            speed = np.sqrt(np.einsum("...k,...k->...", vel, vel))
-            over = speed > self.max_speed
-            if over.any():
-                # Rescale as v / |v| * max_speed, the fork's formula, only where over the limit.
+            speed_sq = np.einsum("...k,...k->...", vel, vel)
+            fast = speed_sq > self._max_speed_sq
+            if fast.any():
+                speed = np.sqrt(speed_sq)
+                over = speed > self.max_speed
+                # v / |v| * max_speed, the fork's formula, only where over the limit.
                 safe = np.where(over, speed, 1.0)[..., None]
                 vel = np.where(over[..., None], vel / safe * self.max_speed[None, :, None], vel)
-        pos = pos + vel * self.dt * self.movable[None, :, None]
-        return pos, vel
+        if self._all_movable:
+            return pos + vel * self.dt, vel
+        return pos + vel * self._pos_step, vel

@@ -161,7 +161,12 @@ class _TreasureScenario(BatchedScenario):
         self._team_cd = self.collector_team[:, None] == self.deposit_team[None, :]
         self._collector_team_hot = self._team_hot[self.collector_team]  # [C, n_teams]
         self._team_size = self._collector_team_hot.sum(axis=0)
-        self._diag = np.eye(N, dtype=bool)
+        # Added to the agent-agent distances so that an agent sorts itself last.
+        self._self_last = np.where(np.eye(N, dtype=bool), np.inf, 0.0)
+        self._multi_team = n_teams > 1
+        self._team_ct = self.collector_team[:, None] == self.default_treasure_team[None, :]
+        self._enc_width = enc
+        self._tfeat_width = tr
         self._touch_cc = 2 * COLLECTOR_SIZE
         self._touch_ct = COLLECTOR_SIZE + TREASURE_SIZE
         self._touch_cd = COLLECTOR_SIZE + DEPOSIT_SIZE
@@ -229,9 +234,8 @@ class _TreasureScenario(BatchedScenario):
 
     def _geometry(self, state: Mapping[str, np.ndarray]):
         pos = state["agent_pos"]
-        _, dist_aa = pairwise_delta(pos, pos)
-        _, dist_at = pairwise_delta(pos, state["treasure_pos"])
-        return dist_aa, dist_at
+        _, dist = pairwise_delta(pos, np.concatenate([pos, state["treasure_pos"]], axis=1))
+        return dist[:, :, : self.n_agents], dist[:, :, self.n_agents :]
 
     def observe(self, state: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
         """See :meth:`BatchedScenario.observe`."""
@@ -239,106 +243,136 @@ class _TreasureScenario(BatchedScenario):
 
     def _observe(self, state, dist_aa, dist_at) -> dict[str, np.ndarray]:
         pos, vel = state["agent_pos"], state["agent_vel"]
-        B = pos.shape[0]
-        C = self.n_collectors
+        B, N = pos.shape[:2]
+        C, K = self.n_collectors, self.n_colours
+        S = self._static_enc.shape[1]
         rows = np.arange(B)[:, None, None]
-        hold_hot = self._colour_hot[state["holding"]]  # [B, C, K]
-        dep_hold = np.zeros((B, self.n_deposits, self.n_colours))
-        enc = np.concatenate(
-            [np.broadcast_to(self._static_enc, (B,) + self._static_enc.shape),
-             np.concatenate([hold_hot, dep_hold], axis=1)],
-            axis=2,
-        )
-        feat = np.concatenate([pos, vel, enc], axis=2)  # [B, N, F]
-        # Self sorts last (distance inf), so the first N-1 are the others, nearest first;
-        # the stable sort breaks ties by entity index.
-        order = np.argsort(np.where(self._diag, np.inf, dist_aa), axis=2, kind="stable")
-        others = feat[rows, order[:, :, :-1]]  # [B, N, N-1, F]
+        hold_hot = self._colour_hot[state["holding"]]  # [B, C, K], zeros when empty
+        feat = np.empty((B, N, 4 + self._enc_width))
+        feat[:, :, :2] = pos
+        feat[:, :, 2:4] = vel
+        feat[:, :, 4 : 4 + S] = self._static_enc
+        feat[:, :C, 4 + S :] = hold_hot
+        feat[:, C:, 4 + S :] = 0.0
+        # Self sorts last, so the first N-1 are the others, nearest first; the stable sort
+        # breaks ties by entity index.
+        order = np.argsort(dist_aa + self._self_last, axis=2, kind="stable")[:, :, :-1]
+        others = feat[rows, order]  # [B, N, N-1, F]
         others[..., :2] -= pos[:, :, None, :]
 
-        tparts = [state["treasure_pos"]]
+        tfeat = np.empty((B, self.n_treasures, self._tfeat_width))
+        tfeat[:, :, :2] = state["treasure_pos"]
         if self.grouped:
-            tparts.append(self._team_hot[state["treasure_team"]])
-        tparts.append(self._colour_hot[state["treasure_type"]])
-        tfeat = np.concatenate(tparts, axis=2)  # [B, T, Ft]
-        torder = np.argsort(dist_at, axis=2, kind="stable")
-        treasures = tfeat[rows, torder]  # [B, N, T, Ft]
+            tfeat[:, :, 2 : 2 + self.n_teams] = self._team_hot[state["treasure_team"]]
+        tfeat[:, :, -K:] = self._colour_hot[state["treasure_type"]]
+        treasures = tfeat[rows, np.argsort(dist_at, axis=2, kind="stable")]  # [B, N, T, Ft]
         treasures[..., :2] -= pos[:, :, None, :]
 
-        N = self.n_agents
-        seen = np.concatenate(
-            [others.reshape(B, N, -1), treasures.reshape(B, N, -1)], axis=2
-        )
+        own = feat[:, :, :4] if not self.grouped else feat
         if self.grouped:
-            full = np.concatenate([pos, vel, enc, seen], axis=2)
+            full = np.concatenate(
+                [feat, others.reshape(B, N, -1), treasures.reshape(B, N, -1)], axis=2
+            )
             return {"collector": full[:, :C], "deposit": full[:, C:]}
-        collector = np.concatenate([pos[:, :C], vel[:, :C], hold_hot, seen[:, :C]], axis=2)
-        deposit = np.concatenate([pos[:, C:], vel[:, C:], seen[:, C:]], axis=2)
+        collector = np.concatenate(
+            [own[:, :C], hold_hot, others[:, :C].reshape(B, C, -1),
+             treasures[:, :C].reshape(B, C, -1)],
+            axis=2,
+        )
+        deposit = np.concatenate(
+            [own[:, C:], others[:, C:].reshape(B, N - C, -1),
+             treasures[:, C:].reshape(B, N - C, -1)],
+            axis=2,
+        )
         return {"collector": collector, "deposit": deposit}
 
     def _rewards(self, state, dist_aa, dist_at):
         C = self.n_collectors
         pos = state["agent_pos"]
         holding = state["holding"]
-        alive = state["treasure_alive"]
-        treasure_team = self._treasure_team(state)
         d_cd = dist_aa[:, :C, C:]
         d_ct = dist_at[:, :C]
         empty = holding < 0
-        team_ct = self.collector_team[None, :, None] == treasure_team[:, None, :]
-        can_pick = (d_ct < self._touch_ct) & empty[:, :, None] & alive[:, None, :] & team_ct
+        can_pick = d_ct < self._touch_ct
+        can_pick &= state["treasure_alive"][:, None, :]
+        can_pick &= empty[:, :, None]
+        if self._multi_team:
+            team_ct = self.collector_team[None, :, None] == state["treasure_team"][:, None, :]
+            can_pick &= team_ct
         # Where a held colour may go: the collector's team's deposit of that colour.
-        accepts = (holding[:, :, None] == self.deposit_colour[None, None, :]) & self._team_cd
-        can_deliver = (d_cd < self._touch_cd) & accepts
+        accepts = holding[:, :, None] == self.deposit_colour
+        if self._multi_team:
+            accepts &= self._team_cd
+        can_deliver = d_cd < self._touch_cd
+        can_deliver &= accepts
         events = can_pick.sum(axis=2) + can_deliver.sum(axis=2)  # [B, C]
-        team_reward = EVENT_REWARD * (events @ self._collector_team_hot)  # [B, n_teams]
+        if self._multi_team:
+            team_reward = EVENT_REWARD * (events @ self._collector_team_hot)  # [B, n_teams]
+            collector_team_r = team_reward[:, self.collector_team]
+            deposit_team_r = team_reward[:, self.deposit_team]
+        else:
+            collector_team_r = deposit_team_r = EVENT_REWARD * events.sum(axis=1, keepdims=True)
 
         bumps = ((dist_aa[:, :C, :C] < self._touch_cc) & self._same_team_cc).sum(axis=2)
-        target_t = team_ct & alive[:, None, :] if self.grouped else team_ct
-        to_treasure = np.where(target_t, d_ct, np.inf).min(axis=2, initial=np.inf)
-        to_deposit = np.where(accepts, d_cd, np.inf).min(axis=2, initial=np.inf)
-        c_dist = np.where(empty, to_treasure, to_deposit)
-        # No target at all (GCTC: every treasure of the team picked up this very step).
-        c_dist = np.where(np.isfinite(c_dist), c_dist, 0.0)
-        collector_r = (
-            team_reward[:, self.collector_team] - COLLISION_PENALTY * bumps - SHAPING * c_dist
-        )
-
-        to_holder = np.where(accepts, d_cd, np.inf).min(axis=1, initial=np.inf)  # [B, D]
-        if self.n_teams == 1:
-            centroid = pos[:, :C].mean(axis=1)[:, None, :]
+        to_accepting = np.where(accepts, d_cd, np.inf)
+        if self.grouped:
+            target = team_ct if self._multi_team else self._team_ct
+            target = target & state["treasure_alive"][:, None, :]
+            to_treasure = np.where(target, d_ct, np.inf).min(axis=2)
         else:
-            centroid = np.einsum("ct,bck->btk", self._collector_team_hot, pos[:, :C])
-            centroid = centroid / self._team_size[None, :, None]
-        off = pos[:, C:] - centroid[:, self.deposit_team]
-        to_centroid = np.sqrt(np.einsum("bdk,bdk->bd", off, off))
-        d_dist = np.where(np.isfinite(to_holder), to_holder, to_centroid)
-        deposit_r = team_reward[:, self.deposit_team] - SHAPING * d_dist
-        return np.concatenate([collector_r, deposit_r], axis=1), can_pick, d_cd
+            to_treasure = d_ct.min(axis=2)
+        c_dist = np.where(empty, to_treasure, to_accepting.min(axis=2))
+        if self.grouped:
+            # No target at all (every treasure of the team picked up in the previous step).
+            c_dist[np.isinf(c_dist)] = 0.0
+        rewards = np.empty((pos.shape[0], self.n_agents))
+        rewards[:, :C] = collector_team_r - COLLISION_PENALTY * bumps - SHAPING * c_dist
 
-    def _post_step(self, state, can_pick, d_cd, streams: RandomStreams) -> None:
-        claim = first_claims(can_pick.transpose(0, 2, 1))  # [B, T]
-        picked = claim >= 0
+        to_holder = to_accepting.min(axis=1)  # [B, D]
+        if self._multi_team:
+            centroid = np.einsum("ct,bck->btk", self._collector_team_hot, pos[:, :C])
+            centroid = (centroid / self._team_size[None, :, None])[:, self.deposit_team]
+        else:
+            centroid = np.add.reduce(pos[:, :C], axis=1, keepdims=True) / C
+        off = pos[:, C:] - centroid
+        to_centroid = np.sqrt(np.einsum("bdk,bdk->bd", off, off))
+        d_dist = np.where(to_holder < np.inf, to_holder, to_centroid)
+        rewards[:, C:] = deposit_team_r - SHAPING * d_dist
+        return rewards, can_pick, d_cd, accepts
+
+    def _post_step(self, state, can_pick, d_cd, accepts, streams: RandomStreams) -> None:
         alive = state["treasure_alive"]
         respawn = ~alive
-        holding = state["holding"].copy()
-        tpos = state["treasure_pos"].copy()
-        ttype = state["treasure_type"].copy()
-        if picked.any():
+        any_respawn = respawn.any()
+        holding = state["holding"]
+        if can_pick.any():
+            claim = first_claims(can_pick.transpose(0, 2, 1))  # [B, T]
+            picked = claim >= 0
             b, j = np.nonzero(picked)
-            holding[b, claim[b, j]] = ttype[b, j]
+            holding = holding.copy()
+            holding[b, claim[b, j]] = state["treasure_type"][b, j]
+            state["treasure_pos"] = tpos = state["treasure_pos"].copy()
             tpos[picked] = PARKED
-        if respawn.any():
+            state["treasure_alive"] = alive & ~picked
+            # A pickup changes what the collector may deliver.
+            accepts = holding[:, :, None] == self.deposit_colour
+            if self._multi_team:
+                accepts &= self._team_cd
+        if any_respawn:
             u = streams.uniform(np.repeat(respawn[:, :, None], 3, axis=2))
-            tpos = np.where(respawn[:, :, None], -SPAWN_BOUND + 2 * SPAWN_BOUND * u[:, :, :2], tpos)
-            ttype = np.where(respawn, self._colour_of(u[:, :, 2]), ttype)
-        accepts = (holding[:, :, None] == self.deposit_colour[None, None, :]) & self._team_cd
+            state["treasure_pos"] = np.where(
+                respawn[:, :, None], -SPAWN_BOUND + 2 * SPAWN_BOUND * u[:, :, :2],
+                state["treasure_pos"],
+            )
+            state["treasure_type"] = np.where(
+                respawn, self._colour_of(u[:, :, 2]), state["treasure_type"]
+            )
+            state["treasure_alive"] = state["treasure_alive"] | respawn
         delivered = ((d_cd < self._touch_cd) & accepts).any(axis=2)
-        holding[delivered] = -1
+        if delivered.any():
+            holding = holding.copy() if holding is state["holding"] else holding
+            holding[delivered] = -1
         state["holding"] = holding
-        state["treasure_pos"] = tpos
-        state["treasure_type"] = ttype
-        state["treasure_alive"] = (alive & ~picked) | respawn
 
     def step(
         self, state: dict[str, np.ndarray], actions: np.ndarray, streams: RandomStreams
@@ -350,8 +384,8 @@ class _TreasureScenario(BatchedScenario):
         )
         dist_aa, dist_at = self._geometry(state)
         obs = self._observe(state, dist_aa, dist_at)
-        rewards, can_pick, d_cd = self._rewards(state, dist_aa, dist_at)
-        self._post_step(state, can_pick, d_cd, streams)
+        rewards, can_pick, d_cd, accepts = self._rewards(state, dist_aa, dist_at)
+        self._post_step(state, can_pick, d_cd, accepts, streams)
         return state, obs, rewards
 
 
