@@ -110,13 +110,53 @@ def _raise_bad_scores(m: torch.Tensor, name: str) -> None:
         raise ValueError(f"{name}: z contains +inf in an unmasked entry")
 
 
+def _transforms_active() -> bool:
+    # Only backward and jvp can run inside a functorch transform: the explicit vmap rules
+    # hand forward the plain physical tensors.
+    return torch._C._are_functorch_transforms_active()
+
+
+def _rowsum(x: torch.Tensor, dim: int) -> torch.Tensor:
+    """Sum over ``dim`` with keepdim.
+
+    On CPU a reduction over a short contiguous last dimension runs a slow per-row loop (a
+    (32768, 7) float32 sum costs ~6x an elementwise op); a matrix-vector product with ones
+    streams through memory instead.  Inside functorch transforms (a vmapped backward) the
+    plain reduction is used, since it needs no reshape of a batched tensor.
+    """
+    k = x.shape[dim]
+    if dim == -1 and x.dim() >= 2 and not _transforms_active():
+        ones = torch.ones(k, dtype=x.dtype, device=x.device)
+        return torch.mv(x.reshape(-1, k), ones).view(*x.shape[:-1], 1)
+    return x.sum(dim, keepdim=True)
+
+
+def _rowmax(x: torch.Tensor, dim: int) -> torch.Tensor:
+    """Maximum over ``dim`` with keepdim, as a tree of elementwise ``maximum`` on halves.
+
+    Same reason as :func:`_rowsum`: ``amax`` over a short last dimension is a slow per-row loop
+    on CPU (7 to 30 times an elementwise op), while the tree costs about two elementwise passes.
+    ``maximum`` propagates NaN like ``amax`` does.
+    """
+    k = x.shape[dim]
+    while k > 1:
+        half = k // 2
+        m = torch.maximum(x.narrow(dim, 0, half), x.narrow(dim, half, half))
+        if k % 2:
+            m = torch.maximum(m, x.narrow(dim, 2 * half, 1), out=m)
+        x, k = m, half
+    return x
+
+
 def _row_max(z: torch.Tensor, dim: int, name: str) -> torch.Tensor:
     """Row maximum with -inf (all-masked) rows mapped to a finite value, after validation.
 
-    NaN propagates through ``amax`` and +inf becomes the maximum, so checking the row maxima
+    NaN propagates through the maximum and +inf becomes it, so checking the row maxima
     (``K`` times smaller than ``z``) detects every bad unmasked entry.
     """
-    m = z.amax(dim, keepdim=True)
+    m = _rowmax(z, dim)
+    if m is z:  # K == 1: keep the caller's tensor intact for the in-place clamp below
+        m = m.clone()
     lowest = torch.finfo(m.dtype).min
     m = m.clamp_min_(lowest)  # NaN survives clamp; an all -inf row now subtracts to -inf
     total = float(m.sum())
@@ -190,29 +230,22 @@ def _sparsemax_forward(z: torch.Tensor, gamma: GammaLike, dim: int, name: str) -
     # Any subset S gives a lower bound (sum_S u - 1) / |S| of tau; the full row and the top
     # entry alone (u = 0 there) are free.  Newton from below only moves up, shrinking the
     # support, and never overshoots.
-    tau = u.sum(dim, keepdim=True).sub_(1.0).div_(k).clamp_min_(-1.0)
-    r = (u - tau).clamp_min_(0.0)
-    cnt = torch.count_nonzero(r, dim).unsqueeze(dim)
+    tau = _rowsum(u, dim).sub_(1.0).div_(k).clamp_min_(-1.0)
+    # Two full-size buffers reused by every step: fresh large tensors cost page faults.
+    r = torch.sub(u, tau).clamp_min_(0.0)
+    ind = torch.sign(r)
+    cnt = _rowsum(ind, dim)  # support sizes as floats (exact integers)
     for _ in range(k + 1):
-        step = r.sum(dim, keepdim=True).sub_(1.0).div_(cnt.clamp_min(1))
-        tau = tau + step
-        r = torch.sub(u, tau, out=r).clamp_min_(0.0)
-        new_cnt = torch.count_nonzero(r, dim).unsqueeze(dim)
+        # cnt is compared below, so the clamp (for rows with nothing left) is out of place.
+        tau = tau.add_(_rowsum(r, dim).sub_(1.0).div_(cnt.clamp_min(1.0)))
+        torch.sub(u, tau, out=r).clamp_min_(0.0)
+        new_cnt = _rowsum(torch.sign(r, out=ind), dim)
         # An unchanged support means the last tau was computed on the final support, which is
-        # the exact closed form.
+        # the exact closed form (sum_{support} u - 1) / |support|.
         if torch.equal(new_cnt, cnt):
             break
         cnt = new_cnt
     return r
-
-
-def _sparsemax_backward_z(p: torch.Tensor, g: torch.Tensor, dim: int):
-    supp = p > 0
-    cnt = supp.sum(dim, keepdim=True).clamp_min_(1)
-    gs = torch.where(supp, g, 0.0)
-    gbar = gs.sum(dim, keepdim=True).div_(cnt)
-    dz = torch.where(supp, g - gbar, 0.0)
-    return dz, gbar, cnt
 
 
 class _GammaSparsemaxFn(torch.autograd.Function):
@@ -250,14 +283,26 @@ class _GammaSparsemaxFn(torch.autograd.Function):
         pc, g = p.to(cdt), grad.to(cdt)
         if isinstance(gamma, torch.Tensor):
             gamma = gamma.to(cdt)
-        dz, gbar, _ = _sparsemax_backward_z(pc, g, ctx.dim)
-        if isinstance(gamma, torch.Tensor) or gamma != 1.0:
-            dz = dz / gamma
+        scaled = isinstance(gamma, torch.Tensor) or gamma != 1.0
+        s = torch.sign(pc)  # support indicator, since p >= 0
+        cnt = _rowsum(s, ctx.dim).clamp_min_(1.0)
+        gs = g * s
+        gbar = _rowsum(gs, ctx.dim).div_(cnt)
+        if _transforms_active():
+            # A vmapped backward (jacrev, vmap of grad) has no batching rule for out=, and an
+            # in-place op fails when its target is less batched than its operand.
+            dz = (g - gbar) * s
+            if scaled:
+                dz = dz / gamma
+        else:
+            dz = torch.sub(g, gbar, out=gs).mul_(s)
+            if scaled:
+                dz.div_(gamma)
         dgamma = None
         if ctx.needs_input_grad[1]:
             # dL/dgamma = -(1/gamma) sum_i (g_i - gbar) u_i over the support, and u_i = p_i + tau
             # there with sum(g_i - gbar) = 0, so the huge or -inf scores never enter.
-            per_row = (g * pc).sum(ctx.dim, keepdim=True).sub_(gbar).div_(gamma).neg_()
+            per_row = _rowsum(g * pc, ctx.dim).sub_(gbar).div_(gamma).neg_()
             dgamma = per_row.sum_to_size(ctx.gamma_shape).to(ctx.gamma_dtype)
         return dz.to(p.dtype), dgamma, None, None
 
@@ -428,8 +473,10 @@ class _Entmax15Fn(torch.autograd.Function):
         cdt = _compute_dtype(p.dtype)
         r = p.to(cdt).sqrt()
         rv = r * v.to(cdt)
-        rsum = r.sum(ctx.dim, keepdim=True).clamp_min_(torch.finfo(cdt).tiny)
-        out = rv - r * (rv.sum(ctx.dim, keepdim=True) / rsum)
+        # rsum >= 1 on any non-empty row (sum r >= sqrt(sum r^2) = 1); the clamp only keeps
+        # all-masked rows at 0 / 1.
+        rsum = _rowsum(r, ctx.dim).clamp_min_(1.0)
+        out = rv - r * (_rowsum(rv, ctx.dim) / rsum)
         return out.to(p.dtype)
 
     @staticmethod
@@ -519,11 +566,17 @@ class _SoftmaxFn(torch.autograd.Function):
         cdt = _compute_dtype(p.dtype)
         pc = p.to(cdt)
         pv = pc * v.to(cdt)
-        return (pv - pc * pv.sum(ctx.dim, keepdim=True)).to(p.dtype)
+        return (pv - pc * _rowsum(pv, ctx.dim)).to(p.dtype)
 
     @staticmethod
     def backward(ctx, grad):
-        return _SoftmaxFn._jacobian_product(ctx, grad), None
+        (p,) = ctx.saved_tensors
+        cdt = _compute_dtype(p.dtype)
+        if _transforms_active():
+            return _SoftmaxFn._jacobian_product(ctx, grad), None
+        # torch's fused softmax backward, p * (g - sum(g p)), one pass instead of four
+        dz = torch._softmax_backward_data(grad.to(cdt), p.to(cdt), ctx.dim, cdt)
+        return dz.to(p.dtype), None
 
     @staticmethod
     def jvp(ctx, z_t, _dim_t):
