@@ -56,6 +56,7 @@ class AttentionCriticGroupSpec:
             present. ``None`` (the default) means every agent is always present.
 
     Examples:
+        >>> from torchrl_sparse_attn.critic import AttentionCriticGroupSpec
         >>> spec = AttentionCriticGroupSpec(n_agents=4, obs_dim=13, n_actions=5)
         >>> spec.resolve("rover").value_key
         ('rover', 'action_value')
@@ -178,18 +179,24 @@ class _AgentBatchNorm(nn.Module):
     """``BatchNorm1d(affine=False)`` with separate statistics per agent, on ``[n, M, d]`` inputs.
 
     Statistics are taken over the flattened batch ``M`` for each agent and feature, as MAAC's
-    per-agent ``BatchNorm1d`` does. Differences from ``nn.BatchNorm1d``:
+    per-agent ``BatchNorm1d`` does (biased variance to normalize, unbiased variance in the
+    running statistics, as torch). Differences from ``nn.BatchNorm1d``:
 
-    - a batch of one element in train mode (a single environment step) has no statistics, so the
-      running statistics are used instead of raising;
+    - with a ``present`` mask ``[n, M]``, only the samples where the agent is present count:
+      placeholder observations of absent agents neither shift the statistics nor, through
+      them, anybody's output;
+    - fewer than two (present) samples in train mode (e.g. a single environment step) have no
+      variance, so the running statistics are used (and left unchanged) instead of raising;
     - with ``track_running_stats=False`` there are no buffers and batch statistics are used in
       both modes (what ``torch.func.replace_all_batch_norm_modules_`` does to torch's layers),
       which makes the module stateless and safe under any ``torch.vmap``.
 
-    The running statistics are updated in place in train mode. Under ``torch.vmap`` over
-    parameter copies this works when the buffers are vmapped too (TorchRL's
-    ``TensorDict.from_module`` includes buffers, so each copy updates its own statistics); an
-    unbatched buffer cannot absorb a batched update, and vmap raises.
+    The running statistics are updated in place in train mode. The statistics only depend on
+    the inputs, so under ``torch.vmap`` over parameter copies (TorchRL's losses) every copy
+    gets the same update: into its own buffers when they are vmapped with the parameters
+    (``TensorDict.from_module`` includes them), or once into the shared buffers otherwise.
+    Vmapping over the *inputs* in train mode with unvmapped buffers raises (an unbatched
+    buffer cannot absorb a batched update); use eval mode or ``track_running_stats=False``.
     """
 
     def __init__(
@@ -215,26 +222,52 @@ class _AgentBatchNorm(nn.Module):
             self.register_buffer("running_mean", None)
             self.register_buffer("running_var", None)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        m = x.shape[1]
-        use_batch_stats = not self.track_running_stats or (self.training and m > 1)
-        if use_batch_stats:
-            mean = x.mean(dim=1, keepdim=True)
-            var = x.var(dim=1, unbiased=False, keepdim=True)
-            if self.training and self.track_running_stats:
-                with torch.no_grad():
-                    # torch's BatchNorm tracks the unbiased variance; keep the same convention
-                    # so that the running statistics match MAAC's layers.
-                    # mul_/add_ rather than lerp_: both have vmap batching rules.
-                    keep = 1.0 - self.momentum
-                    self.running_mean.mul_(keep).add_(mean.squeeze(1), alpha=self.momentum)
-                    self.running_var.mul_(keep).add_(
-                        var.squeeze(1), alpha=self.momentum * m / (m - 1)
-                    )
+    def forward(self, x: torch.Tensor, present: torch.Tensor | None = None) -> torch.Tensor:
+        if present is None:
+            mean, var = self._full_batch_stats(x)
         else:
-            mean = self.running_mean.unsqueeze(1)
-            var = self.running_var.unsqueeze(1)
+            mean, var = self._masked_batch_stats(x, present)
         return (x - mean) * torch.rsqrt(var + self.eps)
+
+    def _full_batch_stats(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        m = x.shape[1]
+        if self.track_running_stats and not (self.training and m > 1):
+            return self.running_mean.unsqueeze(1), self.running_var.unsqueeze(1)
+        mean = x.mean(dim=1, keepdim=True)
+        var = x.var(dim=1, unbiased=False, keepdim=True)
+        if self.training and self.track_running_stats:
+            with torch.no_grad():
+                # mul_/add_ rather than lerp_: they have vmap batching rules.
+                keep = 1.0 - self.momentum
+                self.running_mean.mul_(keep).add_(mean.squeeze(1), alpha=self.momentum)
+                self.running_var.mul_(keep).add_(
+                    var.squeeze(1), alpha=self.momentum * m / (m - 1)
+                )
+        return mean, var
+
+    def _masked_batch_stats(
+        self, x: torch.Tensor, present: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        if self.track_running_stats and not self.training:
+            return self.running_mean.unsqueeze(1), self.running_var.unsqueeze(1)
+        w = present.to(x.dtype).unsqueeze(-1)  # [n, M, 1]
+        count = w.sum(dim=1, keepdim=True)  # [n, 1, 1]
+        mean = (x * w).sum(dim=1, keepdim=True) / count.clamp_min(1.0)
+        var = ((x - mean).square() * w).sum(dim=1, keepdim=True) / count.clamp_min(1.0)
+        if not self.track_running_stats:
+            return mean, var
+        # Same rule as the unmasked path, per agent: fewer than two samples -> running stats.
+        enough = count > 1
+        run_mean = self.running_mean.unsqueeze(1)
+        run_var = self.running_var.unsqueeze(1)
+        with torch.no_grad():
+            keep = 1.0 - self.momentum
+            unbiased = var * count / (count - 1).clamp_min(1.0)
+            new_mean = torch.where(enough, keep * run_mean + self.momentum * mean, run_mean)
+            new_var = torch.where(enough, keep * run_var + self.momentum * unbiased, run_var)
+            self.running_mean.copy_(new_mean.squeeze(1))
+            self.running_var.copy_(new_var.squeeze(1))
+        return torch.where(enough, mean, run_mean), torch.where(enough, var, run_var)
 
     def extra_repr(self) -> str:
         return (
@@ -244,12 +277,17 @@ class _AgentBatchNorm(nn.Module):
         )
 
 
-def _make_norm(
-    enabled: bool, n_agents: int, num_features: int, **kwargs
-) -> nn.Module:
+class _NoNorm(nn.Module):
+    """Stands in for :class:`_AgentBatchNorm` when input normalization is switched off."""
+
+    def forward(self, x: torch.Tensor, present: torch.Tensor | None = None) -> torch.Tensor:
+        return x
+
+
+def _make_norm(enabled: bool, n_agents: int, num_features: int, **kwargs) -> nn.Module:
     if enabled:
         return _AgentBatchNorm(n_agents, num_features, **kwargs)
-    return nn.Identity()
+    return _NoNorm()
 
 
 def _check_obs(obs: torch.Tensor, group: str, n_agents: int, obs_dim: int) -> None:
@@ -333,11 +371,15 @@ class _GroupCriticNet(nn.Module):
         return torch.cat([x, ids], dim=-1)
 
     def encode(
-        self, obs: torch.Tensor, action: torch.Tensor, slope: float
+        self,
+        obs: torch.Tensor,
+        action: torch.Tensor,
+        present: torch.Tensor | None,
+        slope: float,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Agent-major ``obs [n, M, d]``, ``action [n, M, A]`` -> ``(e, s)``, each ``[n, M, hidden]``."""
-        sa = self._with_agent_id(self.sa_norm(torch.cat([obs, action], dim=-1)))
-        s = self._with_agent_id(self.s_norm(obs))
+        """Agent-major ``obs [n, M, d]``, ``action [n, M, A]`` -> ``(e, s)``, each ``[n, M, h]``."""
+        sa = self._with_agent_id(self.sa_norm(torch.cat([obs, action], dim=-1), present))
+        s = self._with_agent_id(self.s_norm(obs, present))
         e = F.leaky_relu(self.sa_encoder(sa), slope)
         s = F.leaky_relu(self.s_encoder(s), slope)
         return e, s
@@ -462,17 +504,19 @@ class _AttentionCriticNet(nn.Module):
             # Agent-major [n, M, d] so that every per-agent layer is one bmm over agents.
             obs_am = obs.reshape(-1, spec.n_agents, spec.obs_dim).transpose(0, 1)
             act_am = one_hot.reshape(-1, spec.n_agents, spec.n_actions).transpose(0, 1)
-            e, s = net.encode(obs_am, act_am, self.negative_slope)
+            present = None
+            if mask is not None:
+                present = _check_mask(mask, obs, name).reshape(-1, spec.n_agents)
+            presence.append(present)
+            e, s = net.encode(
+                obs_am, act_am, None if present is None else present.T, self.negative_slope
+            )
             enc_e.append(e)
             enc_s.append(s)
-            if mask is not None:
-                presence.append(_check_mask(mask, obs, name).reshape(-1, spec.n_agents))
-            else:
-                presence.append(None)
 
         n_total, n_heads, head_dim = self.n_total, self.n_heads, self.head_dim
-        e_all = torch.cat(enc_e, dim=0)  # [N, M, hidden]
-        s_all = torch.cat(enc_s, dim=0)
+        e_all = enc_e[0] if len(enc_e) == 1 else torch.cat(enc_e, dim=0)  # [N, M, hidden]
+        s_all = enc_s[0] if len(enc_s) == 1 else torch.cat(enc_s, dim=0)
         m = e_all.shape[1]
 
         def heads(t: torch.Tensor) -> torch.Tensor:  # [N, M, H*dh] -> [M, H, N, dh]
@@ -584,10 +628,17 @@ class SparseAttentionCritic(TensorDictModule):
         Batch normalization follows ``nn.BatchNorm1d``: batch statistics (and running-statistics
         updates) in train mode, running statistics in eval mode, with statistics per agent over
         all leading batch dimensions. A single-sample batch in train mode uses the running
-        statistics. Under ``torch.vmap`` over parameter copies, eval mode is stateless; in train
-        mode each copy updates its own running statistics in place, which needs the buffers to
-        be part of the vmapped copies (``TensorDict.from_module`` includes them). Pass
-        ``norm_track_running_stats=False`` for a stateless module under any vmap.
+        statistics. With a mask, an agent's statistics only count the samples where it is
+        present, so absent agents' placeholder inputs change nobody's output.
+
+        Under ``torch.vmap`` over parameter copies, as TorchRL's losses run it, eval mode is
+        stateless. In train mode the running statistics are updated in place; they depend on
+        the inputs only, so each copy gets the update a plain call would make (into its own
+        buffers if they are vmapped with the parameters, as ``TensorDict.from_module``
+        includes them; once into the shared buffers otherwise). Vmapping over the *inputs* in
+        train mode raises, as an unbatched buffer cannot take a batched update: use eval mode
+        there, or ``norm_track_running_stats=False`` (always batch statistics, no buffers, like
+        ``torch.func.replace_all_batch_norm_modules_``).
 
     .. note::
         MAAC scales the gradients of the parameters every agent's output depends on by ``1/N``:
@@ -714,8 +765,8 @@ class SparseAttentionCritic(TensorDictModule):
 
     def shared_parameter_names(self) -> list[str]:
         """The names (as in :meth:`named_parameters`) of :meth:`shared_parameters`."""
-        ids = {id(p) for p in self.shared_parameters()}
-        return [name for name, p in self.named_parameters() if id(p) in ids]
+        names = {id(p): name for name, p in self.named_parameters()}
+        return [names[id(p)] for p in self.shared_parameters()]
 
     @classmethod
     def from_env(
@@ -834,14 +885,14 @@ class _ReferenceLoopAttentionCritic(nn.Module):
     """A deliberately plain per-agent, per-head implementation of the same critic.
 
     It holds one ``nn.Linear`` per agent and per head and loops over both in Python, the way
-    MAAC's reference code is written; it exists to check (tests) and to time (benchmarks) the
-    batched :class:`_AttentionCriticNet`. Build it from a batched net with :meth:`from_net`,
-    which copies every weight and running statistic.
+    MAAC's reference code is written, with torch's own ``F.batch_norm`` for the input
+    normalization. It exists to check (tests) and to time (benchmarks) the batched
+    :class:`_AttentionCriticNet`. Build it with :meth:`from_net`, which copies every weight and
+    running statistic.
     """
 
     def __init__(self, net: _AttentionCriticNet) -> None:
         super().__init__()
-        self.group_names = list(net.group_names)
         self.specs = list(net.specs)
         self.shared = [g.shared for g in net.groups]
         self.n_heads = net.n_heads
@@ -851,6 +902,7 @@ class _ReferenceLoopAttentionCritic(nn.Module):
         hidden = net.hidden_dim
         first_norm = net.groups[0].sa_norm
         self.input_norm = isinstance(first_norm, _AgentBatchNorm)
+        self.track = self.input_norm and first_norm.track_running_stats
         self.momentum = first_norm.momentum if self.input_norm else 0.1
         self.eps = first_norm.eps if self.input_norm else 1e-5
         self.agents = nn.ModuleList()
@@ -863,11 +915,11 @@ class _ReferenceLoopAttentionCritic(nn.Module):
                 agent.s_encoder = nn.Linear(d + id_dim, hidden)
                 agent.q_hidden = nn.Linear(2 * hidden, hidden)
                 agent.q_out = nn.Linear(hidden, a)
-                if self.input_norm:
-                    agent.register_buffer("sa_mean", torch.zeros(d + a))
-                    agent.register_buffer("sa_var", torch.ones(d + a))
-                    agent.register_buffer("s_mean", torch.zeros(d))
-                    agent.register_buffer("s_var", torch.ones(d))
+                track = self.track
+                agent.register_buffer("sa_mean", torch.zeros(d + a) if track else None)
+                agent.register_buffer("sa_var", torch.ones(d + a) if track else None)
+                agent.register_buffer("s_mean", torch.zeros(d) if track else None)
+                agent.register_buffer("s_var", torch.ones(d) if track else None)
                 self.agents.append(agent)
         self.key_heads = nn.ModuleList(
             nn.Linear(hidden, self.head_dim, bias=False) for _ in range(self.n_heads)
@@ -900,7 +952,7 @@ class _ReferenceLoopAttentionCritic(nn.Module):
                     src, dst = getattr(group, name), getattr(agent, name)
                     dst.weight.copy_(src.weight[w].T)
                     dst.bias.copy_(src.bias[w, 0])
-                if self.input_norm:
+                if self.track:
                     agent.sa_mean.copy_(group.sa_norm.running_mean[k])
                     agent.sa_var.copy_(group.sa_norm.running_var[k])
                     agent.s_mean.copy_(group.s_norm.running_mean[k])
@@ -913,19 +965,28 @@ class _ReferenceLoopAttentionCritic(nn.Module):
             self.value_heads[h].weight.copy_(net.value.weight[rows])
             self.value_heads[h].bias.copy_(net.value.bias[rows])
 
-    def _norm(self, x: torch.Tensor, mean: torch.Tensor, var: torch.Tensor) -> torch.Tensor:
+    def _norm(self, x, mean, var, present):
+        """Torch's batch norm on one agent's ``[M, d]`` inputs, over its present rows only."""
         if not self.input_norm:
             return x
-        return F.batch_norm(
-            x, mean, var, training=self.training, momentum=self.momentum, eps=self.eps
-        )
+        if self.track and not self.training:
+            return F.batch_norm(x, mean, var, training=False, eps=self.eps)
+        rows = x if present is None else x[present]
+        if self.track and rows.shape[0] < 2:
+            return F.batch_norm(x, mean, var, training=False, eps=self.eps)
+        # torch's layer on the present rows updates the running statistics; the rows of absent
+        # samples are normalized with the same statistics.
+        F.batch_norm(rows, mean, var, training=True, momentum=self.momentum, eps=self.eps)
+        mu = rows.mean(0)
+        sigma2 = rows.var(0, unbiased=False)
+        return (x - mu) / torch.sqrt(sigma2 + self.eps)
 
     def compute(self, observations, actions, masks=None):
         """Same inputs and outputs as :meth:`_AttentionCriticNet.compute`."""
         if masks is None:
             masks = [None] * len(self.specs)
         batch_shape = observations[0].shape[:-2]
-        obs_list, act_list, present_list, id_list = [], [], [], []
+        obs_l, act_l, present_l, mask_l, id_l = [], [], [], [], []
         for spec, shared, obs, action, mask in zip(
             self.specs, self.shared, observations, actions, masks
         ):
@@ -934,58 +995,58 @@ class _ReferenceLoopAttentionCritic(nn.Module):
             act2 = one_hot.reshape(-1, spec.n_agents, spec.n_actions)
             m = obs2.shape[0]
             for k in range(spec.n_agents):
-                obs_list.append(obs2[:, k])
-                act_list.append(act2[:, k])
+                obs_l.append(obs2[:, k])
+                act_l.append(act2[:, k])
                 if mask is None:
-                    present_list.append(torch.ones(m, dtype=torch.bool))
+                    mask_l.append(None)
+                    present_l.append(torch.ones(m, dtype=torch.bool))
                 else:
-                    present_list.append(mask.reshape(m, spec.n_agents)[:, k].bool())
+                    mask_l.append(mask.reshape(m, spec.n_agents)[:, k].bool())
+                    present_l.append(mask_l[-1])
+                agent_id = None
                 if shared:
-                    id_list.append(F.one_hot(torch.tensor(k), spec.n_agents).to(obs.dtype).expand(m, -1))
-                else:
-                    id_list.append(None)
-        n_total = len(obs_list)
+                    agent_id = torch.zeros(m, spec.n_agents, dtype=obs.dtype)
+                    agent_id[:, k] = 1.0
+                id_l.append(agent_id)
+        n_total = len(obs_l)
 
         def with_id(x, agent_id):
             return x if agent_id is None else torch.cat([x, agent_id], dim=-1)
 
         e, s = [], []
         for i, agent in enumerate(self.agents):
-            if self.input_norm:
-                sa = self._norm(torch.cat([obs_list[i], act_list[i]], -1), agent.sa_mean, agent.sa_var)
-                so = self._norm(obs_list[i], agent.s_mean, agent.s_var)
-            else:
-                sa = torch.cat([obs_list[i], act_list[i]], -1)
-                so = obs_list[i]
-            e.append(F.leaky_relu(agent.sa_encoder(with_id(sa, id_list[i])), self.slope))
-            s.append(F.leaky_relu(agent.s_encoder(with_id(so, id_list[i])), self.slope))
+            sa = torch.cat([obs_l[i], act_l[i]], -1)
+            sa = self._norm(sa, agent.sa_mean, agent.sa_var, mask_l[i])
+            so = self._norm(obs_l[i], agent.s_mean, agent.s_var, mask_l[i])
+            e.append(F.leaky_relu(agent.sa_encoder(with_id(sa, id_l[i])), self.slope))
+            s.append(F.leaky_relu(agent.s_encoder(with_id(so, id_l[i])), self.slope))
 
+        m = e[0].shape[0]
         keys = [[self.key_heads[h](e[j]) for j in range(n_total)] for h in range(self.n_heads)]
         vals = [
             [F.leaky_relu(self.value_heads[h](e[j]), self.slope) for j in range(n_total)]
             for h in range(self.n_heads)
         ]
-        m = e[0].shape[0]
         q_rows, attn_rows, reg_rows = [], [], []
         for i, agent in enumerate(self.agents):
             others = [j for j in range(n_total) if j != i]
             head_out, head_w, reg = [], [], e[0].new_zeros(m)
             for h in range(self.n_heads):
-                query = self.query_heads[h](s[i])
-                if others:
-                    k_o = torch.stack([keys[h][j] for j in others], dim=1)  # [M, N-1, dh]
-                    v_o = torch.stack([vals[h][j] for j in others], dim=1)
-                    ok = torch.stack([present_list[j] for j in others], dim=1)  # [M, N-1]
-                    logit = (k_o * query.unsqueeze(1)).sum(-1)  # [M, N-1]
-                    w = self.normalizer(logit / math.sqrt(self.head_dim), dim=-1, mask=ok)
-                    head_out.append((w.unsqueeze(-1) * v_o).sum(1))
-                    okf = ok.to(logit.dtype)
-                    reg = reg + (logit.square() * okf).sum(-1) / okf.sum(-1).clamp_min(1.0)
-                    full = e[0].new_zeros(m, n_total)
-                    full[:, others] = w
-                else:
+                full = e[0].new_zeros(m, n_total)
+                if not others:
                     head_out.append(e[0].new_zeros(m, self.head_dim))
-                    full = e[0].new_zeros(m, n_total)
+                    head_w.append(full)
+                    continue
+                query = self.query_heads[h](s[i])
+                k_o = torch.stack([keys[h][j] for j in others], dim=1)  # [M, N-1, dh]
+                v_o = torch.stack([vals[h][j] for j in others], dim=1)
+                ok = torch.stack([present_l[j] for j in others], dim=1)  # [M, N-1]
+                logit = (k_o * query.unsqueeze(1)).sum(-1)
+                w = self.normalizer(logit / math.sqrt(self.head_dim), dim=-1, mask=ok)
+                head_out.append((w.unsqueeze(-1) * v_o).sum(1))
+                okf = ok.to(logit.dtype)
+                reg = reg + (logit.square() * okf).sum(-1) / okf.sum(-1).clamp_min(1.0)
+                full[:, others] = w
                 head_w.append(full)
             x = torch.cat(head_out, dim=-1)
             hid = F.leaky_relu(agent.q_hidden(torch.cat([s[i], x], -1)), self.slope)
