@@ -389,6 +389,13 @@ class VectorizedParticleEnv(EnvBase):
         self._t += 1
         return self._output(obs, rewards)
 
+    def _step_proc_data(self, next_tensordict_out: TensorDictBase) -> TensorDictBase:
+        # EnvBase's version reshapes rewards and fills missing done keys by walking the specs,
+        # a quarter of a 12-world step; _output already builds every key at its spec's shape.
+        if self.run_type_checks:
+            return super()._step_proc_data(next_tensordict_out)
+        return next_tensordict_out
+
     def _output(self, obs: dict, rewards: Optional[np.ndarray]) -> TensorDict:
         n_worlds = self.batch_size[0]
         dev = self.device
@@ -450,6 +457,7 @@ def make_torchrl_env(
     device="cpu",
     *,
     parallel: bool = False,
+    mp_start_method: Optional[str] = None,
     observation_dtype: torch.dtype = torch.float32,
     **kwargs,
 ) -> EnvBase:
@@ -470,6 +478,9 @@ def make_torchrl_env(
     Keyword Args:
         parallel: ``"pettingzoo"`` backend only: one worker process per world (TorchRL
             ``ParallelEnv``) instead of ``SerialEnv``. Defaults to ``False``.
+        mp_start_method: with ``parallel=True``, the multiprocessing start method of the
+            workers (``"fork"`` starts in a fraction of the time of TorchRL's default,
+            ``"spawn"``). Defaults to ``None`` (TorchRL's choice).
         observation_dtype: ``torch.float32`` or ``torch.float64``. Defaults to
             ``torch.float32``.
         **kwargs: the PettingZoo env's options (``max_cycles``; ``n_collectors``,
@@ -497,12 +508,15 @@ def make_torchrl_env(
         raise ValueError("render_mode is a PettingZoo option; render the vectorized backend with "
                          "envs.render.render_frame(env.name, env.world_state(k))")
     if backend == "vectorized":
-        if parallel:
-            raise ValueError("parallel=True applies to backend='pettingzoo' only")
+        if parallel or mp_start_method is not None:
+            raise ValueError("parallel and mp_start_method apply to backend='pettingzoo' only")
         return VectorizedParticleEnv(name, num_envs, seed=seed, device=device,
                                      observation_dtype=observation_dtype, **kwargs)
     # Validate the options once, here, with make_env's message, rather than in every worker.
     shell = make_env(name, **kwargs)
+    if mp_start_method is not None and not parallel:
+        raise ValueError("mp_start_method needs parallel=True")
+    extra = {"mp_start_method": mp_start_method} if parallel else {}
     batched = ParallelEnv if parallel else SerialEnv
     env = batched(
         num_envs,
@@ -513,6 +527,7 @@ def make_torchrl_env(
             for s in world_seeds(seed, num_envs)
         ],
         device=device,
+        **extra,
     )
     # The same descriptive attributes as VectorizedParticleEnv; set here because a batched
     # env would otherwise forward these look-ups to workers that have not started yet.
