@@ -50,6 +50,7 @@ class MAACActorGroupSpec:
             int64 indices ``[*B, n_agents]``. Defaults to ``False``.
 
     Examples:
+        >>> from torchrl_sparse_attn.actor import MAACActorGroupSpec
         >>> MAACActorGroupSpec(n_agents=2, obs_dim=84, n_actions=5).resolve("deposit").logits_key
         ('deposit', 'logits')
     """
