@@ -424,7 +424,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         >>> import tempfile, os
         >>> from envs.render import main
         >>> main(["rover_tower", "--out", os.path.join(tempfile.mkdtemp(), "e.gif"),
-        ...       "--steps", "2", "--size", "64"])
+        ...       "--steps", "2", "--size", "64"])  # doctest: +ELLIPSIS
+        wrote ...e.gif
         0
     """
     parser = argparse.ArgumentParser(prog="python -m envs.render",
