@@ -87,18 +87,16 @@ class RandomStreams:
         short = np.flatnonzero(self._end - self._cursor < need)
         for w in short:
             left = int(self._end[w] - self._cursor[w])
-            want = int(need[w])
-            if want > self._buf.shape[1]:
-                grown = np.empty((self.n_worlds, want + self.block_size), dtype=np.float64)
+            blocks = -(-(int(need[w]) - left) // self.block_size)
+            width = left + blocks * self.block_size
+            if width > self._buf.shape[1]:
+                grown = np.empty((self.n_worlds, width), dtype=np.float64)
                 grown[:, : self._buf.shape[1]] = self._buf
                 self._buf = grown
             self._buf[w, :left] = self._buf[w, self._cursor[w] : self._end[w]]
-            end = left
-            while end < want:
-                self._buf[w, end : end + self.block_size] = self._gens[w].random(self.block_size)
-                end += self.block_size
+            self._buf[w, left:width] = self._gens[w].random(blocks * self.block_size)
             self._cursor[w] = 0
-            self._end[w] = end
+            self._end[w] = width
 
     def uniform(self, mask: np.ndarray) -> np.ndarray:
         """Draw uniforms in ``[0, 1)`` where ``mask`` is True.
@@ -132,3 +130,39 @@ class RandomStreams:
         in the rows of unselected worlds."""
         worlds = np.asarray(worlds, dtype=bool)
         return self.uniform(np.broadcast_to(worlds[:, None], (self.n_worlds, n)))
+
+    # ---- checkpointing ------------------------------------------------------------------
+
+    def state_dict(self) -> dict:
+        """A deep copy of every world's stream (generator state, pre-drawn numbers, cursor).
+
+        Loading it with :meth:`load_state_dict` makes the following draws repeat exactly, which
+        is what resuming a run from a checkpoint needs.
+        """
+        return {
+            "generators": [g.bit_generator.state for g in self._gens],
+            "buffer": self._buf.copy(),
+            "cursor": self._cursor.copy(),
+            "end": self._end.copy(),
+            "block_size": self.block_size,
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restore the streams saved by :meth:`state_dict` (same number of worlds)."""
+        gens = state["generators"]
+        buf = np.array(state["buffer"], dtype=np.float64, copy=True)
+        if len(gens) != self.n_worlds or buf.ndim != 2 or buf.shape[0] != self.n_worlds:
+            raise ValueError(
+                f"state holds {len(gens)} worlds' streams, these streams have {self.n_worlds}"
+            )
+        for g, saved in zip(self._gens, gens):
+            kind = g.bit_generator.state["bit_generator"]
+            if kind != saved["bit_generator"]:
+                raise ValueError(
+                    f"state was saved from a {saved['bit_generator']} generator, not a {kind}"
+                )
+            g.bit_generator.state = saved
+        self._buf = buf
+        self._cursor = np.array(state["cursor"], dtype=np.int64, copy=True)
+        self._end = np.array(state["end"], dtype=np.int64, copy=True)
+        self.block_size = int(state["block_size"])
