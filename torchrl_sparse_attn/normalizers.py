@@ -235,14 +235,21 @@ def _sparsemax_forward(z: torch.Tensor, gamma: GammaLike, dim: int, name: str) -
     r = torch.sub(u, tau).clamp_min_(0.0)
     ind = torch.sign(r)
     cnt = _rowsum(ind, dim)  # support sizes as floats (exact integers)
+    moving = None
     for _ in range(k + 1):
         # cnt is compared below, so the clamp (for rows with nothing left) is out of place.
-        tau = tau.add_(_rowsum(r, dim).sub_(1.0).div_(cnt.clamp_min(1.0)))
+        step = _rowsum(r, dim).sub_(1.0).div_(cnt.clamp_min(1.0))
+        if moving is not None:
+            # Rows that have converged keep their tau bit for bit, so a row's result does not
+            # depend on which other rows share the batch (vmap equals a loop exactly).
+            step.mul_(moving)
+        tau = tau.add_(step)
         torch.sub(u, tau, out=r).clamp_min_(0.0)
         new_cnt = _rowsum(torch.sign(r, out=ind), dim)
         # An unchanged support means the last tau was computed on the final support, which is
         # the exact closed form (sum_{support} u - 1) / |support|.
-        if torch.equal(new_cnt, cnt):
+        moving = new_cnt != cnt
+        if not bool(moving.any()):
             break
         cnt = new_cnt
     return r
@@ -684,7 +691,7 @@ def make_normalizer(name: str, **kwargs) -> Callable[..., torch.Tensor]:
     """
     valid = ", ".join(repr(n) for n in _NORMALIZERS)
     if not isinstance(name, str):
-        raise ValueError(f"normalizer name must be a string, one of {valid}; got {name!r}")
+        raise ValueError(f"normalizer name must be a string; valid names: {valid}; got {name!r}")
     key = name.strip().lower()
     if key not in _NORMALIZERS:
         raise ValueError(f"unknown normalizer {name!r}; valid names: {valid}")
