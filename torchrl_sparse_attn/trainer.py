@@ -375,7 +375,10 @@ class MAACTrainer:
         td = torch.cat(list(self._recent), 0)[: self.attention_samples].to(self.device)
         self.critic.eval()
         out = self.critic(td.clone(False))
-        return {g: out[g, "attention"].cpu() for g in self.groups if (g, "attention") in out.keys(True)}
+        snap = {g: out[g, "attention"].cpu() for g in self.groups if (g, "attention") in out.keys(True)}
+        # The observations let an analysis recover ground truth (e.g. Rover-Tower's pairing).
+        snap["_observation"] = {g: td[g, "observation"].cpu() for g in self.groups}
+        return snap
 
     def _save_attention(self) -> dict[str, float]:
         snap = self.attention_snapshot()
@@ -390,9 +393,11 @@ class MAACTrainer:
                         stats[f"attn_{key}/{g}/head{h}"] = v
                     stats[f"attn_{key}/{g}"] = float(s[key].mean())
             offset += n
-        if self.out_dir is not None and snap:
+        if self.out_dir is not None and len(snap) > 1:
             path = os.path.join(self.out_dir, "attention", f"episode_{self.counters['episodes']:07d}.pt")
-            payload = {g: w.to(torch.float16) for g, w in snap.items()}
+            # float32: float16 would flush tiny softmax weights to 0 and fake sparsity
+            payload = {g: snap[g].float() for g in self.groups if g in snap}
+            payload["_observation"] = {g: o.to(torch.float16) for g, o in snap["_observation"].items()}
             payload["_meta"] = {"episodes": self.counters["episodes"], "updates": self.counters["updates"],
                                 "groups": self.groups, "n_agents": self.n_agents}
             buf = io.BytesIO()

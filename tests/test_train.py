@@ -1,0 +1,215 @@
+"""End-to-end tests of train.py: smoke runs, multirun, compose errors, kill-and-resume, schedule."""
+from __future__ import annotations
+
+import csv
+import importlib.util
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+
+from torchrl_sparse_attn.checkpoint import CheckpointError, load_checkpoint
+from torchrl_sparse_attn.config import register_configs
+from torchrl_sparse_attn.trainer import MAACSchedule
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+CONF = os.path.join(ROOT, "conf")
+TRAIN = os.path.join(ROOT, "train.py")
+ENV = {**os.environ, "OMP_NUM_THREADS": "1", "HYDRA_FULL_ERROR": "0"}
+
+
+def _load_train_module():
+    spec = importlib.util.spec_from_file_location("train_script", TRAIN)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _compose(overrides):
+    register_configs()
+    with initialize_config_dir(CONF, version_base="1.3"):
+        return compose("config", overrides=overrides)
+
+
+def _rows(path):
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def _run_cli(args, timeout=300, cwd=None):
+    return subprocess.run(
+        [sys.executable, TRAIN, *args], cwd=cwd or ROOT, env=ENV, capture_output=True, text=True, timeout=timeout
+    )
+
+
+def maac_reference_counts(n_episodes, n_threads, episode_length, batch_size, steps_per_update, num_updates):
+    """MAAC's main loop (main.py of the reference code), counting instead of learning."""
+    t = 0
+    buffer_len = 0
+    env_steps = updates = 0
+    for _ep_i in range(0, n_episodes, n_threads):
+        for _et_i in range(episode_length):
+            env_steps += 1
+            buffer_len += n_threads
+            t += n_threads
+            if buffer_len >= batch_size and (t % steps_per_update) < n_threads:
+                for _u_i in range(num_updates):
+                    updates += 1
+    return {"env_steps": env_steps, "transitions": t, "updates": updates}
+
+
+@pytest.mark.parametrize(
+    "episodes,n_threads,length,batch,spu,nu",
+    [(50_000, 12, 25, 1024, 100, 4), (50_000, 12, 100, 1024, 100, 4), (37, 5, 7, 40, 13, 3), (16, 4, 10, 32, 20, 4)],
+)
+def test_schedule_counts_match_maac_loop(episodes, n_threads, length, batch, spu, nu):
+    ref = maac_reference_counts(episodes, n_threads, length, batch, spu, nu)
+    counts = MAACSchedule(episodes, length, n_threads, spu, nu, batch).counts()
+    assert counts["env_steps"] == ref["env_steps"]
+    assert counts["transitions"] == ref["transitions"]
+    assert counts["updates"] == ref["updates"] == counts["target_updates"]
+
+
+@pytest.fixture(scope="module")
+def train_module():
+    return _load_train_module()
+
+
+ENVS = ["rover_tower", "treasure_collection", "grouped_treasure_collection"]
+ATTNS = [["attn=softmax"], ["attn=sparsemax", "attn.gamma=0.1"], ["attn=entmax15"]]
+
+
+@pytest.mark.parametrize("env_name", ENVS)
+@pytest.mark.parametrize("attn", ATTNS, ids=["softmax", "sparsemax", "entmax15"])
+def test_smoke_every_env_and_normalizer(train_module, tmp_path, env_name, attn):
+    cfg = _compose(["experiment=smoke", f"env={env_name}", "env.backend=vectorized", "progress=false", *attn])
+    out = str(tmp_path)
+    with open(os.path.join(out, "config.yaml"), "w") as f:
+        f.write("smoke\n")
+    row = train_module.run(cfg, out)
+    rows = _rows(os.path.join(out, "metrics.csv"))
+    assert rows and int(rows[-1]["episodes"]) == 16
+    schedule = MAACSchedule(16, cfg.env.episode_length, cfg.env.num_envs, cfg.algo.steps_per_update,
+                            cfg.algo.num_updates, cfg.algo.batch_size)
+    assert int(rows[-1]["updates"]) == schedule.counts()["updates"] > 0
+    for key in ("loss_qvalue", "loss_actor", "train_return", "eval_greedy_return", "eval_sampled_return"):
+        assert rows[-1][key] not in ("", "nan"), key
+        assert torch.isfinite(torch.tensor(float(rows[-1][key])))
+    state = load_checkpoint(os.path.join(out, "checkpoint.pt"))
+    assert state["counters"]["updates"] == int(rows[-1]["updates"])
+    assert os.path.exists(os.path.join(out, "final_model.pt"))
+    snaps = sorted(os.listdir(os.path.join(out, "attention")))
+    assert snaps, "attention weights were not saved"
+    att = torch.load(os.path.join(out, "attention", snaps[-1]))
+    for group in att["_meta"]["groups"]:
+        w = att[group].float()
+        assert torch.allclose(w.sum(-1), torch.ones(()), atol=2e-3)
+    if attn[0] == "attn=softmax":
+        assert float(rows[-1][f"attn_zero_fraction/{cfg.env.report_group}"]) == 0.0
+    assert row["train_return"] == pytest.approx(float(rows[-1]["train_return"]), rel=1e-4, abs=1e-4)
+
+
+def test_cli_smoke_writes_config_log_checkpoint(tmp_path):
+    run_dir = tmp_path / "run"
+    proc = _run_cli(["experiment=smoke", "progress=false", f"hydra.run.dir={run_dir}"])
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "done: 16 episodes" in proc.stdout
+    for name in ("config.yaml", "metrics.csv", "checkpoint.pt", "final_model.pt"):
+        assert (run_dir / name).exists(), name
+    assert "name: rover_tower" in (run_dir / "config.yaml").read_text()
+
+
+def test_multirun_two_seeds(tmp_path):
+    sweep = tmp_path / "sweep"
+    proc = _run_cli(["-m", "experiment=smoke", "env.backend=vectorized", "progress=false", "seed=0,1",
+                     f"hydra.sweep.dir={sweep}", "hydra.sweep.subdir=seed${seed}"])
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    finals = []
+    for seed in (0, 1):
+        rows = _rows(sweep / f"seed{seed}" / "metrics.csv")
+        finals.append(rows[-1]["loss_qvalue"])
+        assert "seed: %d" % seed in (sweep / f"seed{seed}" / "config.yaml").read_text()
+    assert finals[0] != finals[1], "two seeds gave identical runs"
+
+
+@pytest.mark.parametrize(
+    "override,needle",
+    [
+        ("algo.batch_szie=3", "batch_szie"),
+        ("algo.batch_size=abc", "batch_size"),
+        ("attn.normalizer=gauss", "normalizer"),
+        ("env=nonexistent", "nonexistent"),
+        ("attn.gamma=0", "attn.gamma"),
+        ("attn.gamma=-0.5", "attn.gamma"),
+        ("algo.batch_size=2000000", "algo.batch_size"),
+        ("loggers=[csv,nosuch]", "nosuch"),
+    ],
+)
+def test_bad_overrides_fail_naming_the_key(tmp_path, override, needle):
+    proc = _run_cli(["experiment=smoke", override, f"hydra.run.dir={tmp_path / 'run'}"], timeout=120)
+    assert proc.returncode != 0
+    assert needle in proc.stderr + proc.stdout
+    assert not (tmp_path / "run" / "checkpoint.pt").exists()
+
+
+RESUME_ARGS = ["experiment=smoke", "env.backend=vectorized", "progress=false", "experiment.episodes=48",
+               "experiment.checkpoint_every_updates=8", "seed=5"]
+
+
+def _final_params(run_dir):
+    return torch.load(os.path.join(run_dir, "final_model.pt"), weights_only=False)
+
+
+def test_kill_and_resume_is_exact(tmp_path):
+    full = tmp_path / "full"
+    proc = _run_cli([*RESUME_ARGS, f"hydra.run.dir={full}"])
+    assert proc.returncode == 0, proc.stderr[-3000:]
+
+    killed = tmp_path / "killed"
+    p = subprocess.Popen([sys.executable, TRAIN, *RESUME_ARGS, f"hydra.run.dir={killed}"], cwd=ROOT, env=ENV,
+                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 240
+    ckpt = killed / "checkpoint.pt"
+    while time.time() < deadline and p.poll() is None:
+        if ckpt.exists():
+            state = load_checkpoint(str(ckpt))
+            if 0 < state["counters"]["episodes"] < 40:
+                break
+        time.sleep(0.05)
+    assert p.poll() is None, "the run finished before it could be killed; raise its budget"
+    os.kill(p.pid, signal.SIGKILL)
+    p.wait()
+    assert not (killed / "final_model.pt").exists()
+
+    proc = _run_cli([*RESUME_ARGS, f"resume={killed}", f"hydra.run.dir={tmp_path / 'resume_hydra'}"])
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    a, b = _final_params(full), _final_params(killed)
+    for part in ("actor", "critic"):
+        for key, value in a[part].items():
+            assert torch.equal(value, b[part][key]), f"{part}.{key} differs after resume"
+    full_rows, resumed_rows = _rows(full / "metrics.csv"), _rows(killed / "metrics.csv")
+    assert [r["episodes"] for r in full_rows] == [r["episodes"] for r in resumed_rows]
+    assert full_rows[-1]["loss_qvalue"] == resumed_rows[-1]["loss_qvalue"]
+
+
+def test_resume_refuses_corrupt_or_foreign_checkpoint(tmp_path):
+    run = tmp_path / "run"
+    proc = _run_cli([*RESUME_ARGS, "experiment.episodes=16", f"hydra.run.dir={run}"])
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    # a different config is refused
+    proc = _run_cli([*RESUME_ARGS, "experiment.episodes=16", "seed=6", f"resume={run}",
+                     f"hydra.run.dir={tmp_path / 'h1'}"])
+    assert proc.returncode != 0 and "different configuration" in proc.stderr
+    # a truncated file is refused, the previous good checkpoint is kept
+    data = (run / "checkpoint.pt").read_bytes()
+    (run / "checkpoint.pt").write_bytes(data[: len(data) // 2])
+    proc = _run_cli([*RESUME_ARGS, "experiment.episodes=16", f"resume={run}", f"hydra.run.dir={tmp_path / 'h2'}"])
+    assert proc.returncode != 0 and "truncated or corrupt" in proc.stderr
+    assert load_checkpoint(str(run / "checkpoint.pt.prev"))["counters"]["updates"] > 0
+    with pytest.raises(CheckpointError, match="truncated or corrupt"):
+        load_checkpoint(str(run / "checkpoint.pt"))

@@ -1,0 +1,202 @@
+"""Analysis of trained runs: attention statistics over training, and attention of a trained critic.
+
+A run directory written by :class:`~torchrl_sparse_attn.trainer.MAACTrainer` holds
+``metrics.csv`` (one row per log step), ``attention/episode_*.pt`` (attention weights of the
+critic on recent transitions, with those transitions' observations) and ``final_model.pt``
+(actor and critic weights, the resolved config). The functions here read them back; nothing here
+knows which environment produced them: ground-truth relevance (which agents an agent *should*
+attend to) is passed in by the caller, e.g. from ``envs.attention_ground_truth``.
+
+Example:
+    >>> import torch
+    >>> w = torch.tensor([[[[0.0, 0.75, 0.25]], [[0.5, 0.0, 0.5]]]])  # 1 sample, 2 agents, 1 head, N=3
+    >>> relevant = torch.tensor([[[False, True, False], [True, False, False]]])
+    >>> attention_mass_on(w, relevant).tolist()
+    [0.625]
+"""
+from __future__ import annotations
+
+import csv
+import glob
+import math
+import os
+from typing import Any, Mapping
+
+import torch
+from tensordict import TensorDictBase
+
+from .metrics import attention_statistics
+
+__all__ = [
+    "attention_mass_on",
+    "load_attention_snapshots",
+    "load_metrics",
+    "snapshot_statistics",
+    "load_trained_modules",
+    "rollout_attention",
+]
+
+
+def attention_mass_on(attention: torch.Tensor, relevant: torch.Tensor) -> torch.Tensor:
+    """Per-head attention mass on the relevant agents, averaged over samples and agents.
+
+    Args:
+        attention (torch.Tensor): ``[*batch, n_agents, heads, N]`` weights.
+        relevant (torch.Tensor): ``[*batch, n_agents, N]`` boolean, True where column ``j`` is
+            relevant to row ``i``. Rows with no relevant agent are left out.
+
+    Returns:
+        ``[heads]`` tensor in ``[0, 1]``.
+    """
+    if attention.dim() < 3:
+        raise ValueError(f"attention must be [*batch, n_agents, heads, N], got {tuple(attention.shape)}")
+    expected = attention.shape[:-2] + attention.shape[-1:]
+    if tuple(relevant.shape) != tuple(expected):
+        raise ValueError(f"relevant must have shape {tuple(expected)} to match attention, got {tuple(relevant.shape)}")
+    relevant = relevant.to(torch.bool)
+    mass = (attention.float() * relevant.unsqueeze(-2)).sum(-1)  # [*batch, n, H]
+    has = relevant.any(-1)  # [*batch, n]
+    if not has.any():
+        raise ValueError("no row has a relevant agent: the attention mass on them is undefined")
+    mass = mass[has]  # [M, H]
+    return mass.mean(0)
+
+
+def load_metrics(run_dir: str) -> dict[str, list[float]]:
+    """``metrics.csv`` of a run as columns of floats (missing entries are NaN)."""
+    path = os.path.join(run_dir, "metrics.csv")
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{run_dir!r} has no metrics.csv: is it a finished or running train.py run?")
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    columns: dict[str, list[float]] = {k: [] for k in (rows[0].keys() if rows else [])}
+    for row in rows:
+        for k in columns:
+            v = row.get(k, "")
+            columns[k].append(float(v) if v not in ("", None) else math.nan)
+    return columns
+
+
+def load_attention_snapshots(run_dir: str) -> list[dict[str, Any]]:
+    """The attention snapshots of a run, in training order.
+
+    Each entry has ``"episodes"``, ``"updates"``, ``"groups"``, ``"n_agents"``, and per group
+    ``attention[g]`` (``[S, n_g, heads, N]`` float32) and, when saved, ``observation[g]``.
+    """
+    paths = sorted(glob.glob(os.path.join(run_dir, "attention", "episode_*.pt")))
+    out = []
+    for path in paths:
+        raw = torch.load(path, map_location="cpu", weights_only=False)
+        meta = raw["_meta"]
+        entry = {
+            "path": path,
+            "episodes": meta["episodes"],
+            "updates": meta["updates"],
+            "groups": list(meta["groups"]),
+            "n_agents": dict(meta["n_agents"]),
+            "attention": {g: raw[g].float() for g in meta["groups"] if g in raw},
+            "observation": {g: v.float() for g, v in raw.get("_observation", {}).items()},
+        }
+        out.append(entry)
+    return out
+
+
+def snapshot_statistics(
+    snapshot: Mapping[str, Any], relevance: torch.Tensor | None = None
+) -> dict[str, dict[str, torch.Tensor]]:
+    """Per-group, per-head attention statistics of one snapshot.
+
+    Args:
+        snapshot: one entry of :func:`load_attention_snapshots`.
+        relevance (torch.Tensor, optional): ``[S, N, N]`` boolean ground truth over all agents
+            (row = attending agent, in group order). Adds ``"mass_on_relevant"``.
+
+    Returns:
+        ``{group: {"entropy", "support", "zero_fraction", "max_weight"[, "mass_on_relevant"]}}``,
+        each a ``[heads]`` tensor.
+    """
+    out = {}
+    offset = 0
+    for g in snapshot["groups"]:
+        n = snapshot["n_agents"][g]
+        w = snapshot["attention"][g]
+        stats = attention_statistics(w, self_index=torch.arange(offset, offset + n))
+        stats.pop("uniform_entropy")
+        if relevance is not None:
+            stats["mass_on_relevant"] = attention_mass_on(w, relevance[:, offset : offset + n, :].to(torch.bool))
+        out[g] = stats
+        offset += n
+    return out
+
+
+def load_trained_modules(run_dir: str, env):
+    """Rebuild the actor and critic of a finished run for ``env`` and load their trained weights.
+
+    Args:
+        run_dir (str): a run directory of ``train.py`` holding ``final_model.pt``.
+        env: a TorchRL env with the run's groups and sizes (e.g. the run's environment rebuilt
+            with ``envs.torchrl.make_torchrl_env``).
+
+    Returns:
+        ``(actor, critic, config)``: modules in eval mode, the critic returning attention, and
+        the run's resolved config as a dict.
+    """
+    from .actor import make_maac_actor
+    from .critic import SparseAttentionCritic
+
+    path = os.path.join(run_dir, "final_model.pt")
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"no final_model.pt in {run_dir!r}: has the run finished?")
+    saved = torch.load(path, map_location="cpu", weights_only=False)
+    cfg = saved["config"]
+    algo, attn = cfg["algo"], cfg["attn"]
+    critic = SparseAttentionCritic.from_env(
+        env,
+        normalizer=_enum_value(attn["normalizer"]),
+        gamma=attn["gamma"],
+        hidden_dim=algo["critic_hidden_dim"],
+        n_heads=algo["attention_heads"],
+        input_norm=algo["input_norm"],
+        share_params=algo["share_critic_params"],
+        return_attention=True,
+    )
+    actor = make_maac_actor(
+        env, hidden_dim=algo["policy_hidden_dim"], share_params=algo["share_policy_params"],
+        input_norm=algo["input_norm"],
+    )
+    actor.load_state_dict(saved["actor"])
+    critic.load_state_dict(saved["critic"])
+    return actor.eval(), critic.eval(), cfg
+
+
+def _enum_value(v: Any) -> Any:
+    return getattr(v, "value", v)
+
+
+@torch.no_grad()
+def rollout_attention(actor, critic, env, steps: int, *, deterministic: bool = True) -> TensorDictBase:
+    """Run ``actor`` in ``env`` and evaluate the critic's attention at every step.
+
+    Args:
+        actor: the trained policy.
+        critic: the trained :class:`~torchrl_sparse_attn.SparseAttentionCritic` (``return_attention=True``).
+        env: a batched TorchRL env.
+        steps (int): rollout length.
+
+    Keyword Args:
+        deterministic (bool): greedy actions (else sampled). Defaults to ``True``.
+
+    Returns:
+        the rollout ``[*env.batch_size, steps]`` with ``(group, "attention")`` for every group.
+    """
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    actor.eval()
+    critic.eval()
+    with set_exploration_type(ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM):
+        rollout = env.rollout(steps, policy=actor, break_when_any_done=False)
+    flat = rollout.reshape(-1)
+    out = critic(flat.clone(False))
+    for g in critic.group_names:
+        rollout.set((g, "attention"), out.get((g, "attention")).reshape(*rollout.shape, *out.get((g, "attention")).shape[1:]))
+    return rollout
