@@ -155,9 +155,8 @@ class _TreasureScenario(BatchedScenario):
             rest = (N - 1) * other + T * tr
             self.obs_dims = {"collector": 4 + n_colours + rest, "deposit": 4 + rest}
 
-        self._same_team_cc = (self.collector_team[:, None] == self.collector_team[None, :]) & ~np.eye(
-            C, dtype=bool
-        )
+        same_team = self.collector_team[:, None] == self.collector_team[None, :]
+        self._same_team_cc = same_team & ~np.eye(C, dtype=bool)
         self._team_cd = self.collector_team[:, None] == self.deposit_team[None, :]
         self._collector_team_hot = self._team_hot[self.collector_team]  # [C, n_teams]
         self._team_size = self._collector_team_hot.sum(axis=0)
@@ -172,11 +171,6 @@ class _TreasureScenario(BatchedScenario):
         self._touch_cd = COLLECTOR_SIZE + DEPOSIT_SIZE
 
     # ---- state ---------------------------------------------------------------------------
-
-    def _treasure_team(self, state: Mapping[str, np.ndarray]) -> np.ndarray:
-        if self.grouped:
-            return state["treasure_team"]
-        return np.broadcast_to(self.default_treasure_team, state["treasure_type"].shape)
 
     def _check_values(self, ws: dict[str, np.ndarray]) -> None:
         K = self.n_colours
@@ -268,19 +262,18 @@ class _TreasureScenario(BatchedScenario):
         treasures = tfeat[rows, np.argsort(dist_at, axis=2, kind="stable")]  # [B, N, T, Ft]
         treasures[..., :2] -= pos[:, :, None, :]
 
-        own = feat[:, :, :4] if not self.grouped else feat
         if self.grouped:
             full = np.concatenate(
                 [feat, others.reshape(B, N, -1), treasures.reshape(B, N, -1)], axis=2
             )
             return {"collector": full[:, :C], "deposit": full[:, C:]}
         collector = np.concatenate(
-            [own[:, :C], hold_hot, others[:, :C].reshape(B, C, -1),
+            [feat[:, :C, :4], hold_hot, others[:, :C].reshape(B, C, -1),
              treasures[:, :C].reshape(B, C, -1)],
             axis=2,
         )
         deposit = np.concatenate(
-            [own[:, C:], others[:, C:].reshape(B, N - C, -1),
+            [feat[:, C:, :4], others[:, C:].reshape(B, N - C, -1),
              treasures[:, C:].reshape(B, N - C, -1)],
             axis=2,
         )

@@ -444,7 +444,8 @@ def test_gctc_only_own_team_picks_up_and_delivers():
     ws["treasure_type"][:] = [0, 0, 1, 1]
     ws["agent_pos"][2] = ws["treasure_pos"][0] + [0.02, 0.0]  # team-1 collector on team-0 treasure
     ws["holding"][3] = 1
-    ws["agent_pos"][3] = ws["agent_pos"][5] + [-0.13, 0.0]  # team 1, colour 1, into team 0's deposit 1
+    # Collector 3 (team 1, colour 1) glides into team 0's deposit of colour 1.
+    ws["agent_pos"][3] = ws["agent_pos"][5] + [-0.13, 0.0]
     ws["agent_vel"][3] = [0.2, 0.0]
     env, _ = start("grouped_treasure_collection", ws)
     _, rew, _, _, _ = env.step(idle(env))
