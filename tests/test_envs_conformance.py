@@ -157,9 +157,18 @@ def _random_policy_returns(name, n_episodes, seed):
 
 @pytest.mark.parametrize(
     "name, n_episodes, original_mean, original_se",
-    [("rover_tower", 2000, -6.3, 1.0), ("treasure_collection", 1000, -0.65, 0.54)],
+    [
+        ("rover_tower", 2000, -6.3, 1.0),
+        ("treasure_collection", 3000, -0.65, 0.54),
+        # Our CTC mean sits about 2.4 of the original's standard errors below its figure, so
+        # the 3,000-episode check has little margin; 10,000 episodes pin our mean down.
+        pytest.param("rover_tower", 20000, -6.3, 1.0, marks=pytest.mark.benchmark),
+        pytest.param("treasure_collection", 10000, -0.65, 0.54, marks=pytest.mark.benchmark),
+    ],
 )
 def test_random_policy_return_matches_the_original(name, n_episodes, original_mean, original_se):
+    """Uniform random actions: the mean per-agent episode return is within three combined
+    standard errors of the original's (measured on the MAAC code, see the spec)."""
     per_episode = _random_policy_returns(name, n_episodes, seed=0)
     mean = per_episode.mean()
     se = per_episode.std(ddof=1) / np.sqrt(n_episodes)
