@@ -34,7 +34,10 @@ def make_specs(layout, one_hot=False):
 def make_td(specs, batch=(6,), seed=0):
     gen = torch.Generator().manual_seed(seed)
     return TensorDict(
-        {g: {"observation": torch.randn(*batch, s.n_agents, s.obs_dim, generator=gen)} for g, s in specs.items()},
+        {
+            g: {"observation": torch.randn(*batch, s.n_agents, s.obs_dim, generator=gen)}
+            for g, s in specs.items()
+        },
         batch_size=batch,
     )
 
@@ -149,7 +152,8 @@ def test_agrees_with_per_agent_torch_layers(share):
             pol.train(train)
         obs = torch.randn(2, 9, 3, 7) * (step + 1)
         with set_exploration_type(ExplorationType.DETERMINISTIC):
-            logits = actor(TensorDict({"team": {"observation": obs}}, batch_size=[2, 9]))["team", "logits"]
+            td = TensorDict({"team": {"observation": obs}}, batch_size=[2, 9])
+            logits = actor(td)["team", "logits"]
         for k, pol in enumerate(policies):
             x = pol["norm"](obs[:, :, k].reshape(18, 7))
             if share:
@@ -265,7 +269,10 @@ class _TinyTeams(ParallelEnv):
         return Discrete(4 if agent.startswith("scout") else 2)
 
     def _obs(self):
-        return {a: self._rng.uniform(-1, 1, self.observation_space(a).shape).astype(np.float32) for a in self.agents}
+        return {
+            a: self._rng.uniform(-1, 1, self.observation_space(a).shape).astype(np.float32)
+            for a in self.agents
+        }
 
     def reset(self, seed=None, options=None):
         self.agents = list(self.possible_agents)
@@ -274,7 +281,8 @@ class _TinyTeams(ParallelEnv):
 
     def step(self, actions):
         flags = {a: False for a in self.agents}
-        return self._obs(), {a: 0.0 for a in self.agents}, flags, dict(flags), {a: {} for a in self.agents}
+        rewards = {a: 0.0 for a in self.agents}
+        return self._obs(), rewards, flags, dict(flags), {a: {} for a in self.agents}
 
 
 @pytest.mark.parametrize("categorical", [True, False])

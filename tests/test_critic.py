@@ -46,7 +46,8 @@ def make_td(specs, batch=(6,), seed=0, mask_p=0.3, one_hot=False):
         act = torch.randint(s.n_actions, (*batch, s.n_agents), generator=gen)
         if one_hot:
             act = torch.nn.functional.one_hot(act, s.n_actions)
-        entry = {"observation": torch.randn(*batch, s.n_agents, s.obs_dim, generator=gen), "action": act}
+        obs = torch.randn(*batch, s.n_agents, s.obs_dim, generator=gen)
+        entry = {"observation": obs, "action": act}
         if s.mask_key is not None:
             mask = torch.rand(*batch, s.n_agents, generator=gen) > mask_p
             entry["mask"] = mask
@@ -111,7 +112,9 @@ def test_custom_keys():
 
 def test_sixty_four_agents():
     specs = {"swarm": AttentionCriticGroupSpec(64, 6, 3)}
-    critic = SparseAttentionCritic(specs, normalizer="sparsemax", gamma=0.5, return_attention=True, **SMALL)
+    critic = SparseAttentionCritic(
+        specs, normalizer="sparsemax", gamma=0.5, return_attention=True, **SMALL
+    )
     td = critic(make_td(specs, batch=(4,)))
     assert td["swarm", "action_value"].shape == (4, 64, 3)
     assert td["swarm", "attention"].shape == (4, 64, 2, 64)
@@ -138,10 +141,15 @@ def test_categorical_and_one_hot_actions_give_the_same_q(eval_mode):
 # attention
 
 
-@pytest.mark.parametrize("normalizer,gamma", [("softmax", 1.0), ("sparsemax", 1.0), ("sparsemax", 0.1), ("entmax15", 1.0)])
+@pytest.mark.parametrize(
+    "normalizer,gamma",
+    [("softmax", 1.0), ("sparsemax", 1.0), ("sparsemax", 0.1), ("entmax15", 1.0)],
+)
 def test_attention_rows_are_distributions_over_present_others(normalizer, gamma):
     specs = make_specs(LAYOUTS["rover_tower"], masked=("rover", "tower"))
-    critic = SparseAttentionCritic(specs, normalizer=normalizer, gamma=gamma, return_attention=True, **SMALL)
+    critic = SparseAttentionCritic(
+        specs, normalizer=normalizer, gamma=gamma, return_attention=True, **SMALL
+    )
     td = critic(make_td(specs, batch=(40,), mask_p=0.3, seed=1))
     present = torch.cat([td["rover", "mask"], td["tower", "mask"]], dim=-1)  # [B, N]
     attn = torch.cat([td["rover", "attention"], td["tower", "attention"]], dim=1)  # [B, N, H, N]
@@ -239,7 +247,9 @@ def test_masked_agent_inputs_do_not_change_anyone_else(train):
     # Everybody but deposit agent 1 itself in the samples where it is absent.
     for key in ("action_value", "attention", "attention_reg"):
         torch.testing.assert_close(out1["collector", key], out0["collector", key], rtol=0, atol=0)
-        torch.testing.assert_close(out1["deposit", key][:, 0], out0["deposit", key][:, 0], rtol=0, atol=0)
+        torch.testing.assert_close(
+            out1["deposit", key][:, 0], out0["deposit", key][:, 0], rtol=0, atol=0
+        )
         torch.testing.assert_close(
             out1["deposit", key][~absent, 1], out0["deposit", key][~absent, 1], rtol=0, atol=0
         )
@@ -249,7 +259,8 @@ def test_masked_agent_inputs_do_not_change_anyone_else(train):
     td3["deposit", "mask"][:, 1] = True
     td4 = td3.clone()
     td4["deposit", "observation"][:, 1] = 100 * torch.randn(16, 84)
-    assert not torch.equal(critic(td3)["collector", "action_value"], critic(td4)["collector", "action_value"])
+    q3, q4 = critic(td3)["collector", "action_value"], critic(td4)["collector", "action_value"]
+    assert not torch.equal(q3, q4)
 
 
 # --------------------------------------------------------------------------------------------
@@ -270,7 +281,12 @@ def test_masked_agent_inputs_do_not_change_anyone_else(train):
 def test_agrees_with_per_agent_per_head_loop(layout, normalizer, gamma, share, masked, train):
     specs = make_specs(LAYOUTS[layout], masked=masked)
     critic = SparseAttentionCritic(
-        specs, normalizer=normalizer, gamma=gamma, share_params=share, return_attention=True, **SMALL
+        specs,
+        normalizer=normalizer,
+        gamma=gamma,
+        share_params=share,
+        return_attention=True,
+        **SMALL,
     )
     # Non-trivial running statistics, so that eval mode is checked on them too.
     critic.train()
@@ -405,7 +421,9 @@ def _call_with(critic, td, params):
 @pytest.mark.parametrize("train", [False, True])
 def test_vmap_over_two_parameter_copies_equals_two_calls(train):
     specs = make_specs(LAYOUTS["rover_tower"], masked=("tower",))
-    critic = SparseAttentionCritic(specs, normalizer="sparsemax", gamma=0.5, return_attention=True, **SMALL)
+    critic = SparseAttentionCritic(
+        specs, normalizer="sparsemax", gamma=0.5, return_attention=True, **SMALL
+    )
     critic(make_td(specs, batch=(12,), seed=18))
     critic.train(train)
     td = make_td(specs, batch=(10,), seed=19)
@@ -510,7 +528,8 @@ class _TinyRoverTower(ParallelEnv):
 
     def step(self, actions):
         flags = {a: False for a in self.agents}
-        return self._obs(), {a: 0.0 for a in self.agents}, flags, dict(flags), {a: {} for a in self.agents}
+        rewards = {a: 0.0 for a in self.agents}
+        return self._obs(), rewards, flags, dict(flags), {a: {} for a in self.agents}
 
 
 def make_tiny_env(**kwargs):

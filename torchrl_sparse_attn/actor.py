@@ -13,8 +13,9 @@ import torch
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from tensordict.utils import NestedKey
 from torch import nn
+from torch.distributions import Categorical
 from torch.nn import functional as F
-from torchrl.data import Categorical, OneHot
+from torchrl.data import Categorical as CategoricalSpec, OneHot
 from torchrl.modules import OneHotCategorical, ProbabilisticActor
 
 from torchrl_sparse_attn.critic import (
@@ -75,15 +76,18 @@ class MAACActorGroupSpec:
         filled = {k: v for k, v in defaults.items() if getattr(self, k) is None}
         return dataclasses.replace(self, **filled)
 
-    def action_spec(self) -> Categorical | OneHot:
+    def action_spec(self) -> CategoricalSpec | OneHot:
         """The TorchRL spec of one group's action, per the ``one_hot`` layout."""
         if self.one_hot:
             return OneHot(self.n_actions, shape=(self.n_agents, self.n_actions), dtype=torch.int64)
-        return Categorical(self.n_actions, shape=(self.n_agents,), dtype=torch.int64)
+        return CategoricalSpec(self.n_actions, shape=(self.n_agents,), dtype=torch.int64)
 
 
 class _MAACPolicyNet(nn.Module):
-    """``BN(o_i) → Linear(·, h) → LeakyReLU → Linear(h, h) → LeakyReLU → Linear(h, |A|)`` per agent.
+    """MAAC's policy network for every agent of one group, batched over the agents.
+
+    Per agent, ``BN(o_i) → Linear(·, h) → LeakyReLU → Linear(h, h) → LeakyReLU
+    → Linear(h, |A|)``.
 
     Maps ``[*B, n_agents, obs_dim]`` to logits ``[*B, n_agents, n_actions]`` with one batched
     matmul per layer over the agents (or one GEMM when the parameters are shared, in which case
@@ -111,7 +115,9 @@ class _MAACPolicyNet(nn.Module):
         self.negative_slope = negative_slope
         id_dim = n_agents if shared else 0
         self.norm = _make_norm(input_norm, n_agents, obs_dim, device=device, **norm_kwargs)
-        self.fc1 = _StackedLinear(n_agents, obs_dim + id_dim, hidden_dim, shared=shared, device=device)
+        self.fc1 = _StackedLinear(
+            n_agents, obs_dim + id_dim, hidden_dim, shared=shared, device=device
+        )
         self.fc2 = _StackedLinear(n_agents, hidden_dim, hidden_dim, shared=shared, device=device)
         self.fc3 = _StackedLinear(n_agents, hidden_dim, n_actions, shared=shared, device=device)
 
@@ -155,7 +161,8 @@ class MAACActor(TensorDictSequential):
     """MAAC's discrete policies for every agent group, as one TorchRL actor.
 
     One :class:`~torchrl.modules.ProbabilisticActor` per group, run in sequence. Each agent's
-    policy is ``BN(o_i) → Linear(·, h) → LeakyReLU → Linear(h, h) → LeakyReLU → Linear(h, |A_i|)``
+    policy is
+    ``BN(o_i) → Linear(·, h) → LeakyReLU → Linear(h, h) → LeakyReLU → Linear(h, |A_i|)``
     (``BN`` = ``BatchNorm1d(affine=False)``, per agent), with its own parameters or, with
     ``share_params``, shared by the agents of its group (then fed the agent's one-hot index).
     The logits parametrize a categorical distribution: actions are sampled under
@@ -251,14 +258,16 @@ class MAACActor(TensorDictSequential):
                 norm_kwargs=norm_kwargs,
                 device=device,
             )
-            logits_module = TensorDictModule(net, in_keys=[spec.obs_key], out_keys=[spec.logits_key])
+            logits_module = TensorDictModule(
+                net, in_keys=[spec.obs_key], out_keys=[spec.logits_key]
+            )
             actors.append(
                 ProbabilisticActor(
                     logits_module,
                     in_keys={"logits": spec.logits_key},
                     out_keys=[spec.action_key],
                     spec=action_specs.get(name, spec.action_spec()),
-                    distribution_class=OneHotCategorical if spec.one_hot else torch.distributions.Categorical,
+                    distribution_class=OneHotCategorical if spec.one_hot else Categorical,
                     return_log_prob=True,
                     log_prob_key=spec.log_prob_key,
                 )

@@ -357,7 +357,9 @@ class _GroupCriticNet(nn.Module):
         # index is appended to its (normalized) inputs.
         id_dim = n if shared else 0
         self.sa_norm = _make_norm(input_norm, n, d + a, device=device, **norm_kwargs)
-        self.sa_encoder = _StackedLinear(n, d + a + id_dim, hidden_dim, shared=shared, device=device)
+        self.sa_encoder = _StackedLinear(
+            n, d + a + id_dim, hidden_dim, shared=shared, device=device
+        )
         self.s_norm = _make_norm(input_norm, n, d, device=device, **norm_kwargs)
         self.s_encoder = _StackedLinear(n, d + id_dim, hidden_dim, shared=shared, device=device)
         self.q_hidden = _StackedLinear(n, 2 * hidden_dim, hidden_dim, shared=shared, device=device)
@@ -441,7 +443,7 @@ class _AttentionCriticNet(nn.Module):
         self.value = nn.Linear(hidden_dim, hidden_dim, device=device)
 
     def shared_modules(self) -> list[nn.Module]:
-        """The modules MAAC scales by 1/N: the attention extractors and the state-action encoders."""
+        """The modules MAAC scales by 1/N: attention extractors and state-action encoders."""
         return [self.key, self.query, self.value] + [g.sa_encoder for g in self.groups]
 
     def _split_inputs(self, inputs: Sequence[torch.Tensor]):
