@@ -88,7 +88,8 @@ class _Canvas:
                             width=max(1, round(width * _SUPERSAMPLE)))
 
     def line(self, a, b, fill, width=1.0):
-        self.draw.line((self.xy(a), self.xy(b)), fill=fill, width=max(1, round(width * _SUPERSAMPLE)))
+        self.draw.line((self.xy(a), self.xy(b)), fill=fill,
+                       width=max(1, round(width * _SUPERSAMPLE)))
 
     def text(self, p, s, fill=_INK, offset=(0.0, 0.0), anchor="mm"):
         x, y = self.xy(p)
@@ -117,7 +118,8 @@ def _check_state(scenario_name: str, state: Mapping[str, np.ndarray]) -> dict[st
         raise ValueError(f"unknown scenario {scenario_name!r}; valid: {', '.join(SCENARIOS)}")
     missing = [k for k in _REQUIRED[scenario_name] if k not in state]
     if missing:
-        raise ValueError(f"{scenario_name} state lacks {missing}; it needs {list(_REQUIRED[scenario_name])}")
+        raise ValueError(f"{scenario_name} state lacks {missing}; "
+                         f"it needs {list(_REQUIRED[scenario_name])}")
     s = {k: np.asarray(state[k]) for k in _REQUIRED[scenario_name]}
     n = s["agent_pos"].shape[0]
     expect = {"agent_pos": (n, 2), "agent_vel": (n, 2)}
@@ -139,7 +141,8 @@ def _check_state(scenario_name: str, state: Mapping[str, np.ndarray]) -> dict[st
                              f"fewer collectors than the {n} agents, got {s['holding'].shape}")
     for k, shape in expect.items():
         if s[k].shape != shape:
-            raise ValueError(f"{scenario_name} state field {k!r} has shape {s[k].shape}, expected {shape}")
+            raise ValueError(f"{scenario_name} state field {k!r} has shape {s[k].shape}, "
+                             f"expected {shape}")
     return s
 
 
@@ -180,7 +183,8 @@ def _draw_message(c: _Canvas, p, message: np.ndarray, colour) -> None:
     for k in range(n):
         x0 = x - cell * n / 2 + k * cell
         filled = message[k] > 0.5
-        c.draw.rectangle((x0, top, x0 + cell, top + cell), fill=colour if filled else (255, 255, 255),
+        c.draw.rectangle((x0, top, x0 + cell, top + cell),
+                         fill=colour if filled else (255, 255, 255),
                          outline=_INK, width=max(1, _SUPERSAMPLE // 2))
 
 
@@ -206,12 +210,14 @@ def _draw_treasures(c: _Canvas, s: dict[str, np.ndarray], grouped: bool) -> None
         colour_index = d % 2 if grouped else d
         fill = _TYPE_COLOURS[colour_index % len(_TYPE_COLOURS)]
         outline = _TEAM_COLOURS[team[k] % len(_TEAM_COLOURS)] if grouped else _INK
-        c.square(pos[k], _DEPOSIT_SIZE * 0.9, fill=fill, outline=outline, width=3 if grouped else 1.5)
+        c.square(pos[k], _DEPOSIT_SIZE * 0.9, fill=fill, outline=outline,
+                 width=3 if grouped else 1.5)
         c.text(pos[k], f"D{d}", fill=(255, 255, 255))
         c.velocity(pos[k], vel[k])
     for i in range(n_col):
         outline = _TEAM_COLOURS[team[i] % len(_TEAM_COLOURS)] if grouped else _INK
-        c.disc(pos[i], _COLLECTOR_SIZE, fill=_EMPTY_HANDED, outline=outline, width=3 if grouped else 1.5)
+        c.disc(pos[i], _COLLECTOR_SIZE, fill=_EMPTY_HANDED, outline=outline,
+               width=3 if grouped else 1.5)
         held = int(s["holding"][i])
         if held >= 0:
             c.disc(pos[i], _COLLECTOR_SIZE * 0.55, fill=_TYPE_COLOURS[held % len(_TYPE_COLOURS)])

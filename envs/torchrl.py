@@ -273,7 +273,8 @@ class VectorizedParticleEnv(EnvBase):
         self.group_map = {role: list(names) for role, names in self.scenario.groups.items()}
         self._slices = self.scenario.group_slices
         self._n_actions = np.concatenate(
-            [np.full(len(names), self.scenario.n_actions[role]) for role, names in self.group_map.items()]
+            [np.full(len(names), self.scenario.n_actions[role])
+             for role, names in self.group_map.items()]
         )
         self._make_specs()
         self._state = self.scenario.new_state(num_envs)
@@ -495,7 +496,8 @@ def make_torchrl_env(
     Examples:
         >>> env = make_torchrl_env("rover_tower", num_envs=2, backend="vectorized", seed=0)
         >>> td = env.rollout(25)
-        >>> td["next", "tower", "truncated"][:, -1].all().item(), td["next", "done"][:, :-1].any().item()
+        >>> nxt = td["next"]
+        >>> nxt["tower", "truncated"][:, -1].all().item(), nxt["done"][:, :-1].any().item()
         (True, False)
     """
     name = _check_name(name)

@@ -160,7 +160,8 @@ def test_cli_as_module_with_a_given_policy(tmp_path):
         assert gif.n_frames == 4 and gif.size == (64, 64)
     calls = log.read_text().splitlines()
     assert len(calls) == 3
-    assert calls[0].split(",") == sorted([f"rover_{i}" for i in range(4)] + [f"tower_{i}" for i in range(4)])
+    agents = [f"rover_{i}" for i in range(4)] + [f"tower_{i}" for i in range(4)]
+    assert calls[0].split(",") == sorted(agents)
 
 
 def test_mp4_needs_imageio_ffmpeg(tmp_path):

@@ -37,7 +37,8 @@ def fixed_actions(env, steps: int, seed: int = 1) -> dict[str, torch.Tensor]:
     out = {}
     for role in env.group_map:
         spec = env.full_action_spec_unbatched[role, "action"]
-        out[role] = torch.randint(0, spec.space.n, (steps, *env.batch_size, *spec.shape), generator=g)
+        shape = (steps, *env.batch_size, *spec.shape)
+        out[role] = torch.randint(0, spec.space.n, shape, generator=g)
     return out
 
 
@@ -52,6 +53,10 @@ def replay(actions: dict[str, torch.Tensor]):
         return td
 
     return policy
+
+
+def as_f32(array: np.ndarray) -> torch.Tensor:
+    return torch.as_tensor(array, dtype=torch.float32)
 
 
 def lone_obs(name: str, seed: int, **kwargs) -> dict[str, np.ndarray]:
@@ -137,7 +142,8 @@ def test_backends_identical_over_auto_resets(name):
     # The step after a truncation starts a new episode: a reset observation, not a continuation.
     role = next(iter(LAYOUT[name]))
     first = EPISODE[name]
-    assert not torch.equal(vec[role, "observation"][:, first], vec["next", role, "observation"][:, first - 1])
+    assert not torch.equal(vec[role, "observation"][:, first],
+                           vec["next", role, "observation"][:, first - 1])
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
@@ -157,13 +163,13 @@ def test_world_k_is_a_lone_env_seeded_seed_plus_1000k(name, backend):
     for k in range(3):
         lone = lone_obs(name, 42 + SEED_STRIDE * k)
         for role, obs in lone.items():
-            assert torch.equal(td[role, "observation"][k], torch.as_tensor(obs, dtype=torch.float32))
+            assert torch.equal(td[role, "observation"][k], as_f32(obs))
     # set_seed re-seeds the same way and returns the seed a following batch would use.
     assert env.set_seed(5) == 5 + 3 * SEED_STRIDE
     td = env.reset()
     for k in range(3):
         for role, obs in lone_obs(name, 5 + SEED_STRIDE * k).items():
-            assert torch.equal(td[role, "observation"][k], torch.as_tensor(obs, dtype=torch.float32))
+            assert torch.equal(td[role, "observation"][k], as_f32(obs))
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
@@ -174,8 +180,8 @@ def test_set_seed_reproduces_and_seeds_differ(backend):
     for seed in (9, 9, 10):
         env.set_seed(seed)
         runs.append(env.rollout(30, policy=replay(actions), break_when_any_done=False))
-    assert torch.equal(runs[0]["next", "collector", "observation"], runs[1]["next", "collector", "observation"])
-    assert torch.equal(runs[0]["next", "collector", "reward"], runs[1]["next", "collector", "reward"])
+    for key in (("next", "collector", "observation"), ("next", "collector", "reward")):
+        assert torch.equal(runs[0][key], runs[1][key])
     assert not torch.equal(runs[0]["collector", "observation"], runs[2]["collector", "observation"])
 
 
@@ -206,7 +212,7 @@ def test_partial_reset_matches_between_backends(name):
         lone.reset(seed=2 + SEED_STRIDE)
         obs, _ = lone.reset()
         expected = np.stack([obs[a] for a in env.group_map[role]])
-        assert torch.equal(reset[role, "observation"][1], torch.as_tensor(expected, dtype=torch.float32))
+        assert torch.equal(reset[role, "observation"][1], as_f32(expected))
     for key in out["pettingzoo"][1].keys(True, True):
         assert torch.equal(out["pettingzoo"][1][key], out["vectorized"][1][key]), key
 
@@ -252,16 +258,19 @@ def test_env_options_reach_both_backends():
     for backend in BACKENDS:
         ctc = make_torchrl_env("treasure_collection", num_envs=1, backend=backend, n_collectors=3)
         assert ctc.full_observation_spec["collector", "observation"].shape[1] == 3
-        gctc = make_torchrl_env("grouped_treasure_collection", num_envs=1, backend=backend, n_teams=3)
+        gctc = make_torchrl_env("grouped_treasure_collection", num_envs=1, backend=backend,
+                                n_teams=3)
         assert gctc.full_observation_spec["deposit", "observation"].shape[1] == 6
 
 
 def test_torchrl_parallel_env_backend_matches_vectorized():
     steps = 28
     data = []
-    for kwargs in ({"backend": "pettingzoo", "parallel": True, "mp_start_method": "fork"}, {"backend": "vectorized"}):
+    for kwargs in ({"backend": "pettingzoo", "parallel": True, "mp_start_method": "fork"},
+                   {"backend": "vectorized"}):
         env = make_torchrl_env("rover_tower", num_envs=2, seed=8, **kwargs)
-        data.append(env.rollout(steps, policy=replay(fixed_actions(env, steps)), break_when_any_done=False))
+        data.append(env.rollout(steps, policy=replay(fixed_actions(env, steps)),
+                                break_when_any_done=False))
         env.close()
     for key in data[1].keys(True, True):
         assert torch.equal(data[0][key], data[1][key]), key
