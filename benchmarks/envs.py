@@ -207,8 +207,10 @@ def markdown(result: dict) -> str:
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     lines += [
         "",
-        "The same runs per second of the benchmark process's own CPU time (median): what an "
-        "idle core would give, roughly, when other jobs share the CPU.",
+        "The same runs per second of the benchmark process's own CPU time (median). It leaves "
+        "out the time the scheduler gave other processes, so it approaches an idle machine's "
+        "rate when jobs share the CPU; it still counts the slowdown from shared caches and "
+        "hypervisor steal, so an idle machine can be faster than both tables.",
         "",
         "| env | " + " | ".join(kinds) + " |",
         "|---|" + "---:|" * len(kinds),
