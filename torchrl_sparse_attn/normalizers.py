@@ -131,32 +131,13 @@ def _rowsum(x: torch.Tensor, dim: int) -> torch.Tensor:
     return x.sum(dim, keepdim=True)
 
 
-def _rowmax(x: torch.Tensor, dim: int) -> torch.Tensor:
-    """Maximum over ``dim`` with keepdim, as a tree of elementwise ``maximum`` on halves.
-
-    Same reason as :func:`_rowsum`: ``amax`` over a short last dimension is a slow per-row loop
-    on CPU (7 to 30 times an elementwise op), while the tree costs about two elementwise passes.
-    ``maximum`` propagates NaN like ``amax`` does.
-    """
-    k = x.shape[dim]
-    while k > 1:
-        half = k // 2
-        m = torch.maximum(x.narrow(dim, 0, half), x.narrow(dim, half, half))
-        if k % 2:
-            m = torch.maximum(m, x.narrow(dim, 2 * half, 1), out=m)
-        x, k = m, half
-    return x
-
-
 def _row_max(z: torch.Tensor, dim: int, name: str) -> torch.Tensor:
     """Row maximum with -inf (all-masked) rows mapped to a finite value, after validation.
 
-    NaN propagates through the maximum and +inf becomes it, so checking the row maxima
+    NaN propagates through ``amax`` and +inf becomes the maximum, so checking the row maxima
     (``K`` times smaller than ``z``) detects every bad unmasked entry.
     """
-    m = _rowmax(z, dim)
-    if m is z:  # K == 1: keep the caller's tensor intact for the in-place clamp below
-        m = m.clone()
+    m = z.amax(dim, keepdim=True)
     lowest = torch.finfo(m.dtype).min
     m = m.clamp_min_(lowest)  # NaN survives clamp; an all -inf row now subtracts to -inf
     total = float(m.sum())
@@ -221,38 +202,73 @@ def _vmap_move(info, in_dims, z, gamma):
 # γ-sparsemax
 
 
-def _sparsemax_forward(z: torch.Tensor, gamma: GammaLike, dim: int, name: str) -> torch.Tensor:
-    m = _row_max(z, dim, name)
-    u = z - m
-    if isinstance(gamma, torch.Tensor) or gamma != 1.0:
-        u.div_(gamma)
-    k = u.shape[dim]
-    # Any subset S gives a lower bound (sum_S u - 1) / |S| of tau; the full row and the top
-    # entry alone (u = 0 there) are free.  Newton from below only moves up, shrinking the
-    # support, and never overshoots.
-    tau = _rowsum(u, dim).sub_(1.0).div_(k).clamp_min_(-1.0)
-    # Two full-size buffers reused by every step: fresh large tensors cost page faults.
+def _michelot(u: torch.Tensor) -> torch.Tensor:
+    """Exact sparsemax of the rows of ``u`` (shape (rows, K), each row's maximum 0 or -inf).
+
+    tau is the root of the piecewise-linear f(tau) = sum(max(u - tau, 0)) - 1.  Any subset S
+    of a row gives a lower bound (sum_S u - 1) / |S|; the whole row and the top entry alone
+    (u = 0) are free.  Newton's method from below (Michelot's algorithm) then moves up, only
+    shrinking the support, and never overshoots; once a step leaves the support unchanged, the
+    tau just computed is the closed form (sum_S u - 1) / |S| on the final support, i.e. exact.
+    Each row converges in at most K steps, most in one or two; rows still moving are gathered
+    into a smaller matrix once they are at most half of it, so late steps are cheap.
+    """
+    k = u.shape[1]
+    ones = torch.ones(k, dtype=u.dtype, device=u.device)
+
+    def rowsum(x):  # see _rowsum: a matrix-vector product beats a short-row reduction
+        return torch.mv(x, ones).unsqueeze(1)
+
+    tau = rowsum(u).sub_(1.0).div_(k).clamp_min_(-1.0)
+    # r and ind are reused by every step: fresh large tensors cost page faults.
     r = torch.sub(u, tau).clamp_min_(0.0)
     ind = torch.sign(r)
-    cnt = _rowsum(ind, dim)  # support sizes as floats (exact integers)
-    moving = None
+    cnt = rowsum(ind)  # support sizes as floats (exact integers)
+    out, rows, frozen = r, None, None
     for _ in range(k + 1):
         # cnt is compared below, so the clamp (for rows with nothing left) is out of place.
-        step = _rowsum(r, dim).sub_(1.0).div_(cnt.clamp_min(1.0))
-        if moving is not None:
-            # Rows that have converged keep their tau bit for bit, so a row's result does not
-            # depend on which other rows share the batch (vmap equals a loop exactly).
-            step.mul_(moving)
-        tau = tau.add_(step)
+        step = rowsum(r).sub_(1.0).div_(cnt.clamp_min(1.0))
+        if frozen is not None:
+            # Converged rows keep their tau bit for bit, so a row's result does not depend on
+            # which other rows share the batch (vmap equals a loop exactly).
+            step.mul_(frozen)
+        tau.add_(step)
         torch.sub(u, tau, out=r).clamp_min_(0.0)
-        new_cnt = _rowsum(torch.sign(r, out=ind), dim)
-        # An unchanged support means the last tau was computed on the final support, which is
-        # the exact closed form (sum_{support} u - 1) / |support|.
+        new_cnt = rowsum(torch.sign(r, out=ind))
         moving = new_cnt != cnt
-        if not bool(moving.any()):
+        n_moving = int(moving.sum())
+        if n_moving == 0:
             break
-        cnt = new_cnt
-    return r
+        if 2 * n_moving <= r.shape[0]:
+            if rows is not None:
+                out.index_copy_(0, rows, r)
+            keep = moving.view(-1).nonzero().view(-1)
+            rows = keep if rows is None else rows.index_select(0, keep)
+            u, tau, r = u.index_select(0, keep), tau.index_select(0, keep), r.index_select(0, keep)
+            ind, cnt, frozen = torch.empty_like(r), new_cnt.index_select(0, keep), None
+        else:
+            frozen, cnt = moving.to(u.dtype), new_cnt
+    if rows is not None:
+        out.index_copy_(0, rows, r)
+    return out
+
+
+def _sparsemax_forward(z: torch.Tensor, gamma: GammaLike, dim: int, name: str) -> torch.Tensor:
+    # The iteration works on a (rows, K) matrix: row sums are matrix-vector products and the
+    # still-moving rows are gathered by index.
+    moved = z.movedim(dim, -1)
+    k = moved.shape[-1]
+    z2 = moved.reshape(-1, k)
+    m = _row_max(z2, -1, name)
+    u = z2 - m
+    if isinstance(gamma, torch.Tensor):
+        row_shape = list(z.shape)
+        row_shape[dim] = 1
+        u.div_(torch.broadcast_to(gamma, row_shape).movedim(dim, -1).reshape(-1, 1))
+    elif gamma != 1.0:
+        u.div_(gamma)
+    p = _michelot(u).view(moved.shape).movedim(-1, dim)
+    return p if dim == -1 else p.contiguous()
 
 
 class _GammaSparsemaxFn(torch.autograd.Function):
