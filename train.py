@@ -43,15 +43,14 @@ def _threads(cfg: DictConfig) -> int:
     return max(1, cores // max(1, jobs))
 
 
-def run(cfg: DictConfig, out_dir: str) -> dict:
-    """Build everything from ``cfg`` and train; returns the final log row."""
+def run(cfg: DictConfig, out_dir: str):
+    """Build everything from ``cfg`` and train; returns the finished trainer (``trainer.last_row``)."""
     validate_config(cfg)
     import numpy as np
     import torch
 
     torch.set_num_threads(_threads(cfg))
-    from envs.torchrl import make_torchrl_env
-    env_rng_state = set_env_rng_state = None
+    from envs.torchrl import env_rng_state, make_torchrl_env, set_env_rng_state
     from torchrl_sparse_attn import MAACLoss, SparseAttentionCritic, make_maac_actor
     from torchrl_sparse_attn.checkpoint import config_fingerprint
     from torchrl_sparse_attn.trainer import MAACOptimConfig, MAACSchedule, MAACTrainer
@@ -133,7 +132,7 @@ def run(cfg: DictConfig, out_dir: str) -> dict:
         f"outputs in {out_dir}",
         flush=True,
     )
-    return row
+    return trainer
 
 
 def _make_loggers(cfg: DictConfig, out_dir: str) -> list:
@@ -166,7 +165,7 @@ def main(cfg: DictConfig) -> float:
     if not cfg.resume:
         with open(os.path.join(out_dir, "config.yaml"), "w") as f:
             f.write(OmegaConf.to_yaml(cfg, resolve=True))
-    row = run(cfg, out_dir)
+    row = run(cfg, out_dir).last_row
     return float(row.get("eval_greedy_return", float("nan")))
 
 

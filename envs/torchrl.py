@@ -32,7 +32,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Categorical, Composite, Unbounded
-from torchrl.envs import EnvBase, ParallelEnv, SerialEnv
+from torchrl.envs import EnvBase, ParallelEnv, SerialEnv, TransformedEnv
 from torchrl.envs.libs.pettingzoo import PettingZooWrapper
 
 from .parallel_env import ENV_NAMES, ScenarioParallelEnv, make_env
@@ -197,6 +197,9 @@ class MAACPettingZooWrapper(PettingZooWrapper):
         return int(seed) + SEED_STRIDE
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        streams = getattr(self._env, "_streams", None)
+        self._pre_reset_rng = {"streams": None if streams is None else streams.state_dict(),
+                               "pending": self._pending_seed}
         if self._pending_seed is not None and kwargs.get("seed") is None:
             kwargs["seed"] = self._pending_seed
         self._pending_seed = None
@@ -366,6 +369,10 @@ class VectorizedParticleEnv(EnvBase):
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         which = self._reset_mask(tensordict)
+        # What the streams were before this reset drew: restoring it (env_rng_state /
+        # set_env_rng_state) makes a rebuilt env redo this very reset, for exact resumes.
+        self._pre_reset_rng = {"streams": self._streams.state_dict(),
+                               "pending": None if self._pending is None else list(self._pending)}
         if self._pending is not None and which.any():
             worlds = np.flatnonzero(which)
             seeds = [self._pending[w] for w in worlds]
@@ -537,3 +544,74 @@ def make_torchrl_env(
     env.group_map = {role: list(names) for role, names in shell.scenario.groups.items()}
     env.max_cycles = shell.max_cycles
     return env
+
+
+def _worlds(env: EnvBase) -> list:
+    """The per-world envs (or the one vectorized env) under ``env``, through transforms."""
+    base = env.base_env if isinstance(env, TransformedEnv) else env
+    if isinstance(base, VectorizedParticleEnv):
+        return [base]
+    if isinstance(base, SerialEnv):
+        if base.is_closed:
+            base.start()  # an unstarted batched env has no worlds yet
+        worlds = base.__dict__.get("_envs") or []
+        if worlds and all(isinstance(w, MAACPettingZooWrapper) for w in worlds):
+            return list(worlds)
+    raise ValueError(
+        f"random-stream state is available for VectorizedParticleEnv and for SerialEnv of "
+        f"MAACPettingZooWrapper, not for {type(base).__name__} (a ParallelEnv keeps its worlds in "
+        f"worker processes)"
+    )
+
+
+def env_rng_state(env: EnvBase) -> list:
+    """The random streams of ``env`` as they were before its latest reset.
+
+    With :func:`set_env_rng_state` on a freshly built env of the same configuration, the next
+    reset repeats that latest reset exactly (same initial states, same streams afterwards):
+    what a checkpoint taken at an episode boundary needs to resume exactly.
+
+    Args:
+        env: a :class:`VectorizedParticleEnv`, or a ``SerialEnv`` of
+            :class:`MAACPettingZooWrapper` (as :func:`make_torchrl_env` builds), possibly
+            inside a ``TransformedEnv``.
+
+    Returns:
+        a picklable list, one entry per backend world object.
+
+    Raises:
+        ValueError: for a multi-process ``ParallelEnv``, or an env never reset.
+
+    Examples:
+        >>> env = make_torchrl_env("rover_tower", num_envs=2, backend="vectorized", seed=1)
+        >>> first = env.reset()
+        >>> state = env_rng_state(env)
+        >>> again = make_torchrl_env("rover_tower", num_envs=2, backend="vectorized", seed=99)
+        >>> set_env_rng_state(again, state)
+        >>> bool((again.reset()["rover", "observation"] == first["rover", "observation"]).all())
+        True
+    """
+    out = []
+    for world in _worlds(env):
+        snap = getattr(world, "_pre_reset_rng", None)
+        if snap is None:
+            raise ValueError("the env has not been reset yet: there is no reset to repeat")
+        out.append(snap)
+    return out
+
+
+def set_env_rng_state(env: EnvBase, state: list) -> None:
+    """Make the next reset of ``env`` repeat the reset that :func:`env_rng_state` recorded."""
+    worlds = _worlds(env)
+    if len(state) != len(worlds):
+        raise ValueError(f"state holds {len(state)} worlds, the env has {len(worlds)}")
+    for world, snap in zip(worlds, state):
+        if isinstance(world, VectorizedParticleEnv):
+            world._streams.load_state_dict(snap["streams"])
+            world._pending = None if snap["pending"] is None else list(snap["pending"])
+        else:
+            if snap["streams"] is not None:
+                if world._env._streams is None:
+                    world._env._streams = RandomStreams([None])
+                world._env._streams.load_state_dict(snap["streams"])
+            world._pending_seed = snap["pending"]
