@@ -30,11 +30,14 @@ Conventions shared by all of them:
 
 γ-sparsemax does not sort.  ``tau`` is found by Michelot's support-shrinking iteration (Newton's
 method on the piecewise-linear ``f(tau) = sum(max(u - tau, 0)) - 1`` started below the root),
-which reaches the exact root in at most ``K`` steps and in practice in two or three.  The loop
-stops when no row's support changed in the last step, at which point ``tau`` is the exact
-closed-form value ``(sum_{support} u - 1) / |support|``.  For the critic's small rows (``K = N - 1``)
-this is a handful of elementwise passes, much cheaper than a sort.  1.5-entmax uses the exact
-sort-based algorithm of Peters et al.
+which reaches the exact root in at most ``K`` steps per row and usually in one or two.  A row
+stops when its support did not change in the last step: the ``tau`` just computed is then the
+exact closed form ``(sum_{support} u - 1) / |support|``, and it is never touched again, so a
+row's result does not depend on the other rows of the batch.  Rows still moving are gathered
+into a smaller matrix, so late steps cost little.  For the critic's short rows (``K = N - 1``)
+this is a handful of elementwise passes; ``torch.sort`` on CPU is several times slower than
+``torch.softmax`` at these shapes.  1.5-entmax uses the exact sort-based algorithm of Peters
+et al., as specified.
 
 Use :func:`make_normalizer` to pick one from a config name.
 """
@@ -311,7 +314,10 @@ class _GammaSparsemaxFn(torch.autograd.Function):
         cnt = _rowsum(s, ctx.dim).clamp_min_(1.0)
         gs = g * s
         gbar = _rowsum(gs, ctx.dim).div_(cnt)
-        if _transforms_active():
+        dz = None
+        if not ctx.needs_input_grad[0]:
+            pass
+        elif _transforms_active():
             # A vmapped backward (jacrev, vmap of grad) has no batching rule for out=, and an
             # in-place op fails when its target is less batched than its operand.
             dz = (g - gbar) * s
@@ -327,7 +333,7 @@ class _GammaSparsemaxFn(torch.autograd.Function):
             # there with sum(g_i - gbar) = 0, so the huge or -inf scores never enter.
             per_row = _rowsum(g * pc, ctx.dim).sub_(gbar).div_(gamma).neg_()
             dgamma = per_row.sum_to_size(ctx.gamma_shape).to(ctx.gamma_dtype)
-        return dz.to(p.dtype), dgamma, None, None
+        return (None if dz is None else dz.to(p.dtype)), dgamma, None, None
 
     @staticmethod
     def jvp(ctx, z_t, gamma_t, _dim_t, _name_t):
@@ -369,8 +375,9 @@ def gamma_sparsemax(
 
     The Euclidean projection of ``z / gamma`` onto the probability simplex: ``p_i =
     max(z_i / gamma - tau, 0)`` with ``tau`` such that ``sum(p) = 1``.  Smaller ``gamma`` is
-    sparser (one-hot once ``gamma`` is at most the gap between the two largest scores); large
-    ``gamma`` approaches the affine regime ``1/K + (z - mean(z)) / (K gamma)``.
+    sparser (one-hot once ``gamma`` is at most the gap between the two largest scores); once
+    ``gamma > K (mean(z) - min(z))`` the support is full and the map is affine,
+    ``p = 1/K + (z - mean(z)) / gamma``.
 
     Args:
         z: Scores, any floating dtype and shape (at least one dimension).
