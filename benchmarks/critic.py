@@ -123,20 +123,27 @@ def measure(args, n: int, batch: int) -> dict:
                     "max_ms": 1e3 * max(ts),
                     "gflop_per_s": work / med,
                     "repeats": len(ts),
+                    "times_ms": [1e3 * t for t in ts],
                 }
             )
     return rows
 
 
 def ratio(rows, n, batch, mode, num, den):
+    """Median over repeat rounds of the per-round time ratio ``num / den``.
+
+    Both were timed back to back in every round, so a burst of load from another job tends to
+    hit both; pairing them cancels much of the noise a ratio of medians would keep.
+    """
+
     def get(impl):
         return next(
-            r["median_ms"]
+            r["times_ms"]
             for r in rows
             if (r["n_agents"], r["batch"], r["impl"], r["mode"]) == (n, batch, impl, mode)
         )
 
-    return get(num) / get(den)
+    return statistics.median(a / b for a, b in zip(get(num), get(den)))
 
 
 def machine_info(args) -> dict:
@@ -223,7 +230,7 @@ def main(argv=None) -> int:
     parser.add_argument("--obs-dim", type=int, default=32)
     parser.add_argument("--n-actions", type=int, default=5)
     parser.add_argument("--gamma", type=float, default=0.1)
-    parser.add_argument("--repeats", type=int, default=9)
+    parser.add_argument("--repeats", type=int, default=15)
     parser.add_argument("--warmup", type=int, default=2)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--seed", type=int, default=0)
@@ -299,7 +306,8 @@ visible share of the critic's time."""
 Single homogeneous group of N agents, observation size {args.obs_dim}, {args.n_actions} actions,
 MAAC's sizes (hidden 128, 4 heads), γ = {args.gamma} for γ-sparsemax, train mode (batch
 statistics), {args.threads} thread(s). Median of {args.repeats} repeats after {args.warmup}
-warm-up rounds, the three implementations interleaved within each repeat. "forward" runs under
+warm-up rounds, the three implementations interleaved within each repeat; the ratios are the
+median over rounds of the per-round ratio. "forward" runs under
 `torch.no_grad()`; "forward+backward" is `sum(Q) + sum(attention_reg)` and its backward.
 "loop" is `_ReferenceLoopAttentionCritic` (a Python loop over agents and heads with one
 `nn.Linear` each, MAAC-style, the implementation the tests check the batched one against) on
@@ -314,8 +322,9 @@ for all three (×3 for forward+backward).
 - Command: `{info['command']}`
 - **Timings are noisy**: this is a shared 2-core VM and other jobs ran beside this one (the
   load averages above, {info['load_average_start']:.1f} at the start), so single numbers can be
-  off by tens of percent (compare the GFLOP/s columns across rows); the ratios, taken within
-  interleaved rounds, are steadier than the absolute times. To be rerun on a quiet machine.
+  off by tens of percent (compare the GFLOP/s columns across rows); the paired ratios are
+  steadier than the absolute times, but differences of ~10% are within the noise. To be rerun
+  on a quiet machine.
 
 ## Goals
 

@@ -624,7 +624,8 @@ class SparseAttentionCritic(TensorDictModule):
         exactly 0 on the agent itself and on absent agents; columns in group order) and
         ``attention_reg_key`` ``[*B, n_g]``: for each agent, the sum over heads of the mean over
         its attended agents of the squared unscaled logit ``q_i · k_j``. MAAC's critic loss adds
-        ``1e-3`` times it, averaged over the batch and summed over agents.
+        ``1e-3`` times it, averaged over the batch and summed over agents. The rows of absent
+        agents are computed like any other (from their own inputs); the loss should mask them.
 
     .. note::
         Batch normalization follows ``nn.BatchNorm1d``: batch statistics (and running-statistics
