@@ -190,6 +190,39 @@ def test_losses_match_the_spec(sizes, one_hot, normalizer):
     assert all(torch.isfinite(v).all() for v in meta_pi.values(True, True))
 
 
+def test_fast_path_equals_functional_calls():
+    # Live networks are called directly (their tensors are the loss's parameters) and only
+    # the logits part of the actor runs; both must give what swapping the parameters gives.
+    loss, _, _ = _make_loss(TWO_GROUPS, "sparsemax")
+    assert loss._direct == {"actor_network": True, "critic_network": True}
+    batch = _batch(TWO_GROUPS)
+    results = []
+    for direct in (True, False):
+        loss.__dict__["_direct"] = {"actor_network": direct, "critic_network": direct}
+        torch.manual_seed(2)
+        out = loss(batch.clone())
+        grads = torch.autograd.grad(out["loss_qvalue"] + out["loss_actor"],
+                                    [p for p in loss.parameters() if p.requires_grad])
+        results.append((out, grads))
+    (out_a, grads_a), (out_b, grads_b) = results
+    for key in out_a.keys(True, True):
+        torch.testing.assert_close(out_a[key], out_b[key], rtol=0, atol=0)
+    for a, b in zip(grads_a, grads_b):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+
+
+def test_without_target_networks():
+    actor, critic = _nets(ONE_GROUP)
+    loss = MAACLoss(actor, critic, delay_actor=False, delay_critic=False, alpha=0.05)
+    batch = _batch(ONE_GROUP, terminated=_random_flags(ONE_GROUP, 16, 4))
+    torch.manual_seed(7)
+    loss_q, _ = loss.qvalue_loss(batch)
+    torch.manual_seed(7)
+    ref, _ = _reference_qvalue(ONE_GROUP, batch, actor, critic, actor, critic,
+                               alpha=0.05, gamma=0.99, att_coef=1e-3)
+    torch.testing.assert_close(loss_q, ref, rtol=1e-5, atol=1e-6)
+
+
 def test_gradient_isolation_and_untouched_targets():
     loss, actor, critic = _make_loss(TWO_GROUPS, "sparsemax")
     batch = _batch(TWO_GROUPS)
@@ -339,6 +372,27 @@ def test_diagnostics():
     assert 0 < out["attention_entropy"] <= torch.log(torch.tensor(4.0)) + 1e-5
 
 
+@pytest.mark.parametrize("samples", [None, 10])
+def test_attention_diagnostics_match_the_weights(samples):
+    sizes = TWO_GROUPS
+    loss, _, critic = _make_loss(sizes, "sparsemax", gamma=0.3, diagnostic_samples=samples)
+    batch = _batch(sizes, batch=32)
+    _, meta = loss.qvalue_loss(batch)
+    attention = critic(batch.select(*critic.in_keys))
+    rows = 32 if samples is None else samples
+    ent_all, sup_all, count = 0.0, 0.0, 0
+    for g, (n, _, _) in sizes.items():
+        w = attention[g, "attention"][:rows].double()  # [rows, n, H, N]
+        plogp = torch.where(w > 0, w * w.log(), torch.zeros_like(w))
+        entropy = -plogp.sum(-1).mean()
+        support = (w > 0).double().sum(-1).mean()
+        torch.testing.assert_close(meta[g, "attention_entropy"].double(), entropy, rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(meta[g, "attention_support"].double(), support)
+        ent_all, sup_all, count = ent_all + entropy * n, sup_all + support * n, count + n
+    torch.testing.assert_close(meta["attention_entropy"].double(), ent_all / count, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(meta["attention_support"].double(), sup_all / count)
+
+
 def test_keys_templates_and_shared_reward():
     sizes = TWO_GROUPS
     loss, _, _ = _make_loss(sizes)
@@ -409,6 +463,9 @@ def test_bad_input():
         MAACLoss(actor, critic, attention_reg=-1.0)
     with pytest.raises(ValueError, match="policy_logit_reg"):
         MAACLoss(actor, critic, policy_logit_reg=-1.0)
+    for bad in (0, -3, 2.5, True):
+        with pytest.raises(ValueError, match="diagnostic_samples"):
+            MAACLoss(actor, critic, diagnostic_samples=bad)
     with pytest.raises(ValueError, match="actor_network"):
         MAACLoss(torch.nn.Linear(2, 2), critic)
     with pytest.raises(ValueError, match="SparseAttentionCritic"):

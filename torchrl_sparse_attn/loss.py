@@ -4,12 +4,13 @@
 """MAAC's multi-agent soft actor-critic loss (and SparseMAAC's: the same loss) for TorchRL."""
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDict, TensorDictBase, TensorDictParams
-from tensordict.nn import dispatch, TensorDictModule, TensorDictModuleBase
+from tensordict.nn import dispatch, TensorDictModule, TensorDictModuleBase, TensorDictSequential
 from tensordict.utils import NestedKey, unravel_key
 from torch import Tensor
 from torch.nn import functional as F
@@ -86,6 +87,24 @@ def _xlogx(p: Tensor, logp: Tensor) -> Tensor:
     return torch.where(p > 0, p * logp, torch.zeros_like(p))
 
 
+def _logits_modules(module: TensorDictModuleBase, keys: set) -> list[TensorDictModuleBase]:
+    """The leaf modules of a (nested) sequence that write any of ``keys``, in order."""
+    if isinstance(module, TensorDictSequential):
+        return [m for sub in module.module for m in _logits_modules(sub, keys)]
+    if keys & {unravel_key(k) for k in module.out_keys}:
+        return [module]
+    return []
+
+
+def _holds(module: torch.nn.Module, params: TensorDictBase) -> bool:
+    """Whether every tensor of ``params`` is (the storage of) one of ``module``'s own."""
+    own = {
+        (t.data_ptr(), t.shape, t.device)
+        for t in itertools.chain(module.parameters(), module.buffers())
+    }
+    return all((t.data_ptr(), t.shape, t.device) in own for t in params.values(True, True))
+
+
 class MAACLoss(LossModule):
     r"""The loss of MAAC (and SparseMAAC) over every agent group of an attention critic.
 
@@ -153,12 +172,17 @@ class MAACLoss(LossModule):
             Defaults to ``1e-3``.
         delay_actor (bool): keep target policy parameters (MAAC does). Defaults to ``True``.
         delay_critic (bool): keep target critic parameters (MAAC does). Defaults to ``True``.
+        diagnostic_samples (int, optional): the attention entropy and support are estimated on
+            the first ``diagnostic_samples`` samples of the batch (a replay batch is uniform,
+            so this is an unbiased estimate that costs a fraction of the full one); ``None``
+            uses the whole batch. Defaults to ``256``.
 
     Returns (:meth:`forward`):
         A TensorDict with ``batch_size=[]`` of ``loss_qvalue`` and ``loss_actor`` and the
         diagnostics ``alpha``, ``entropy`` (policy entropy averaged over all agents),
         ``attention_entropy`` and ``attention_support`` (entropy and number of non-zero
-        weights of each attention row, averaged over batch, agents and heads), ``td_error``
+        weights of each attention row, averaged over agents, heads and the first
+        ``diagnostic_samples`` samples), ``td_error``
         (mean :math:`|Q - y|`), ``attention_reg`` and ``policy_logit_reg`` (the regularizer
         terms included in the losses), and the same per group under ``(group, name)``.
         :meth:`forward` also writes each group's per-sample ``|Q - y|`` ``[*B, n]`` into the
@@ -263,6 +287,7 @@ class MAACLoss(LossModule):
         policy_logit_reg: float = 1e-3,
         delay_actor: bool = True,
         delay_critic: bool = True,
+        diagnostic_samples: int | None = 256,
     ) -> None:
         for name, value in (
             ("alpha", alpha),
@@ -273,6 +298,14 @@ class MAACLoss(LossModule):
                 raise ValueError(f"{name} must be a number, got {value!r}.")
             if not (math.isfinite(value) and value >= 0):
                 raise ValueError(f"{name} must be finite and >= 0, got {value}.")
+        if diagnostic_samples is not None and (
+            isinstance(diagnostic_samples, bool)
+            or not isinstance(diagnostic_samples, int)
+            or diagnostic_samples < 1
+        ):
+            raise ValueError(
+                f"diagnostic_samples must be a positive int or None, got {diagnostic_samples!r}."
+            )
         if not isinstance(actor_network, TensorDictModuleBase):
             raise ValueError(
                 f"actor_network must be a TensorDictModuleBase, got {type(actor_network).__name__}."
@@ -313,7 +346,9 @@ class MAACLoss(LossModule):
         self.register_buffer("attention_reg", torch.tensor(float(attention_reg), device=device))
         self.register_buffer("policy_logit_reg", torch.tensor(float(policy_logit_reg), device=device))
         self._has_attention = bool(getattr(critic_network, "return_attention", False))
+        self.diagnostic_samples = diagnostic_samples
         self._set_in_keys()
+        self._check_direct()
 
     # Groups and keys -----------------------------------------------------------------
 
@@ -414,12 +449,49 @@ class MAACLoss(LossModule):
     def _cached_detached_critic_params(self):
         return self.critic_network_params.detach()
 
-    def _policies(self, state: TensorDictBase, params: TensorDictBase) -> dict[str, Tensor]:
-        with params.to_module(self.actor_network, preserve_module_state=False):
-            out = self.actor_network(state)
+    def _check_direct(self) -> None:
+        # convert_to_functional keeps the networks stateful, with the loss's live parameters
+        # as their own tensors: swapping those in (to_module) is then a no-op that costs about
+        # 0.7 ms of Python per call, so live calls skip it while this holds.
+        self.__dict__["_direct"] = {
+            "actor_network": _holds(self.actor_network, self.actor_network_params),
+            "critic_network": _holds(self.critic_network, self.critic_network_params),
+        }
+
+    def _apply(self, *args, **kwargs):
+        # Moving the loss moves its parameter tensordicts, not the networks' own buffers.
+        out = super()._apply(*args, **kwargs)
+        if "critic_network" in self.__dict__:
+            self._check_direct()
+        return out
+
+    def _logits_network(self) -> TensorDictModuleBase:
+        # Only the modules that produce the logits: the loss samples itself, so running the
+        # actor's distribution (mode, log-prob) would be wasted work (about 1 ms per group).
+        net = self.__dict__.get("_logits_net")
+        keys = {self.group_key("logits", g) for g in self._group_specs}
+        if net is None or net[0] != keys:
+            mods = _logits_modules(self.actor_network, keys)
+            written = {unravel_key(k) for m in mods for k in m.out_keys}
+            sub = TensorDictSequential(*mods) if mods and keys <= written else self.actor_network
+            # Kept out of the module tree: the submodules belong to actor_network already.
+            net = self.__dict__["_logits_net"] = (keys, sub)
+        return net[1]
+
+    def _policies(self, state: TensorDictBase, params: TensorDictBase, live: bool) -> dict[str, Tensor]:
+        net = self._logits_network()
+        if live and self._direct["actor_network"]:
+            out = net(state)
+        else:
+            with params.to_module(self.actor_network, preserve_module_state=False):
+                out = net(state)
         return {g: out.get(self.group_key("logits", g)) for g in self._group_specs}
 
-    def _critic(self, state: TensorDictBase, params: TensorDictBase) -> TensorDictBase:
+    def _critic(self, state: TensorDictBase, params: TensorDictBase, live: bool) -> TensorDictBase:
+        if live and self._direct["critic_network"]:
+            # Detached live parameters are only used under no_grad, where the module's own
+            # tensors give the same values and no graph.
+            return self.critic_network(state)
         with params.to_module(self.critic_network, preserve_module_state=False):
             return self.critic_network(state)
 
@@ -451,13 +523,13 @@ class MAACLoss(LossModule):
         with torch.no_grad():
             next_td = tensordict.get("next")
             state = self._state(next_td)
-            logits = self._policies(state, self.target_actor_network_params)
+            logits = self._policies(state, self.target_actor_network_params, live=not self.delay_actor)
             log_pis = {}
             for g, spec in self._group_specs.items():
                 action, log_pi, _ = self._sample(logits[g])
                 state.set(spec.action_key, action)
                 log_pis[g] = log_pi
-            values = self._critic(state, self.target_critic_network_params)
+            values = self._critic(state, self.target_critic_network_params, live=not self.delay_critic)
             targets = {}
             for g, spec in self._group_specs.items():
                 n = spec.n_agents
@@ -501,7 +573,7 @@ class MAACLoss(LossModule):
         self._check_keys(tensordict, self.in_keys)
         targets = self._compute_target(tensordict)
         state = tensordict.select(*self._critic_inputs(with_actions=True))
-        out = self._critic(state, self.critic_network_params)
+        out = self._critic(state, self.critic_network_params, live=True)
         loss = 0.0
         reg_total = 0.0
         meta = TensorDict()
@@ -521,7 +593,10 @@ class MAACLoss(LossModule):
             if self._has_attention:
                 reg = _agent_mean(out.get(spec.attention_reg_key), mask).sum()
                 reg_total = reg_total + reg
-                ent, sup = self._attention_stats(out.get(spec.attention_key).detach(), mask)
+                ent, sup = self._attention_stats(
+                    out.get(spec.attention_key).detach(), mask, tensordict.batch_dims,
+                    self.diagnostic_samples,
+                )
                 meta.set((g, "attention_entropy"), ent)
                 meta.set((g, "attention_support"), sup)
                 att_ent_sum = att_ent_sum + ent * spec.n_agents
@@ -536,10 +611,18 @@ class MAACLoss(LossModule):
         return loss, meta
 
     @staticmethod
-    def _attention_stats(weights: Tensor, mask: Tensor | None) -> tuple[Tensor, Tensor]:
+    def _attention_stats(
+        weights: Tensor, mask: Tensor | None, batch_dims: int, samples: int | None
+    ) -> tuple[Tensor, Tensor]:
         """Mean entropy and mean support size of the attention rows ``[*B, n, H, N]``."""
-        entropy = -_xlogx(weights, weights.clamp_min(1e-30).log()).sum(-1).mean(-1)  # [*B, n]
-        support = (weights > 0).to(weights.dtype).sum(-1).mean(-1)
+        if samples is not None:
+            # The log over B·N²·H weights costs as much as a small layer; a replay batch is a
+            # uniform sample already, so its first rows estimate the same mean.
+            weights = weights.reshape(-1, *weights.shape[batch_dims:])[:samples]
+            if mask is not None:
+                mask = mask.reshape(-1, mask.shape[-1])[:samples]
+        entropy = torch.special.entr(weights).sum(-1).mean(-1)  # [*B, n]; entr(0) = 0
+        support = torch.count_nonzero(weights, dim=-1).to(weights.dtype).mean(-1)
         return _agent_mean(entropy, mask).mean(), _agent_mean(support, mask).mean()
 
     # Policy loss ---------------------------------------------------------------------
@@ -558,14 +641,14 @@ class MAACLoss(LossModule):
         """
         self._check_keys(tensordict, self._state_keys)
         state = self._state(tensordict)
-        logits = self._policies(state, self.actor_network_params)
+        logits = self._policies(state, self.actor_network_params, live=True)
         sampled = {}
         for g, spec in self._group_specs.items():
             action, log_pi, log_probs = self._sample(logits[g])
             state.set(spec.action_key, action)
             sampled[g] = (action, log_pi, log_probs)
         with torch.no_grad():
-            values = self._critic(state, self._cached_detached_critic_params)
+            values = self._critic(state, self._cached_detached_critic_params, live=True)
         loss = 0.0
         reg_total = 0.0
         meta = TensorDict()
