@@ -91,7 +91,7 @@ def test_smoke_every_env_and_normalizer(train_module, tmp_path, env_name, attn):
     out = str(tmp_path)
     with open(os.path.join(out, "config.yaml"), "w") as f:
         f.write("smoke\n")
-    row = train_module.run(cfg, out)
+    row = train_module.run(cfg, out).last_row
     rows = _rows(os.path.join(out, "metrics.csv"))
     assert rows and int(rows[-1]["episodes"]) == 16
     schedule = MAACSchedule(16, cfg.env.episode_length, cfg.env.num_envs, cfg.algo.steps_per_update,

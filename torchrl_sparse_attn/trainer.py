@@ -282,6 +282,7 @@ class MAACTrainer:
         self._last_eval: dict[str, float] = {}
         self._recent = deque(maxlen=max(1, math.ceil(attention_samples / schedule.num_envs)))
         self._csv_columns: list[str] | None = None
+        self.last_row: dict[str, float] = {}
 
     # ------------------------------------------------------------------ pieces
     def _make_replay_buffer(self, buffer_size: int, standardize: bool) -> TensorDictReplayBuffer:
@@ -546,6 +547,9 @@ class MAACTrainer:
             policy_device=self.device,
             storing_device="cpu",
             auto_register_policy_transforms=False,
+            # TorchRL writes ("collector", "traj_ids"), which would clash with an agent group
+            # named "collector" (Treasure Collection); MAAC needs no trajectory ids.
+            track_traj_ids=False,
         )
 
     def train(self) -> dict[str, float]:
@@ -630,6 +634,7 @@ class MAACTrainer:
             collector.shutdown()
             if bar is not None:
                 bar.close()
+        self.last_row = last_row
         return last_row
 
     def _track_returns(self, data: TensorDictBase) -> None:

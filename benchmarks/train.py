@@ -1,0 +1,110 @@
+"""Training throughput: frames/s, updates/s and the collect/update split of fixed-budget runs.
+
+Runs ``train.py``'s pipeline (the same composition, in-process) with MAAC's paper schedule
+(12 worlds, 4 updates of batch 1024 every 100 transitions) for a fixed number of episodes, for
+each environment and backend, and reports end-to-end frames per second, updates per second,
+and the share of wall time spent collecting (env steps + policy) vs updating.
+
+    python benchmarks/train.py                 # Rover-Tower 600 episodes, CTC/GCTC 120, both backends
+    python benchmarks/train.py --quick         # a smaller budget
+    python benchmarks/train.py --threads 2
+
+Reference (original MAAC code on this machine, paper schedule, Rover-Tower): 30,000
+transitions in 440 s, 68 transitions/s, 92% of the time in updates.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import os
+import platform
+import sys
+import tempfile
+import time
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+
+MAAC_RT_FRAMES_PER_S = 30_000 / 440
+
+
+def _train_module():
+    spec = importlib.util.spec_from_file_location("train_script", os.path.join(ROOT, "train.py"))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--quick", action="store_true", help="smaller budgets")
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--envs", nargs="*", default=["rover_tower", "treasure_collection", "grouped_treasure_collection"])
+    parser.add_argument("--backends", nargs="*", default=["vectorized", "pettingzoo"])
+    parser.add_argument("--out", default=os.path.join(ROOT, "benchmarks", "results", "train"))
+    args = parser.parse_args()
+
+    import torch
+    from hydra import compose, initialize_config_dir
+
+    torch.set_num_threads(args.threads)
+    train = _train_module()
+    budgets = {"rover_tower": 240 if args.quick else 600, "treasure_collection": 36 if args.quick else 120,
+               "grouped_treasure_collection": 36 if args.quick else 120}
+    results = []
+    with initialize_config_dir(os.path.join(ROOT, "conf"), version_base="1.3"):
+        for env_name in args.envs:
+            for backend in args.backends:
+                cfg = compose("config", overrides=[
+                    f"env={env_name}", f"env.backend={backend}", f"experiment.episodes={budgets[env_name]}",
+                    "experiment.eval_every_episodes=0", "experiment.attention_every_episodes=0",
+                    "experiment.checkpoint_every_updates=0", "experiment.checkpoint_buffer=false",
+                    "experiment.eval_episodes=1", f"num_threads={args.threads}", "progress=false", "loggers=[]",
+                    "algo.buffer_size=200000",
+                ])
+                with tempfile.TemporaryDirectory() as out_dir:
+                    t0 = time.perf_counter()
+                    trainer = train.run(cfg, out_dir)
+                    wall = time.perf_counter() - t0
+                last = trainer.last_row
+                ckpt = trainer.counters
+                frames, updates = ckpt["transitions"], ckpt["updates"]
+                collect = ckpt["collect_time"]
+                loop = ckpt["wall_time"]
+                row = {
+                    "env": env_name, "backend": backend, "episodes": ckpt["episodes"], "frames": frames,
+                    "updates": updates, "loop_s": round(loop, 2), "process_s": round(wall, 2),
+                    "frames_per_s": round(frames / loop, 1), "updates_per_s": round(updates / loop, 2),
+                    "collect_share": round(collect / loop, 3), "update_share": round(ckpt["update_time"] / loop, 3),
+                    "train_return": float(last["train_return"]),
+                }
+                if env_name == "rover_tower":
+                    row["speedup_vs_maac"] = round(row["frames_per_s"] / MAAC_RT_FRAMES_PER_S, 2)
+                results.append(row)
+                print(json.dumps(row), flush=True)
+
+    machine = f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}"
+    command = "python benchmarks/train.py " + " ".join(sys.argv[1:])
+    os.makedirs(os.path.dirname(args.out), exist_ok=True)
+    with open(args.out + ".json", "w") as f:
+        json.dump({"machine": machine, "threads": args.threads, "command": command, "results": results}, f, indent=2)
+    lines = [
+        f"Machine: {machine}; {args.threads} torch thread(s). Command: `{command}`.",
+        "",
+        "| env | backend | episodes | frames | updates | frames/s | updates/s | collect share | update share | × MAAC (RT) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in results:
+        lines.append(
+            f"| {r['env']} | {r['backend']} | {r['episodes']} | {r['frames']} | {r['updates']} | {r['frames_per_s']:.0f} "
+            f"| {r['updates_per_s']:.2f} | {100 * r['collect_share']:.1f}% | {100 * r['update_share']:.1f}% "
+            f"| {r.get('speedup_vs_maac', '')} |"
+        )
+    with open(args.out + ".md", "w") as f:
+        f.write("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
