@@ -136,6 +136,9 @@ def _markdown(result: dict) -> str:
         f"Repetitions: {result['reps']} (median; methods interleaved), float32, "
         f"rows = {BATCH} x {HEADS} heads x N agents, K = N - 1.  ",
     ]
+    before = ", ".join(f"{x:.2f}" for x in result["load_average_before"])
+    after = ", ".join(f"{x:.2f}" for x in result["load_average_after"])
+    lines.append(f"Load average (1, 5, 15 min) before: {before}; after: {after}.  ")
     if result.get("note"):
         lines.append(f"Note: {result['note']}  ")
     if result["entmax_package"] is None:
@@ -179,6 +182,7 @@ def main(argv=None) -> int:
     warmup = 2 if args.quick else 5
 
     methods, entmax_version = _methods()
+    load_before = os.getloadavg()  # other processes on the machine skew every number
     rows_out, goal = [], []
     header = f"{'thr':>3} {'N':>3} {'method':<24} {'fwd ms':>9} {'ratio':>6} {'f+b ms':>9} {'ratio':>6}"
     print(header)
@@ -206,9 +210,21 @@ def main(argv=None) -> int:
         print(f"goal N={GOAL_N}, {g['threads']} thread(s), {g['method']}: "
               f"fwd+bwd {g['ratio']:.2f}x softmax -> {'met' if g['met'] else 'NOT met'}")
 
+    load_after = os.getloadavg()
+    # The note is commentary, not part of the reproducible command line.
+    argv_cmd, skip = [], False
+    for arg in sys.argv[1:] if argv is None else argv:
+        if skip:
+            skip = False
+        elif arg == "--note":
+            skip = True
+        elif not arg.startswith("--note="):
+            argv_cmd.append(arg)
     result = {
         "command": " ".join(shlex.quote(a) for a in
-                            ["python", "benchmarks/normalizers.py", *sys.argv[1:]]),
+                            ["python", "benchmarks/normalizers.py", *argv_cmd]),
+        "load_average_before": list(load_before),
+        "load_average_after": list(load_after),
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "machine": _machine(),
         "reps": reps,

@@ -302,7 +302,9 @@ def test_support_grows_with_gamma():
             assert (supp | ~prev).all(), "an entry left the support as gamma grew"
         prev = supp
     assert prev.all()  # gamma = 1e3 is dense for these scores
-    assert (gamma_sparsemax(z, 1e-3) > 0).sum(-1).max() == 1
+    top2 = z.topk(2, dim=-1).values
+    far = (top2[:, 0] - top2[:, 1]) >= 1e-3
+    assert torch.equal((gamma_sparsemax(z, 1e-3) > 0).sum(-1) == 1, far)
 
 
 def test_one_hot_iff_gamma_at_most_gap():
@@ -316,6 +318,32 @@ def test_one_hot_iff_gamma_at_most_gap():
     z = torch.tensor([1.0, 0.5, -1.0, 0.25], dtype=F64)
     assert gamma_sparsemax(z, 0.5).tolist() == [1.0, 0.0, 0.0, 0.0]
     assert gamma_sparsemax(z, 0.5 + 1e-9)[1] > 0
+
+
+def test_entmax15_support_grows_with_temperature():
+    """The top k are the 1.5-entmax support of z / t iff sum_{j<=k} (z_(j) - z_(k))^2 < 4 t^2,
+    whose left side grows with k: the support grows with t, as for gamma in sparsemax."""
+    z = _scores(300, 12, seed=14, scale=2.0)
+    prev = None
+    for t in torch.logspace(-3, 3, 40).tolist():
+        supp = entmax15(z / t) > 0
+        if prev is not None:
+            assert (supp | ~prev).all(), "an entry left the support as the temperature grew"
+        prev = supp
+    assert prev.all()
+    top2 = z.topk(2, dim=-1).values
+    far = (top2[:, 0] - top2[:, 1]) >= 2e-3
+    assert torch.equal((entmax15(z / 1e-3) > 0).sum(-1) == 1, far)
+
+
+def test_entmax15_one_hot_iff_gap_at_least_two():
+    z = _scores(200, 6, seed=15, scale=2.0)
+    top2 = z.topk(2, dim=-1).values
+    gap = (top2[:, 0] - top2[:, 1]).unsqueeze(-1)
+    for factor, one_hot in ((0.5, False), (0.999, False), (1.001, True), (3.0, True)):
+        # rescale every row so that its gap is 2 * factor
+        p = entmax15(z * (2 * factor / gap))
+        assert ((p.max(-1).values == 1.0) == one_hot).all(), factor
 
 
 @pytest.mark.parametrize("k", [2, 7, 31])
