@@ -105,7 +105,7 @@ def _with_gamma(gamma):
     return lambda z, dim=-1, mask=None: gamma_sparsemax(z, gamma, dim=dim, mask=mask)
 
 
-# (implementation, reference, name) for the two sparse normalizers, each with a fixed gamma
+# (implementation, reference, id): sparsemax, γ-sparsemax at gamma = 0.3, and 1.5-entmax
 SPARSE = [
     (sparsemax, lambda z, dim=-1, mask=None: ref_gamma_sparsemax(z, 1.0, dim, mask), "sparsemax"),
     (_with_gamma(0.3), lambda z, dim=-1, mask=None: ref_gamma_sparsemax(z, 0.3, dim, mask),
@@ -615,6 +615,11 @@ def test_vmap_with_batched_gamma():
     rows = torch.rand(5, 3, 1, generator=_gen(102), dtype=F64) + 0.1
     torch.testing.assert_close(vmap(gamma_sparsemax)(z, rows), gamma_sparsemax(z, rows),
                                atol=1e-14, rtol=0)
+    # only gamma batched: a sweep over temperatures for fixed scores
+    sweep = vmap(lambda g: gamma_sparsemax(z[0], g))(gammas)
+    for i in range(5):
+        torch.testing.assert_close(sweep[i], gamma_sparsemax(z[0], float(gammas[i])),
+                                   atol=0, rtol=0)
     # a gamma shared by the batch, and the gradient with respect to a batched gamma
     shared = torch.tensor(0.4, dtype=F64)
     torch.testing.assert_close(vmap(lambda a: gamma_sparsemax(a, shared))(z),
