@@ -1,0 +1,387 @@
+"""Reproduce the SparseMAAC paper's comparison: run the sweeps, then analyse the run directories.
+
+    # run (Hydra multiruns of train.py), then analyse
+    python benchmarks/reproduce.py run --env rover_tower --episodes 1800 --seeds 0 1 2 --workers 2
+    python benchmarks/reproduce.py analyse runs/reproduce --out results/
+
+    # analyse any finished train.py runs (directories holding metrics.csv)
+    python benchmarks/reproduce.py analyse path/to/runs --out figures/
+
+``run`` launches, per environment, one multirun for MAAC (``attn=softmax``) and one per γ for
+SparseMAAC (``attn=sparsemax attn.gamma=γ``), each over the seeds; ``--workers`` multiruns go at
+once, each with one torch thread. ``analyse`` groups the runs it finds by (environment,
+normalizer, γ) and writes the figures (PNG) and the results table (Markdown + JSON):
+
+* ``fig2_attention_distribution_<env>.png``: distribution of agent 0's attention weights over
+  training, per normalizer (the paper's Fig. 2);
+* ``fig3_return_<env>.png``: mean evaluation return vs episodes, mean ± std over seeds (Fig. 3);
+* ``fig4_heatmaps_<env>.png``: per-head attention of every agent at the end of training next to
+  the ground truth (Fig. 4, Rover-Tower and Grouped CTC);
+* ``attention_on_ground_truth_<env>.png``: attention mass on the relevant agents vs episodes;
+* ``results.md`` / ``results.json``: final return (mean ± std over seeds), episodes to reach 80%
+  of the best final return, fraction of exact-zero weights, attention mass on ground truth.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import subprocess
+import sys
+from collections import defaultdict
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+
+GAMMAS = (1.0, 0.1, 0.01)
+
+
+# --------------------------------------------------------------------------- running
+def sweep_commands(env: str, episodes: int, seeds, gammas, out_root: str, extra=()) -> list[list[str]]:
+    """One ``train.py -m`` command per normalizer setting, each over all seeds."""
+    seeds_arg = "seed=" + ",".join(str(s) for s in seeds)
+    common = [f"env={env}", f"experiment.episodes={episodes}", seeds_arg, "num_threads=1", "progress=false",
+              *extra]
+    commands = []
+    settings = [("softmax", ["attn=softmax"])] + [
+        (f"sparsemax-g{g:g}", ["attn=sparsemax", f"attn.gamma={g:g}"]) for g in gammas
+    ]
+    for name, attn in settings:
+        sweep_dir = os.path.join(out_root, env, name)
+        commands.append([sys.executable, os.path.join(ROOT, "train.py"), "-m", *common, *attn,
+                         f"hydra.sweep.dir={sweep_dir}", "hydra.sweep.subdir=seed${seed}"])
+    return commands
+
+
+def run_sweeps(commands: list[list[str]], workers: int, log_dir: str) -> int:
+    """Run the commands, ``workers`` at a time; a failing sweep does not stop the others."""
+    os.makedirs(log_dir, exist_ok=True)
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    pending = list(enumerate(commands))
+    running: list[tuple[int, subprocess.Popen]] = []
+    failures = 0
+    while pending or running:
+        while pending and len(running) < workers:
+            i, cmd = pending.pop(0)
+            log = open(os.path.join(log_dir, f"sweep_{i:02d}.log"), "w")
+            log.write(" ".join(cmd) + "\n")
+            log.flush()
+            running.append((i, subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)))
+        for item in list(running):
+            i, proc = item
+            if proc.poll() is not None:
+                running.remove(item)
+                status = "ok" if proc.returncode == 0 else f"FAILED ({proc.returncode})"
+                failures += proc.returncode != 0
+                print(f"sweep {i}: {status}: {' '.join(commands[i][2:])}", flush=True)
+        if running:
+            try:
+                running[0][1].wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                pass
+    return failures
+
+
+# --------------------------------------------------------------------------- analysis
+def find_runs(root: str) -> list[str]:
+    """Directories under ``root`` (or ``root`` itself) holding a ``metrics.csv`` and a ``config.yaml``."""
+    runs = []
+    for dirpath, _dirnames, filenames in os.walk(root):
+        if "metrics.csv" in filenames and "config.yaml" in filenames:
+            runs.append(dirpath)
+    return sorted(runs)
+
+
+def run_label(cfg: dict) -> str:
+    normalizer = cfg["attn"]["normalizer"]
+    if normalizer == "sparsemax":
+        return f"γ-sparsemax γ={cfg['attn']['gamma']:g}"
+    return {"softmax": "softmax (MAAC)", "entmax15": "1.5-entmax"}.get(normalizer, normalizer)
+
+
+def _read_config(run_dir: str) -> dict:
+    from omegaconf import OmegaConf
+
+    return OmegaConf.to_container(OmegaConf.load(os.path.join(run_dir, "config.yaml")), resolve=True)
+
+
+def _label_order(label: str) -> tuple:
+    if label.startswith("softmax"):
+        return (0, 0.0)
+    if label.startswith("γ"):
+        return (1, -float(label.split("=")[1]))
+    return (2, 0.0)
+
+
+def _finite(xs):
+    return [x for x in xs if x == x and math.isfinite(x)]
+
+
+def _mean_std(xs):
+    xs = _finite(xs)
+    if not xs:
+        return math.nan, math.nan
+    m = sum(xs) / len(xs)
+    s = math.sqrt(sum((x - m) ** 2 for x in xs) / (len(xs) - 1)) if len(xs) > 1 else 0.0
+    return m, s
+
+
+def collect(runs: list[str]) -> dict:
+    """Per (env, label): per-seed curves and attention statistics over training."""
+    import numpy as np
+    import torch
+
+    from envs.ground_truth import attention_ground_truth
+    from torchrl_sparse_attn.analysis import load_attention_snapshots, load_metrics, snapshot_statistics
+
+    data: dict = defaultdict(lambda: defaultdict(list))
+    for run_dir in runs:
+        cfg = _read_config(run_dir)
+        env = cfg["env"]["name"]
+        label = run_label(cfg)
+        metrics = load_metrics(run_dir)
+        key = "eval_greedy_return" if "eval_greedy_return" in metrics else "train_return"
+        pairs = [(e, r) for e, r in zip(metrics["episodes"], metrics[key]) if r == r]
+        snaps = load_attention_snapshots(run_dir)
+        stats = []
+        for snap in snaps:
+            rel = None
+            if snap["observation"]:
+                gt = attention_ground_truth(env, {g: snap["observation"][g].numpy() for g in snap["groups"]})
+                rel = None if gt is None else torch.from_numpy(np.ascontiguousarray(gt))
+            stats.append({"episodes": snap["episodes"], "stats": snapshot_statistics(snap, rel)})
+        data[env][label].append({
+            "run_dir": run_dir, "seed": cfg["seed"], "curve": pairs, "snapshots": snaps, "stats": stats,
+            "report_group": cfg["env"]["report_group"], "episodes": cfg["experiment"]["episodes"],
+        })
+    return data
+
+
+def _group_mean(stat: dict, name: str) -> float:
+    vals = [float(s[name].mean()) for s in stat.values() if name in s]
+    return sum(vals) / len(vals) if vals else math.nan
+
+
+def results_table(data: dict) -> list[dict]:
+    rows = []
+    for env, by_label in sorted(data.items()):
+        finals = {}
+        for label, runs in by_label.items():
+            finals[label] = [r["curve"][-1][1] for r in runs if r["curve"]]
+        best = max((_mean_std(v)[0] for v in finals.values() if _finite(v)), default=math.nan)
+        for label in sorted(by_label, key=_label_order):
+            runs = by_label[label]
+            m, s = _mean_std(finals[label])
+            to80 = []
+            for r in runs:
+                start = r["curve"][0][1] if r["curve"] else math.nan
+                # 80% of the way from the first evaluation to the best final mean return
+                target = start + 0.8 * (best - start)
+                hit = next((e for e, v in r["curve"] if v >= target), math.nan)
+                to80.append(hit)
+            last_stats = [r["stats"][-1]["stats"] for r in runs if r["stats"]]
+            zero = _mean_std([_group_mean(st, "zero_fraction") for st in last_stats])[0]
+            mass = _mean_std([_group_mean(st, "mass_on_relevant") for st in last_stats])[0]
+            rows.append({
+                "env": env, "normalizer": label, "seeds": len(runs), "episodes": runs[0]["episodes"],
+                "final_return_mean": m, "final_return_std": s, "episodes_to_80pct": _mean_std(to80)[0],
+                "episodes_to_80pct_reached": sum(1 for x in to80 if x == x), "zero_fraction": zero,
+                "mass_on_ground_truth": mass,
+            })
+    return rows
+
+
+def _fmt(x, digits=2):
+    return "n/a" if x != x else f"{x:.{digits}f}"
+
+
+def write_table(rows: list[dict], out: str) -> str:
+    lines = [
+        "| env | normalizer | seeds | episodes | final return (mean ± std) | episodes to 80% | exact-zero weights | attention on ground truth |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        reached = f" ({r['episodes_to_80pct_reached']}/{r['seeds']} seeds)" if r["episodes_to_80pct_reached"] < r["seeds"] else ""
+        lines.append(
+            f"| {r['env']} | {r['normalizer']} | {r['seeds']} | {r['episodes']} | {_fmt(r['final_return_mean'])} ± "
+            f"{_fmt(r['final_return_std'])} | {_fmt(r['episodes_to_80pct'], 0)}{reached} | "
+            f"{_fmt(100 * r['zero_fraction'], 1)}% | {_fmt(r['mass_on_ground_truth'], 3)} |"
+        )
+    text = "\n".join(lines) + "\n"
+    with open(os.path.join(out, "results.md"), "w") as f:
+        f.write(text)
+    with open(os.path.join(out, "results.json"), "w") as f:
+        json.dump(rows, f, indent=2)
+    return text
+
+
+def make_figures(data: dict, out: str) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+    import torch
+
+    from envs.ground_truth import attention_ground_truth
+
+    written = []
+    for env, by_label in sorted(data.items()):
+        labels = sorted(by_label, key=_label_order)
+        colors = {lab: plt.cm.tab10(i) for i, lab in enumerate(labels)}
+
+        # Fig. 3: return vs episodes, mean ± std over seeds
+        fig, ax = plt.subplots(figsize=(7, 4.5))
+        for lab in labels:
+            curves = [r["curve"] for r in by_label[lab] if r["curve"]]
+            if not curves:
+                continue
+            n = min(len(c) for c in curves)
+            x = np.array([c[0] for c in curves[0][:n]])
+            y = np.array([[v for _, v in c[:n]] for c in curves])
+            m, s = y.mean(0), y.std(0)
+            ax.plot(x, m, label=f"{lab} ({len(curves)} seeds)", color=colors[lab])
+            ax.fill_between(x, m - s, m + s, alpha=0.2, color=colors[lab])
+        ax.set_xlabel("training episodes")
+        ax.set_ylabel("mean episode return (greedy evaluation)")
+        ax.set_title(f"{env}: return vs episodes (mean ± std over seeds)")
+        ax.legend(fontsize=8)
+        ax.grid(alpha=0.3)
+        path = os.path.join(out, f"fig3_return_{env}.png")
+        fig.tight_layout()
+        fig.savefig(path, dpi=120)
+        plt.close(fig)
+        written.append(path)
+
+        # Fig. 2: distribution of agent 0's attention weights over training
+        fig, axes = plt.subplots(1, len(labels), figsize=(4 * len(labels), 3.8), squeeze=False, sharey=True)
+        for ax, lab in zip(axes[0], labels):
+            snaps = [s for r in by_label[lab] for s in r["snapshots"]]
+            if not snaps:
+                continue
+            by_ep = defaultdict(list)
+            for s in snaps:
+                g0 = s["groups"][0]
+                w = s["attention"][g0][:, 0]  # agent 0: [S, H, N]
+                w = torch.cat([w[..., :0], w[..., 1:]], -1)  # drop its own (structural zero) slot
+                by_ep[s["episodes"]].append(w.reshape(-1))
+            eps = sorted(by_ep)
+            pick = eps if len(eps) <= 6 else [eps[int(i)] for i in np.linspace(0, len(eps) - 1, 6)]
+            vals = [torch.cat(by_ep[e]).numpy() for e in pick]
+            ax.violinplot(vals, showextrema=False)
+            zeros = [float((v == 0).mean()) for v in vals]
+            for i, z in enumerate(zeros):
+                ax.text(i + 1, 1.02, f"{100 * z:.0f}%0", ha="center", fontsize=7)
+            ax.set_xticks(range(1, len(pick) + 1), [str(e) for e in pick], fontsize=7, rotation=45)
+            ax.set_title(lab, fontsize=9)
+            ax.set_xlabel("episodes")
+            ax.set_ylim(-0.02, 1.08)
+        axes[0][0].set_ylabel("agent 0's attention weights")
+        fig.suptitle(f"{env}: distribution of agent 0's attention weights over training (label: share of exact zeros)", fontsize=9)
+        path = os.path.join(out, f"fig2_attention_distribution_{env}.png")
+        fig.tight_layout()
+        fig.savefig(path, dpi=120)
+        plt.close(fig)
+        written.append(path)
+
+        # attention on ground truth vs training
+        if any("mass_on_relevant" in st for r in by_label[labels[0]] for s in r["stats"] for st in s["stats"].values()):
+            fig, ax = plt.subplots(figsize=(7, 4.5))
+            for lab in labels:
+                series = []
+                for r in by_label[lab]:
+                    series.append([(s["episodes"], _group_mean(s["stats"], "mass_on_relevant")) for s in r["stats"]])
+                series = [s for s in series if s]
+                if not series:
+                    continue
+                n = min(len(s) for s in series)
+                x = np.array([e for e, _ in series[0][:n]])
+                y = np.array([[v for _, v in s[:n]] for s in series])
+                ax.plot(x, y.mean(0), label=lab, color=colors[lab])
+                ax.fill_between(x, y.mean(0) - y.std(0), y.mean(0) + y.std(0), alpha=0.2, color=colors[lab])
+            ax.set_xlabel("training episodes")
+            ax.set_ylabel("attention mass on ground-truth agents")
+            ax.set_title(f"{env}: attention on the relevant agents over training")
+            ax.legend(fontsize=8)
+            ax.grid(alpha=0.3)
+            path = os.path.join(out, f"attention_on_ground_truth_{env}.png")
+            fig.tight_layout()
+            fig.savefig(path, dpi=120)
+            plt.close(fig)
+            written.append(path)
+
+        # Fig. 4: per-head heatmaps at the end of training (first seed), next to ground truth
+        last = {lab: by_label[lab][0]["snapshots"][-1] for lab in labels if by_label[lab][0]["snapshots"]}
+        if last:
+            some = next(iter(last.values()))
+            heads = some["attention"][some["groups"][0]].shape[2]
+            fig, axes = plt.subplots(len(last), heads + 1, figsize=(2.4 * (heads + 1), 2.4 * len(last)), squeeze=False)
+            for row, (lab, snap) in zip(axes, last.items()):
+                full = torch.cat([snap["attention"][g] for g in snap["groups"]], 1)  # [S, N, H, N]
+                gt = None
+                if snap["observation"]:
+                    gt = attention_ground_truth(env, {g: snap["observation"][g].numpy() for g in snap["groups"]})
+                # Rover-Tower pairings change per episode: show one sample so the pairing is well defined.
+                sample = 0
+                for h in range(heads):
+                    row[h].imshow(full[sample, :, h].numpy(), vmin=0, vmax=1, cmap="viridis")
+                    row[h].set_title(f"head {h}", fontsize=8)
+                    row[h].set_xticks([])
+                    row[h].set_yticks([])
+                if gt is not None:
+                    row[heads].imshow(gt[sample].astype(float), vmin=0, vmax=1, cmap="Greys")
+                row[heads].set_title("ground truth", fontsize=8)
+                row[heads].set_xticks([])
+                row[heads].set_yticks([])
+                row[0].set_ylabel(lab, fontsize=8)
+            fig.suptitle(f"{env}: attention (row attends to column) at the end of training", fontsize=9)
+            path = os.path.join(out, f"fig4_heatmaps_{env}.png")
+            fig.tight_layout()
+            fig.savefig(path, dpi=110)
+            plt.close(fig)
+            written.append(path)
+    return written
+
+
+def analyse(roots: list[str], out: str) -> tuple[str, list[str]]:
+    runs = [r for root in roots for r in find_runs(root)]
+    if not runs:
+        raise SystemExit(f"no train.py runs (directories with metrics.csv and config.yaml) under {roots}")
+    os.makedirs(out, exist_ok=True)
+    data = collect(runs)
+    table = write_table(results_table(data), out)
+    figures = make_figures(data, out)
+    return table, figures
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="cmd", required=True)
+    run = sub.add_parser("run", help="launch the sweeps (train.py multiruns)")
+    run.add_argument("--env", nargs="+", default=["rover_tower"])
+    run.add_argument("--episodes", type=int, nargs="+", default=[50_000],
+                     help="per env (one value for all, or one per --env)")
+    run.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    run.add_argument("--gammas", type=float, nargs="+", default=list(GAMMAS))
+    run.add_argument("--workers", type=int, default=1, help="multiruns at once (one torch thread each)")
+    run.add_argument("--out", default=os.path.join(ROOT, "runs", "reproduce"))
+    run.add_argument("--extra", nargs="*", default=[], help="more overrides for every run, e.g. env.backend=vectorized")
+    an = sub.add_parser("analyse", help="figures and the results table from finished runs")
+    an.add_argument("roots", nargs="+")
+    an.add_argument("--out", default=os.path.join(ROOT, "results"))
+    args = parser.parse_args(argv)
+    if args.cmd == "run":
+        episodes = args.episodes if len(args.episodes) == len(args.env) else args.episodes * len(args.env)
+        commands = []
+        for env, ep in zip(args.env, episodes):
+            commands += sweep_commands(env, ep, args.seeds, args.gammas, args.out, args.extra)
+        failures = run_sweeps(commands, args.workers, os.path.join(args.out, "logs"))
+        sys.exit(1 if failures else 0)
+    table, figures = analyse(args.roots, args.out)
+    print(table)
+    print("\n".join(figures))
+
+
+if __name__ == "__main__":
+    main()
