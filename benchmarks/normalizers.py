@@ -184,7 +184,8 @@ def main(argv=None) -> int:
     methods, entmax_version = _methods()
     load_before = os.getloadavg()  # other processes on the machine skew every number
     rows_out, goal = [], []
-    header = f"{'thr':>3} {'N':>3} {'method':<24} {'fwd ms':>9} {'ratio':>6} {'f+b ms':>9} {'ratio':>6}"
+    header = (f"{'thr':>3} {'N':>3} {'method':<24} {'fwd ms':>9} {'ratio':>6} "
+              f"{'f+b ms':>9} {'ratio':>6}")
     print(header)
     print("-" * len(header))
     for threads in args.threads:

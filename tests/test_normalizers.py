@@ -27,7 +27,9 @@ from torchrl_sparse_attn.normalizers import (
 )
 
 # forward-mode gradcheck makes torch load its TorchScript jvp decompositions, which warn
-pytestmark = pytest.mark.filterwarnings("ignore:`torch.jit.script` is deprecated:DeprecationWarning")
+pytestmark = pytest.mark.filterwarnings(
+    "ignore:`torch.jit.script` is deprecated:DeprecationWarning"
+)
 
 F64 = torch.float64
 NEG_INF = float("-inf")
