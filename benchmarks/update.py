@@ -1,0 +1,448 @@
+"""Milliseconds per full MAAC update (critic step, policy step, target update) at batch 1024.
+
+Run by path (TorchRL ships a top-level ``benchmarks`` package, so this folder is not one):
+
+    OMP_NUM_THREADS=2 .venv/bin/python benchmarks/update.py
+    .venv/bin/python benchmarks/update.py --configs rover_tower --threads 1 --profile
+
+One update is what MAAC's ``update_critic`` + ``update_policies`` + ``update_all_targets`` do,
+on the project's modules: ``MAACLoss.qvalue_loss`` → backward → shared-parameter gradients
+scaled by ``1/N`` → global clip at ``10·N`` → Adam (weight decay 1e-3); ``MAACLoss.actor_loss``
+→ backward → each agent's policy gradient clipped at 0.5 → Adam; ``SoftUpdate(tau=0.001)``.
+
+Achieved GFLOP/s counts the update's matmul FLOPs analytically (every Linear / bmm of the
+critic and the policies, attention logits and weighted sums included; forward + backward
+counted as 3× the forward for the calls that are differentiated, 1× for the no-grad calls:
+target policies and target critic on the next state, the critic in the policy step). The
+matmul rate is a large float32 ``torch.mm`` timed in the same process with the same thread
+count; the "matmul-bound limit" is FLOPs / that rate.
+"""
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import platform
+import shlex
+import statistics
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict
+
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+from torchrl.objectives import SoftUpdate  # noqa: E402
+
+from torchrl_sparse_attn.actor import MAACActorGroupSpec, make_maac_actor  # noqa: E402
+from torchrl_sparse_attn.critic import AttentionCriticGroupSpec, SparseAttentionCritic  # noqa: E402
+from torchrl_sparse_attn.loss import MAACLoss  # noqa: E402
+
+# name -> {group: (n_agents, obs_dim, n_actions)}
+CONFIGS = {
+    "rover_tower": {"rover": (4, 13, 5), "tower": (4, 8, 5)},
+    "ctc": {"collector": (6, 86, 5), "deposit": (2, 84, 5)},
+    "agents32": {"rover": (16, 13, 5), "tower": (16, 8, 5)},
+}
+# The original MAAC code on this machine, ms per update at batch 1024: {config: {threads: ms}}.
+MAAC_REFERENCE_MS = {"rover_tower": {1: 364.0, 2: 283.0}, "ctc": {1: 414.0, 2: 276.0}}
+HIDDEN, HEADS, GAMMA_SPARSE = 128, 4, 0.1
+
+
+def update_flops(groups: dict, batch: int, hidden: int = HIDDEN) -> dict:
+    """Matmul FLOPs of one update, from the layer shapes (2·m·k·n per matmul)."""
+    n_total = sum(n for n, _, _ in groups.values())
+    critic = 0
+    actor = 0
+    for n, d, a in groups.values():
+        per_agent = 2 * (d + a) * hidden + 2 * d * hidden  # state-action and state encoders
+        per_agent += 2 * (2 * hidden) * hidden + 2 * hidden * a  # Q head
+        per_agent += 3 * 2 * hidden * hidden  # query, key, value extractors (all heads)
+        per_agent += 2 * 2 * n_total * hidden  # q·k over all N keys, and weights @ values
+        critic += n * per_agent
+        actor += n * (2 * d * hidden + 2 * hidden * hidden + 2 * hidden * a)
+    critic *= batch
+    actor *= batch
+    # Critic: target (1×) + live with backward (3×) in the critic step, no-grad (1×) in the
+    # policy step. Policies: target (1×) in the critic step, live with backward (3×).
+    total = 5 * critic + 4 * actor
+    return {"critic_forward": critic, "actor_forward": actor, "update": total}
+
+
+def make_batch(groups: dict, batch: int, gen: torch.Generator) -> TensorDict:
+    data = {}
+    for g, (n, d, a) in groups.items():
+        data[g, "observation"] = torch.randn(batch, n, d, generator=gen)
+        data[g, "action"] = torch.randint(a, (batch, n), generator=gen)
+        data["next", g, "observation"] = torch.randn(batch, n, d, generator=gen)
+        data["next", g, "reward"] = torch.randn(batch, n, 1, generator=gen)
+        data["next", g, "terminated"] = torch.zeros(batch, n, 1, dtype=torch.bool)
+    return TensorDict(data, batch_size=[batch])
+
+
+def clip_per_agent_(params, n_agents: int, max_norm: float) -> None:
+    """Clips each agent's slice of stacked parameters at ``max_norm`` (one policy per agent)."""
+    grads = [p.grad for p in params if p.grad is not None]
+    if not grads:
+        return
+    sq = torch.stack([g.reshape(n_agents, -1).square().sum(-1) for g in grads]).sum(0)
+    scale = (max_norm / (sq.sqrt() + 1e-6)).clamp(max=1.0)
+    for g in grads:
+        g.mul_(scale.view(-1, *([1] * (g.ndim - 1))))
+
+
+class Update:
+    """The modules, optimizers and one full MAAC update for one configuration."""
+
+    def __init__(self, groups: dict, normalizer: str, seed: int = 0) -> None:
+        torch.manual_seed(seed)
+        gamma = GAMMA_SPARSE if normalizer == "sparsemax" else 1.0
+        self.groups = groups
+        self.critic = SparseAttentionCritic(
+            {g: AttentionCriticGroupSpec(*s) for g, s in groups.items()},
+            normalizer=normalizer, gamma=gamma, hidden_dim=HIDDEN, n_heads=HEADS,
+            return_attention=True,
+        )
+        self.actor = make_maac_actor(
+            {g: MAACActorGroupSpec(*s) for g, s in groups.items()}, hidden_dim=HIDDEN
+        )
+        self.loss = MAACLoss(self.actor, self.critic)
+        self.loss.make_value_estimator(gamma=0.99)
+        self.updater = SoftUpdate(self.loss, tau=0.001)
+        self.n_agents = self.loss.n_agents
+        self.critic_params = [p for p in self.loss.critic_network_params.values(True, True)
+                              if p.requires_grad]
+        self.actor_params = [p for p in self.loss.actor_network_params.values(True, True)
+                             if p.requires_grad]
+        # fused: one kernel over all tensors (5x faster than the default per-tensor loop on CPU).
+        self.critic_opt = torch.optim.Adam(
+            self.critic_params, lr=1e-3, weight_decay=1e-3, fused=True
+        )
+        self.actor_opt = torch.optim.Adam(self.actor_params, lr=1e-3, fused=True)
+        self.shared = self.loss.critic_shared_parameters()
+        self.policy_groups = [
+            (list(self.actor.group_actor(g).parameters()), n) for g, (n, _, _) in groups.items()
+        ]
+        self.actor.train()
+        self.critic.train()
+
+    def critic_step(self, batch: TensorDict) -> None:
+        self.critic_opt.zero_grad(set_to_none=True)
+        loss_q, _ = self.loss.qvalue_loss(batch)
+        loss_q.backward()
+        for p in self.shared:
+            p.grad.mul_(1.0 / self.n_agents)
+        torch.nn.utils.clip_grad_norm_(self.critic_params, 10.0 * self.n_agents)
+        self.critic_opt.step()
+
+    def actor_step(self, batch: TensorDict) -> None:
+        self.actor_opt.zero_grad(set_to_none=True)
+        loss_pi, _ = self.loss.actor_loss(batch)
+        loss_pi.backward()
+        for params, n in self.policy_groups:
+            clip_per_agent_(params, n, 0.5)
+        self.actor_opt.step()
+
+    def __call__(self, batch: TensorDict) -> tuple[float, float, float, float]:
+        c0 = time.process_time()
+        t0 = time.perf_counter()
+        self.critic_step(batch)
+        t1 = time.perf_counter()
+        self.actor_step(batch)
+        t2 = time.perf_counter()
+        self.updater.step()
+        t3 = time.perf_counter()
+        # CPU seconds of this process: with one thread, close to the wall time on an idle
+        # machine, hence a check on wall times taken while other jobs share the cores.
+        return t1 - t0, t2 - t1, t3 - t2, time.process_time() - c0
+
+
+def matmul_gflops(
+    threads: int, n: int = 2048, seconds: float = 1.0, clock=time.perf_counter
+) -> float:
+    """Best float32 ``n × n`` matmul rate; ``clock=time.process_time`` gives CPU-time GFLOP/s."""
+    torch.set_num_threads(threads)
+    a = torch.randn(n, n)
+    b = torch.randn(n, n)
+    out = torch.empty(n, n)
+    for _ in range(2):
+        torch.mm(a, b, out=out)
+    best = float("inf")
+    start = time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        t = clock()
+        torch.mm(a, b, out=out)
+        best = min(best, clock() - t)
+    return 2 * n**3 / best / 1e9
+
+
+def run_one(name: str, normalizer: str, threads: int, batch: int, repeats: int, warmup: int,
+            rate: float) -> dict:
+    torch.set_num_threads(threads)
+    groups = CONFIGS[name]
+    upd = Update(groups, normalizer)
+    gen = torch.Generator().manual_seed(1)
+    data = make_batch(groups, batch, gen)
+    for _ in range(warmup):
+        upd(data)
+    times = [upd(data) for _ in range(repeats)]
+    totals = [sum(t[:3]) for t in times]
+    ms = statistics.median(totals) * 1e3
+    best = min(totals) * 1e3
+    flops = update_flops(groups, batch)["update"]
+    gflops = flops / (best / 1e3) / 1e9
+    ref = MAAC_REFERENCE_MS.get(name, {}).get(threads)
+    return {
+        "config": name,
+        "groups": {g: list(s) for g, s in groups.items()},
+        "normalizer": normalizer,
+        "threads": threads,
+        "batch": batch,
+        "ms_median": round(ms, 2),
+        "ms_min": round(best, 2),
+        "cpu_ms_min": round(min(t[3] for t in times) * 1e3, 2),
+        "critic_step_ms": round(statistics.median(t[0] for t in times) * 1e3, 2),
+        "actor_step_ms": round(statistics.median(t[1] for t in times) * 1e3, 2),
+        "target_update_ms": round(statistics.median(t[2] for t in times) * 1e3, 2),
+        "gflop_per_update": round(flops / 1e9, 3),
+        "achieved_gflops": round(gflops, 1),
+        "matmul_gflops": round(rate, 1),
+        "fraction_of_matmul_bound": round(gflops / rate, 3),
+        "matmul_bound_ms": round(flops / (rate * 1e9) * 1e3, 2),
+        "maac_reference_ms": ref,
+        "speedup_vs_maac": round(ref / best, 2) if ref else None,
+    }
+
+
+def _cpu_ms(fn, repeats: int = 10, warmup: int = 2) -> float:
+    for _ in range(warmup):
+        fn()
+    best = float("inf")
+    for _ in range(repeats):
+        t = time.process_time()
+        fn()
+        best = min(best, time.process_time() - t)
+    return best * 1e3
+
+
+def breakdown(name: str, normalizer: str, threads: int, batch: int) -> dict:
+    """CPU ms of the update's pieces, to see which network the time goes to.
+
+    Each piece is timed alone (fastest of 10) in CPU time, which other jobs on the machine
+    disturb much less than wall time; "bound" is the piece's matmul FLOPs at the measured
+    matmul rate.
+    """
+    torch.set_num_threads(threads)
+    groups = CONFIGS[name]
+    upd = Update(groups, normalizer)
+    data = make_batch(groups, batch, torch.Generator().manual_seed(1))
+    flops = update_flops(groups, batch)
+    rate = matmul_gflops(threads, clock=time.process_time) * 1e9
+    critic_in = data.select(*upd.critic.in_keys)
+    actor_in = data.select(*upd.actor.in_keys)
+
+    def critic_fwd():
+        with torch.no_grad():
+            upd.critic(critic_in.clone(False))
+
+    def critic_fwd_bwd():
+        out = upd.critic(critic_in.clone(False))
+        total = sum(out[g, "action_value"].sum() + out[g, "attention_reg"].sum() for g in groups)
+        total.backward()
+
+    def actor_fwd():
+        with torch.no_grad():
+            upd.actor(actor_in.clone(False))
+
+    def actor_fwd_bwd():
+        out = upd.actor(actor_in.clone(False))
+        sum(out[g, "logits"].square().sum() for g in groups).backward()
+
+    n_total = sum(n for n, _, _ in groups.values())
+    logits = torch.randn(batch, HEADS, n_total, n_total, requires_grad=True)
+    allowed = ~torch.eye(n_total, dtype=torch.bool).expand(batch, HEADS, n_total, n_total)
+    norm = upd.critic.module.normalizer
+
+    def norm_fwd():
+        with torch.no_grad():
+            norm(logits, dim=-1, mask=allowed)
+
+    def norm_fwd_bwd():
+        norm(logits, dim=-1, mask=allowed).sum().backward()
+
+    pieces = {
+        "update": _cpu_ms(lambda: upd(data)),
+        "critic_forward_nograd": _cpu_ms(critic_fwd),
+        "critic_forward_backward": _cpu_ms(critic_fwd_bwd),
+        "actor_forward_nograd": _cpu_ms(actor_fwd),
+        "actor_forward_backward": _cpu_ms(actor_fwd_bwd),
+        "normalizer_forward": _cpu_ms(norm_fwd),
+        "normalizer_forward_backward": _cpu_ms(norm_fwd_bwd),
+    }
+    # 2 no-grad critic calls + 1 with backward; 1 no-grad policy call + 1 with backward.
+    networks = (2 * pieces["critic_forward_nograd"] + pieces["critic_forward_backward"]
+                + pieces["actor_forward_nograd"] + pieces["actor_forward_backward"])
+    pieces["rest_of_update"] = pieces["update"] - networks
+    pieces["bound_critic_forward"] = flops["critic_forward"] / rate * 1e3
+    pieces["bound_actor_forward"] = flops["actor_forward"] / rate * 1e3
+    pieces["bound_update"] = flops["update"] / rate * 1e3
+    pieces["matmul_gflops_cpu_time"] = rate / 1e9
+    return {k: round(v, 2) for k, v in pieces.items()}
+
+
+def profile(name: str, normalizer: str, threads: int, batch: int, rows: int = 25) -> str:
+    from torch.profiler import profile as torch_profile, ProfilerActivity
+
+    torch.set_num_threads(threads)
+    groups = CONFIGS[name]
+    upd = Update(groups, normalizer)
+    data = make_batch(groups, batch, torch.Generator().manual_seed(1))
+    for _ in range(3):
+        upd(data)
+    with torch_profile(activities=[ProfilerActivity.CPU]) as prof:
+        for _ in range(5):
+            upd(data)
+    return prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=rows)
+
+
+def markdown(results: list[dict], meta: dict) -> str:
+    lines = [
+        "# MAAC update benchmark",
+        "",
+        f"- command: `{meta['command']}`",
+        f"- machine: {meta['machine']}",
+        f"- torch {meta['torch']}, torchrl {meta['torchrl']}, python {meta['python']}",
+        f"- date: {meta['date']}; batch {meta['batch']}, {meta['repeats']} timed updates after "
+        f"{meta['warmup']} warm-up ones",
+        f"- load average at start: {meta['load_average']}",
+        f"- note: {meta['note']}",
+        "",
+        "ms = fastest timed update (median in brackets); GFLOP/s from the fastest; limit = "
+        "update FLOPs / matmul rate; MAAC = the original code's ms at the same thread count; "
+        "CPU ms = CPU time of the fastest update summed over threads (with one thread, close to "
+        "the wall time of an idle machine).",
+        "",
+        "| config | normalizer | threads | ms (median) | median critic / actor / target ms "
+        "| CPU ms | GFLOP | GFLOP/s | matmul GFLOP/s | of limit | limit ms | MAAC ms | speed-up |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in results:
+        ref = f"{r['maac_reference_ms']:.0f}" if r["maac_reference_ms"] else "–"
+        speed = f"{r['speedup_vs_maac']:.2f}×" if r["speedup_vs_maac"] else "–"
+        lines.append(
+            f"| {r['config']} | {r['normalizer']} | {r['threads']} | {r['ms_min']:.1f} "
+            f"({r['ms_median']:.1f}) | {r['critic_step_ms']:.1f} / {r['actor_step_ms']:.1f} / "
+            f"{r['target_update_ms']:.1f} | {r['cpu_ms_min']:.1f} | {r['gflop_per_update']:.2f} | "
+            f"{r['achieved_gflops']:.1f} | {r['matmul_gflops']:.1f} | "
+            f"{100 * r['fraction_of_matmul_bound']:.0f}% | {r['matmul_bound_ms']:.1f} | {ref} | "
+            f"{speed} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--configs", nargs="+", default=list(CONFIGS), choices=list(CONFIGS))
+    parser.add_argument("--normalizers", nargs="+", default=["softmax", "sparsemax"],
+                        choices=["softmax", "sparsemax"])
+    parser.add_argument("--threads", nargs="+", type=int, default=[1, 2])
+    parser.add_argument("--batch", type=int, default=1024)
+    parser.add_argument("--repeats", type=int, default=10)
+    parser.add_argument("--warmup", type=int, default=3)
+    parser.add_argument("--out", default=str(Path(__file__).parent / "results" / "update"),
+                        help="path prefix of the .json and .md results ('' to skip writing)")
+    parser.add_argument("--note", default="")
+    parser.add_argument("--profile", action="store_true",
+                        help="print a torch.profiler table for each config instead of timing")
+    parser.add_argument("--breakdown", action="store_true",
+                        help="print CPU ms of the update's pieces (networks, normalizer) instead")
+    args = parser.parse_args(argv)
+    warnings.filterwarnings("ignore", category=UserWarning)
+
+    if args.breakdown:
+        for name in args.configs:
+            for normalizer in args.normalizers:
+                for threads in args.threads:
+                    parts = breakdown(name, normalizer, threads, args.batch)
+                    print(f"== {name} {normalizer} threads={threads}: " + ", ".join(
+                        f"{k} {v:.1f}" for k, v in parts.items()), flush=True)
+        return
+
+    if args.profile:
+        for name in args.configs:
+            for normalizer in args.normalizers:
+                for threads in args.threads:
+                    print(f"== {name} {normalizer} threads={threads}")
+                    print(profile(name, normalizer, threads, args.batch))
+        return
+
+    load = os.getloadavg() if hasattr(os, "getloadavg") else None
+    results = []
+    header = (f"{'config':<12} {'norm':<9} {'thr':>3} {'ms':>8} {'median':>8} {'crit':>7} "
+              f"{'act':>7} {'tgt':>6} {'cpu ms':>7} {'GFLOP':>6} {'GF/s':>6} {'mm GF/s':>8} "
+              f"{'of lim':>7} "
+              f"{'MAAC':>6} {'speedup':>7}")
+    print(header)
+    for threads in args.threads:
+        rate = matmul_gflops(threads)
+        for name in args.configs:
+            for normalizer in args.normalizers:
+                r = run_one(name, normalizer, threads, args.batch, args.repeats, args.warmup, rate)
+                results.append(r)
+                ref = f"{r['maac_reference_ms']:.0f}" if r["maac_reference_ms"] else "-"
+                speed = f"{r['speedup_vs_maac']:.2f}x" if r["speedup_vs_maac"] else "-"
+                print(f"{name:<12} {normalizer:<9} {threads:>3} {r['ms_min']:>8.1f} "
+                      f"{r['ms_median']:>8.1f} {r['critic_step_ms']:>7.1f} "
+                      f"{r['actor_step_ms']:>7.1f} {r['target_update_ms']:>6.1f} "
+                      f"{r['cpu_ms_min']:>7.1f} "
+                      f"{r['gflop_per_update']:>6.2f} {r['achieved_gflops']:>6.1f} "
+                      f"{r['matmul_gflops']:>8.1f} {100 * r['fraction_of_matmul_bound']:>6.0f}% "
+                      f"{ref:>6} {speed:>7}", flush=True)
+
+    import torchrl
+
+    meta = {
+        "command": shlex.join(
+            [f"{k}={os.environ[k]}" for k in ("OMP_NUM_THREADS",) if k in os.environ]
+            + [".venv/bin/python", "benchmarks/update.py"]
+            + list(argv if argv is not None else sys.argv[1:])
+        ),
+        "machine": f"{platform.node()}: {_cpu_name()}, {os.cpu_count()} logical CPUs, "
+                   f"{platform.system()} {platform.release()}",
+        "torch": torch.__version__,
+        "torchrl": torchrl.__version__,
+        "python": platform.python_version(),
+        "date": datetime.datetime.now().isoformat(timespec="seconds"),
+        "batch": args.batch,
+        "repeats": args.repeats,
+        "warmup": args.warmup,
+        "load_average": [round(x, 2) for x in load] if load else None,
+        "note": args.note or "",
+    }
+    if args.out:
+        out = Path(args.out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        payload = {"meta": meta, "results": results}
+        out.with_suffix(".json").write_text(json.dumps(payload, indent=1))
+        out.with_suffix(".md").write_text(markdown(results, meta))
+        print(f"wrote {out.with_suffix('.json')} and {out.with_suffix('.md')}")
+
+
+def _cpu_name() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown CPU"
+
+
+if __name__ == "__main__":
+    main()
