@@ -34,7 +34,9 @@ def _nets(sizes, normalizer="softmax", gamma=1.0, hidden=8, heads=2, seed=0, **c
         return_attention=critic_kwargs.pop("return_attention", True),
         **critic_kwargs,
     )
-    actor = make_maac_actor({g: MAACActorGroupSpec(*s) for g, s in sizes.items()}, hidden_dim=hidden)
+    actor = make_maac_actor(
+        {g: MAACActorGroupSpec(*s) for g, s in sizes.items()}, hidden_dim=hidden
+    )
     return actor, critic
 
 
@@ -104,7 +106,8 @@ def _reference_qvalue(sizes, batch, actor, critic, actor_t, critic_t, *, alpha, 
         q_next_all = critic_t(nxt)
         targets = {}
         for g in sizes:
-            q_next = q_next_all[g, "action_value"].gather(-1, nxt[g, "action"].unsqueeze(-1)).squeeze(-1)
+            a_next = nxt[g, "action"].unsqueeze(-1)
+            q_next = q_next_all[g, "action_value"].gather(-1, a_next).squeeze(-1)
             r = batch["next", g, "reward"].squeeze(-1)
             not_term = 1.0 - batch["next", g, "terminated"].squeeze(-1).float()
             targets[g] = r + gamma * not_term * q_next - alpha * log_pi_next[g]
@@ -226,7 +229,10 @@ def test_without_target_networks():
 def test_gradient_isolation_and_untouched_targets():
     loss, actor, critic = _make_loss(TWO_GROUPS, "sparsemax")
     batch = _batch(TWO_GROUPS)
-    target_before = loss.target_critic_network_params.clone(), loss.target_actor_network_params.clone()
+    target_before = (
+        loss.target_critic_network_params.clone(),
+        loss.target_actor_network_params.clone(),
+    )
     loss_q, _ = loss.qvalue_loss(batch)
     loss_q.backward()
     assert all(p.grad is None for p in actor.parameters())
@@ -323,7 +329,8 @@ def test_entropy_term_is_outside_the_discount():
     loss_q, meta = loss.qvalue_loss(batch)
     torch.manual_seed(4)
     with torch.no_grad():
-        logits = actor_t(batch["next"].select(("agents", "observation")).clone())["agents", "logits"]
+        nxt = batch["next"].select(("agents", "observation")).clone()
+        logits = actor_t(nxt)["agents", "logits"]
         _, log_pi_next, _ = _draw(logits)
         q = critic(batch.select(*critic.in_keys))["agents", "action_value"]
     q = q.gather(-1, batch["agents", "action"].unsqueeze(-1)).squeeze(-1)
@@ -386,10 +393,14 @@ def test_attention_diagnostics_match_the_weights(samples):
         plogp = torch.where(w > 0, w * w.log(), torch.zeros_like(w))
         entropy = -plogp.sum(-1).mean()
         support = (w > 0).double().sum(-1).mean()
-        torch.testing.assert_close(meta[g, "attention_entropy"].double(), entropy, rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(
+            meta[g, "attention_entropy"].double(), entropy, rtol=1e-5, atol=1e-6
+        )
         torch.testing.assert_close(meta[g, "attention_support"].double(), support)
         ent_all, sup_all, count = ent_all + entropy * n, sup_all + support * n, count + n
-    torch.testing.assert_close(meta["attention_entropy"].double(), ent_all / count, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(
+        meta["attention_entropy"].double(), ent_all / count, rtol=1e-5, atol=1e-6
+    )
     torch.testing.assert_close(meta["attention_support"].double(), sup_all / count)
 
 
@@ -427,6 +438,60 @@ def test_keys_templates_and_shared_reward():
     assert loss.group_key("reward", "tower") == ("tower", "reward")
     torch.manual_seed(0)
     torch.testing.assert_close(loss.qvalue_loss(batch)[0], base)
+
+
+def test_keyword_call():
+    # TorchRL's dispatch: tensors by name in, the out_keys' values out.
+    loss, _, _ = _make_loss(ONE_GROUP)
+    batch = _batch(ONE_GROUP)
+    kwargs = {"_".join(key): batch.get(key) for key in loss.in_keys}
+    torch.manual_seed(0)
+    values = loss(**kwargs)
+    torch.manual_seed(0)
+    out = loss(batch)
+    assert len(values) == len(loss.out_keys)
+    for value, key in zip(values, loss.out_keys):
+        torch.testing.assert_close(value, out[key], rtol=0, atol=0)
+
+
+def test_absent_agents_do_not_count():
+    sizes = {"rover": (3, 5, 4), "tower": (2, 4, 3)}
+    torch.manual_seed(0)
+    specs = {g: AttentionCriticGroupSpec(*s, mask_key=(g, "mask")) for g, s in sizes.items()}
+    critic = SparseAttentionCritic(specs, hidden_dim=8, n_heads=2, return_attention=True)
+    actor = make_maac_actor({g: MAACActorGroupSpec(*s) for g, s in sizes.items()}, hidden_dim=8)
+    loss = MAACLoss(actor, critic)
+    SoftUpdate(loss, tau=0.001)
+    batch = _batch(sizes, batch=32)
+    gen = torch.Generator().manual_seed(3)
+    for g, (n, _, _) in sizes.items():
+        present = torch.rand(32, n, generator=gen) > 0.3
+        batch[g, "mask"] = present
+        batch["next", g, "mask"] = present
+    results = []
+    for fill in (0.0, 1e6):
+        data = batch.clone()
+        for g in sizes:
+            absent = ~data[g, "mask"]
+            data["next", g, "reward"][absent] = fill
+        torch.manual_seed(1)
+        out = loss(data)
+        results.append(out)
+        assert torch.isfinite(torch.stack(list(out.values(True, True)))).all()
+    for key in ("loss_qvalue", "loss_actor", "td_error", ("rover", "td_error")):
+        torch.testing.assert_close(results[0][key], results[1][key])
+    # An absent agent's reward does enter when it is marked present.
+    data = batch.clone()
+    data["next", "rover", "reward"][~data["rover", "mask"]] = 1e6
+    data["rover", "mask"] = torch.ones(32, 3, dtype=torch.bool)
+    data["next", "rover", "mask"] = data["rover", "mask"]
+    torch.manual_seed(1)
+    assert loss(data)["loss_qvalue"] > 1e9
+    # A fully absent agent contributes nothing: zero weight, not NaN.
+    data = batch.clone()
+    data["rover", "mask"][:, 0] = False
+    data["next", "rover", "mask"][:, 0] = False
+    assert torch.isfinite(loss(data)["loss_qvalue"])
 
 
 def test_discount_through_value_estimator():

@@ -63,7 +63,9 @@ def _chosen(values: Tensor, action: Tensor, group: str) -> Tensor:
         action = action.squeeze(-1)
     if action.shape == values.shape[:-1]:
         if action.is_floating_point():
-            raise ValueError(f"Group {group!r}: categorical actions must be integers, got {action.dtype}.")
+            raise ValueError(
+                f"Group {group!r}: categorical actions must be integers, got {action.dtype}."
+            )
         return values.gather(-1, action.long().unsqueeze(-1)).squeeze(-1)
     raise ValueError(
         f"Group {group!r}: actions of shape {tuple(action.shape)} match neither indices "
@@ -340,11 +342,15 @@ class MAACLoss(LossModule):
         self.delay_actor = delay_actor
         self.delay_critic = delay_critic
         self.convert_to_functional(actor_network, "actor_network", create_target_params=delay_actor)
-        self.convert_to_functional(critic_network, "critic_network", create_target_params=delay_critic)
+        self.convert_to_functional(
+            critic_network, "critic_network", create_target_params=delay_critic
+        )
         device = next(iter(self.critic_network_params.values(True, True))).device
         self.register_buffer("alpha", torch.tensor(float(alpha), device=device))
         self.register_buffer("attention_reg", torch.tensor(float(attention_reg), device=device))
-        self.register_buffer("policy_logit_reg", torch.tensor(float(policy_logit_reg), device=device))
+        self.register_buffer(
+            "policy_logit_reg", torch.tensor(float(policy_logit_reg), device=device)
+        )
         self._has_attention = bool(getattr(critic_network, "return_attention", False))
         self.diagnostic_samples = diagnostic_samples
         self._set_in_keys()
@@ -478,7 +484,9 @@ class MAACLoss(LossModule):
             net = self.__dict__["_logits_net"] = (keys, sub)
         return net[1]
 
-    def _policies(self, state: TensorDictBase, params: TensorDictBase, live: bool) -> dict[str, Tensor]:
+    def _policies(
+        self, state: TensorDictBase, params: TensorDictBase, live: bool
+    ) -> dict[str, Tensor]:
         net = self._logits_network()
         if live and self._direct["actor_network"]:
             out = net(state)
@@ -508,38 +516,49 @@ class MAACLoss(LossModule):
     def _state(self, tensordict: TensorDictBase) -> TensorDictBase:
         return tensordict.select(*self._state_keys)
 
+    def _batch_shape(self, tensordict: TensorDictBase) -> torch.Size:
+        # From the data rather than the tensordict's batch size, which may be narrower (e.g.
+        # ``[]`` for a tensordict built from keyword arguments).
+        spec = next(iter(self._group_specs.values()))
+        return tensordict.get(spec.obs_key).shape[:-2]
+
     def _mask(self, tensordict: TensorDictBase, group: str) -> Tensor | None:
         key = self._group_specs[group].mask_key
         if key is None:
             return None
         mask = tensordict.get(key)
         n = self._group_specs[group].n_agents
-        return _per_agent(mask, tensordict.batch_size, n, "mask", group).bool()
+        return _per_agent(mask, self._batch_shape(tensordict), n, "mask", group).bool()
 
     # Critic loss ---------------------------------------------------------------------
 
     def _compute_target(self, tensordict: TensorDictBase) -> dict[str, Tensor]:
         """``y_i`` per group, ``[*B, n]``, without gradient."""
         with torch.no_grad():
+            batch_shape = self._batch_shape(tensordict)
             next_td = tensordict.get("next")
             state = self._state(next_td)
-            logits = self._policies(state, self.target_actor_network_params, live=not self.delay_actor)
+            logits = self._policies(
+                state, self.target_actor_network_params, live=not self.delay_actor
+            )
             log_pis = {}
             for g, spec in self._group_specs.items():
                 action, log_pi, _ = self._sample(logits[g])
                 state.set(spec.action_key, action)
                 log_pis[g] = log_pi
-            values = self._critic(state, self.target_critic_network_params, live=not self.delay_critic)
+            values = self._critic(
+                state, self.target_critic_network_params, live=not self.delay_critic
+            )
             targets = {}
             for g, spec in self._group_specs.items():
                 n = spec.n_agents
                 next_q = _chosen(values.get(spec.value_key), state.get(spec.action_key), g)
                 reward = _per_agent(
-                    next_td.get(self.group_key("reward", g)), tensordict.batch_size, n, "reward", g
+                    next_td.get(self.group_key("reward", g)), batch_shape, n, "reward", g
                 )
                 terminated = _per_agent(
                     next_td.get(self.group_key("terminated", g)),
-                    tensordict.batch_size, n, "terminated", g,
+                    batch_shape, n, "terminated", g,
                 ).bool()
                 est_in = TensorDict(
                     {
@@ -550,7 +569,7 @@ class MAACLoss(LossModule):
                             "state_value": next_q.unsqueeze(-1),
                         }
                     },
-                    batch_size=tensordict.batch_size,
+                    batch_size=batch_shape,
                 )
                 bootstrapped = self.value_estimator.value_estimate(est_in).squeeze(-1)
                 # The entropy bonus is outside the discount and the termination mask.
@@ -594,7 +613,7 @@ class MAACLoss(LossModule):
                 reg = _agent_mean(out.get(spec.attention_reg_key), mask).sum()
                 reg_total = reg_total + reg
                 ent, sup = self._attention_stats(
-                    out.get(spec.attention_key).detach(), mask, tensordict.batch_dims,
+                    out.get(spec.attention_key).detach(), mask, len(self._batch_shape(tensordict)),
                     self.diagnostic_samples,
                 )
                 meta.set((g, "attention_entropy"), ent)
