@@ -285,6 +285,21 @@ class MAACActor(TensorDictSequential):
         """The group names, in the order the actors run."""
         return list(self._group_specs)
 
+    def policy_parameter_groups(self) -> list[tuple[list[nn.Parameter], int]]:
+        """Each group's policy parameters with the number of policies stacked in them.
+
+        Unshared parameters are stacked over agents (leading dimension ``n_agents``), so clipping
+        "each policy's" gradient norm, as MAAC does, means one norm per slice: the trainer uses
+        ``(params, n_agents)``; a shared network is one policy, ``(params, 1)``.
+        """
+        out = []
+        for g, spec in self._group_specs.items():
+            nets = [m for m in self.group_actor(g).modules() if isinstance(m, _MAACPolicyNet)]
+            params = [p for net in nets for p in net.parameters()]
+            shared = all(net.shared for net in nets)
+            out.append((params, 1 if shared else spec.n_agents))
+        return out
+
     def group_actor(self, group: str) -> ProbabilisticActor:
         """The :class:`~torchrl.modules.ProbabilisticActor` of one group (e.g. for ``get_dist``)."""
         if group not in self._group_specs:

@@ -252,10 +252,9 @@ class MAACTrainer:
         self.replay_buffer = replay_buffer or self._make_replay_buffer(buffer_size, standardize_rewards)
         self.replay_buffer.set_rng(torch.Generator().manual_seed(seed))
         o = self.optim_cfg
-        self.critic_optim = torch.optim.Adam(
-            list(loss.critic_network_params.values(True, True)), lr=o.critic_lr, weight_decay=o.critic_weight_decay
-        )
-        self.actor_optim = torch.optim.Adam(list(loss.actor_network_params.values(True, True)), lr=o.policy_lr)
+        # The modules' parameters are the loss's live parameters (convert_to_functional shares them).
+        self.critic_optim = torch.optim.Adam(critic.parameters(), lr=o.critic_lr, weight_decay=o.critic_weight_decay)
+        self.actor_optim = torch.optim.Adam(actor.parameters(), lr=o.policy_lr)
         self.target_updater = SoftUpdate(loss, tau=o.tau)
         self._shared_critic_params = list(loss.critic_shared_parameters())
         self._policy_clip_groups = self._make_policy_clip_groups()
@@ -296,8 +295,8 @@ class MAACTrainer:
     def _make_policy_clip_groups(self) -> list[tuple[list[torch.Tensor], int]]:
         """Parameters of each policy: per group, stacked over agents or shared by the group."""
         groups = getattr(self.actor, "policy_parameter_groups", None)
-        if groups is None:
-            return [(list(self.loss.actor_network_params.values(True, True)), 1)]
+        if groups is None:  # another actor: clip it as one policy
+            return [(list(self.actor.parameters()), 1)]
         return [(list(params), n) for params, n in groups()]
 
     def _stored_keys(self) -> list:
