@@ -65,10 +65,11 @@ def run(cfg: DictConfig, out_dir: str):
     env = make_torchrl_env(
         cfg.env.name.value, num_envs=cfg.env.num_envs, backend=cfg.env.backend.value, seed=cfg.seed, **env_kwargs
     )
-    # Evaluation always uses the vectorized backend: identical dynamics, no effect on training streams.
+    # Evaluation always uses the vectorized backend: identical dynamics, no effect on training
+    # streams; its tensors live on the learner's device since env.rollout moves nothing.
     eval_env = make_torchrl_env(
         cfg.env.name.value, num_envs=cfg.experiment.eval_episodes, backend="vectorized",
-        seed=cfg.seed + 100_003, **env_kwargs,
+        seed=cfg.seed + 100_003, device=cfg.device, **env_kwargs,
     )
     a = cfg.algo
     critic = SparseAttentionCritic.from_env(
