@@ -32,7 +32,9 @@ class _MAACStyleBuffer:
 
     def __init__(self, capacity):
         self.capacity = capacity
-        self.rows = {group: np.zeros((capacity, n, 1), dtype=np.float64) for group, n in GROUPS.items()}
+        self.rows = {
+            group: np.zeros((capacity, n, 1), dtype=np.float64) for group, n in GROUPS.items()
+        }
         self.cursor = 0
         self.filled = 0
 

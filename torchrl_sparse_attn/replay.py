@@ -120,7 +120,9 @@ class RewardStandardization(Transform):
             raise ValueError("Pass exactly one of `groups` and `reward_keys`.")
         if groups is not None:
             if isinstance(groups, str):
-                raise ValueError(f"groups must be a sequence of group names, got the string {groups!r}.")
+                raise ValueError(
+                    f"groups must be a sequence of group names, got the string {groups!r}."
+                )
             reward_keys = _group_reward_keys(groups, "reward")
         reward_keys = [unravel_key(key) for key in reward_keys]
         if not reward_keys:
@@ -207,7 +209,9 @@ class RewardStandardization(Transform):
         try:
             return self.reward_keys.index(key)
         except ValueError:
-            raise ValueError(f"Unknown reward key {key!r}; known keys: {self.reward_keys}.") from None
+            raise ValueError(
+                f"Unknown reward key {key!r}; known keys: {self.reward_keys}."
+            ) from None
 
     def clear(self) -> None:
         """Forgets everything written so far (call it with ``rb.empty()``)."""
