@@ -253,8 +253,12 @@ class MAACTrainer:
         self.replay_buffer.set_rng(torch.Generator().manual_seed(seed))
         o = self.optim_cfg
         # The modules' parameters are the loss's live parameters (convert_to_functional shares them).
-        self.critic_optim = torch.optim.Adam(critic.parameters(), lr=o.critic_lr, weight_decay=o.critic_weight_decay)
-        self.actor_optim = torch.optim.Adam(actor.parameters(), lr=o.policy_lr)
+        # fused Adam: one kernel for all tensors instead of a dozen small ops per parameter
+        fused = {"fused": True} if self.device.type in ("cpu", "cuda") else {}
+        self.critic_optim = torch.optim.Adam(
+            critic.parameters(), lr=o.critic_lr, weight_decay=o.critic_weight_decay, **fused
+        )
+        self.actor_optim = torch.optim.Adam(actor.parameters(), lr=o.policy_lr, **fused)
         self.target_updater = SoftUpdate(loss, tau=o.tau)
         self._shared_critic_params = list(loss.critic_shared_parameters())
         self._policy_clip_groups = self._make_policy_clip_groups()
