@@ -1,20 +1,24 @@
 # @package _global_
-# A short run that learns clearly on Rover-Tower within 10 minutes on a 2-core machine.
-# Typed by TrainConfig.experiment (ExperimentConfig): unknown keys fail at compose time.
+# A short run that learns clearly on Rover-Tower within 10 minutes on a 2-core machine
+# (MAAC's schedule and hyperparameters, the vectorized backend for collection).
+# Typed by TrainConfig: unknown keys fail at compose time.
 experiment:
   # Training episodes (summed over the parallel worlds).
-  episodes: 3000
+  episodes: 1800
   # Evaluate every this many episodes.
-  eval_every_episodes: 500
-  # Episodes per evaluation (greedy and sampled each).
-  eval_episodes: 24
+  eval_every_episodes: 300
+  # Episodes per evaluation (greedy and sampled each); one episode's return varies by ~40.
+  eval_episodes: 48
   # A log row every this many episodes.
-  log_every_episodes: 120
+  log_every_episodes: 60
   # Checkpoint after every this many updates (at the next episode boundary).
-  checkpoint_every_updates: 1000
+  checkpoint_every_updates: 600
   # Save attention weights every this many episodes.
-  attention_every_episodes: 500
+  attention_every_episodes: 300
   # Buffer samples whose attention weights are saved.
   attention_samples: 256
   # Keep the replay buffer in checkpoints (exact resume).
   checkpoint_buffer: true
+env:
+  # Same dynamics as the pettingzoo backend (tested), ~50x faster collection.
+  backend: vectorized
