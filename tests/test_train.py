@@ -213,3 +213,22 @@ def test_resume_refuses_corrupt_or_foreign_checkpoint(tmp_path):
     assert load_checkpoint(str(run / "checkpoint.pt.prev"))["counters"]["updates"] > 0
     with pytest.raises(CheckpointError, match="truncated or corrupt"):
         load_checkpoint(str(run / "checkpoint.pt"))
+
+
+def test_joblib_launcher_runs_seeds_in_parallel(tmp_path):
+    pytest.importorskip("hydra_plugins.hydra_joblib_launcher", reason="the `sweep` extra is not installed")
+    sweep = tmp_path / "sweep"
+    proc = _run_cli(["-m", "hydra/launcher=joblib", "hydra.launcher.n_jobs=2", "experiment=smoke",
+                     "env.backend=vectorized", "progress=false", "seed=0,1", f"hydra.sweep.dir={sweep}",
+                     "hydra.sweep.subdir=seed${seed}"])
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    for seed in (0, 1):
+        assert (sweep / f"seed{seed}" / "final_model.pt").exists()
+
+
+def test_threads_follow_the_number_of_parallel_jobs(train_module, monkeypatch):
+    cfg = _compose(["experiment=smoke"])
+    monkeypatch.setattr(os, "sched_getaffinity", lambda _pid: {0, 1, 2, 3}, raising=False)
+    assert train_module._threads(cfg) == 4  # no Hydra launcher: a single job takes every core
+    cfg.num_threads = 3
+    assert train_module._threads(cfg) == 3
