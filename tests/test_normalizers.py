@@ -800,6 +800,33 @@ def test_masked_softmax_matches_torch_softmax():
     torch.testing.assert_close(a, b)
 
 
+def test_masked_softmax_critic_shape_matches_torch_and_is_row_local():
+    # The critic's layout: many short rows, an expanded (stride-0) mask that hides the
+    # diagonal and, in a few batch entries, every key of a row.  Large enough that any
+    # batch-size-dependent reduction would show up in the row-locality check.
+    n = 8
+    z = torch.randn(512, 4, n, n, generator=_gen(170)) * 4.0
+    allowed = ~torch.eye(n, dtype=torch.bool)
+    present = torch.rand(512, 1, 1, n, generator=_gen(171)) < 0.8
+    present[:3] = False
+    mask = (allowed & present).expand(512, 4, n, n)
+    w = torch.randn(512, 4, n, n, generator=_gen(172))
+    zg = z.clone().requires_grad_(True)
+    p = masked_softmax(zg, mask=mask)
+    (dz,) = torch.autograd.grad((p * w).sum(), zg)
+    zr = z.to(F64).requires_grad_(True)
+    pr = _ref_softmax(zr, -1, mask)
+    (dzr,) = torch.autograd.grad((pr * w.to(F64)).sum(), zr)
+    torch.testing.assert_close(p, pr.float(), atol=1e-6, rtol=1e-5)
+    torch.testing.assert_close(dz, dzr.float(), atol=1e-6, rtol=1e-5)
+    assert torch.equal(p[~mask], torch.zeros_like(p[~mask]))
+    assert torch.equal(dz[~mask], torch.zeros_like(dz[~mask]))
+    assert torch.equal(p[:3], torch.zeros_like(p[:3]))
+    for rows in (slice(0, 1), slice(5, 12), slice(100, 357)):
+        torch.testing.assert_close(masked_softmax(z[rows], mask=mask[rows]), p[rows].detach(),
+                                   atol=0, rtol=0)
+
+
 def test_docstring_examples():
     results = doctest.testmod(nz, optionflags=doctest.NORMALIZE_WHITESPACE)
     assert results.attempted >= 10

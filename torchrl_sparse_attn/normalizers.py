@@ -567,15 +567,18 @@ def entmax15(
 
 
 def _softmax_forward(z: torch.Tensor, dim: int, name: str) -> torch.Tensor:
-    p = torch.softmax(z, dim)
-    # p lies in [0, 1], so its sum is NaN exactly when some row went NaN: a bad entry, or a row
-    # with nothing attendable (softmax of all -inf).  One reduction keeps the good case cheap.
-    if not math.isfinite(float(p.sum())):
-        m = z.amax(dim, keepdim=True)
-        _raise_bad_scores(m, name)
-        dead = m == float("-inf")
-        p = torch.softmax(z.masked_fill(dead, 0.0), dim).masked_fill_(dead, 0.0)
-    return p
+    # torch.softmax over a short last dimension (the critic's K = N - 1 or N) runs a per-row
+    # kernel that is several times slower on CPU than these elementwise passes plus a row
+    # sum.  _row_max also validates the scores and maps an all -inf row's maximum to a finite
+    # value, so that row exponentiates to zeros instead of NaN.
+    m = _row_max(z, dim, name)
+    e = torch.sub(z, m).exp_()
+    # Not _rowsum: torch.mv's rounding depends on how many rows share the call, and a row's
+    # probabilities must not depend on the rest of the batch (vmap must equal a loop bit for
+    # bit).  A plain reduction is row-local and costs a fraction of an elementwise pass here.
+    # Every live row holds exp(0) = 1 at its maximum, so its sum is >= 1 and the clamp only
+    # turns the 0 / 0 of an all-masked row into 0 / 1.
+    return e.div_(e.sum(dim, keepdim=True).clamp_min_(1.0))
 
 
 class _SoftmaxFn(torch.autograd.Function):
@@ -600,13 +603,16 @@ class _SoftmaxFn(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, grad):
+        if _transforms_active():
+            # A vmapped backward needs out-of-place ops on possibly less-batched operands.
+            return _SoftmaxFn._jacobian_product(ctx, grad), None
         (p,) = ctx.saved_tensors
         cdt = _compute_dtype(p.dtype)
-        if _transforms_active():
-            return _SoftmaxFn._jacobian_product(ctx, grad), None
-        # torch's fused softmax backward, p * (g - sum(g p)), one pass instead of four
-        dz = torch._softmax_backward_data(grad.to(cdt), p.to(cdt), ctx.dim, cdt)
-        return dz.to(p.dtype), None
+        pc, g = p.to(cdt), grad.to(cdt)
+        # p * (g - sum(p g)): masked and all-masked entries have p = 0, so their gradient is 0.
+        # torch._softmax_backward_data has the same short-row slowness as the forward.
+        dot = _rowsum(pc * g, ctx.dim)
+        return torch.sub(g, dot).mul_(pc).to(p.dtype), None
 
     @staticmethod
     def jvp(ctx, z_t, _dim_t):
