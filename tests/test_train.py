@@ -232,3 +232,12 @@ def test_threads_follow_the_number_of_parallel_jobs(train_module, monkeypatch):
     assert train_module._threads(cfg) == 4  # no Hydra launcher: a single job takes every core
     cfg.num_threads = 3
     assert train_module._threads(cfg) == 3
+
+
+def test_a_failing_multirun_job_does_not_stop_the_others(tmp_path):
+    sweep = tmp_path / "sweep"
+    proc = _run_cli(["-m", "experiment=smoke", "env.backend=vectorized", "progress=false", "attn=sparsemax",
+                     "attn.gamma=-1,0.5", f"hydra.sweep.dir={sweep}", "hydra.sweep.subdir=g${attn.gamma}"])
+    assert "attn.gamma=-1.0 is invalid" in proc.stderr
+    assert not (sweep / "g-1.0" / "checkpoint.pt").exists()
+    assert (sweep / "g0.5" / "final_model.pt").exists()
