@@ -116,6 +116,10 @@ def _uniform_(tensor: torch.Tensor, fan_in: int) -> None:
     nn.init.uniform_(tensor, -bound, bound)
 
 
+# Output widths up to which _StackedLinear computes the transposed product (see its forward).
+_NARROW_OUT = 16
+
+
 class _StackedLinear(nn.Module):
     """One affine layer per agent (or one shared by all), applied to agent-major inputs.
 
@@ -163,6 +167,14 @@ class _StackedLinear(nn.Module):
             else:
                 out = torch.addmm(self.bias[0], flat, self.weight[0])
             return out.reshape(n, m, self.out_features)
+        if self.out_features <= _NARROW_OUT:
+            # A narrow output (the Q head's |A| columns) as [M, in] x [in, out] runs an order of
+            # magnitude below peak on CPU, and so does its weight gradient x^T g; the transposed
+            # products W^T x^T and g^T x stream the long M dimension instead.
+            w_t, x_t = self.weight.transpose(1, 2), x.transpose(1, 2)
+            if self.bias is None:
+                return torch.bmm(w_t, x_t).transpose(1, 2)
+            return torch.baddbmm(self.bias.transpose(1, 2), w_t, x_t).transpose(1, 2)
         if self.bias is None:
             return torch.bmm(x, self.weight)
         return torch.baddbmm(self.bias, x, self.weight)
@@ -233,8 +245,8 @@ class _AgentBatchNorm(nn.Module):
         m = x.shape[1]
         if self.track_running_stats and not (self.training and m > 1):
             return self.running_mean.unsqueeze(1), self.running_var.unsqueeze(1)
-        mean = x.mean(dim=1, keepdim=True)
-        var = x.var(dim=1, unbiased=False, keepdim=True)
+        # One pass over x for both statistics instead of two.
+        var, mean = torch.var_mean(x, dim=1, unbiased=False, keepdim=True)
         if self.training and self.track_running_stats:
             with torch.no_grad():
                 # mul_/add_ rather than lerp_: they have vmap batching rules.
@@ -557,9 +569,12 @@ class _AttentionCriticNet(nn.Module):
         # MAAC's regularizer: per head, the mean squared raw logit over the attended agents.
         reg_all = ((logits.square() * allowed_f).sum(-1) / n_valid).sum(1)  # [M, N]
         attn_all = weights.transpose(1, 2)  # [M, N(query), H, N(key)]
-        for net, lo, hi in zip(self.groups, offsets[:-1], offsets[1:]):
+        # split rather than slicing: the backward of a slice zero-fills a full-size gradient
+        # per group, split's backward is one cat.
+        x_groups = x.split(self.n_agents, dim=0)
+        for net, s_g, x_g, lo, hi in zip(self.groups, enc_s, x_groups, offsets[:-1], offsets[1:]):
             n = hi - lo
-            qv = net.q_values(s_all[lo:hi], x[lo:hi], self.negative_slope)  # [n, M, A]
+            qv = net.q_values(s_g, x_g, self.negative_slope)  # [n, M, A]
             values.append(qv.transpose(0, 1).reshape(*lead, n, net.n_actions))
             attentions.append(attn_all[:, lo:hi].reshape(*lead, n, n_heads, n_total))
             regs.append(reg_all[:, lo:hi].reshape(*lead, n))
