@@ -12,6 +12,7 @@ TorchRL logger files, ``attention/``, ``checkpoint.pt`` and ``final_model.pt``.
 """
 from __future__ import annotations
 
+import io
 import os
 import sys
 import warnings
@@ -52,7 +53,7 @@ def run(cfg: DictConfig, out_dir: str):
     torch.set_num_threads(_threads(cfg))
     from envs.torchrl import env_rng_state, make_torchrl_env, set_env_rng_state
     from torchrl_sparse_attn import MAACLoss, SparseAttentionCritic, make_maac_actor
-    from torchrl_sparse_attn.checkpoint import config_fingerprint
+    from torchrl_sparse_attn.checkpoint import atomic_write_bytes, config_fingerprint
     from torchrl_sparse_attn.trainer import MAACOptimConfig, MAACSchedule, MAACTrainer
 
     if str(cfg.device).startswith("cuda") and not torch.cuda.is_available():
@@ -117,10 +118,12 @@ def run(cfg: DictConfig, out_dir: str):
     if cfg.resume:
         trainer.resume(cfg.resume)
     row = trainer.train()
+    final = io.BytesIO()
     torch.save(
         {"actor": actor.state_dict(), "critic": critic.state_dict(), "config": OmegaConf.to_container(cfg, resolve=True)},
-        os.path.join(out_dir, "final_model.pt"),
+        final,
     )
+    atomic_write_bytes(os.path.join(out_dir, "final_model.pt"), final.getvalue())
     # the collector closed the training env when it shut down
     eval_env.close()
     summary = ", ".join(
@@ -164,8 +167,9 @@ def main(cfg: DictConfig) -> float:
         raise ValueError(f"resume={cfg.resume!r} is not a run directory")
     validate_config(cfg)
     if not cfg.resume:
-        with open(os.path.join(out_dir, "config.yaml"), "w") as f:
-            f.write(OmegaConf.to_yaml(cfg, resolve=True))
+        from torchrl_sparse_attn.checkpoint import atomic_write_bytes
+
+        atomic_write_bytes(os.path.join(out_dir, "config.yaml"), OmegaConf.to_yaml(cfg, resolve=True).encode())
     row = run(cfg, out_dir).last_row
     return float(row.get("eval_greedy_return", float("nan")))
 
