@@ -112,3 +112,10 @@ def test_shared_critic_gradients_are_scaled_by_one_over_n():
     for name, g in grads[True].items():
         factor = 1.0 / 8 if name in shared else 1.0
         assert torch.allclose(g, grads[False][name] * factor, rtol=1e-4, atol=1e-7), name
+
+
+def test_an_env_whose_episodes_do_not_match_the_schedule_is_refused():
+    env = make_torchrl_env("rover_tower", num_envs=2, backend="vectorized", seed=0, max_cycles=10)
+    trainer, _, _ = _trainer(env)  # the schedule says 25 steps per episode
+    with pytest.raises(RuntimeError, match="episode_length=25"):
+        trainer.train()

@@ -591,7 +591,14 @@ class MAACTrainer:
                 c["transitions"] += s.num_envs
                 t1 = time.perf_counter()
                 c["collect_time"] += t1 - t0
-                self._track_returns(data)
+                done = self._track_returns(data)
+                boundary = c["env_steps"] % s.episode_length == 0
+                if bool(done.all()) != boundary or (not boundary and bool(done.any())):
+                    raise RuntimeError(
+                        f"the env's episodes must all end together every schedule.episode_length="
+                        f"{s.episode_length} steps (MAAC's synchronous rounds); at step {c['env_steps']} "
+                        f"done is {done.tolist()}: check the env's episode length"
+                    )
 
                 if s.update_due(c["transitions"], len(self.replay_buffer)):
                     for _ in range(s.num_updates):
@@ -603,7 +610,7 @@ class MAACTrainer:
                 c["update_time"] += time.perf_counter() - t1
                 c["wall_time"] = time.perf_counter() - start
 
-                if c["env_steps"] % s.episode_length:
+                if not boundary:
                     continue
                 # ---- an episode boundary: every world just finished an episode
                 c["episodes"] += s.num_envs
@@ -640,7 +647,8 @@ class MAACTrainer:
         self.last_row = last_row
         return last_row
 
-    def _track_returns(self, data: TensorDictBase) -> None:
+    def _track_returns(self, data: TensorDictBase) -> torch.Tensor:
+        """Accumulate per-world returns; finished episodes go to the log window. Returns ``done``."""
         done = data["next", "done"].reshape(self.schedule.num_envs, -1).any(-1)
         for g in self.groups:
             self._running_return[g] += data["next", g, "reward"].reshape(self.schedule.num_envs, -1).float()
@@ -648,6 +656,7 @@ class MAACTrainer:
                 for ret in self._running_return[g][done].mean(-1).tolist():
                     self._episode_returns[g].append(ret)
                 self._running_return[g][done] = 0.0
+        return done
 
 
 def _flat_scalars(meta: Any) -> dict[str, float]:
