@@ -5,7 +5,7 @@ Runs ``train.py``'s pipeline (the same composition, in-process) with MAAC's pape
 each environment and backend, and reports end-to-end frames per second, updates per second,
 and the share of wall time spent collecting (env steps + policy) vs updating.
 
-    python benchmarks/train.py                 # Rover-Tower 600 episodes, CTC/GCTC 120, both backends
+    python benchmarks/train.py                 # Rover-Tower 600 episodes, CTC/GCTC 60, both backends
     python benchmarks/train.py --quick         # a smaller budget
     python benchmarks/train.py --threads 2
 
@@ -50,8 +50,8 @@ def main() -> None:
 
     torch.set_num_threads(args.threads)
     train = _train_module()
-    budgets = {"rover_tower": 240 if args.quick else 600, "treasure_collection": 36 if args.quick else 120,
-               "grouped_treasure_collection": 36 if args.quick else 120}
+    budgets = {"rover_tower": 240 if args.quick else 600, "treasure_collection": 36 if args.quick else 60,
+               "grouped_treasure_collection": 36 if args.quick else 60}
     results = []
     with initialize_config_dir(os.path.join(ROOT, "conf"), version_base="1.3"):
         for env_name in args.envs:
