@@ -84,7 +84,13 @@ def main() -> None:
                 results.append(row)
                 print(json.dumps(row), flush=True)
 
-    machine = f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}"
+    model = platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            model = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    machine = f"{model}, {os.cpu_count()} logical CPUs, torch {torch.__version__}"
     command = "python benchmarks/train.py " + " ".join(sys.argv[1:])
     os.makedirs(os.path.dirname(args.out), exist_ok=True)
     with open(args.out + ".json", "w") as f:
