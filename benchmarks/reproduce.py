@@ -143,6 +143,7 @@ def collect(runs: list[str]) -> dict:
         metrics = load_metrics(run_dir)
         key = "eval_greedy_return" if "eval_greedy_return" in metrics else "train_return"
         pairs = [(e, r) for e, r in zip(metrics["episodes"], metrics[key]) if r == r]
+        train = [(e, r) for e, r in zip(metrics["episodes"], metrics["train_return"]) if r == r]
         snaps = load_attention_snapshots(run_dir)
         stats = []
         for snap in snaps:
@@ -152,7 +153,8 @@ def collect(runs: list[str]) -> dict:
                 rel = None if gt is None else torch.from_numpy(np.ascontiguousarray(gt))
             stats.append({"episodes": snap["episodes"], "stats": snapshot_statistics(snap, rel)})
         data[env][label].append({
-            "run_dir": run_dir, "seed": cfg["seed"], "curve": pairs, "snapshots": snaps, "stats": stats,
+            "run_dir": run_dir, "seed": cfg["seed"], "curve": pairs, "train_curve": train, "snapshots": snaps,
+            "stats": stats,
             "report_group": cfg["env"]["report_group"], "episodes": cfg["experiment"]["episodes"],
         })
     return data
@@ -231,23 +233,27 @@ def make_figures(data: dict, out: str) -> list[str]:
         labels = sorted(by_label, key=_label_order)
         colors = {lab: plt.cm.tab10(i) for i, lab in enumerate(labels)}
 
-        # Fig. 3: return vs episodes, mean ± std over seeds
-        fig, ax = plt.subplots(figsize=(7, 4.5))
-        for lab in labels:
-            curves = [r["curve"] for r in by_label[lab] if r["curve"]]
-            if not curves:
-                continue
-            n = min(len(c) for c in curves)
-            x = np.array([c[0] for c in curves[0][:n]])
-            y = np.array([[v for _, v in c[:n]] for c in curves])
-            m, s = y.mean(0), y.std(0)
-            ax.plot(x, m, label=f"{lab} ({len(curves)} seeds)", color=colors[lab])
-            ax.fill_between(x, m - s, m + s, alpha=0.2, color=colors[lab])
-        ax.set_xlabel("training episodes")
-        ax.set_ylabel("mean episode return (greedy evaluation)")
-        ax.set_title(f"{env}: return vs episodes (mean ± std over seeds)")
-        ax.legend(fontsize=8)
-        ax.grid(alpha=0.3)
+        # Fig. 3: return vs episodes, mean ± std over seeds (greedy evaluation; training episodes)
+        fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
+        for ax, field, ylabel in (
+            (axes[0], "curve", "greedy evaluation return"),
+            (axes[1], "train_curve", "training return (sampled actions, recent episodes)"),
+        ):
+            for lab in labels:
+                curves = [r[field] for r in by_label[lab] if r[field]]
+                if not curves:
+                    continue
+                n = min(len(c) for c in curves)
+                x = np.array([c[0] for c in curves[0][:n]])
+                y = np.array([[v for _, v in c[:n]] for c in curves])
+                m, sd = y.mean(0), y.std(0)
+                ax.plot(x, m, label=f"{lab} ({len(curves)} seeds)", color=colors[lab])
+                ax.fill_between(x, m - sd, m + sd, alpha=0.15, color=colors[lab])
+            ax.set_xlabel("training episodes")
+            ax.set_ylabel(f"mean episode {ylabel}", fontsize=8)
+            ax.grid(alpha=0.3)
+        axes[0].legend(fontsize=8)
+        fig.suptitle(f"{env}: return vs episodes (mean ± std over seeds)")
         path = os.path.join(out, f"fig3_return_{env}.png")
         fig.tight_layout()
         fig.savefig(path, dpi=120)
@@ -272,7 +278,7 @@ def make_figures(data: dict, out: str) -> list[str]:
             ax.violinplot(vals, showextrema=False)
             zeros = [float((v == 0).mean()) for v in vals]
             for i, z in enumerate(zeros):
-                ax.text(i + 1, 1.02, f"{100 * z:.0f}%0", ha="center", fontsize=7)
+                ax.text(i + 1, 1.02, f"{100 * z:.0f}% zero", ha="center", fontsize=7)
             ax.set_xticks(range(1, len(pick) + 1), [str(e) for e in pick], fontsize=7, rotation=45)
             ax.set_title(lab, fontsize=9)
             ax.set_xlabel("episodes")
