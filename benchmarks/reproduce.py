@@ -170,7 +170,9 @@ def results_table(data: dict) -> list[dict]:
     for env, by_label in sorted(data.items()):
         finals = {}
         for label, runs in by_label.items():
-            finals[label] = [r["curve"][-1][1] for r in runs if r["curve"]]
+            # one greedy evaluation is a dozen episodes whose returns spread by ~40: average the
+            # last FINAL_EVALS evaluations of each run
+            finals[label] = [_tail_mean(r["curve"]) for r in runs if r["curve"]]
         best = max((_mean_std(v)[0] for v in finals.values() if _finite(v)), default=math.nan)
         for label in sorted(by_label, key=_label_order):
             runs = by_label[label]
@@ -185,13 +187,23 @@ def results_table(data: dict) -> list[dict]:
             last_stats = [r["stats"][-1]["stats"] for r in runs if r["stats"]]
             zero = _mean_std([_group_mean(st, "zero_fraction") for st in last_stats])[0]
             mass = _mean_std([_group_mean(st, "mass_on_relevant") for st in last_stats])[0]
+            train_m, train_s = _mean_std([_tail_mean(r["train_curve"]) for r in runs if r["train_curve"]])
             rows.append({
                 "env": env, "normalizer": label, "seeds": len(runs), "episodes": runs[0]["episodes"],
-                "final_return_mean": m, "final_return_std": s, "episodes_to_80pct": _mean_std(to80)[0],
+                "final_return_mean": m, "final_return_std": s, "final_train_return_mean": train_m,
+                "final_train_return_std": train_s, "episodes_to_80pct": _mean_std(to80)[0],
                 "episodes_to_80pct_reached": sum(1 for x in to80 if x == x), "zero_fraction": zero,
                 "mass_on_ground_truth": mass,
             })
     return rows
+
+
+FINAL_EVALS = 3
+
+
+def _tail_mean(curve, n=FINAL_EVALS):
+    tail = [v for _, v in curve[-n:]]
+    return sum(tail) / len(tail) if tail else math.nan
 
 
 def _fmt(x, digits=2):
@@ -200,14 +212,16 @@ def _fmt(x, digits=2):
 
 def write_table(rows: list[dict], out: str) -> str:
     lines = [
-        "| env | normalizer | seeds | episodes | final return (mean ± std) | episodes to 80% | exact-zero weights | attention on ground truth |",
-        "|---|---|---|---|---|---|---|---|",
+        f"| env | normalizer | seeds | episodes | final greedy return (last {FINAL_EVALS} evaluations, mean ± std over seeds) "
+        f"| final training return (last {FINAL_EVALS} log rows) | episodes to 80% | exact-zero weights | attention on ground truth |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         reached = f" ({r['episodes_to_80pct_reached']}/{r['seeds']} seeds)" if r["episodes_to_80pct_reached"] < r["seeds"] else ""
         lines.append(
             f"| {r['env']} | {r['normalizer']} | {r['seeds']} | {r['episodes']} | {_fmt(r['final_return_mean'])} ± "
-            f"{_fmt(r['final_return_std'])} | {_fmt(r['episodes_to_80pct'], 0)}{reached} | "
+            f"{_fmt(r['final_return_std'])} | {_fmt(r['final_train_return_mean'])} ± {_fmt(r['final_train_return_std'])} "
+            f"| {_fmt(r['episodes_to_80pct'], 0)}{reached} | "
             f"{_fmt(100 * r['zero_fraction'], 1)}% | {_fmt(r['mass_on_ground_truth'], 3)} |"
         )
     text = "\n".join(lines) + "\n"
