@@ -1,11 +1,13 @@
 """Atomic, verified checkpoints.
 
-A checkpoint is one ``torch.save`` file written next to its destination, flushed to disk and
-renamed over it, so a crash (even SIGKILL) leaves either the old file or the new one, never half
-of one. The previous good checkpoint is kept as ``<name>.prev`` when a new one replaces it. Each
-file carries a SHA-256 digest of its payload and a fingerprint of the configuration that produced
-it; :func:`load_checkpoint` refuses a truncated or corrupt file, or one from another configuration,
-with an error that says which.
+A checkpoint is two files: the payload, written by ``torch.save`` straight to disk (no in-memory
+copy, which matters for a replay buffer of several GB) under a name that carries its SHA-256
+digest, and a small JSON manifest at the checkpoint's path naming that file, its digest and a
+fingerprint of the configuration. The payload is complete and flushed before the manifest is
+atomically replaced, so a crash (even SIGKILL) leaves either the old checkpoint or the new one,
+never half of one. The previous manifest is kept as ``<name>.prev`` (with its payload); older
+payloads are deleted. :func:`load_checkpoint` refuses a truncated or corrupt checkpoint, or one
+from another configuration, with an error that says which.
 
 Example:
     >>> import tempfile, os, torch
@@ -18,7 +20,7 @@ Example:
 from __future__ import annotations
 
 import hashlib
-import io
+import json
 import os
 from typing import Any
 
@@ -26,7 +28,7 @@ import torch
 
 __all__ = ["CheckpointError", "save_checkpoint", "load_checkpoint", "config_fingerprint"]
 
-_MAGIC = "torchrl_sparse_attn.checkpoint.v1"
+_MAGIC = "torchrl_sparse_attn.checkpoint.v2"
 
 
 class CheckpointError(RuntimeError):
@@ -64,65 +66,101 @@ def atomic_write_bytes(path: str, data: bytes) -> None:
     _fsync_dir(directory)
 
 
+def _file_sha256(path: str) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 22), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _read_manifest(path: str) -> dict:
+    try:
+        with open(path, "rb") as f:
+            manifest = json.loads(f.read().decode())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise CheckpointError(f"checkpoint {path!r} is truncated or corrupt and cannot be read ({err})") from err
+    if not isinstance(manifest, dict) or manifest.get("magic") != _MAGIC:
+        raise CheckpointError(f"{path!r} is not a torchrl_sparse_attn checkpoint")
+    return manifest
+
+
 def save_checkpoint(path: str, payload: dict, *, fingerprint: str, keep_previous: bool = True) -> None:
     """Save ``payload`` atomically with its digest and the config fingerprint.
 
     Args:
-        path (str): destination file.
+        path (str): where the manifest goes; the payload goes beside it.
         payload (dict): anything ``torch.save`` can write.
 
     Keyword Args:
         fingerprint (str): identifies the configuration; :func:`load_checkpoint` checks it.
-        keep_previous (bool): move the file being replaced to ``<path>.prev``. Defaults to ``True``.
+        keep_previous (bool): keep the checkpoint being replaced as ``<path>.prev``. Defaults
+            to ``True``.
     """
-    buffer = io.BytesIO()
-    torch.save(payload, buffer)
-    body = buffer.getvalue()
-    envelope = io.BytesIO()
-    torch.save(
-        {"magic": _MAGIC, "fingerprint": fingerprint, "sha256": hashlib.sha256(body).hexdigest(), "body": body},
-        envelope,
-    )
+    directory = os.path.dirname(os.path.abspath(path))
+    base = os.path.basename(path)
+    os.makedirs(directory, exist_ok=True)
+    tmp = os.path.join(directory, f"{base}.data.tmp.{os.getpid()}")
+    with open(tmp, "wb") as f:
+        torch.save(payload, f)
+        f.flush()
+        os.fsync(f.fileno())
+    sha = _file_sha256(tmp)
+    data_name = f"{base}.{sha[:16]}.data"
+    os.replace(tmp, os.path.join(directory, data_name))
+    _fsync_dir(directory)
+    manifest = {"magic": _MAGIC, "fingerprint": fingerprint, "sha256": sha, "data": data_name}
+    prev = f"{path}.prev"
     if keep_previous and os.path.exists(path):
-        # Hard-link rather than rename: `path` must exist at every instant.
-        prev = f"{path}.prev"
-        tmp_prev = f"{prev}.tmp.{os.getpid()}"
         try:
-            os.link(path, tmp_prev)
-            os.replace(tmp_prev, prev)
-        except OSError:
             atomic_write_bytes(prev, open(path, "rb").read())
-    atomic_write_bytes(path, envelope.getvalue())
+        except OSError:
+            pass
+    atomic_write_bytes(path, json.dumps(manifest).encode())
+    # Payloads that neither the checkpoint nor its predecessor name are garbage now.
+    keep = {data_name}
+    for manifest_path in (prev,):
+        try:
+            keep.add(_read_manifest(manifest_path)["data"])
+        except CheckpointError:
+            pass
+    prefix = f"{base}."
+    for name in os.listdir(directory):
+        if name.startswith(prefix) and name.endswith(".data") and name not in keep:
+            try:
+                os.remove(os.path.join(directory, name))
+            except OSError:
+                pass
 
 
 def load_checkpoint(path: str, *, fingerprint: str | None = None, map_location: Any = "cpu") -> dict:
     """Load and verify a checkpoint written by :func:`save_checkpoint`.
 
     Args:
-        path (str): the checkpoint file.
+        path (str): the checkpoint's manifest (``checkpoint.pt`` or ``checkpoint.pt.prev``).
 
     Keyword Args:
         fingerprint (str, optional): the expected configuration fingerprint; ``None`` skips the check.
         map_location: forwarded to ``torch.load``. Defaults to ``"cpu"``.
 
     Raises:
-        CheckpointError: the file is missing, unreadable, truncated, corrupt, or was written by a
-            different configuration.
+        CheckpointError: the checkpoint is missing, unreadable, truncated, corrupt, or was
+            written by a different configuration.
     """
     if not os.path.isfile(path):
         raise CheckpointError(f"no checkpoint at {path!r}")
-    try:
-        envelope = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as err:  # torch raises several types for a damaged zip
-        raise CheckpointError(f"checkpoint {path!r} is truncated or corrupt and cannot be read ({err})") from err
-    if not isinstance(envelope, dict) or envelope.get("magic") != _MAGIC:
-        raise CheckpointError(f"{path!r} is not a torchrl_sparse_attn checkpoint")
-    body = envelope["body"]
-    if hashlib.sha256(body).hexdigest() != envelope["sha256"]:
+    manifest = _read_manifest(path)
+    data = os.path.join(os.path.dirname(os.path.abspath(path)), manifest["data"])
+    if not os.path.isfile(data):
+        raise CheckpointError(f"checkpoint {path!r} is corrupt: its payload {manifest['data']!r} is missing")
+    if _file_sha256(data) != manifest["sha256"]:
         raise CheckpointError(f"checkpoint {path!r} is corrupt: its payload does not match its SHA-256 digest")
-    if fingerprint is not None and envelope["fingerprint"] != fingerprint:
+    if fingerprint is not None and manifest["fingerprint"] != fingerprint:
         raise CheckpointError(
             f"checkpoint {path!r} was written by a different configuration (fingerprint "
-            f"{envelope['fingerprint']}, this run {fingerprint}); resume with the same config or start a new run"
+            f"{manifest['fingerprint']}, this run {fingerprint}); resume with the same config or start a new run"
         )
-    return torch.load(io.BytesIO(body), map_location=map_location, weights_only=False)
+    try:
+        return torch.load(data, map_location=map_location, weights_only=False)
+    except Exception as err:  # torch raises several types for a damaged zip
+        raise CheckpointError(f"checkpoint {path!r} is truncated or corrupt and cannot be read ({err})") from err
