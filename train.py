@@ -12,6 +12,7 @@ TorchRL logger files, ``attention/``, ``checkpoint.pt`` and ``final_model.pt``.
 """
 from __future__ import annotations
 
+import gc
 import io
 import os
 import sys
@@ -171,6 +172,9 @@ def main(cfg: DictConfig) -> float:
 
         atomic_write_bytes(os.path.join(out_dir, "config.yaml"), OmegaConf.to_yaml(cfg, resolve=True).encode())
     row = run(cfg, out_dir).last_row
+    # Under a multirun every job runs in this process: free this job's replay buffer (GBs for
+    # CTC at MAAC's 10^6 transitions) before the next job allocates its own.
+    gc.collect()
     return float(row.get("eval_greedy_return", float("nan")))
 
 
