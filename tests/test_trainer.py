@@ -119,3 +119,24 @@ def test_an_env_whose_episodes_do_not_match_the_schedule_is_refused():
     trainer, _, _ = _trainer(env)  # the schedule says 25 steps per episode
     with pytest.raises(RuntimeError, match="episode_length=25"):
         trainer.train()
+
+
+def test_checkpoints_hold_only_the_filled_part_of_the_buffer_and_restore_it(tmp_path):
+    from torchrl_sparse_attn.checkpoint import load_checkpoint
+
+    env = make_torchrl_env("rover_tower", num_envs=2, backend="vectorized", seed=0)
+    trainer, _, _ = _trainer(env, out_dir=str(tmp_path))
+    data = env.rollout(25, break_when_any_done=False).reshape(-1)
+    trainer.replay_buffer.extend(data.select(*trainer._stored_keys()))
+    trainer.save()
+    saved = load_checkpoint(str(tmp_path / "checkpoint.pt"))["replay_buffer"]["_storage"]
+    assert saved["_capacity"] == 1000
+    assert saved["_storage"]["rover.observation"].shape[0] == 50
+    fresh, _, _ = _trainer(make_torchrl_env("rover_tower", num_envs=2, backend="vectorized", seed=0))
+    fresh.resume(str(tmp_path))
+    assert len(fresh.replay_buffer) == 50
+    stored = fresh.replay_buffer.storage[:50]
+    assert torch.equal(stored["rover", "observation"], data["rover", "observation"])
+    # the restored storage has its full capacity again: it can keep filling up
+    fresh.replay_buffer.extend(data.select(*trainer._stored_keys()))
+    assert len(fresh.replay_buffer) == 100

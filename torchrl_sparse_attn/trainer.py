@@ -23,7 +23,7 @@ import os
 import random
 import time
 import warnings
-from collections import deque
+from collections import OrderedDict, deque
 from dataclasses import asdict, dataclass
 from typing import Any, Callable, Iterable, Mapping, Sequence
 
@@ -496,7 +496,7 @@ class MAACTrainer:
             "recent": list(self._recent),
         }
         if self.checkpoint_buffer:
-            state["replay_buffer"] = self.replay_buffer.state_dict()
+            state["replay_buffer"] = _trim_buffer_state(self.replay_buffer.state_dict())
         if self._env_rng_state is not None:
             state["env_rng"] = self._env_rng_state(self.env)
         return state
@@ -514,7 +514,7 @@ class MAACTrainer:
         self._recent.clear()
         self._recent.extend(state.get("recent", []))
         if "replay_buffer" in state:
-            self.replay_buffer.load_state_dict(state["replay_buffer"])
+            self.replay_buffer.load_state_dict(_pad_buffer_state(state["replay_buffer"]))
         self._resume_rng = state["rng"]
         self._resume_env_rng = state.get("env_rng")
 
@@ -657,6 +657,53 @@ class MAACTrainer:
                     self._episode_returns[g].append(ret)
                 self._running_return[g][done] = 0.0
         return done
+
+
+def _map_storage_tensors(storage_state: dict, fn) -> dict:
+    out = OrderedDict()
+    for k, v in storage_state.items():
+        out[k] = _map_storage_tensors(v, fn) if isinstance(v, Mapping) else fn(v) if isinstance(v, torch.Tensor) else v
+    # A TensorDict state dict keeps the batch sizes in `_metadata`, as nn.Module state dicts do.
+    if hasattr(storage_state, "_metadata"):
+        out._metadata = storage_state._metadata
+    return out
+
+
+def _trim_buffer_state(state: dict) -> dict:
+    """Keep only the filled rows of a lazily allocated storage (it is preallocated to capacity)."""
+    storage = state.get("_storage", {})
+    inner = storage.get("_storage") if isinstance(storage, Mapping) else None
+    if not isinstance(inner, Mapping) or not storage.get("initialized"):
+        return state
+    filled = int(storage["_len"])
+    capacity = None
+
+    def trim(t: torch.Tensor) -> torch.Tensor:
+        nonlocal capacity
+        capacity = t.shape[0]
+        return t[:filled].clone()
+
+    trimmed = _map_storage_tensors(inner, trim)
+    if capacity is None or filled >= capacity:
+        return state
+    return {**state, "_storage": {**storage, "_storage": trimmed, "_capacity": capacity}}
+
+
+def _pad_buffer_state(state: dict) -> dict:
+    """Undo :func:`_trim_buffer_state`: rows past the filled ones come back as zeros."""
+    storage = state.get("_storage", {})
+    if not isinstance(storage, Mapping) or "_capacity" not in storage:
+        return state
+    capacity = storage["_capacity"]
+
+    def pad(t: torch.Tensor) -> torch.Tensor:
+        full = torch.zeros((capacity, *t.shape[1:]), dtype=t.dtype, device=t.device)
+        full[: t.shape[0]] = t
+        return full
+
+    padded = {k: v for k, v in storage.items() if k != "_capacity"}
+    padded["_storage"] = _map_storage_tensors(storage["_storage"], pad)
+    return {**state, "_storage": padded}
 
 
 def _flat_scalars(meta: Any) -> dict[str, float]:
