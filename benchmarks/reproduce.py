@@ -232,6 +232,29 @@ def write_table(rows: list[dict], out: str) -> str:
     return text
 
 
+def _plot_band(ax, curves: list, label: str, color) -> None:
+    """Mean ± std over seeds of ``[(episodes, value), ...]`` curves, cut to the shortest."""
+    import numpy as np
+
+    if not curves:
+        return
+    n = min(len(c) for c in curves)
+    x = np.array([e for e, _ in curves[0][:n]])
+    y = np.array([[v for _, v in c[:n]] for c in curves])
+    m, sd = y.mean(0), y.std(0)
+    ax.plot(x, m, label=label, color=color)
+    ax.fill_between(x, m - sd, m + sd, alpha=0.15, color=color)
+
+
+def _save_figure(fig, path: str, dpi: int) -> str:
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+    return path
+
+
 def make_figures(data: dict, out: str) -> list[str]:
     import matplotlib
 
@@ -255,24 +278,13 @@ def make_figures(data: dict, out: str) -> list[str]:
         ):
             for lab in labels:
                 curves = [r[field] for r in by_label[lab] if r[field]]
-                if not curves:
-                    continue
-                n = min(len(c) for c in curves)
-                x = np.array([c[0] for c in curves[0][:n]])
-                y = np.array([[v for _, v in c[:n]] for c in curves])
-                m, sd = y.mean(0), y.std(0)
-                ax.plot(x, m, label=f"{lab} ({len(curves)} seeds)", color=colors[lab])
-                ax.fill_between(x, m - sd, m + sd, alpha=0.15, color=colors[lab])
+                _plot_band(ax, curves, f"{lab} ({len(curves)} seeds)", colors[lab])
             ax.set_xlabel("training episodes")
             ax.set_ylabel(f"mean episode {ylabel}", fontsize=8)
             ax.grid(alpha=0.3)
         axes[0].legend(fontsize=8)
         fig.suptitle(f"{env}: return vs episodes (mean ± std over seeds)")
-        path = os.path.join(out, f"fig3_return_{env}.png")
-        fig.tight_layout()
-        fig.savefig(path, dpi=120)
-        plt.close(fig)
-        written.append(path)
+        written.append(_save_figure(fig, os.path.join(out, f"fig3_return_{env}.png"), dpi=120))
 
         # Fig. 2: distribution of agent 0's attention weights over training
         fig, axes = plt.subplots(1, len(labels), figsize=(4 * len(labels), 3.8), squeeze=False, sharey=True)
@@ -299,37 +311,21 @@ def make_figures(data: dict, out: str) -> list[str]:
             ax.set_ylim(-0.02, 1.08)
         axes[0][0].set_ylabel("agent 0's attention weights")
         fig.suptitle(f"{env}: distribution of agent 0's attention weights over training (label: share of exact zeros)", fontsize=9)
-        path = os.path.join(out, f"fig2_attention_distribution_{env}.png")
-        fig.tight_layout()
-        fig.savefig(path, dpi=120)
-        plt.close(fig)
-        written.append(path)
+        written.append(_save_figure(fig, os.path.join(out, f"fig2_attention_distribution_{env}.png"), dpi=120))
 
         # attention on ground truth vs training
         if any("mass_on_relevant" in st for r in by_label[labels[0]] for s in r["stats"] for st in s["stats"].values()):
             fig, ax = plt.subplots(figsize=(7, 4.5))
             for lab in labels:
-                series = []
-                for r in by_label[lab]:
-                    series.append([(s["episodes"], _group_mean(s["stats"], "mass_on_relevant")) for s in r["stats"]])
-                series = [s for s in series if s]
-                if not series:
-                    continue
-                n = min(len(s) for s in series)
-                x = np.array([e for e, _ in series[0][:n]])
-                y = np.array([[v for _, v in s[:n]] for s in series])
-                ax.plot(x, y.mean(0), label=lab, color=colors[lab])
-                ax.fill_between(x, y.mean(0) - y.std(0), y.mean(0) + y.std(0), alpha=0.2, color=colors[lab])
+                series = [[(s["episodes"], _group_mean(s["stats"], "mass_on_relevant")) for s in r["stats"]]
+                          for r in by_label[lab]]
+                _plot_band(ax, [s for s in series if s], lab, colors[lab])
             ax.set_xlabel("training episodes")
             ax.set_ylabel("attention mass on ground-truth agents")
             ax.set_title(f"{env}: attention on the relevant agents over training")
             ax.legend(fontsize=8)
             ax.grid(alpha=0.3)
-            path = os.path.join(out, f"attention_on_ground_truth_{env}.png")
-            fig.tight_layout()
-            fig.savefig(path, dpi=120)
-            plt.close(fig)
-            written.append(path)
+            written.append(_save_figure(fig, os.path.join(out, f"attention_on_ground_truth_{env}.png"), dpi=120))
 
         # Fig. 4: per-head heatmaps at the end of training (first seed), next to ground truth
         last = {lab: by_label[lab][0]["snapshots"][-1] for lab in labels if by_label[lab][0]["snapshots"]}
@@ -356,11 +352,7 @@ def make_figures(data: dict, out: str) -> list[str]:
                 row[heads].set_yticks([])
                 row[0].set_ylabel(lab, fontsize=8)
             fig.suptitle(f"{env}: attention (row attends to column) at the end of training", fontsize=9)
-            path = os.path.join(out, f"fig4_heatmaps_{env}.png")
-            fig.tight_layout()
-            fig.savefig(path, dpi=110)
-            plt.close(fig)
-            written.append(path)
+            written.append(_save_figure(fig, os.path.join(out, f"fig4_heatmaps_{env}.png"), dpi=110))
     return written
 
 

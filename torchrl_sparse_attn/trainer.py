@@ -29,15 +29,15 @@ from typing import Any, Callable, Iterable, Mapping, Sequence
 
 import numpy as np
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, RandomSampler, TensorDictReplayBuffer
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives import SoftUpdate
 
-from .checkpoint import CheckpointError, atomic_write_bytes, load_checkpoint, save_checkpoint
-from .metrics import attention_statistics
+from .checkpoint import atomic_write_bytes, load_checkpoint, save_checkpoint
+from .analysis import snapshot_statistics
 from .replay import make_standardized_replay_buffer
 
 __all__ = ["MAACSchedule", "MAACOptimConfig", "MAACTrainer", "clip_grad_norm_per_agent"]
@@ -387,17 +387,17 @@ class MAACTrainer:
     def _save_attention(self) -> dict[str, float]:
         snap = self.attention_snapshot()
         stats = {}
-        offset = 0
-        for g in self.groups:
-            n = self.n_agents[g]
-            if g in snap:
-                s = attention_statistics(snap[g], self_index=torch.arange(offset, offset + n))
+        has_attention = all(g in snap for g in self.groups)
+        if has_attention:
+            per_group = snapshot_statistics(
+                {"groups": self.groups, "n_agents": self.n_agents, "attention": {g: snap[g] for g in self.groups}}
+            )
+            for g, s in per_group.items():
                 for key in ("entropy", "support", "zero_fraction"):
                     for h, v in enumerate(s[key].tolist()):
                         stats[f"attn_{key}/{g}/head{h}"] = v
                     stats[f"attn_{key}/{g}"] = float(s[key].mean())
-            offset += n
-        if self.out_dir is not None and len(snap) > 1:
+        if self.out_dir is not None and has_attention:
             path = os.path.join(self.out_dir, "attention", f"episode_{self.counters['episodes']:07d}.pt")
             # float32: float16 would flush tiny softmax weights to 0 and fake sparsity
             payload = {g: snap[g].float() for g in self.groups if g in snap}
