@@ -10,6 +10,7 @@ This script only composes library pieces: the environment (``envs``), the critic
 schedule. Outputs go to Hydra's run directory: ``config.yaml`` (resolved), ``metrics.csv``,
 TorchRL logger files, ``attention/``, ``checkpoint.pt`` and ``final_model.pt``.
 """
+
 from __future__ import annotations
 
 import gc
@@ -31,7 +32,9 @@ def _threads(cfg: DictConfig) -> int:
     """Torch threads for this job: explicit, or the cores shared by the jobs running at once."""
     if cfg.num_threads:
         return int(cfg.num_threads)
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    cores = (
+        len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    )
     jobs = 1
     try:
         from hydra.core.hydra_config import HydraConfig
@@ -65,13 +68,21 @@ def run(cfg: DictConfig, out_dir: str):
     env_kwargs = dict(cfg.env.options)
     env_kwargs["max_cycles"] = cfg.env.episode_length
     env = make_torchrl_env(
-        cfg.env.name.value, num_envs=cfg.env.num_envs, backend=cfg.env.backend.value, seed=cfg.seed, **env_kwargs
+        cfg.env.name.value,
+        num_envs=cfg.env.num_envs,
+        backend=cfg.env.backend.value,
+        seed=cfg.seed,
+        **env_kwargs,
     )
     # Evaluation always uses the vectorized backend: identical dynamics, no effect on training
     # streams; its tensors live on the learner's device since env.rollout moves nothing.
     eval_env = make_torchrl_env(
-        cfg.env.name.value, num_envs=cfg.experiment.eval_episodes, backend="vectorized",
-        seed=cfg.seed + 100_003, device=cfg.device, **env_kwargs,
+        cfg.env.name.value,
+        num_envs=cfg.experiment.eval_episodes,
+        backend="vectorized",
+        seed=cfg.seed + 100_003,
+        device=cfg.device,
+        **env_kwargs,
     )
     a = cfg.algo
     critic = SparseAttentionCritic.from_env(
@@ -85,35 +96,66 @@ def run(cfg: DictConfig, out_dir: str):
         return_attention=True,
     ).to(cfg.device)
     actor = make_maac_actor(
-        env, hidden_dim=a.policy_hidden_dim, share_params=a.share_policy_params, input_norm=a.input_norm
+        env,
+        hidden_dim=a.policy_hidden_dim,
+        share_params=a.share_policy_params,
+        input_norm=a.input_norm,
     ).to(cfg.device)
-    loss = MAACLoss(actor, critic, alpha=a.alpha, attention_reg=a.attention_reg, policy_logit_reg=a.policy_logit_reg)
+    loss = MAACLoss(
+        actor,
+        critic,
+        alpha=a.alpha,
+        attention_reg=a.attention_reg,
+        policy_logit_reg=a.policy_logit_reg,
+    )
     loss.make_value_estimator(gamma=a.discount)
 
     schedule = MAACSchedule(
-        episodes=cfg.experiment.episodes, episode_length=cfg.env.episode_length, num_envs=cfg.env.num_envs,
-        steps_per_update=a.steps_per_update, num_updates=a.num_updates, batch_size=a.batch_size,
+        episodes=cfg.experiment.episodes,
+        episode_length=cfg.env.episode_length,
+        num_envs=cfg.env.num_envs,
+        steps_per_update=a.steps_per_update,
+        num_updates=a.num_updates,
+        batch_size=a.batch_size,
     )
     optim = MAACOptimConfig(
-        policy_lr=a.policy_lr, critic_lr=a.critic_lr, critic_weight_decay=a.critic_weight_decay,
-        critic_grad_clip_per_agent=a.critic_grad_clip_per_agent, policy_grad_clip=a.policy_grad_clip,
-        scale_shared_grads=a.scale_shared_grads, tau=a.tau,
+        policy_lr=a.policy_lr,
+        critic_lr=a.critic_lr,
+        critic_weight_decay=a.critic_weight_decay,
+        critic_grad_clip_per_agent=a.critic_grad_clip_per_agent,
+        policy_grad_clip=a.policy_grad_clip,
+        scale_shared_grads=a.scale_shared_grads,
+        tau=a.tau,
     )
     loggers = _make_loggers(cfg, out_dir)
     # Everything but where to resume from and how to display progress defines the run.
-    identity = OmegaConf.masked_copy(cfg, [k for k in cfg.keys() if k not in ("resume", "progress", "loggers")])
+    identity = OmegaConf.masked_copy(
+        cfg, [k for k in cfg.keys() if k not in ("resume", "progress", "loggers")]
+    )
     trainer = MAACTrainer(
-        env, actor, critic, loss, schedule,
-        optim=optim, buffer_size=a.buffer_size, standardize_rewards=a.standardize_rewards,
-        eval_env=eval_env, eval_every_episodes=cfg.experiment.eval_every_episodes,
+        env,
+        actor,
+        critic,
+        loss,
+        schedule,
+        optim=optim,
+        buffer_size=a.buffer_size,
+        standardize_rewards=a.standardize_rewards,
+        eval_env=eval_env,
+        eval_every_episodes=cfg.experiment.eval_every_episodes,
         log_every_episodes=cfg.experiment.log_every_episodes,
         checkpoint_every_updates=cfg.experiment.checkpoint_every_updates,
         attention_every_episodes=cfg.experiment.attention_every_episodes,
         attention_samples=cfg.experiment.attention_samples,
         checkpoint_buffer=cfg.experiment.checkpoint_buffer,
-        out_dir=out_dir, loggers=loggers, report_group=cfg.env.report_group, seed=cfg.seed,
-        device=cfg.device, fingerprint=config_fingerprint(OmegaConf.to_yaml(identity)),
-        env_rng_state=env_rng_state, set_env_rng_state=set_env_rng_state,
+        out_dir=out_dir,
+        loggers=loggers,
+        report_group=cfg.env.report_group,
+        seed=cfg.seed,
+        device=cfg.device,
+        fingerprint=config_fingerprint(OmegaConf.to_yaml(identity)),
+        env_rng_state=env_rng_state,
+        set_env_rng_state=set_env_rng_state,
         progress=cfg.progress and sys.stderr.isatty(),
     )
     if cfg.resume:
@@ -121,14 +163,20 @@ def run(cfg: DictConfig, out_dir: str):
     row = trainer.train()
     final = io.BytesIO()
     torch.save(
-        {"actor": actor.state_dict(), "critic": critic.state_dict(), "config": OmegaConf.to_container(cfg, resolve=True)},
+        {
+            "actor": actor.state_dict(),
+            "critic": critic.state_dict(),
+            "config": OmegaConf.to_container(cfg, resolve=True),
+        },
         final,
     )
     atomic_write_bytes(os.path.join(out_dir, "final_model.pt"), final.getvalue())
     # the collector closed the training env when it shut down
     eval_env.close()
     summary = ", ".join(
-        f"{k}={row[k]:.3f}" for k in ("train_return", "eval_greedy_return", "eval_sampled_return") if k in row
+        f"{k}={row[k]:.3f}"
+        for k in ("train_return", "eval_greedy_return", "eval_sampled_return")
+        if k in row
     )
     c = trainer.counters
     print(
@@ -149,13 +197,19 @@ def _make_loggers(cfg: DictConfig, out_dir: str) -> list:
             try:
                 import wandb  # noqa: F401
             except ImportError as err:
-                raise ValueError("loggers contains 'wandb' but the wandb package is not installed") from err
+                raise ValueError(
+                    "loggers contains 'wandb' but the wandb package is not installed"
+                ) from err
         if name == "tensorboard":
             try:
                 import tensorboard  # noqa: F401
             except ImportError as err:
-                raise ValueError("loggers contains 'tensorboard' but tensorboard is not installed") from err
-        loggers.append(get_logger(name, logger_name=os.path.join(out_dir, "logs"), experiment_name=name))
+                raise ValueError(
+                    "loggers contains 'tensorboard' but tensorboard is not installed"
+                ) from err
+        loggers.append(
+            get_logger(name, logger_name=os.path.join(out_dir, "logs"), experiment_name=name)
+        )
     return loggers
 
 
@@ -170,7 +224,9 @@ def main(cfg: DictConfig) -> float:
     if not cfg.resume:
         from torchrl_sparse_attn.checkpoint import atomic_write_bytes
 
-        atomic_write_bytes(os.path.join(out_dir, "config.yaml"), OmegaConf.to_yaml(cfg, resolve=True).encode())
+        atomic_write_bytes(
+            os.path.join(out_dir, "config.yaml"), OmegaConf.to_yaml(cfg, resolve=True).encode()
+        )
     row = run(cfg, out_dir).last_row
     # Under a multirun every job runs in this process: free this job's replay buffer (GBs for
     # CTC at MAAC's 10^6 transitions) before the next job allocates its own.

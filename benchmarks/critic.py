@@ -15,6 +15,7 @@ Run from the repository root (a script, not ``python -m``: torchrl ships a top-l
 
 Writes ``benchmarks/results/critic.json`` and ``benchmarks/results/critic.md``.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -35,9 +36,9 @@ import torch  # noqa: E402
 import torchrl  # noqa: E402
 
 from torchrl_sparse_attn.critic import (  # noqa: E402
-    _ReferenceLoopAttentionCritic,
     AttentionCriticGroupSpec,
     SparseAttentionCritic,
+    _ReferenceLoopAttentionCritic,
 )
 
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -294,7 +295,7 @@ grows faster than the matmul work (each agent stacks the other N − 1 keys and 
 head), so the gap widens with more agents and with smaller batches, and would on an
 accelerator, where the loop's many small kernels dominate.
 """
-    why_sparse = f"""
+    why_sparse = """
 γ-sparsemax costs more than softmax where the attention rows are long: the normalizer runs
 on `[batch, heads, N, N]`, and its iterative threshold search makes several passes over that
 tensor against softmax's one, which shows once N is large enough for the attention to be a
@@ -316,12 +317,12 @@ for all three (×3 for forward+backward).
 
 {table}
 
-- Machine: {info['cpu']}, {info['logical_cpus']} logical CPUs (a shared 2-core VM), Python
-  {info['python']}, torch {info['torch']}, torchrl {info['torchrl']}, commit {info['git_commit']},
-  {info['date']}; load average at the end {load_end} (1, 5, 15 min).
-- Command: `{info['command']}`
+- Machine: {info["cpu"]}, {info["logical_cpus"]} logical CPUs (a shared 2-core VM), Python
+  {info["python"]}, torch {info["torch"]}, torchrl {info["torchrl"]}, commit {info["git_commit"]},
+  {info["date"]}; load average at the end {load_end} (1, 5, 15 min).
+- Command: `{info["command"]}`
 - **Timings are noisy**: this is a shared 2-core VM and other jobs ran beside this one (the
-  load averages above, {info['load_average_start']:.1f} at the start), so single numbers can be
+  load averages above, {info["load_average_start"]:.1f} at the start), so single numbers can be
   off by tens of percent (compare the GFLOP/s columns across rows); the paired ratios are
   steadier than the absolute times, but differences of ~10% are within the noise. To be rerun
   on a quiet machine.

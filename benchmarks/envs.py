@@ -10,6 +10,7 @@ name would shadow the ``envs`` package if its folder led ``sys.path``)::
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/envs.py
 """
+
 from __future__ import annotations
 
 import argparse
@@ -85,14 +86,42 @@ def configurations(scale: float) -> list[dict]:
     out = []
     for name in NAMES:
         ctc_like = name != "rover_tower"
-        out.append(dict(name=name, kind="raw ParallelEnv", backend=None, num_envs=1,
-                        steps=int((3000 if ctc_like else 8000) * scale)))
-        out.append(dict(name=name, kind="pettingzoo x12", backend="pettingzoo", num_envs=12,
-                        steps=int((40 if ctc_like else 80) * scale)))
-        out.append(dict(name=name, kind="vectorized x12", backend="vectorized", num_envs=12,
-                        steps=int((1000 if ctc_like else 2000) * scale)))
-        out.append(dict(name=name, kind="vectorized x1024", backend="vectorized", num_envs=1024,
-                        steps=int((40 if ctc_like else 150) * scale)))
+        out.append(
+            dict(
+                name=name,
+                kind="raw ParallelEnv",
+                backend=None,
+                num_envs=1,
+                steps=int((3000 if ctc_like else 8000) * scale),
+            )
+        )
+        out.append(
+            dict(
+                name=name,
+                kind="pettingzoo x12",
+                backend="pettingzoo",
+                num_envs=12,
+                steps=int((40 if ctc_like else 80) * scale),
+            )
+        )
+        out.append(
+            dict(
+                name=name,
+                kind="vectorized x12",
+                backend="vectorized",
+                num_envs=12,
+                steps=int((1000 if ctc_like else 2000) * scale),
+            )
+        )
+        out.append(
+            dict(
+                name=name,
+                kind="vectorized x1024",
+                backend="vectorized",
+                num_envs=1024,
+                steps=int((40 if ctc_like else 150) * scale),
+            )
+        )
     for c in out:
         c["steps"] = max(c["steps"], 5)
     return out
@@ -133,19 +162,27 @@ def run(repeats: int, scale: float, names: tuple[str, ...]) -> dict:
             if cfg["backend"] is None:
                 wall, cpu = bench_raw(cfg["name"], cfg["steps"], seed=r)
             else:
-                wall, cpu = bench_torchrl(cfg["name"], cfg["backend"], cfg["num_envs"],
-                                          cfg["steps"], seed=r)
+                wall, cpu = bench_torchrl(
+                    cfg["name"], cfg["backend"], cfg["num_envs"], cfg["steps"], seed=r
+                )
             samples.append(wall)
             cpu_samples.append(cpu)
-        row = dict(cfg, samples=[round(s, 1) for s in samples],
-                   median=round(statistics.median(samples), 1),
-                   min=round(min(samples), 1), max=round(max(samples), 1),
-                   cpu_samples=[round(s, 1) for s in cpu_samples],
-                   cpu_median=round(statistics.median(cpu_samples), 1))
+        row = dict(
+            cfg,
+            samples=[round(s, 1) for s in samples],
+            median=round(statistics.median(samples), 1),
+            min=round(min(samples), 1),
+            max=round(max(samples), 1),
+            cpu_samples=[round(s, 1) for s in cpu_samples],
+            cpu_median=round(statistics.median(cpu_samples), 1),
+        )
         rows.append(row)
-        print(f"{row['name']:<28} {row['kind']:<18} {row['median']:>12,.0f} steps/s "
-              f"(min {row['min']:,.0f}, max {row['max']:,.0f}; per CPU-second "
-              f"{row['cpu_median']:,.0f})", flush=True)
+        print(
+            f"{row['name']:<28} {row['kind']:<18} {row['median']:>12,.0f} steps/s "
+            f"(min {row['min']:,.0f}, max {row['max']:,.0f}; per CPU-second "
+            f"{row['cpu_median']:,.0f})",
+            flush=True,
+        )
     return {"rows": rows, "goals": goals(rows)}
 
 
@@ -164,15 +201,21 @@ def goals(rows) -> dict:
         ratio = raw_ctc / ORIGINAL["treasure_collection"]
         cpu = _median(rows, "treasure_collection", "raw ParallelEnv", "cpu_median")
         out["raw ParallelEnv >= 5x original on CTC"] = {
-            "ratio": round(ratio, 2), "cpu_ratio": round(cpu / ORIGINAL["treasure_collection"], 2),
-            "met": ratio >= 5}
+            "ratio": round(ratio, 2),
+            "cpu_ratio": round(cpu / ORIGINAL["treasure_collection"], 2),
+            "met": ratio >= 5,
+        }
     for name in NAMES:
         vec, pz = _median(rows, name, "vectorized x12"), _median(rows, name, "pettingzoo x12")
         if vec is not None and pz is not None:
-            cpu = (_median(rows, name, "vectorized x12", "cpu_median")
-                   / _median(rows, name, "pettingzoo x12", "cpu_median"))
+            cpu = _median(rows, name, "vectorized x12", "cpu_median") / _median(
+                rows, name, "pettingzoo x12", "cpu_median"
+            )
             out[f"vectorized x12 >= 20x pettingzoo x12 ({name})"] = {
-                "ratio": round(vec / pz, 1), "cpu_ratio": round(cpu, 1), "met": vec / pz >= 20}
+                "ratio": round(vec / pz, 1),
+                "cpu_ratio": round(cpu, 1),
+                "met": vec / pz >= 20,
+            }
     return out
 
 
@@ -200,8 +243,9 @@ def markdown(result: dict) -> str:
         cells = []
         for kind in kinds:
             r = next((r for r in rows if r["name"] == name and r["kind"] == kind), None)
-            cells.append("-" if r is None
-                         else f"{r['median']:,.0f} ({r['min']:,.0f}-{r['max']:,.0f})")
+            cells.append(
+                "-" if r is None else f"{r['median']:,.0f} ({r['min']:,.0f}-{r['max']:,.0f})"
+            )
         orig = ORIGINAL.get(name)
         cells.append(f"~{orig:,.0f}" if orig else "n/a")
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
@@ -221,8 +265,11 @@ def markdown(result: dict) -> str:
             r = next((r for r in rows if r["name"] == name and r["kind"] == kind), None)
             cells.append("-" if r is None else f"{r['cpu_median']:,.0f}")
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
-    lines += ["", "| goal | ratio (wall) | ratio (CPU time) | met (wall) |",
-              "|---|---:|---:|:---:|"]
+    lines += [
+        "",
+        "| goal | ratio (wall) | ratio (CPU time) | met (wall) |",
+        "|---|---:|---:|:---:|",
+    ]
     for goal, g in result["goals"].items():
         met = "yes" if g["met"] else "no"
         lines.append(f"| {goal} | {g['ratio']}x | {g['cpu_ratio']}x | {met} |")
@@ -246,25 +293,40 @@ def main(argv=None) -> int:
     """
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--scale", type=float, default=1.0,
-                        help="multiply every run's step count (1.0: about a second per run)")
+    parser.add_argument(
+        "--scale",
+        type=float,
+        default=1.0,
+        help="multiply every run's step count (1.0: about a second per run)",
+    )
     parser.add_argument("--envs", nargs="+", default=list(NAMES), choices=NAMES)
     parser.add_argument("--out", default=str(REPO / "benchmarks" / "results"))
-    parser.add_argument("--note", default="The CPU was shared with other jobs during this run "
-                        "(see the load average); rerun on an idle machine for final numbers.")
+    parser.add_argument(
+        "--note",
+        default="The CPU was shared with other jobs during this run "
+        "(see the load average); rerun on an idle machine for final numbers.",
+    )
     parser.add_argument("--no-write", action="store_true")
     args = parser.parse_args(argv)
     if args.repeats < 1 or args.scale <= 0:
         parser.error("--repeats must be >= 1 and --scale > 0")
     torch.set_num_threads(1)
     command = "OMP_NUM_THREADS=1 .venv/bin/python benchmarks/envs.py " + " ".join(
-        sys.argv[1:] if argv is None else argv)
+        sys.argv[1:] if argv is None else argv
+    )
     load_before = load_average()
     result = run(args.repeats, args.scale, tuple(args.envs))
-    result.update(machine=machine(), repeats=args.repeats, scale=args.scale,
-                  command=command.strip(), load_before=load_before, load_after=load_average(),
-                  note=args.note, date=time.strftime("%Y-%m-%d %H:%M:%S %Z"),
-                  original_maac_steps_per_s=ORIGINAL)
+    result.update(
+        machine=machine(),
+        repeats=args.repeats,
+        scale=args.scale,
+        command=command.strip(),
+        load_before=load_before,
+        load_after=load_average(),
+        note=args.note,
+        date=time.strftime("%Y-%m-%d %H:%M:%S %Z"),
+        original_maac_steps_per_s=ORIGINAL,
+    )
     for goal, g in result["goals"].items():
         print(f"{goal}: {g['ratio']}x -> {'met' if g['met'] else 'MISSED'}")
     if not args.no_write:

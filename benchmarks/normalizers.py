@@ -17,6 +17,7 @@ package of that name)::
 If the ``entmax`` package (Peters et al.) happens to be installed, its sparsemax and entmax15
 are timed too; it is not a dependency.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -83,11 +84,13 @@ def _bench_shape(methods, n_agents: int, reps: int, warmup: int, seed: int):
         def run():
             with torch.no_grad():
                 fn(z)
+
         return run
 
     def forward_backward(fn):
         def run():
             torch.autograd.grad(fn(zg), zg, upstream)
+
         return run
 
     jobs = {}
@@ -173,8 +176,12 @@ def main(argv=None) -> int:
     parser.add_argument("--reps", type=int, default=None, help="repetitions per configuration")
     parser.add_argument("--agents", type=int, nargs="+", default=[8, 32], help="values of N")
     parser.add_argument("--threads", type=int, nargs="+", default=[1, 2])
-    parser.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results",
-                        help="directory for normalizers.json and normalizers.md")
+    parser.add_argument(
+        "--out",
+        type=Path,
+        default=REPO / "benchmarks" / "results",
+        help="directory for normalizers.json and normalizers.md",
+    )
     parser.add_argument("--note", default="", help="free text recorded with the results")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
@@ -184,8 +191,9 @@ def main(argv=None) -> int:
     methods, entmax_version = _methods()
     load_before = os.getloadavg()  # other processes on the machine skew every number
     rows_out, goal = [], []
-    header = (f"{'thr':>3} {'N':>3} {'method':<24} {'fwd ms':>9} {'ratio':>6} "
-              f"{'f+b ms':>9} {'ratio':>6}")
+    header = (
+        f"{'thr':>3} {'N':>3} {'method':<24} {'fwd ms':>9} {'ratio':>6} {'f+b ms':>9} {'ratio':>6}"
+    )
     print(header)
     print("-" * len(header))
     for threads in args.threads:
@@ -197,19 +205,36 @@ def main(argv=None) -> int:
             for name in methods:
                 f, fb = medians[(name, "fwd")], medians[(name, "fwd+bwd")]
                 row = {
-                    "threads": threads, "N": n, "rows": rows, "K": k, "method": name,
-                    "fwd_ms": f * 1e3, "fwd_ratio": f / base_f,
-                    "fwd_bwd_ms": fb * 1e3, "fwd_bwd_ratio": fb / base_fb,
+                    "threads": threads,
+                    "N": n,
+                    "rows": rows,
+                    "K": k,
+                    "method": name,
+                    "fwd_ms": f * 1e3,
+                    "fwd_ratio": f / base_f,
+                    "fwd_bwd_ms": fb * 1e3,
+                    "fwd_bwd_ratio": fb / base_fb,
                 }
                 rows_out.append(row)
-                print(f"{threads:>3} {n:>3} {name:<24} {f * 1e3:>9.3f} {f / base_f:>6.2f} "
-                      f"{fb * 1e3:>9.3f} {fb / base_fb:>6.2f}", flush=True)
+                print(
+                    f"{threads:>3} {n:>3} {name:<24} {f * 1e3:>9.3f} {f / base_f:>6.2f} "
+                    f"{fb * 1e3:>9.3f} {fb / base_fb:>6.2f}",
+                    flush=True,
+                )
                 if n == GOAL_N and "sparsemax" in name and "pkg" not in name:
-                    goal.append({"threads": threads, "method": name, "ratio": fb / base_fb,
-                                 "met": fb / base_fb <= GOAL_RATIO})
+                    goal.append(
+                        {
+                            "threads": threads,
+                            "method": name,
+                            "ratio": fb / base_fb,
+                            "met": fb / base_fb <= GOAL_RATIO,
+                        }
+                    )
     for g in goal:
-        print(f"goal N={GOAL_N}, {g['threads']} thread(s), {g['method']}: "
-              f"fwd+bwd {g['ratio']:.2f}x softmax -> {'met' if g['met'] else 'NOT met'}")
+        print(
+            f"goal N={GOAL_N}, {g['threads']} thread(s), {g['method']}: "
+            f"fwd+bwd {g['ratio']:.2f}x softmax -> {'met' if g['met'] else 'NOT met'}"
+        )
 
     load_after = os.getloadavg()
     # The note is commentary, not part of the reproducible command line.
@@ -222,8 +247,9 @@ def main(argv=None) -> int:
         elif not arg.startswith("--note="):
             argv_cmd.append(arg)
     result = {
-        "command": " ".join(shlex.quote(a) for a in
-                            ["python", "benchmarks/normalizers.py", *argv_cmd]),
+        "command": " ".join(
+            shlex.quote(a) for a in ["python", "benchmarks/normalizers.py", *argv_cmd]
+        ),
         "load_average_before": list(load_before),
         "load_average_after": list(load_after),
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),

@@ -21,6 +21,7 @@ normalizer, γ) and writes the figures (PNG) and the results table (Markdown + J
 * ``results.md`` / ``results.json``: final return (mean ± std over seeds), episodes to reach 80%
   of the best final return, fraction of exact-zero weights, attention mass on ground truth.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -38,19 +39,36 @@ GAMMAS = (1.0, 0.1, 0.01)
 
 
 # --------------------------------------------------------------------------- running
-def sweep_commands(env: str, episodes: int, seeds, gammas, out_root: str, extra=()) -> list[list[str]]:
+def sweep_commands(
+    env: str, episodes: int, seeds, gammas, out_root: str, extra=()
+) -> list[list[str]]:
     """One ``train.py -m`` command per normalizer setting, each over all seeds."""
     seeds_arg = "seed=" + ",".join(str(s) for s in seeds)
-    common = [f"env={env}", f"experiment.episodes={episodes}", seeds_arg, "num_threads=1", "progress=false",
-              *extra]
+    common = [
+        f"env={env}",
+        f"experiment.episodes={episodes}",
+        seeds_arg,
+        "num_threads=1",
+        "progress=false",
+        *extra,
+    ]
     commands = []
     settings = [("softmax", ["attn=softmax"])] + [
         (f"sparsemax-g{g:g}", ["attn=sparsemax", f"attn.gamma={g:g}"]) for g in gammas
     ]
     for name, attn in settings:
         sweep_dir = os.path.join(out_root, env, name)
-        commands.append([sys.executable, os.path.join(ROOT, "train.py"), "-m", *common, *attn,
-                         f"hydra.sweep.dir={sweep_dir}", "hydra.sweep.subdir=seed${seed}"])
+        commands.append(
+            [
+                sys.executable,
+                os.path.join(ROOT, "train.py"),
+                "-m",
+                *common,
+                *attn,
+                f"hydra.sweep.dir={sweep_dir}",
+                "hydra.sweep.subdir=seed${seed}",
+            ]
+        )
     return commands
 
 
@@ -67,7 +85,9 @@ def run_sweeps(commands: list[list[str]], workers: int, log_dir: str) -> int:
             log = open(os.path.join(log_dir, f"sweep_{i:02d}.log"), "w")
             log.write(" ".join(cmd) + "\n")
             log.flush()
-            running.append((i, subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)))
+            running.append(
+                (i, subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT))
+            )
         for item in list(running):
             i, proc = item
             if proc.poll() is not None:
@@ -103,7 +123,9 @@ def run_label(cfg: dict) -> str:
 def _read_config(run_dir: str) -> dict:
     from omegaconf import OmegaConf
 
-    return OmegaConf.to_container(OmegaConf.load(os.path.join(run_dir, "config.yaml")), resolve=True)
+    return OmegaConf.to_container(
+        OmegaConf.load(os.path.join(run_dir, "config.yaml")), resolve=True
+    )
 
 
 def _label_order(label: str) -> tuple:
@@ -133,7 +155,11 @@ def collect(runs: list[str]) -> dict:
     import torch
 
     from envs.ground_truth import attention_ground_truth
-    from torchrl_sparse_attn.analysis import load_attention_snapshots, load_metrics, snapshot_statistics
+    from torchrl_sparse_attn.analysis import (
+        load_attention_snapshots,
+        load_metrics,
+        snapshot_statistics,
+    )
 
     data: dict = defaultdict(lambda: defaultdict(list))
     for run_dir in runs:
@@ -149,14 +175,23 @@ def collect(runs: list[str]) -> dict:
         for snap in snaps:
             rel = None
             if snap["observation"]:
-                gt = attention_ground_truth(env, {g: snap["observation"][g].numpy() for g in snap["groups"]})
+                gt = attention_ground_truth(
+                    env, {g: snap["observation"][g].numpy() for g in snap["groups"]}
+                )
                 rel = None if gt is None else torch.from_numpy(np.ascontiguousarray(gt))
             stats.append({"episodes": snap["episodes"], "stats": snapshot_statistics(snap, rel)})
-        data[env][label].append({
-            "run_dir": run_dir, "seed": cfg["seed"], "curve": pairs, "train_curve": train, "snapshots": snaps,
-            "stats": stats,
-            "report_group": cfg["env"]["report_group"], "episodes": cfg["experiment"]["episodes"],
-        })
+        data[env][label].append(
+            {
+                "run_dir": run_dir,
+                "seed": cfg["seed"],
+                "curve": pairs,
+                "train_curve": train,
+                "snapshots": snaps,
+                "stats": stats,
+                "report_group": cfg["env"]["report_group"],
+                "episodes": cfg["experiment"]["episodes"],
+            }
+        )
     return data
 
 
@@ -187,14 +222,25 @@ def results_table(data: dict) -> list[dict]:
             last_stats = [r["stats"][-1]["stats"] for r in runs if r["stats"]]
             zero = _mean_std([_group_mean(st, "zero_fraction") for st in last_stats])[0]
             mass = _mean_std([_group_mean(st, "mass_on_relevant") for st in last_stats])[0]
-            train_m, train_s = _mean_std([_tail_mean(r["train_curve"]) for r in runs if r["train_curve"]])
-            rows.append({
-                "env": env, "normalizer": label, "seeds": len(runs), "episodes": runs[0]["episodes"],
-                "final_return_mean": m, "final_return_std": s, "final_train_return_mean": train_m,
-                "final_train_return_std": train_s, "episodes_to_80pct": _mean_std(to80)[0],
-                "episodes_to_80pct_reached": sum(1 for x in to80 if x == x), "zero_fraction": zero,
-                "mass_on_ground_truth": mass,
-            })
+            train_m, train_s = _mean_std(
+                [_tail_mean(r["train_curve"]) for r in runs if r["train_curve"]]
+            )
+            rows.append(
+                {
+                    "env": env,
+                    "normalizer": label,
+                    "seeds": len(runs),
+                    "episodes": runs[0]["episodes"],
+                    "final_return_mean": m,
+                    "final_return_std": s,
+                    "final_train_return_mean": train_m,
+                    "final_train_return_std": train_s,
+                    "episodes_to_80pct": _mean_std(to80)[0],
+                    "episodes_to_80pct_reached": sum(1 for x in to80 if x == x),
+                    "zero_fraction": zero,
+                    "mass_on_ground_truth": mass,
+                }
+            )
     return rows
 
 
@@ -217,7 +263,11 @@ def write_table(rows: list[dict], out: str) -> str:
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
-        reached = f" ({r['episodes_to_80pct_reached']}/{r['seeds']} seeds)" if r["episodes_to_80pct_reached"] < r["seeds"] else ""
+        reached = (
+            f" ({r['episodes_to_80pct_reached']}/{r['seeds']} seeds)"
+            if r["episodes_to_80pct_reached"] < r["seeds"]
+            else ""
+        )
         lines.append(
             f"| {r['env']} | {r['normalizer']} | {r['seeds']} | {r['episodes']} | {_fmt(r['final_return_mean'])} ± "
             f"{_fmt(r['final_return_std'])} | {_fmt(r['final_train_return_mean'])} ± {_fmt(r['final_train_return_std'])} "
@@ -287,7 +337,9 @@ def make_figures(data: dict, out: str) -> list[str]:
         written.append(_save_figure(fig, os.path.join(out, f"fig3_return_{env}.png"), dpi=120))
 
         # Fig. 2: distribution of agent 0's attention weights over training
-        fig, axes = plt.subplots(1, len(labels), figsize=(4 * len(labels), 3.8), squeeze=False, sharey=True)
+        fig, axes = plt.subplots(
+            1, len(labels), figsize=(4 * len(labels), 3.8), squeeze=False, sharey=True
+        )
         for ax, lab in zip(axes[0], labels):
             snaps = [s for r in by_label[lab] for s in r["snapshots"]]
             if not snaps:
@@ -310,34 +362,61 @@ def make_figures(data: dict, out: str) -> list[str]:
             ax.set_xlabel("episodes")
             ax.set_ylim(-0.02, 1.08)
         axes[0][0].set_ylabel("agent 0's attention weights")
-        fig.suptitle(f"{env}: distribution of agent 0's attention weights over training (label: share of exact zeros)", fontsize=9)
-        written.append(_save_figure(fig, os.path.join(out, f"fig2_attention_distribution_{env}.png"), dpi=120))
+        fig.suptitle(
+            f"{env}: distribution of agent 0's attention weights over training (label: share of exact zeros)",
+            fontsize=9,
+        )
+        written.append(
+            _save_figure(fig, os.path.join(out, f"fig2_attention_distribution_{env}.png"), dpi=120)
+        )
 
         # attention on ground truth vs training
-        if any("mass_on_relevant" in st for r in by_label[labels[0]] for s in r["stats"] for st in s["stats"].values()):
+        if any(
+            "mass_on_relevant" in st
+            for r in by_label[labels[0]]
+            for s in r["stats"]
+            for st in s["stats"].values()
+        ):
             fig, ax = plt.subplots(figsize=(7, 4.5))
             for lab in labels:
-                series = [[(s["episodes"], _group_mean(s["stats"], "mass_on_relevant")) for s in r["stats"]]
-                          for r in by_label[lab]]
+                series = [
+                    [
+                        (s["episodes"], _group_mean(s["stats"], "mass_on_relevant"))
+                        for s in r["stats"]
+                    ]
+                    for r in by_label[lab]
+                ]
                 _plot_band(ax, [s for s in series if s], lab, colors[lab])
             ax.set_xlabel("training episodes")
             ax.set_ylabel("attention mass on ground-truth agents")
             ax.set_title(f"{env}: attention on the relevant agents over training")
             ax.legend(fontsize=8)
             ax.grid(alpha=0.3)
-            written.append(_save_figure(fig, os.path.join(out, f"attention_on_ground_truth_{env}.png"), dpi=120))
+            written.append(
+                _save_figure(
+                    fig, os.path.join(out, f"attention_on_ground_truth_{env}.png"), dpi=120
+                )
+            )
 
         # Fig. 4: per-head heatmaps at the end of training (first seed), next to ground truth
-        last = {lab: by_label[lab][0]["snapshots"][-1] for lab in labels if by_label[lab][0]["snapshots"]}
+        last = {
+            lab: by_label[lab][0]["snapshots"][-1]
+            for lab in labels
+            if by_label[lab][0]["snapshots"]
+        }
         if last:
             some = next(iter(last.values()))
             heads = some["attention"][some["groups"][0]].shape[2]
-            fig, axes = plt.subplots(len(last), heads + 1, figsize=(2.4 * (heads + 1), 2.4 * len(last)), squeeze=False)
+            fig, axes = plt.subplots(
+                len(last), heads + 1, figsize=(2.4 * (heads + 1), 2.4 * len(last)), squeeze=False
+            )
             for row, (lab, snap) in zip(axes, last.items()):
                 full = torch.cat([snap["attention"][g] for g in snap["groups"]], 1)  # [S, N, H, N]
                 gt = None
                 if snap["observation"]:
-                    gt = attention_ground_truth(env, {g: snap["observation"][g].numpy() for g in snap["groups"]})
+                    gt = attention_ground_truth(
+                        env, {g: snap["observation"][g].numpy() for g in snap["groups"]}
+                    )
                 # Rover-Tower pairings change per episode: show one sample so the pairing is well defined.
                 sample = 0
                 for h in range(heads):
@@ -351,15 +430,21 @@ def make_figures(data: dict, out: str) -> list[str]:
                 row[heads].set_xticks([])
                 row[heads].set_yticks([])
                 row[0].set_ylabel(lab, fontsize=8)
-            fig.suptitle(f"{env}: attention (row attends to column) at the end of training", fontsize=9)
-            written.append(_save_figure(fig, os.path.join(out, f"fig4_heatmaps_{env}.png"), dpi=110))
+            fig.suptitle(
+                f"{env}: attention (row attends to column) at the end of training", fontsize=9
+            )
+            written.append(
+                _save_figure(fig, os.path.join(out, f"fig4_heatmaps_{env}.png"), dpi=110)
+            )
     return written
 
 
 def analyse(roots: list[str], out: str) -> tuple[str, list[str]]:
     runs = [r for root in roots for r in find_runs(root)]
     if not runs:
-        raise SystemExit(f"no train.py runs (directories with metrics.csv and config.yaml) under {roots}")
+        raise SystemExit(
+            f"no train.py runs (directories with metrics.csv and config.yaml) under {roots}"
+        )
     os.makedirs(out, exist_ok=True)
     data = collect(runs)
     table = write_table(results_table(data), out)
@@ -368,23 +453,39 @@ def analyse(roots: list[str], out: str) -> tuple[str, list[str]]:
 
 
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     sub = parser.add_subparsers(dest="cmd", required=True)
     run = sub.add_parser("run", help="launch the sweeps (train.py multiruns)")
     run.add_argument("--env", nargs="+", default=["rover_tower"])
-    run.add_argument("--episodes", type=int, nargs="+", default=[50_000],
-                     help="per env (one value for all, or one per --env)")
+    run.add_argument(
+        "--episodes",
+        type=int,
+        nargs="+",
+        default=[50_000],
+        help="per env (one value for all, or one per --env)",
+    )
     run.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     run.add_argument("--gammas", type=float, nargs="+", default=list(GAMMAS))
-    run.add_argument("--workers", type=int, default=1, help="multiruns at once (one torch thread each)")
+    run.add_argument(
+        "--workers", type=int, default=1, help="multiruns at once (one torch thread each)"
+    )
     run.add_argument("--out", default=os.path.join(ROOT, "runs", "reproduce"))
-    run.add_argument("--extra", nargs="*", default=[], help="more overrides for every run, e.g. env.backend=vectorized")
+    run.add_argument(
+        "--extra",
+        nargs="*",
+        default=[],
+        help="more overrides for every run, e.g. env.backend=vectorized",
+    )
     an = sub.add_parser("analyse", help="figures and the results table from finished runs")
     an.add_argument("roots", nargs="+")
     an.add_argument("--out", default=os.path.join(ROOT, "results"))
     args = parser.parse_args(argv)
     if args.cmd == "run":
-        episodes = args.episodes if len(args.episodes) == len(args.env) else args.episodes * len(args.env)
+        episodes = (
+            args.episodes if len(args.episodes) == len(args.env) else args.episodes * len(args.env)
+        )
         commands = []
         for env, ep in zip(args.env, episodes):
             commands += sweep_commands(env, ep, args.seeds, args.gammas, args.out, args.extra)

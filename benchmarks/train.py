@@ -12,6 +12,7 @@ and the share of wall time spent collecting (env steps + policy) vs updating.
 Reference (original MAAC code on this machine, paper schedule, Rover-Tower): 30,000
 transitions in 440 s, 68 transitions/s, 92% of the time in updates.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -37,10 +38,16 @@ def _train_module():
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--quick", action="store_true", help="smaller budgets")
     parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--envs", nargs="*", default=["rover_tower", "treasure_collection", "grouped_treasure_collection"])
+    parser.add_argument(
+        "--envs",
+        nargs="*",
+        default=["rover_tower", "treasure_collection", "grouped_treasure_collection"],
+    )
     parser.add_argument("--backends", nargs="*", default=["vectorized", "pettingzoo"])
     parser.add_argument("--out", default=os.path.join(ROOT, "benchmarks", "results", "train"))
     args = parser.parse_args()
@@ -50,19 +57,32 @@ def main() -> None:
 
     torch.set_num_threads(args.threads)
     train = _train_module()
-    budgets = {"rover_tower": 240 if args.quick else 600, "treasure_collection": 36 if args.quick else 60,
-               "grouped_treasure_collection": 36 if args.quick else 60}
+    budgets = {
+        "rover_tower": 240 if args.quick else 600,
+        "treasure_collection": 36 if args.quick else 60,
+        "grouped_treasure_collection": 36 if args.quick else 60,
+    }
     results = []
     with initialize_config_dir(os.path.join(ROOT, "conf"), version_base="1.3"):
         for env_name in args.envs:
             for backend in args.backends:
-                cfg = compose("config", overrides=[
-                    f"env={env_name}", f"env.backend={backend}", f"experiment.episodes={budgets[env_name]}",
-                    "experiment.eval_every_episodes=0", "experiment.attention_every_episodes=0",
-                    "experiment.checkpoint_every_updates=0", "experiment.checkpoint_buffer=false",
-                    "experiment.eval_episodes=1", f"num_threads={args.threads}", "progress=false", "loggers=[]",
-                    "algo.buffer_size=200000",
-                ])
+                cfg = compose(
+                    "config",
+                    overrides=[
+                        f"env={env_name}",
+                        f"env.backend={backend}",
+                        f"experiment.episodes={budgets[env_name]}",
+                        "experiment.eval_every_episodes=0",
+                        "experiment.attention_every_episodes=0",
+                        "experiment.checkpoint_every_updates=0",
+                        "experiment.checkpoint_buffer=false",
+                        "experiment.eval_episodes=1",
+                        f"num_threads={args.threads}",
+                        "progress=false",
+                        "loggers=[]",
+                        "algo.buffer_size=200000",
+                    ],
+                )
                 with tempfile.TemporaryDirectory() as out_dir:
                     t0 = time.perf_counter()
                     trainer = train.run(cfg, out_dir)
@@ -73,10 +93,17 @@ def main() -> None:
                 collect = ckpt["collect_time"]
                 loop = ckpt["wall_time"]
                 row = {
-                    "env": env_name, "backend": backend, "episodes": ckpt["episodes"], "frames": frames,
-                    "updates": updates, "loop_s": round(loop, 2), "process_s": round(wall, 2),
-                    "frames_per_s": round(frames / loop, 1), "updates_per_s": round(updates / loop, 2),
-                    "collect_share": round(collect / loop, 3), "update_share": round(ckpt["update_time"] / loop, 3),
+                    "env": env_name,
+                    "backend": backend,
+                    "episodes": ckpt["episodes"],
+                    "frames": frames,
+                    "updates": updates,
+                    "loop_s": round(loop, 2),
+                    "process_s": round(wall, 2),
+                    "frames_per_s": round(frames / loop, 1),
+                    "updates_per_s": round(updates / loop, 2),
+                    "collect_share": round(collect / loop, 3),
+                    "update_share": round(ckpt["update_time"] / loop, 3),
                     "train_return": float(last["train_return"]),
                 }
                 if env_name == "rover_tower":
@@ -87,14 +114,20 @@ def main() -> None:
     model = platform.machine()
     try:
         with open("/proc/cpuinfo") as f:
-            model = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
+            model = next(
+                line.split(":", 1)[1].strip() for line in f if line.startswith("model name")
+            )
     except (OSError, StopIteration):
         pass
     machine = f"{model}, {os.cpu_count()} logical CPUs, torch {torch.__version__}"
     command = "python benchmarks/train.py " + " ".join(sys.argv[1:])
     os.makedirs(os.path.dirname(args.out), exist_ok=True)
     with open(args.out + ".json", "w") as f:
-        json.dump({"machine": machine, "threads": args.threads, "command": command, "results": results}, f, indent=2)
+        json.dump(
+            {"machine": machine, "threads": args.threads, "command": command, "results": results},
+            f,
+            indent=2,
+        )
     lines = [
         f"Machine: {machine}; {args.threads} torch thread(s). Command: `{command}`.",
         "",

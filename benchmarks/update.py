@@ -17,6 +17,7 @@ target policies and target critic on the next state, the critic in the policy st
 matmul rate is a large float32 ``torch.mm`` timed in the same process with the same thread
 count; the "matmul-bound limit" is FLOPs / that rate.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -106,7 +107,10 @@ class Update:
         self.groups = groups
         self.critic = SparseAttentionCritic(
             {g: AttentionCriticGroupSpec(*s) for g, s in groups.items()},
-            normalizer=normalizer, gamma=gamma, hidden_dim=HIDDEN, n_heads=HEADS,
+            normalizer=normalizer,
+            gamma=gamma,
+            hidden_dim=HIDDEN,
+            n_heads=HEADS,
             return_attention=True,
         )
         self.actor = make_maac_actor(
@@ -116,10 +120,12 @@ class Update:
         self.loss.make_value_estimator(gamma=0.99)
         self.updater = SoftUpdate(self.loss, tau=0.001)
         self.n_agents = self.loss.n_agents
-        self.critic_params = [p for p in self.loss.critic_network_params.values(True, True)
-                              if p.requires_grad]
-        self.actor_params = [p for p in self.loss.actor_network_params.values(True, True)
-                             if p.requires_grad]
+        self.critic_params = [
+            p for p in self.loss.critic_network_params.values(True, True) if p.requires_grad
+        ]
+        self.actor_params = [
+            p for p in self.loss.actor_network_params.values(True, True) if p.requires_grad
+        ]
         # fused: one kernel over all tensors (5x faster than the default per-tensor loop on CPU).
         self.critic_opt = torch.optim.Adam(
             self.critic_params, lr=1e-3, weight_decay=1e-3, fused=True
@@ -182,8 +188,9 @@ def matmul_gflops(
     return 2 * n**3 / best / 1e9
 
 
-def run_one(name: str, normalizer: str, threads: int, batch: int, repeats: int, warmup: int,
-            rate: float) -> dict:
+def run_one(
+    name: str, normalizer: str, threads: int, batch: int, repeats: int, warmup: int, rate: float
+) -> dict:
     torch.set_num_threads(threads)
     groups = CONFIGS[name]
     upd = Update(groups, normalizer)
@@ -286,8 +293,12 @@ def breakdown(name: str, normalizer: str, threads: int, batch: int) -> dict:
         "normalizer_forward_backward": _cpu_ms(norm_fwd_bwd),
     }
     # 2 no-grad critic calls + 1 with backward; 1 no-grad policy call + 1 with backward.
-    networks = (2 * pieces["critic_forward_nograd"] + pieces["critic_forward_backward"]
-                + pieces["actor_forward_nograd"] + pieces["actor_forward_backward"])
+    networks = (
+        2 * pieces["critic_forward_nograd"]
+        + pieces["critic_forward_backward"]
+        + pieces["actor_forward_nograd"]
+        + pieces["actor_forward_backward"]
+    )
     pieces["rest_of_update"] = pieces["update"] - networks
     pieces["bound_critic_forward"] = flops["critic_forward"] / rate * 1e3
     pieces["bound_actor_forward"] = flops["actor_forward"] / rate * 1e3
@@ -297,7 +308,8 @@ def breakdown(name: str, normalizer: str, threads: int, batch: int) -> dict:
 
 
 def profile(name: str, normalizer: str, threads: int, batch: int, rows: int = 25) -> str:
-    from torch.profiler import profile as torch_profile, ProfilerActivity
+    from torch.profiler import ProfilerActivity
+    from torch.profiler import profile as torch_profile
 
     torch.set_num_threads(threads)
     groups = CONFIGS[name]
@@ -349,19 +361,32 @@ def markdown(results: list[dict], meta: dict) -> str:
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--configs", nargs="+", default=list(CONFIGS), choices=list(CONFIGS))
-    parser.add_argument("--normalizers", nargs="+", default=["softmax", "sparsemax"],
-                        choices=["softmax", "sparsemax"])
+    parser.add_argument(
+        "--normalizers",
+        nargs="+",
+        default=["softmax", "sparsemax"],
+        choices=["softmax", "sparsemax"],
+    )
     parser.add_argument("--threads", nargs="+", type=int, default=[1, 2])
     parser.add_argument("--batch", type=int, default=1024)
     parser.add_argument("--repeats", type=int, default=10)
     parser.add_argument("--warmup", type=int, default=3)
-    parser.add_argument("--out", default=str(Path(__file__).parent / "results" / "update"),
-                        help="path prefix of the .json and .md results ('' to skip writing)")
+    parser.add_argument(
+        "--out",
+        default=str(Path(__file__).parent / "results" / "update"),
+        help="path prefix of the .json and .md results ('' to skip writing)",
+    )
     parser.add_argument("--note", default="")
-    parser.add_argument("--profile", action="store_true",
-                        help="print a torch.profiler table for each config instead of timing")
-    parser.add_argument("--breakdown", action="store_true",
-                        help="print CPU ms of the update's pieces (networks, normalizer) instead")
+    parser.add_argument(
+        "--profile",
+        action="store_true",
+        help="print a torch.profiler table for each config instead of timing",
+    )
+    parser.add_argument(
+        "--breakdown",
+        action="store_true",
+        help="print CPU ms of the update's pieces (networks, normalizer) instead",
+    )
     args = parser.parse_args(argv)
     warnings.filterwarnings("ignore", category=UserWarning)
 
@@ -370,8 +395,11 @@ def main(argv=None) -> None:
             for normalizer in args.normalizers:
                 for threads in args.threads:
                     parts = breakdown(name, normalizer, threads, args.batch)
-                    print(f"== {name} {normalizer} threads={threads}: " + ", ".join(
-                        f"{k} {v:.1f}" for k, v in parts.items()), flush=True)
+                    print(
+                        f"== {name} {normalizer} threads={threads}: "
+                        + ", ".join(f"{k} {v:.1f}" for k, v in parts.items()),
+                        flush=True,
+                    )
         return
 
     if args.profile:
@@ -384,10 +412,12 @@ def main(argv=None) -> None:
 
     load = os.getloadavg() if hasattr(os, "getloadavg") else None
     results = []
-    header = (f"{'config':<12} {'norm':<9} {'thr':>3} {'ms':>8} {'median':>8} {'crit':>7} "
-              f"{'act':>7} {'tgt':>6} {'cpu ms':>7} {'GFLOP':>6} {'GF/s':>6} {'mm GF/s':>8} "
-              f"{'of lim':>7} "
-              f"{'MAAC':>6} {'speedup':>7}")
+    header = (
+        f"{'config':<12} {'norm':<9} {'thr':>3} {'ms':>8} {'median':>8} {'crit':>7} "
+        f"{'act':>7} {'tgt':>6} {'cpu ms':>7} {'GFLOP':>6} {'GF/s':>6} {'mm GF/s':>8} "
+        f"{'of lim':>7} "
+        f"{'MAAC':>6} {'speedup':>7}"
+    )
     print(header)
     for threads in args.threads:
         rate = matmul_gflops(threads)
@@ -397,13 +427,16 @@ def main(argv=None) -> None:
                 results.append(r)
                 ref = f"{r['maac_reference_ms']:.0f}" if r["maac_reference_ms"] else "-"
                 speed = f"{r['speedup_vs_maac']:.2f}x" if r["speedup_vs_maac"] else "-"
-                print(f"{name:<12} {normalizer:<9} {threads:>3} {r['ms_min']:>8.1f} "
-                      f"{r['ms_median']:>8.1f} {r['critic_step_ms']:>7.1f} "
-                      f"{r['actor_step_ms']:>7.1f} {r['target_update_ms']:>6.1f} "
-                      f"{r['cpu_ms_min']:>7.1f} "
-                      f"{r['gflop_per_update']:>6.2f} {r['achieved_gflops']:>6.1f} "
-                      f"{r['matmul_gflops']:>8.1f} {100 * r['fraction_of_matmul_bound']:>6.0f}% "
-                      f"{ref:>6} {speed:>7}", flush=True)
+                print(
+                    f"{name:<12} {normalizer:<9} {threads:>3} {r['ms_min']:>8.1f} "
+                    f"{r['ms_median']:>8.1f} {r['critic_step_ms']:>7.1f} "
+                    f"{r['actor_step_ms']:>7.1f} {r['target_update_ms']:>6.1f} "
+                    f"{r['cpu_ms_min']:>7.1f} "
+                    f"{r['gflop_per_update']:>6.2f} {r['achieved_gflops']:>6.1f} "
+                    f"{r['matmul_gflops']:>8.1f} {100 * r['fraction_of_matmul_bound']:>6.0f}% "
+                    f"{ref:>6} {speed:>7}",
+                    flush=True,
+                )
 
     import torchrl
 
@@ -414,7 +447,7 @@ def main(argv=None) -> None:
             + list(argv if argv is not None else sys.argv[1:])
         ),
         "machine": f"{platform.node()}: {_cpu_name()}, {os.cpu_count()} logical CPUs, "
-                   f"{platform.system()} {platform.release()}",
+        f"{platform.system()} {platform.release()}",
         "torch": torch.__version__,
         "torchrl": torchrl.__version__,
         "python": platform.python_version(),

@@ -12,6 +12,7 @@ Example:
     >>> env.possible_agents[-1], obs["collector_0"].dtype
     ('deposit_1', dtype('float64'))
 """
+
 from .parallel_env import (
     ENV_NAMES,
     GroupedTreasureCollectionEnv,

@@ -15,6 +15,7 @@ Example:
     >>> rel.shape, bool(rel[0, 0, 4 + 2]), bool(rel[0, 4 + 2, 0])
     ((1, 8, 8), True, True)
 """
+
 from __future__ import annotations
 
 from typing import Mapping, Optional
@@ -26,7 +27,9 @@ from .parallel_env import ENV_NAMES
 __all__ = ["attention_ground_truth"]
 
 
-def attention_ground_truth(name: str, observations: Mapping[str, np.ndarray]) -> Optional[np.ndarray]:
+def attention_ground_truth(
+    name: str, observations: Mapping[str, np.ndarray]
+) -> Optional[np.ndarray]:
     """``[S, N, N]`` boolean relevance (row attends, column is relevant), agents in group order.
 
     Args:
@@ -46,7 +49,9 @@ def attention_ground_truth(name: str, observations: Mapping[str, np.ndarray]) ->
         rover, tower = obs["rover"], obs["tower"]
         n = rover.shape[1]
         if rover.shape[-1] != 13 or tower.shape[-1] != 8 or tower.shape[1] != n:
-            raise ValueError(f"unexpected Rover-Tower observation shapes {rover.shape} and {tower.shape}")
+            raise ValueError(
+                f"unexpected Rover-Tower observation shapes {rover.shape} and {tower.shape}"
+            )
         s = rover.shape[0]
         rel = np.zeros((s, 2 * n, 2 * n), dtype=bool)
         rows = np.arange(s)[:, None]

@@ -5,6 +5,7 @@ Each env owns a one-world state, a one-world :class:`envs.streams.RandomStreams`
 ``B = 1``, so an env seeded with ``s`` follows exactly the trajectory of world ``k`` of a batch
 whose stream ``k`` is seeded with ``s`` (given the same actions).
 """
+
 from __future__ import annotations
 
 from typing import Any, Mapping, Optional

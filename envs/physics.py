@@ -14,6 +14,7 @@ The dynamics are the fork's, quirks included:
 * collisions use the positions at the start of the step;
 * integration is damping, then force, then a rescale to ``max_speed``, then the position update.
 """
+
 from __future__ import annotations
 
 from typing import Optional, Sequence

@@ -8,6 +8,7 @@ Run an episode and save it::
 
     python -m envs.render rover_tower --out episode.gif --steps 25 --seed 0
 """
+
 from __future__ import annotations
 
 import argparse
@@ -37,8 +38,16 @@ _GOAL_RADIUS = math.sqrt(0.1725)
 _PARKED = 100.0
 
 # Okabe-Ito colours: distinguishable with the common colour-vision deficiencies.
-_PAIR_COLOURS = [(0, 114, 178), (213, 94, 0), (0, 158, 115), (204, 121, 167),
-                 (230, 159, 0), (86, 180, 233), (240, 228, 66), (120, 120, 120)]
+_PAIR_COLOURS = [
+    (0, 114, 178),
+    (213, 94, 0),
+    (0, 158, 115),
+    (204, 121, 167),
+    (230, 159, 0),
+    (86, 180, 233),
+    (240, 228, 66),
+    (120, 120, 120),
+]
 _TYPE_COLOURS = [(0, 114, 178), (213, 94, 0), (0, 158, 115), (230, 159, 0)]
 _TEAM_COLOURS = [(40, 40, 40), (204, 121, 167), (0, 158, 115), (230, 159, 0)]
 _BACKGROUND = (250, 250, 247)
@@ -48,12 +57,31 @@ _EMPTY_HANDED = (215, 215, 215)
 _SUPERSAMPLE = 2
 
 _REQUIRED = {
-    "rover_tower": ("agent_pos", "agent_vel", "agent_comm", "landmark_pos",
-                    "tower_rover", "tower_goal"),
-    "treasure_collection": ("agent_pos", "agent_vel", "treasure_pos", "treasure_type",
-                            "treasure_alive", "holding"),
-    "grouped_treasure_collection": ("agent_pos", "agent_vel", "treasure_pos", "treasure_type",
-                                    "treasure_team", "treasure_alive", "holding"),
+    "rover_tower": (
+        "agent_pos",
+        "agent_vel",
+        "agent_comm",
+        "landmark_pos",
+        "tower_rover",
+        "tower_goal",
+    ),
+    "treasure_collection": (
+        "agent_pos",
+        "agent_vel",
+        "treasure_pos",
+        "treasure_type",
+        "treasure_alive",
+        "holding",
+    ),
+    "grouped_treasure_collection": (
+        "agent_pos",
+        "agent_vel",
+        "treasure_pos",
+        "treasure_type",
+        "treasure_team",
+        "treasure_alive",
+        "holding",
+    ),
 }
 
 
@@ -78,23 +106,37 @@ class _Canvas:
     def disc(self, p, radius, fill, outline=None, width=1.0):
         x, y = self.xy(p)
         r = self.r(radius)
-        self.draw.ellipse((x - r, y - r, x + r, y + r), fill=fill, outline=outline,
-                          width=max(1, round(width * _SUPERSAMPLE)))
+        self.draw.ellipse(
+            (x - r, y - r, x + r, y + r),
+            fill=fill,
+            outline=outline,
+            width=max(1, round(width * _SUPERSAMPLE)),
+        )
 
     def square(self, p, half, fill, outline=None, width=1.0):
         x, y = self.xy(p)
         h = self.r(half)
-        self.draw.rectangle((x - h, y - h, x + h, y + h), fill=fill, outline=outline,
-                            width=max(1, round(width * _SUPERSAMPLE)))
+        self.draw.rectangle(
+            (x - h, y - h, x + h, y + h),
+            fill=fill,
+            outline=outline,
+            width=max(1, round(width * _SUPERSAMPLE)),
+        )
 
     def line(self, a, b, fill, width=1.0):
-        self.draw.line((self.xy(a), self.xy(b)), fill=fill,
-                       width=max(1, round(width * _SUPERSAMPLE)))
+        self.draw.line(
+            (self.xy(a), self.xy(b)), fill=fill, width=max(1, round(width * _SUPERSAMPLE))
+        )
 
     def text(self, p, s, fill=_INK, offset=(0.0, 0.0), anchor="mm"):
         x, y = self.xy(p)
-        self.draw.text((x + offset[0] * _SUPERSAMPLE, y + offset[1] * _SUPERSAMPLE), s,
-                       fill=fill, font=self.font, anchor=anchor)
+        self.draw.text(
+            (x + offset[0] * _SUPERSAMPLE, y + offset[1] * _SUPERSAMPLE),
+            s,
+            fill=fill,
+            font=self.font,
+            anchor=anchor,
+        )
 
     def velocity(self, p, v):
         # A short tick along the velocity shows where an agent is heading without cluttering.
@@ -103,8 +145,13 @@ class _Canvas:
 
     def finish(self, caption: str | None) -> np.ndarray:
         if caption:
-            self.draw.text((6 * _SUPERSAMPLE, 4 * _SUPERSAMPLE), caption, fill=_INK,
-                           font=self.font, anchor="la")
+            self.draw.text(
+                (6 * _SUPERSAMPLE, 4 * _SUPERSAMPLE),
+                caption,
+                fill=_INK,
+                font=self.font,
+                anchor="la",
+            )
         size = self.px // _SUPERSAMPLE
         return np.asarray(self.image.resize((size, size), Image.LANCZOS), dtype=np.uint8)
 
@@ -118,16 +165,20 @@ def _check_state(scenario_name: str, state: Mapping[str, np.ndarray]) -> dict[st
         raise ValueError(f"unknown scenario {scenario_name!r}; valid: {', '.join(SCENARIOS)}")
     missing = [k for k in _REQUIRED[scenario_name] if k not in state]
     if missing:
-        raise ValueError(f"{scenario_name} state lacks {missing}; "
-                         f"it needs {list(_REQUIRED[scenario_name])}")
+        raise ValueError(
+            f"{scenario_name} state lacks {missing}; it needs {list(_REQUIRED[scenario_name])}"
+        )
     s = {k: np.asarray(state[k]) for k in _REQUIRED[scenario_name]}
     n = s["agent_pos"].shape[0]
     expect = {"agent_pos": (n, 2), "agent_vel": (n, 2)}
     if scenario_name == "rover_tower":
         n_rovers = s["tower_rover"].shape[0]
-        expect.update(agent_comm=(n, s["agent_comm"].shape[-1]),
-                      landmark_pos=(s["landmark_pos"].shape[0], 2),
-                      tower_rover=(n_rovers,), tower_goal=(n_rovers,))
+        expect.update(
+            agent_comm=(n, s["agent_comm"].shape[-1]),
+            landmark_pos=(s["landmark_pos"].shape[0], 2),
+            tower_rover=(n_rovers,),
+            tower_goal=(n_rovers,),
+        )
         if 2 * n_rovers != n:
             raise ValueError(f"rover_tower state has {n} agents but {n_rovers} towers")
     else:
@@ -137,12 +188,15 @@ def _check_state(scenario_name: str, state: Mapping[str, np.ndarray]) -> dict[st
             expect["treasure_team"] = (n_t,)
         n_col = s["holding"].shape[0] if s["holding"].ndim == 1 else -1
         if not 0 < n_col < n:
-            raise ValueError(f"{scenario_name} state: holding must be (n_collectors,) with "
-                             f"fewer collectors than the {n} agents, got {s['holding'].shape}")
+            raise ValueError(
+                f"{scenario_name} state: holding must be (n_collectors,) with "
+                f"fewer collectors than the {n} agents, got {s['holding'].shape}"
+            )
     for k, shape in expect.items():
         if s[k].shape != shape:
-            raise ValueError(f"{scenario_name} state field {k!r} has shape {s[k].shape}, "
-                             f"expected {shape}")
+            raise ValueError(
+                f"{scenario_name} state field {k!r} has shape {s[k].shape}, expected {shape}"
+            )
     return s
 
 
@@ -183,9 +237,12 @@ def _draw_message(c: _Canvas, p, message: np.ndarray, colour) -> None:
     for k in range(n):
         x0 = x - cell * n / 2 + k * cell
         filled = message[k] > 0.5
-        c.draw.rectangle((x0, top, x0 + cell, top + cell),
-                         fill=colour if filled else (255, 255, 255),
-                         outline=_INK, width=max(1, _SUPERSAMPLE // 2))
+        c.draw.rectangle(
+            (x0, top, x0 + cell, top + cell),
+            fill=colour if filled else (255, 255, 255),
+            outline=_INK,
+            width=max(1, _SUPERSAMPLE // 2),
+        )
 
 
 def _draw_treasures(c: _Canvas, s: dict[str, np.ndarray], grouped: bool) -> None:
@@ -210,14 +267,20 @@ def _draw_treasures(c: _Canvas, s: dict[str, np.ndarray], grouped: bool) -> None
         colour_index = d % 2 if grouped else d
         fill = _TYPE_COLOURS[colour_index % len(_TYPE_COLOURS)]
         outline = _TEAM_COLOURS[team[k] % len(_TEAM_COLOURS)] if grouped else _INK
-        c.square(pos[k], _DEPOSIT_SIZE * 0.9, fill=fill, outline=outline,
-                 width=3 if grouped else 1.5)
+        c.square(
+            pos[k], _DEPOSIT_SIZE * 0.9, fill=fill, outline=outline, width=3 if grouped else 1.5
+        )
         c.text(pos[k], f"D{d}", fill=(255, 255, 255))
         c.velocity(pos[k], vel[k])
     for i in range(n_col):
         outline = _TEAM_COLOURS[team[i] % len(_TEAM_COLOURS)] if grouped else _INK
-        c.disc(pos[i], _COLLECTOR_SIZE, fill=_EMPTY_HANDED, outline=outline,
-               width=3 if grouped else 1.5)
+        c.disc(
+            pos[i],
+            _COLLECTOR_SIZE,
+            fill=_EMPTY_HANDED,
+            outline=outline,
+            width=3 if grouped else 1.5,
+        )
         held = int(s["holding"][i])
         if held >= 0:
             c.disc(pos[i], _COLLECTOR_SIZE * 0.55, fill=_TYPE_COLOURS[held % len(_TYPE_COLOURS)])
@@ -239,8 +302,14 @@ def _auto_extent(scenario_name: str, states: Sequence[Mapping[str, np.ndarray]])
     return max(1.25, far + 0.2)
 
 
-def render_frame(scenario_name: str, state: Mapping[str, np.ndarray], *, size: int = 400,
-                 extent: float | None = None, caption: str | None = None) -> np.ndarray:
+def render_frame(
+    scenario_name: str,
+    state: Mapping[str, np.ndarray],
+    *,
+    size: int = 400,
+    extent: float | None = None,
+    caption: str | None = None,
+) -> np.ndarray:
     """Draws one world state as an RGB image, with no display.
 
     Rover-Tower: each rover/tower pair has a colour; towers are squares topped by their
@@ -296,8 +365,9 @@ def render_frame(scenario_name: str, state: Mapping[str, np.ndarray], *, size: i
 Policy = Callable[[dict[str, np.ndarray]], Mapping[str, int]]
 
 
-def rollout_states(name: str, *, steps: int, seed: int = 0, policy: Policy | None = None,
-                   **env_kwargs) -> tuple[list[dict[str, np.ndarray]], list[dict[str, float]]]:
+def rollout_states(
+    name: str, *, steps: int, seed: int = 0, policy: Policy | None = None, **env_kwargs
+) -> tuple[list[dict[str, np.ndarray]], list[dict[str, float]]]:
     """Runs one episode of a PettingZoo env and records its world states.
 
     Args:
@@ -340,8 +410,17 @@ def rollout_states(name: str, *, steps: int, seed: int = 0, policy: Policy | Non
     return states, rewards
 
 
-def save_episode(name: str, out: str | Path, *, steps: int = 25, seed: int = 0, size: int = 400,
-                 fps: int = 10, policy: Policy | None = None, **env_kwargs) -> Path:
+def save_episode(
+    name: str,
+    out: str | Path,
+    *,
+    steps: int = 25,
+    seed: int = 0,
+    size: int = 400,
+    fps: int = 10,
+    policy: Policy | None = None,
+    **env_kwargs,
+) -> Path:
     """Runs an episode and saves it as an animated GIF, or an MP4 when ``out`` ends in ``.mp4``.
 
     The view is fixed over the whole episode so that the frames do not jump.
@@ -390,8 +469,14 @@ def save_episode(name: str, out: str | Path, *, steps: int = 25, seed: int = 0, 
         writer(out, frames, fps)
     else:
         images = [Image.fromarray(f) for f in frames]
-        images[0].save(out, save_all=True, append_images=images[1:],
-                       duration=max(1, round(1000 / fps)), loop=0, optimize=False)
+        images[0].save(
+            out,
+            save_all=True,
+            append_images=images[1:],
+            duration=max(1, round(1000 / fps)),
+            loop=0,
+            optimize=False,
+        )
     return out
 
 
@@ -400,8 +485,10 @@ def _mp4_writer():
         import imageio.v2 as imageio
         import imageio_ffmpeg  # noqa: F401  (imageio needs it for MP4 but only says so late)
     except ImportError as err:
-        raise RuntimeError("MP4 output needs `pip install imageio imageio-ffmpeg`; "
-                           "or write a .gif, which needs only PIL") from err
+        raise RuntimeError(
+            "MP4 output needs `pip install imageio imageio-ffmpeg`; "
+            "or write a .gif, which needs only PIL"
+        ) from err
 
     def write(path, frames, fps):
         # libx264 wants even sides and a macroblock multiple; keep the frames as drawn.
@@ -434,22 +521,33 @@ def main(argv: Sequence[str] | None = None) -> int:
         wrote ...e.gif
         0
     """
-    parser = argparse.ArgumentParser(prog="python -m envs.render",
-                                     description="Save an episode of a particle env as GIF or MP4.")
+    parser = argparse.ArgumentParser(
+        prog="python -m envs.render", description="Save an episode of a particle env as GIF or MP4."
+    )
     parser.add_argument("name", choices=SCENARIOS)
     parser.add_argument("--out", required=True, help="output file, .gif or .mp4")
     parser.add_argument("--steps", type=int, default=25)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--size", type=int, default=400, help="frame side in pixels")
     parser.add_argument("--fps", type=int, default=10)
-    parser.add_argument("--policy", default=None,
-                        help="'module:function' mapping the observation dict to an action dict; "
-                             "uniform random if omitted")
+    parser.add_argument(
+        "--policy",
+        default=None,
+        help="'module:function' mapping the observation dict to an action dict; "
+        "uniform random if omitted",
+    )
     args = parser.parse_args(argv)
     policy = _load_policy(args.policy) if args.policy else None
     try:
-        path = save_episode(args.name, args.out, steps=args.steps, seed=args.seed, size=args.size,
-                            fps=args.fps, policy=policy)
+        path = save_episode(
+            args.name,
+            args.out,
+            steps=args.steps,
+            seed=args.seed,
+            size=args.size,
+            fps=args.fps,
+            policy=policy,
+        )
     except (ValueError, RuntimeError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

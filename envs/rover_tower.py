@@ -4,6 +4,7 @@ Four rovers move but see no landmark; four towers see their rover and its goal l
 cannot move; each tower broadcasts one of five symbols to the rover it is paired with. Pairs are
 drawn at reset and rewarded independently.
 """
+
 from __future__ import annotations
 
 from typing import Mapping, Optional
@@ -112,8 +113,9 @@ class RoverTowerScenario(BatchedScenario):
         n = 2 * N_PAIRS
         u = streams.uniform_rows(which, 2 * N_PAIRS + 2 * n + 2 * N_LANDMARKS)[which]
         perm = np.argsort(u[:, :N_PAIRS], axis=1, kind="stable")
-        goal = np.minimum((u[:, N_PAIRS : 2 * N_PAIRS] * N_LANDMARKS).astype(np.int64),
-                          N_LANDMARKS - 1)
+        goal = np.minimum(
+            (u[:, N_PAIRS : 2 * N_PAIRS] * N_LANDMARKS).astype(np.int64), N_LANDMARKS - 1
+        )
         pos = u[:, 2 * N_PAIRS : 2 * N_PAIRS + 2 * n].reshape(-1, n, 2) * 2.0 - 1.0
         lm = u[:, 2 * N_PAIRS + 2 * n :].reshape(-1, N_LANDMARKS, 2) * 2.0 - 1.0
         state["agent_pos"][which] = pos

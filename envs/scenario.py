@@ -10,6 +10,7 @@ Agents come in *groups* (roles): every agent of a group has the same observation
 action count; the groups, in order, concatenate to ``agents``, which is also the order of the
 agent axis of actions and rewards.
 """
+
 from __future__ import annotations
 
 from typing import Mapping, Optional

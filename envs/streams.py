@@ -11,6 +11,7 @@ Python work and happens once every ``block_size`` numbers that world consumes. B
 when the numbers are generated, never which numbers a world gets, so the values world ``k``
 receives depend only on its seed and on how many numbers it asked for before.
 """
+
 from __future__ import annotations
 
 from typing import Optional, Sequence, Union

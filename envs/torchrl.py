@@ -23,6 +23,7 @@ This module is ``envs.torchrl``; ``import torchrl`` inside it still finds the re
 (Python 3 imports are absolute). Import it as ``from envs.torchrl import make_torchrl_env``;
 never run this file as a script, which would put ``envs/`` first on ``sys.path``.
 """
+
 from __future__ import annotations
 
 import warnings
@@ -198,8 +199,10 @@ class MAACPettingZooWrapper(PettingZooWrapper):
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         streams = getattr(self._env, "_streams", None)
-        self._pre_reset_rng = {"streams": None if streams is None else streams.state_dict(),
-                               "pending": self._pending_seed}
+        self._pre_reset_rng = {
+            "streams": None if streams is None else streams.state_dict(),
+            "pending": self._pending_seed,
+        }
         if self._pending_seed is not None and kwargs.get("seed") is None:
             kwargs["seed"] = self._pending_seed
         self._pending_seed = None
@@ -276,8 +279,10 @@ class VectorizedParticleEnv(EnvBase):
         self.group_map = {role: list(names) for role, names in self.scenario.groups.items()}
         self._slices = self.scenario.group_slices
         self._n_actions = np.concatenate(
-            [np.full(len(names), self.scenario.n_actions[role])
-             for role, names in self.group_map.items()]
+            [
+                np.full(len(names), self.scenario.n_actions[role])
+                for role, names in self.group_map.items()
+            ]
         )
         self._make_specs()
         self._state = self.scenario.new_state(num_envs)
@@ -295,28 +300,34 @@ class VectorizedParticleEnv(EnvBase):
         dev = self.device
         obs, act, rew = Composite(device=dev), Composite(device=dev), Composite(device=dev)
         done = Composite(
-            {k: Categorical(2, shape=(1,), dtype=torch.bool, device=dev)
-             for k in ("done", "terminated", "truncated")},
+            {
+                k: Categorical(2, shape=(1,), dtype=torch.bool, device=dev)
+                for k in ("done", "terminated", "truncated")
+            },
             device=dev,
         )
         for role, names in self.group_map.items():
             n = len(names)
             obs[role] = Composite(
-                observation=Unbounded((n, self.scenario.obs_dims[role]),
-                                      dtype=self._observation_dtype, device=dev),
+                observation=Unbounded(
+                    (n, self.scenario.obs_dims[role]), dtype=self._observation_dtype, device=dev
+                ),
                 shape=(n,),
             )
             act[role] = Composite(
-                action=Categorical(self.scenario.n_actions[role], shape=(n,), dtype=torch.int64,
-                                   device=dev),
+                action=Categorical(
+                    self.scenario.n_actions[role], shape=(n,), dtype=torch.int64, device=dev
+                ),
                 shape=(n,),
             )
             rew[role] = Composite(
                 reward=Unbounded((n, 1), dtype=torch.float32, device=dev), shape=(n,)
             )
             done[role] = Composite(
-                {k: Categorical(2, shape=(n, 1), dtype=torch.bool, device=dev)
-                 for k in ("done", "terminated", "truncated")},
+                {
+                    k: Categorical(2, shape=(n, 1), dtype=torch.bool, device=dev)
+                    for k in ("done", "terminated", "truncated")
+                },
                 shape=(n,),
             )
         self.full_observation_spec_unbatched = obs
@@ -371,8 +382,10 @@ class VectorizedParticleEnv(EnvBase):
         which = self._reset_mask(tensordict)
         # What the streams were before this reset drew: restoring it (env_rng_state /
         # set_env_rng_state) makes a rebuilt env redo this very reset, for exact resumes.
-        self._pre_reset_rng = {"streams": self._streams.state_dict(),
-                               "pending": None if self._pending is None else list(self._pending)}
+        self._pre_reset_rng = {
+            "streams": self._streams.state_dict(),
+            "pending": None if self._pending is None else list(self._pending),
+        }
         if self._pending is not None and which.any():
             worlds = np.flatnonzero(which)
             seeds = [self._pending[w] for w in worlds]
@@ -420,9 +433,9 @@ class VectorizedParticleEnv(EnvBase):
                 "truncated": truncated.unsqueeze(1).expand(n_worlds, n, 1).clone(),
             }
             if rewards is not None:
-                group["reward"] = torch.from_numpy(rewards[:, self._slices[role]]).to(
-                    torch.float32
-                ).unsqueeze(-1)
+                group["reward"] = (
+                    torch.from_numpy(rewards[:, self._slices[role]]).to(torch.float32).unsqueeze(-1)
+                )
             out[role] = TensorDict(group, batch_size=(n_worlds, n))
         out["done"] = truncated.clone()
         out["terminated"] = terminated
@@ -453,8 +466,10 @@ class VectorizedParticleEnv(EnvBase):
         return self.scenario.get_world_state(self._state, int(world))
 
     def __repr__(self) -> str:
-        return (f"{type(self).__name__}(name={self.name!r}, num_envs={self.batch_size[0]}, "
-                f"groups={ {r: len(a) for r, a in self.group_map.items()} }, device={self.device})")
+        return (
+            f"{type(self).__name__}(name={self.name!r}, num_envs={self.batch_size[0]}, "
+            f"groups={ {r: len(a) for r, a in self.group_map.items()} }, device={self.device})"
+        )
 
 
 def make_torchrl_env(
@@ -514,13 +529,16 @@ def make_torchrl_env(
         raise ValueError(f"unknown backend {backend!r}; valid backends are {list(BACKENDS)}")
     _check_obs_dtype(observation_dtype)
     if "render_mode" in kwargs and backend == "vectorized":
-        raise ValueError("render_mode is a PettingZoo option; render the vectorized backend with "
-                         "envs.render.render_frame(env.name, env.world_state(k))")
+        raise ValueError(
+            "render_mode is a PettingZoo option; render the vectorized backend with "
+            "envs.render.render_frame(env.name, env.world_state(k))"
+        )
     if backend == "vectorized":
         if parallel or mp_start_method is not None:
             raise ValueError("parallel and mp_start_method apply to backend='pettingzoo' only")
-        return VectorizedParticleEnv(name, num_envs, seed=seed, device=device,
-                                     observation_dtype=observation_dtype, **kwargs)
+        return VectorizedParticleEnv(
+            name, num_envs, seed=seed, device=device, observation_dtype=observation_dtype, **kwargs
+        )
     # Validate the options once, here, with make_env's message, rather than in every worker.
     shell = make_env(name, **kwargs)
     if mp_start_method is not None and not parallel:
@@ -531,8 +549,13 @@ def make_torchrl_env(
         num_envs,
         _make_world,
         create_env_kwargs=[
-            dict(name=name, seed=s, observation_dtype=observation_dtype, device=str(device),
-                 env_kwargs=dict(kwargs))
+            dict(
+                name=name,
+                seed=s,
+                observation_dtype=observation_dtype,
+                device=str(device),
+                env_kwargs=dict(kwargs),
+            )
             for s in world_seeds(seed, num_envs)
         ],
         device=device,

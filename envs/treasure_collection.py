@@ -14,6 +14,7 @@ is parked at (-999, -999)); a treasure dead before this post-step respawns with 
 that colour delivers it. Touches use the distances after the physics step, and observations and
 rewards are computed before the post-step.
 """
+
 from __future__ import annotations
 
 from typing import Mapping, Optional
@@ -186,8 +187,10 @@ class _TreasureScenario(BatchedScenario):
                 f"world_state field 'holding' must be -1 (empty) or a colour in 0..{K - 1}, "
                 f"got {ws['holding'].tolist()}"
             )
-        if self.grouped and ws["treasure_team"].size and (
-            ws["treasure_team"].min() < 0 or ws["treasure_team"].max() >= self.n_teams
+        if (
+            self.grouped
+            and ws["treasure_team"].size
+            and (ws["treasure_team"].min() < 0 or ws["treasure_team"].max() >= self.n_teams)
         ):
             raise ValueError(
                 f"world_state field 'treasure_team' must be in 0..{self.n_teams - 1}, "
@@ -268,13 +271,20 @@ class _TreasureScenario(BatchedScenario):
             )
             return {"collector": full[:, :C], "deposit": full[:, C:]}
         collector = np.concatenate(
-            [feat[:, :C, :4], hold_hot, others[:, :C].reshape(B, C, -1),
-             treasures[:, :C].reshape(B, C, -1)],
+            [
+                feat[:, :C, :4],
+                hold_hot,
+                others[:, :C].reshape(B, C, -1),
+                treasures[:, :C].reshape(B, C, -1),
+            ],
             axis=2,
         )
         deposit = np.concatenate(
-            [feat[:, C:, :4], others[:, C:].reshape(B, N - C, -1),
-             treasures[:, C:].reshape(B, N - C, -1)],
+            [
+                feat[:, C:, :4],
+                others[:, C:].reshape(B, N - C, -1),
+                treasures[:, C:].reshape(B, N - C, -1),
+            ],
             axis=2,
         )
         return {"collector": collector, "deposit": deposit}
@@ -354,7 +364,8 @@ class _TreasureScenario(BatchedScenario):
         if any_respawn:
             u = streams.uniform(np.repeat(respawn[:, :, None], 3, axis=2))
             state["treasure_pos"] = np.where(
-                respawn[:, :, None], -SPAWN_BOUND + 2 * SPAWN_BOUND * u[:, :, :2],
+                respawn[:, :, None],
+                -SPAWN_BOUND + 2 * SPAWN_BOUND * u[:, :, :2],
                 state["treasure_pos"],
             )
             state["treasure_type"] = np.where(

@@ -1,4 +1,5 @@
 """Shared test set-up: one torch thread per test process (2-core machines oversubscribe badly)."""
+
 from __future__ import annotations
 
 import os

@@ -1,5 +1,6 @@
 """Tests of MAAC's policies (make_maac_actor / MAACActor): keys and shapes, sampling modes,
 log-probabilities, agreement with per-agent torch layers, parameter sharing, from_env, errors."""
+
 from __future__ import annotations
 
 import doctest
@@ -125,8 +126,10 @@ def _torch_policy(obs_dim, n_actions, hidden, id_dim):
         {
             "norm": nn.BatchNorm1d(obs_dim, affine=False),
             "mlp": nn.Sequential(
-                nn.Linear(obs_dim + id_dim, hidden), nn.LeakyReLU(),
-                nn.Linear(hidden, hidden), nn.LeakyReLU(),
+                nn.Linear(obs_dim + id_dim, hidden),
+                nn.LeakyReLU(),
+                nn.Linear(hidden, hidden),
+                nn.LeakyReLU(),
                 nn.Linear(hidden, n_actions),
             ),
         }

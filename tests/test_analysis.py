@@ -1,5 +1,6 @@
 """The analysis pipeline: statistics against hand-computed values, and the whole reproduce
 analysis (every figure and the table) on tiny smoke runs (two normalizers x two seeds)."""
+
 from __future__ import annotations
 
 import importlib.util
@@ -14,14 +15,20 @@ import pytest
 import torch
 
 from envs.ground_truth import attention_ground_truth
-from torchrl_sparse_attn.analysis import attention_mass_on, load_attention_snapshots, snapshot_statistics
+from torchrl_sparse_attn.analysis import (
+    attention_mass_on,
+    load_attention_snapshots,
+    snapshot_statistics,
+)
 from torchrl_sparse_attn.metrics import attention_statistics
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def _reproduce():
-    spec = importlib.util.spec_from_file_location("reproduce", os.path.join(ROOT, "benchmarks", "reproduce.py"))
+    spec = importlib.util.spec_from_file_location(
+        "reproduce", os.path.join(ROOT, "benchmarks", "reproduce.py")
+    )
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
@@ -44,11 +51,15 @@ def test_attention_statistics_hand_computed():
     e0 = (h(0.5, 0.5) + h(0.25, 0.75) + h(0.2, 0.8) + h(0.5, 0.5)) / 4
     e1 = (0 + 0 + 0 + h(0.1, 0.9)) / 4
     assert s["entropy"].tolist() == pytest.approx([e0, e1], rel=1e-6)
-    assert s["max_weight"].tolist() == pytest.approx([(0.5 + 0.75 + 0.8 + 0.5) / 4, (1 + 1 + 1 + 0.9) / 4])
+    assert s["max_weight"].tolist() == pytest.approx(
+        [(0.5 + 0.75 + 0.8 + 0.5) / 4, (1 + 1 + 1 + 0.9) / 4]
+    )
 
 
 def test_attention_mass_on_hand_computed():
-    w = torch.tensor([[[[0.0, 0.6, 0.4], [0.0, 0.1, 0.9]], [[0.3, 0.0, 0.7], [0.5, 0.0, 0.5]]]])  # [1, 2, 2, 3]
+    w = torch.tensor(
+        [[[[0.0, 0.6, 0.4], [0.0, 0.1, 0.9]], [[0.3, 0.0, 0.7], [0.5, 0.0, 0.5]]]]
+    )  # [1, 2, 2, 3]
     rel = torch.tensor([[[False, True, False], [False, False, True]]])  # agent 0 -> 1, agent 1 -> 2
     assert attention_mass_on(w, rel).tolist() == pytest.approx([(0.6 + 0.7) / 2, (0.1 + 0.5) / 2])
     with pytest.raises(ValueError, match="shape"):
@@ -68,7 +79,9 @@ def test_ground_truth_matches_the_scenarios():
         state = env.scenario.new_state(1)
         env.scenario.set_world_state(state, 0, env.world_state())
         assert (attention_ground_truth(name, by_group) == env.scenario.relevance(state)).all()
-    assert attention_ground_truth("treasure_collection", {"collector": np.zeros((1, 6, 86))}) is None
+    assert (
+        attention_ground_truth("treasure_collection", {"collector": np.zeros((1, 6, 86))}) is None
+    )
     with pytest.raises(ValueError, match="valid names"):
         attention_ground_truth("nope", {})
 
@@ -77,10 +90,33 @@ def test_ground_truth_matches_the_scenarios():
 def smoke_runs(tmp_path_factory):
     out = tmp_path_factory.mktemp("repro")
     proc = subprocess.run(
-        [sys.executable, os.path.join(ROOT, "benchmarks", "reproduce.py"), "run", "--env", "rover_tower",
-         "--episodes", "8", "--seeds", "0", "1", "--gammas", "0.1", "--workers", "2", "--out", str(out),
-         "--extra", "experiment=smoke", "env.backend=vectorized", "experiment.attention_every_episodes=4"],
-        cwd=ROOT, env={**os.environ, "OMP_NUM_THREADS": "1"}, capture_output=True, text=True, timeout=600,
+        [
+            sys.executable,
+            os.path.join(ROOT, "benchmarks", "reproduce.py"),
+            "run",
+            "--env",
+            "rover_tower",
+            "--episodes",
+            "8",
+            "--seeds",
+            "0",
+            "1",
+            "--gammas",
+            "0.1",
+            "--workers",
+            "2",
+            "--out",
+            str(out),
+            "--extra",
+            "experiment=smoke",
+            "env.backend=vectorized",
+            "experiment.attention_every_episodes=4",
+        ],
+        cwd=ROOT,
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+        capture_output=True,
+        text=True,
+        timeout=600,
     )
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
     return out
@@ -90,10 +126,14 @@ def test_reproduce_analysis_writes_every_figure_and_the_table(smoke_runs, tmp_pa
     reproduce = _reproduce()
     table, figures = reproduce.analyse([str(smoke_runs)], str(tmp_path))
     names = sorted(os.path.basename(f) for f in figures)
-    assert names == sorted([
-        "fig2_attention_distribution_rover_tower.png", "fig3_return_rover_tower.png",
-        "fig4_heatmaps_rover_tower.png", "attention_on_ground_truth_rover_tower.png",
-    ])
+    assert names == sorted(
+        [
+            "fig2_attention_distribution_rover_tower.png",
+            "fig3_return_rover_tower.png",
+            "fig4_heatmaps_rover_tower.png",
+            "attention_on_ground_truth_rover_tower.png",
+        ]
+    )
     for f in figures:
         with open(f, "rb") as fh:
             assert fh.read(8) == b"\x89PNG\r\n\x1a\n"
@@ -117,8 +157,12 @@ def test_snapshot_statistics_agree_with_the_logged_ones(smoke_runs):
 
     with open(os.path.join(run_dir, "metrics.csv")) as f:
         last = [r for r in csv.DictReader(f) if r.get("attn_zero_fraction/rover")][-1]
-    assert float(last["attn_zero_fraction/rover"]) == pytest.approx(float(stats["rover"]["zero_fraction"].mean()), abs=1e-5)
-    assert float(last["attn_support/tower"]) == pytest.approx(float(stats["tower"]["support"].mean()), abs=1e-5)
+    assert float(last["attn_zero_fraction/rover"]) == pytest.approx(
+        float(stats["rover"]["zero_fraction"].mean()), abs=1e-5
+    )
+    assert float(last["attn_support/tower"]) == pytest.approx(
+        float(stats["tower"]["support"].mean()), abs=1e-5
+    )
 
 
 def test_analyse_refuses_an_empty_directory(tmp_path):

@@ -1,4 +1,5 @@
 """Checkpoint files: atomic replacement, the previous one kept, damage and foreign configs refused."""
+
 from __future__ import annotations
 
 import os

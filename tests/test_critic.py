@@ -1,5 +1,6 @@
 """Tests of SparseAttentionCritic: keys and shapes, attention properties, MAAC invariances,
 agreement with a per-agent per-head loop, gradients, vmap, from_env and input errors."""
+
 from __future__ import annotations
 
 import doctest
@@ -15,10 +16,10 @@ from torchrl.envs.libs.pettingzoo import PettingZooWrapper
 
 import torchrl_sparse_attn.critic as critic_module
 from torchrl_sparse_attn.critic import (
-    _AgentBatchNorm,
-    _ReferenceLoopAttentionCritic,
     AttentionCriticGroupSpec,
     SparseAttentionCritic,
+    _AgentBatchNorm,
+    _ReferenceLoopAttentionCritic,
 )
 
 # The three environments' group layouts (n_agents, obs_dim, n_actions) and one single group.
@@ -94,13 +95,23 @@ def test_no_attention_keys_by_default():
 
 def test_custom_keys():
     spec = AttentionCriticGroupSpec(
-        3, 5, 4, obs_key="obs", action_key=("a", "act"), value_key="q",
-        attention_key=("w", "attn"), attention_reg_key="reg", mask_key="alive",
+        3,
+        5,
+        4,
+        obs_key="obs",
+        action_key=("a", "act"),
+        value_key="q",
+        attention_key=("w", "attn"),
+        attention_reg_key="reg",
+        mask_key="alive",
     )
     critic = SparseAttentionCritic({"team": spec}, return_attention=True, **SMALL)
     td = TensorDict(
-        {"obs": torch.randn(7, 3, 5), "a": {"act": torch.randint(4, (7, 3))},
-         "alive": torch.ones(7, 3, dtype=torch.bool)},
+        {
+            "obs": torch.randn(7, 3, 5),
+            "a": {"act": torch.randint(4, (7, 3))},
+            "alive": torch.ones(7, 3, dtype=torch.bool),
+        },
         batch_size=[7],
     )
     critic(td)
@@ -377,9 +388,14 @@ def test_shared_parameters_are_attention_and_state_action_encoders():
     critic = SparseAttentionCritic(specs, **SMALL)
     names = critic.shared_parameter_names()
     assert set(names) == {
-        "module.query.weight", "module.key.weight", "module.value.weight", "module.value.bias",
-        "module.groups.0.sa_encoder.weight", "module.groups.0.sa_encoder.bias",
-        "module.groups.1.sa_encoder.weight", "module.groups.1.sa_encoder.bias",
+        "module.query.weight",
+        "module.key.weight",
+        "module.value.weight",
+        "module.value.bias",
+        "module.groups.0.sa_encoder.weight",
+        "module.groups.0.sa_encoder.bias",
+        "module.groups.1.sa_encoder.weight",
+        "module.groups.1.sa_encoder.bias",
     }
     params = dict(critic.named_parameters())
     assert [id(p) for p in critic.shared_parameters()] == [id(params[n]) for n in names]

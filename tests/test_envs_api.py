@@ -1,4 +1,5 @@
 """The envs' public API: PettingZoo conformance, options, state injection, seeding, batching."""
+
 from __future__ import annotations
 
 import doctest
@@ -19,6 +20,7 @@ NAMES = list(envs.ENV_NAMES)
 
 # ---- PettingZoo ------------------------------------------------------------------------
 
+
 @pytest.mark.parametrize("name", NAMES)
 def test_parallel_api(name):
     parallel_api_test(envs.make_env(name), num_cycles=300)
@@ -38,24 +40,30 @@ def test_seeded_episodes_repeat_and_differ_across_seeds(name):
         trace = [np.concatenate([obs[a] for a in env.possible_agents])]
         while env.agents:
             obs, rew, _, _, _ = env.step({a: int(rng.integers(5)) for a in env.agents})
-            trace.append(np.concatenate([obs[a] for a in env.possible_agents]
-                                        + [np.array(list(rew.values()))]))
+            trace.append(
+                np.concatenate(
+                    [obs[a] for a in env.possible_agents] + [np.array(list(rew.values()))]
+                )
+            )
         return np.concatenate(trace)
 
     np.testing.assert_array_equal(episode(11), episode(11))
     assert not np.array_equal(episode(11), episode(12))
 
 
-@pytest.mark.parametrize("name, max_cycles", [("rover_tower", 25), ("treasure_collection", 100),
-                                              ("grouped_treasure_collection", 100)])
+@pytest.mark.parametrize(
+    "name, max_cycles",
+    [("rover_tower", 25), ("treasure_collection", 100), ("grouped_treasure_collection", 100)],
+)
 def test_truncation_at_the_episode_length_and_no_termination(name, max_cycles):
     env = envs.make_env(name)
     assert env.max_cycles == max_cycles
     env.reset(seed=0)
     for t in range(1, max_cycles + 1):
         obs, rew, term, trunc, info = env.step({a: 1 for a in env.agents})
-        assert set(obs) == set(rew) == set(term) == set(trunc) == set(info) == set(
-            env.possible_agents)
+        assert (
+            set(obs) == set(rew) == set(term) == set(trunc) == set(info) == set(env.possible_agents)
+        )
         assert not any(term.values())
         assert all(trunc.values()) == (t == max_cycles)
         for a, o in obs.items():
@@ -80,6 +88,7 @@ def test_custom_episode_length():
 
 # ---- options ---------------------------------------------------------------------------
 
+
 def test_make_env_unknown_name_lists_the_valid_ones():
     with pytest.raises(ValueError) as err:
         envs.make_env("simple_spread")
@@ -87,18 +96,21 @@ def test_make_env_unknown_name_lists_the_valid_ones():
         assert name in str(err.value)
 
 
-@pytest.mark.parametrize("name, kwargs, word", [
-    ("rover_tower", {"max_cycles": 0}, "max_cycles"),
-    ("rover_tower", {"max_cycles": 2.5}, "max_cycles"),
-    ("rover_tower", {"render_mode": "human"}, "human"),
-    ("rover_tower", {"n_teams": 2}, "n_teams"),
-    ("treasure_collection", {"n_collectors": 0}, "n_collectors"),
-    ("treasure_collection", {"n_deposits": "2"}, "n_deposits"),
-    ("treasure_collection", {"n_treasures": True}, "n_treasures"),
-    ("treasure_collection", {"max_cycles": -1}, "max_cycles"),
-    ("grouped_treasure_collection", {"n_teams": 0}, "n_teams"),
-    ("grouped_treasure_collection", {"n_collectors": 4}, "n_collectors"),
-])
+@pytest.mark.parametrize(
+    "name, kwargs, word",
+    [
+        ("rover_tower", {"max_cycles": 0}, "max_cycles"),
+        ("rover_tower", {"max_cycles": 2.5}, "max_cycles"),
+        ("rover_tower", {"render_mode": "human"}, "human"),
+        ("rover_tower", {"n_teams": 2}, "n_teams"),
+        ("treasure_collection", {"n_collectors": 0}, "n_collectors"),
+        ("treasure_collection", {"n_deposits": "2"}, "n_deposits"),
+        ("treasure_collection", {"n_treasures": True}, "n_treasures"),
+        ("treasure_collection", {"max_cycles": -1}, "max_cycles"),
+        ("grouped_treasure_collection", {"n_teams": 0}, "n_teams"),
+        ("grouped_treasure_collection", {"n_collectors": 4}, "n_collectors"),
+    ],
+)
 def test_bad_options_are_refused_by_name(name, kwargs, word):
     with pytest.raises(ValueError, match=word):
         envs.make_env(name, **kwargs)
@@ -106,8 +118,14 @@ def test_bad_options_are_refused_by_name(name, kwargs, word):
 
 def test_generalized_counts():
     env = envs.make_env("treasure_collection", n_collectors=3, n_deposits=3, n_treasures=4)
-    assert env.possible_agents == ["collector_0", "collector_1", "collector_2",
-                                   "deposit_0", "deposit_1", "deposit_2"]
+    assert env.possible_agents == [
+        "collector_0",
+        "collector_1",
+        "collector_2",
+        "deposit_0",
+        "deposit_1",
+        "deposit_2",
+    ]
     # own 4 + holding 3 | 5 others x (4 + 3 + 3) | 4 treasures x (2 + 3)
     assert env.observation_space("collector_0").shape == (77,)
     assert env.observation_space("deposit_2").shape == (74,)
@@ -131,6 +149,7 @@ def test_generalized_counts():
 
 
 # ---- world states ----------------------------------------------------------------------
+
 
 @pytest.mark.parametrize("name", NAMES)
 def test_world_state_layout_round_trip_and_copies(name):
@@ -206,6 +225,7 @@ def test_world_state_accepts_lists_and_ints_for_floats():
 
 # ---- stepping --------------------------------------------------------------------------
 
+
 def test_step_checks_its_actions():
     env = envs.make_env("rover_tower")
     with pytest.raises(RuntimeError, match="reset"):
@@ -239,6 +259,7 @@ def test_render_modes():
 
 
 # ---- the batched core ------------------------------------------------------------------
+
 
 @pytest.mark.parametrize("name", NAMES)
 def test_batched_core_equals_single_worlds_with_staggered_resets(name):
@@ -305,6 +326,7 @@ def test_scenario_metadata_is_consistent():
 
 # ---- random streams --------------------------------------------------------------------
 
+
 def test_streams_serve_each_worlds_own_sequence_whatever_the_blocks():
     rng = np.random.default_rng(3)
     masks = rng.random((60, 3, 7)) < 0.4
@@ -328,8 +350,9 @@ def test_streams_batched_equals_alone_and_reseed():
     b = alone.uniform(mask[1:2])
     np.testing.assert_array_equal(a[1], b[0])
     batch.reseed([2], worlds=[0])
-    np.testing.assert_array_equal(batch.uniform_rows(np.array([True, False, False]), 2)[0],
-                                  np.random.default_rng(2).random(2))
+    np.testing.assert_array_equal(
+        batch.uniform_rows(np.array([True, False, False]), 2)[0], np.random.default_rng(2).random(2)
+    )
     with pytest.raises(ValueError, match="leading axis"):
         batch.uniform(np.ones((2, 2), bool))
     with pytest.raises(ValueError, match="seed"):
@@ -372,9 +395,18 @@ def test_first_claims_is_the_sequential_rule():
         np.testing.assert_array_equal(first_claims(cand), _claims_one_by_one(cand))
 
 
-@pytest.mark.parametrize("module", ["envs", "envs.physics", "envs.streams", "envs.scenario",
-                                    "envs.rover_tower", "envs.treasure_collection",
-                                    "envs.parallel_env"])
+@pytest.mark.parametrize(
+    "module",
+    [
+        "envs",
+        "envs.physics",
+        "envs.streams",
+        "envs.scenario",
+        "envs.rover_tower",
+        "envs.treasure_collection",
+        "envs.parallel_env",
+    ],
+)
 def test_docstring_examples_run(module):
     result = doctest.testmod(importlib.import_module(module))
     assert result.attempted > 0 and result.failed == 0

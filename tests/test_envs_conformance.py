@@ -5,6 +5,7 @@ state-before, one step with the recorded actions) and through the batched core (
 of a file as one batch of worlds). Rewards, observations and the state-after must match to 1e-9,
 except the respawned treasures' random position and colour (``after_random``).
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -71,10 +72,13 @@ def test_every_transition_through_the_parallel_env(recording):
         env.reset(seed=i, options={"world_state": _state(sc, data, "before", i)})
         actions = dict(zip(env.possible_agents, data["action"][i].tolist()))
         obs, rew, term, trunc, _ = env.step(actions)
-        worst_rew = max(worst_rew, max(abs(rew[a] - data["reward"][i, k])
-                                       for k, a in enumerate(env.possible_agents)))
-        worst_obs = max(worst_obs, max(np.abs(obs[a] - data[f"obs_{a}"][i]).max()
-                                       for a in env.possible_agents))
+        worst_rew = max(
+            worst_rew,
+            max(abs(rew[a] - data["reward"][i, k]) for k, a in enumerate(env.possible_agents)),
+        )
+        worst_obs = max(
+            worst_obs, max(np.abs(obs[a] - data[f"obs_{a}"][i]).max() for a in env.possible_agents)
+        )
         after = env.world_state()
         for key in sc.state_fields:
             free = _random_mask(data, key, data[f"after_{key}"].shape)[i]
@@ -106,8 +110,7 @@ def test_reset_observations(recording):
         assert data["t"][i] == 0
         obs, _ = env.reset(options={"world_state": _state(env.scenario, data, "before", i)})
         for agent in env.possible_agents:
-            np.testing.assert_allclose(obs[agent], data[f"reset_obs_{agent}"][e], rtol=0,
-                                       atol=TOL)
+            np.testing.assert_allclose(obs[agent], data[f"reset_obs_{agent}"][e], rtol=0, atol=TOL)
 
 
 def test_recorded_respawns_are_exactly_the_dead_treasures(ctc_recording):

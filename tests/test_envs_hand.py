@@ -1,4 +1,5 @@
 """Hand-built situations checking the spec's rules one at a time (numbers worked out by hand)."""
+
 from __future__ import annotations
 
 import math
@@ -58,15 +59,23 @@ def idle(env):
 
 # ---- physics ---------------------------------------------------------------------------
 
+
 @pytest.mark.parametrize(
-    "name, agent", [("rover_tower", "rover_1"), ("treasure_collection", "collector_2"),
-                    ("treasure_collection", "deposit_1"),
-                    ("grouped_treasure_collection", "deposit_3")],
+    "name, agent",
+    [
+        ("rover_tower", "rover_1"),
+        ("treasure_collection", "collector_2"),
+        ("treasure_collection", "deposit_1"),
+        ("grouped_treasure_collection", "deposit_3"),
+    ],
 )
 @pytest.mark.parametrize("action, axis, sign", [(1, 0, 1), (2, 0, -1), (3, 1, 1), (4, 1, -1)])
 def test_velocity_from_rest_whatever_the_mass(name, agent, action, axis, sign):
-    ws = {"rover_tower": rt_state, "treasure_collection": ctc_state,
-          "grouped_treasure_collection": gctc_state}[name]()
+    ws = {
+        "rover_tower": rt_state,
+        "treasure_collection": ctc_state,
+        "grouped_treasure_collection": gctc_state,
+    }[name]()
     i = envs.make_env(name).possible_agents.index(agent)
     ws["agent_pos"][i] = [0.0, 10.0]  # alone: nothing to bump into on the way
     env = envs.make_env(name, max_cycles=100)
@@ -96,8 +105,9 @@ def test_towers_never_move():
 
 
 def test_speed_is_rescaled_to_max_speed():
-    phys = ParticlePhysics(size=[0.05], mass=1.0, accel=1.5, max_speed=1.0, movable=True,
-                           collide=False)
+    phys = ParticlePhysics(
+        size=[0.05], mass=1.0, accel=1.5, max_speed=1.0, movable=True, collide=False
+    )
     pos, vel = phys.step(np.zeros((1, 1, 2)), np.array([[[1.2, 1.6]]]), np.array([[0]]))
     # 0.75 * (1.2, 1.6) has speed 1.5 > 1, rescaled to unit speed in the same direction.
     np.testing.assert_allclose(vel[0, 0], [0.6, 0.8], atol=1e-15)
@@ -144,6 +154,7 @@ def test_rover_tower_has_no_collisions():
 
 # ---- Rover-Tower -----------------------------------------------------------------------
 
+
 @pytest.mark.parametrize("d", [0.1, 0.3, math.sqrt(0.1724), math.sqrt(0.1726), 0.42])
 def test_rover_tower_squared_distance_threshold(d):
     ws = rt_state()
@@ -176,13 +187,16 @@ def test_rover_tower_observation_layout():
     ws["agent_vel"][3] = [0.2, -0.4]
     env, obs = start("rover_tower", ws)
     # tower 2 pairs rover 3 with landmark 0
-    np.testing.assert_array_equal(obs["tower_2"], np.r_[np.eye(4)[3], ws["agent_pos"][3],
-                                                        ws["landmark_pos"][0]])
-    np.testing.assert_array_equal(obs["rover_3"], np.r_[np.eye(4)[2], np.zeros(5),
-                                                        ws["agent_pos"][3], [0.2, -0.4]])
+    np.testing.assert_array_equal(
+        obs["tower_2"], np.r_[np.eye(4)[3], ws["agent_pos"][3], ws["landmark_pos"][0]]
+    )
+    np.testing.assert_array_equal(
+        obs["rover_3"], np.r_[np.eye(4)[2], np.zeros(5), ws["agent_pos"][3], [0.2, -0.4]]
+    )
 
 
 # ---- CTC -------------------------------------------------------------------------------
+
 
 def test_ctc_pickup_parks_the_treasure_for_one_step_then_respawns():
     ws = ctc_state()
@@ -211,8 +225,9 @@ def test_ctc_pickup_parks_the_treasure_for_one_step_then_respawns():
     # The parked treasure shows at about -999 relative position, last (farthest).
     for agent in env.possible_agents:
         tail = obs[agent][-4:]
-        np.testing.assert_allclose(tail[:2], -999.0 - pos[env.possible_agents.index(agent)],
-                                   atol=1e-12)
+        np.testing.assert_allclose(
+            tail[:2], -999.0 - pos[env.possible_agents.index(agent)], atol=1e-12
+        )
         np.testing.assert_array_equal(tail[2:], [0.0, 1.0])
     # No more pickup reward: the collector is full; it is shaped towards deposit 1.
     to_deposit = np.linalg.norm(pos[7] - pos[3])
@@ -260,14 +275,13 @@ def test_ctc_delivery_to_the_deposit_of_its_type_only():
     assert st["holding"].tolist() == [-1, 0, -1, -1, -1, -1]
     pos = st["agent_pos"]
     # Deposit 1 had collector 0 (holding type 1) nearest; deposit 0 had collector 1.
-    assert rew["deposit_1"] == pytest.approx(5.0 - 0.1 * np.linalg.norm(pos[7] - pos[0]),
-                                             abs=1e-12)
-    assert rew["deposit_0"] == pytest.approx(5.0 - 0.1 * np.linalg.norm(pos[6] - pos[1]),
-                                             abs=1e-12)
+    assert rew["deposit_1"] == pytest.approx(5.0 - 0.1 * np.linalg.norm(pos[7] - pos[0]), abs=1e-12)
+    assert rew["deposit_0"] == pytest.approx(5.0 - 0.1 * np.linalg.norm(pos[6] - pos[1]), abs=1e-12)
     # Collector 1 (type 0) touches deposit 1 without delivering; it is shaped to deposit 0.
     assert np.linalg.norm(pos[0] - pos[1]) > 0.1
-    assert rew["collector_1"] == pytest.approx(5.0 - 0.1 * np.linalg.norm(pos[1] - pos[6]),
-                                               abs=1e-12)
+    assert rew["collector_1"] == pytest.approx(
+        5.0 - 0.1 * np.linalg.norm(pos[1] - pos[6]), abs=1e-12
+    )
 
 
 def test_ctc_pickup_and_delivery_in_the_same_step():
@@ -277,17 +291,28 @@ def test_ctc_pickup_and_delivery_in_the_same_step():
     ws["agent_vel"][4] = [0.2, 0.0]
     env, _ = start("treasure_collection", ws)
     # After the physics step collector 4 is at x + 0.015; put treasure 2 right there.
-    env.reset(options={"world_state": dict(
-        ws, treasure_pos=np.vstack([ws["treasure_pos"][:2],
-                                    ws["agent_pos"][4] + [0.015, 0.0],
-                                    ws["treasure_pos"][3:]]))})
+    env.reset(
+        options={
+            "world_state": dict(
+                ws,
+                treasure_pos=np.vstack(
+                    [
+                        ws["treasure_pos"][:2],
+                        ws["agent_pos"][4] + [0.015, 0.0],
+                        ws["treasure_pos"][3:],
+                    ]
+                ),
+            )
+        }
+    )
     _, rew, _, _, _ = env.step(idle(env))
     st = env.world_state()
     assert st["holding"][4] == -1 and not st["treasure_alive"][2]
     # Only the pickup pays this step: the collector was empty when rewards were computed.
     pos = st["agent_pos"]
-    assert rew["deposit_0"] == pytest.approx(5.0 - 0.1 * np.linalg.norm(pos[6] - pos[:6].mean(0)),
-                                             abs=1e-12)
+    assert rew["deposit_0"] == pytest.approx(
+        5.0 - 0.1 * np.linalg.norm(pos[6] - pos[:6].mean(0)), abs=1e-12
+    )
 
 
 def test_ctc_collisions_between_collectors_cost_five_each():
@@ -306,8 +331,9 @@ def test_ctc_collisions_between_collectors_cost_five_each():
         nearest = np.linalg.norm(st["treasure_pos"] - pos[k], axis=1).min()
         # Touching a deposit costs nothing; the other collector costs 5.
         assert rew[f"collector_{k}"] == pytest.approx(-5.0 - 0.1 * nearest, abs=1e-12)
-    assert rew["deposit_0"] == pytest.approx(-0.1 * np.linalg.norm(pos[6] - pos[:6].mean(0)),
-                                             abs=1e-12)
+    assert rew["deposit_0"] == pytest.approx(
+        -0.1 * np.linalg.norm(pos[6] - pos[:6].mean(0)), abs=1e-12
+    )
 
 
 def test_ctc_shaping_targets():
@@ -319,11 +345,11 @@ def test_ctc_shaping_targets():
     d = lambda a, b: float(np.linalg.norm(a - b))  # noqa: E731
     assert rew["collector_0"] == pytest.approx(-0.1 * d(pos[0], pos[6]), abs=1e-12)
     assert rew["collector_1"] == pytest.approx(-0.1 * d(pos[1], pos[7]), abs=1e-12)
-    assert rew["collector_2"] == pytest.approx(
-        -0.1 * min(d(pos[2], t) for t in tp), abs=1e-12)
+    assert rew["collector_2"] == pytest.approx(-0.1 * min(d(pos[2], t) for t in tp), abs=1e-12)
     assert rew["deposit_0"] == pytest.approx(-0.1 * d(pos[6], pos[0]), abs=1e-12)
-    assert rew["deposit_1"] == pytest.approx(-0.1 * min(d(pos[7], pos[1]), d(pos[7], pos[3])),
-                                             abs=1e-12)
+    assert rew["deposit_1"] == pytest.approx(
+        -0.1 * min(d(pos[7], pos[1]), d(pos[7], pos[3])), abs=1e-12
+    )
 
 
 def test_ctc_observation_layout_and_sorting():
@@ -346,8 +372,9 @@ def test_ctc_observation_layout_and_sorting():
     np.testing.assert_allclose(d[4:12], np.r_[pos[5] - pos[6], [0, 0], [0, 0, 0, 0]])
     np.testing.assert_allclose(d[12:20], np.r_[pos[7] - pos[6], [0, 0], [0, 1, 0, 0]])
     # Another agent's view of collector 1 carries its holding.
-    np.testing.assert_allclose(obs["collector_0"][6:14],
-                               np.r_[pos[1] - pos[0], [0.1, 0.2], [0, 0, 0, 1]])
+    np.testing.assert_allclose(
+        obs["collector_0"][6:14], np.r_[pos[1] - pos[0], [0.1, 0.2], [0, 0, 0, 1]]
+    )
     # Treasures: nearest first with type one-hots; all 6 listed.
     tr = o[-24:].reshape(6, 4)
     dists = np.linalg.norm(tr[:, :2], axis=1)
@@ -355,11 +382,14 @@ def test_ctc_observation_layout_and_sorting():
     assert tr[:, 2:].sum() == 6
 
 
-@pytest.mark.parametrize("name, sizes", [
-    ("rover_tower", {"rover": 13, "tower": 8}),
-    ("treasure_collection", {"collector": 86, "deposit": 84}),
-    ("grouped_treasure_collection", {"collector": 104, "deposit": 104}),
-])
+@pytest.mark.parametrize(
+    "name, sizes",
+    [
+        ("rover_tower", {"rover": 13, "tower": 8}),
+        ("treasure_collection", {"collector": 86, "deposit": 84}),
+        ("grouped_treasure_collection", {"collector": 104, "deposit": 104}),
+    ],
+)
 def test_observation_sizes(name, sizes):
     env = envs.make_env(name)
     obs, _ = env.reset(seed=3)
@@ -373,11 +403,16 @@ def test_observation_sizes(name, sizes):
 
 # ---- Grouped CTC -----------------------------------------------------------------------
 
+
 def _team_rewards(ws, team):
     env, _ = start("grouped_treasure_collection", ws)
     _, rew, _, _, _ = env.step(idle(env))
-    agents = [f"collector_{2 * team}", f"collector_{2 * team + 1}",
-              f"deposit_{2 * team}", f"deposit_{2 * team + 1}"]
+    agents = [
+        f"collector_{2 * team}",
+        f"collector_{2 * team + 1}",
+        f"deposit_{2 * team}",
+        f"deposit_{2 * team + 1}",
+    ]
     return np.array([rew[a] for a in agents]), env.world_state()
 
 
@@ -473,8 +508,9 @@ def test_gctc_no_shaping_while_none_of_the_team_treasures_is_alive():
     nearest = np.linalg.norm(ws["treasure_pos"][2:] - pos[2], axis=1).min()
     assert rew["collector_2"] == pytest.approx(-0.1 * nearest, abs=1e-12)
     # Team-0 deposits fall back to their collectors' centroid.
-    assert rew["deposit_1"] == pytest.approx(-0.1 * np.linalg.norm(pos[5] - pos[:2].mean(0)),
-                                             abs=1e-12)
+    assert rew["deposit_1"] == pytest.approx(
+        -0.1 * np.linalg.norm(pos[5] - pos[:2].mean(0)), abs=1e-12
+    )
 
 
 def test_gctc_observation_layout():

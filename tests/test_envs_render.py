@@ -1,4 +1,5 @@
 """Headless frames of the three envs and the GIF/MP4 episode CLI."""
+
 from __future__ import annotations
 
 import importlib.util
@@ -42,8 +43,9 @@ def test_frame_changes_with_agent_position(name):
     state = state_of(name, seed=1)
     moved = {k: v.copy() for k, v in state.items()}
     moved["agent_pos"][0] += 0.3
-    assert not np.array_equal(render_frame(name, state, extent=1.5),
-                              render_frame(name, moved, extent=1.5))
+    assert not np.array_equal(
+        render_frame(name, state, extent=1.5), render_frame(name, moved, extent=1.5)
+    )
     # The same state draws the same frame.
     assert np.array_equal(render_frame(name, state), render_frame(name, state))
 
@@ -84,8 +86,10 @@ def test_grouped_frame_shows_teams():
     state = state_of("grouped_treasure_collection", seed=4)
     swapped = {k: v.copy() for k, v in state.items()}
     swapped["treasure_team"] = 1 - swapped["treasure_team"]
-    assert not np.array_equal(render_frame("grouped_treasure_collection", state, extent=1.3),
-                              render_frame("grouped_treasure_collection", swapped, extent=1.3))
+    assert not np.array_equal(
+        render_frame("grouped_treasure_collection", state, extent=1.3),
+        render_frame("grouped_treasure_collection", swapped, extent=1.3),
+    )
 
 
 def test_view_grows_to_fit_far_agents():
@@ -128,8 +132,22 @@ def test_parallel_env_render_is_render_frame_of_world_state(name):
 
 def test_cli_writes_a_readable_gif(tmp_path):
     out = tmp_path / "episode.gif"
-    assert main(["treasure_collection", "--out", str(out), "--steps", "6", "--seed", "1",
-                 "--size", "120"]) == 0
+    assert (
+        main(
+            [
+                "treasure_collection",
+                "--out",
+                str(out),
+                "--steps",
+                "6",
+                "--seed",
+                "1",
+                "--size",
+                "120",
+            ]
+        )
+        == 0
+    )
     with Image.open(out) as gif:
         assert gif.format == "GIF" and gif.size == (120, 120)
         assert gif.n_frames == 7  # the reset state and one frame per step
@@ -151,9 +169,26 @@ def test_cli_as_module_with_a_given_policy(tmp_path):
     )
     env = dict(os.environ, PYTHONPATH=f"{REPO}{os.pathsep}{tmp_path}")
     proc = subprocess.run(
-        [sys.executable, "-m", "envs.render", "rover_tower", "--out", str(out), "--steps", "3",
-         "--seed", "0", "--size", "64", "--policy", "logged_policy:act"],
-        cwd=tmp_path, env=env, capture_output=True, text=True,
+        [
+            sys.executable,
+            "-m",
+            "envs.render",
+            "rover_tower",
+            "--out",
+            str(out),
+            "--steps",
+            "3",
+            "--seed",
+            "0",
+            "--size",
+            "64",
+            "--policy",
+            "logged_policy:act",
+        ],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
     )
     assert proc.returncode == 0, proc.stderr
     with Image.open(out) as gif:

@@ -1,4 +1,5 @@
 """TorchRL backends of the three envs: specs, truncation, seeding, backend identity, collectors."""
+
 from __future__ import annotations
 
 import subprocess
@@ -123,8 +124,9 @@ def test_backends_identical_over_auto_resets(name):
     data = {}
     for backend in BACKENDS:
         env = make_torchrl_env(name, num_envs=2, backend=backend, seed=11)
-        data[backend] = env.rollout(steps, policy=replay(fixed_actions(env, steps)),
-                                    break_when_any_done=False)
+        data[backend] = env.rollout(
+            steps, policy=replay(fixed_actions(env, steps)), break_when_any_done=False
+        )
     pz, vec = data["pettingzoo"], data["vectorized"]
     assert set(pz.keys(True, True)) == set(vec.keys(True, True))
     for key in pz.keys(True, True):
@@ -136,14 +138,17 @@ def test_backends_identical_over_auto_resets(name):
     assert torch.equal(vec["next", "truncated"][..., 0], expected)
     assert not vec["next", "terminated"].any()
     for role in LAYOUT[name]:
-        assert torch.equal(vec["next", role, "truncated"][..., 0],
-                           expected[..., None].expand_as(vec["next", role, "truncated"][..., 0]))
+        assert torch.equal(
+            vec["next", role, "truncated"][..., 0],
+            expected[..., None].expand_as(vec["next", role, "truncated"][..., 0]),
+        )
         assert not vec["next", role, "terminated"].any()
     # The step after a truncation starts a new episode: a reset observation, not a continuation.
     role = next(iter(LAYOUT[name]))
     first = EPISODE[name]
-    assert not torch.equal(vec[role, "observation"][:, first],
-                           vec["next", role, "observation"][:, first - 1])
+    assert not torch.equal(
+        vec[role, "observation"][:, first], vec["next", role, "observation"][:, first - 1]
+    )
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
@@ -245,32 +250,43 @@ def test_collector_rollout(backend):
 
 def test_float64_observations_are_the_pettingzoo_values():
     for backend in BACKENDS:
-        env = make_torchrl_env("treasure_collection", num_envs=2, backend=backend, seed=4,
-                               observation_dtype=torch.float64)
+        env = make_torchrl_env(
+            "treasure_collection",
+            num_envs=2,
+            backend=backend,
+            seed=4,
+            observation_dtype=torch.float64,
+        )
         td = env.reset()
         assert td["deposit", "observation"].dtype == torch.float64
         for k in range(2):
-            assert np.array_equal(td["deposit", "observation"][k].numpy(),
-                                  lone_obs("treasure_collection", 4 + SEED_STRIDE * k)["deposit"])
+            assert np.array_equal(
+                td["deposit", "observation"][k].numpy(),
+                lone_obs("treasure_collection", 4 + SEED_STRIDE * k)["deposit"],
+            )
 
 
 def test_env_options_reach_both_backends():
     for backend in BACKENDS:
         ctc = make_torchrl_env("treasure_collection", num_envs=1, backend=backend, n_collectors=3)
         assert ctc.full_observation_spec["collector", "observation"].shape[1] == 3
-        gctc = make_torchrl_env("grouped_treasure_collection", num_envs=1, backend=backend,
-                                n_teams=3)
+        gctc = make_torchrl_env(
+            "grouped_treasure_collection", num_envs=1, backend=backend, n_teams=3
+        )
         assert gctc.full_observation_spec["deposit", "observation"].shape[1] == 6
 
 
 def test_torchrl_parallel_env_backend_matches_vectorized():
     steps = 28
     data = []
-    for kwargs in ({"backend": "pettingzoo", "parallel": True, "mp_start_method": "fork"},
-                   {"backend": "vectorized"}):
+    for kwargs in (
+        {"backend": "pettingzoo", "parallel": True, "mp_start_method": "fork"},
+        {"backend": "vectorized"},
+    ):
         env = make_torchrl_env("rover_tower", num_envs=2, seed=8, **kwargs)
-        data.append(env.rollout(steps, policy=replay(fixed_actions(env, steps)),
-                                break_when_any_done=False))
+        data.append(
+            env.rollout(steps, policy=replay(fixed_actions(env, steps)), break_when_any_done=False)
+        )
         env.close()
     for key in data[1].keys(True, True):
         assert torch.equal(data[0][key], data[1][key]), key
@@ -325,8 +341,9 @@ def test_wrapper_seed_chain():
 
 
 def test_module_name_does_not_shadow_torchrl_and_envs_does_not_import_it():
-    import envs.torchrl as ours
     import torchrl
+
+    import envs.torchrl as ours
 
     assert torchrl.__file__ != ours.__file__ and "site-packages" in torchrl.__file__
     code = "import sys, envs, envs.render; sys.exit('torchrl' in sys.modules)"

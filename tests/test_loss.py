@@ -1,4 +1,5 @@
 """Tests for MAACLoss: the formulas, gradient isolation, targets, keys, and a small learning run."""
+
 from __future__ import annotations
 
 import copy
@@ -153,8 +154,9 @@ def _reference_actor(sizes, batch, actor, critic, *, alpha, logit_coef):
 @pytest.mark.parametrize("normalizer", ["softmax", "sparsemax"])
 def test_losses_match_the_spec(sizes, one_hot, normalizer):
     alpha, gamma = 0.05, 0.9
-    loss, actor, critic = _make_loss(sizes, normalizer, alpha=alpha, attention_reg=0.02,
-                                     policy_logit_reg=0.03)
+    loss, actor, critic = _make_loss(
+        sizes, normalizer, alpha=alpha, attention_reg=0.02, policy_logit_reg=0.03
+    )
     loss.make_value_estimator(gamma=gamma)
     batch = _batch(sizes, one_hot=one_hot, terminated=_random_flags(sizes, 16, 3))
     actor_t = _with_params(actor, loss.target_actor_network_params)
@@ -166,11 +168,14 @@ def test_losses_match_the_spec(sizes, one_hot, normalizer):
     torch.manual_seed(11)
     loss_q, meta_q = loss.qvalue_loss(batch)
     torch.manual_seed(11)
-    ref_q, targets = _reference_qvalue(sizes, batch, actor, critic, actor_t, critic_t,
-                                       alpha=alpha, gamma=gamma, att_coef=0.02)
+    ref_q, targets = _reference_qvalue(
+        sizes, batch, actor, critic, actor_t, critic_t, alpha=alpha, gamma=gamma, att_coef=0.02
+    )
     torch.testing.assert_close(loss_q, ref_q, rtol=1e-5, atol=1e-6)
-    for got, want in zip(torch.autograd.grad(loss_q, critic_params, allow_unused=True),
-                         torch.autograd.grad(ref_q, critic_params, allow_unused=True)):
+    for got, want in zip(
+        torch.autograd.grad(loss_q, critic_params, allow_unused=True),
+        torch.autograd.grad(ref_q, critic_params, allow_unused=True),
+    ):
         if want is None:
             assert got is None or not got.any()
         else:
@@ -179,16 +184,18 @@ def test_losses_match_the_spec(sizes, one_hot, normalizer):
     for g, (_, _, a) in sizes.items():
         action = batch[g, "action"].argmax(-1) if one_hot else batch[g, "action"]
         q = cur[g, "action_value"].gather(-1, action.unsqueeze(-1)).squeeze(-1)
-        torch.testing.assert_close(meta_q[g, "td_error"], (q - targets[g]).abs().detach(),
-                                   rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(
+            meta_q[g, "td_error"], (q - targets[g]).abs().detach(), rtol=1e-5, atol=1e-6
+        )
 
     torch.manual_seed(12)
     loss_pi, meta_pi = loss.actor_loss(batch)
     torch.manual_seed(12)
     ref_pi = _reference_actor(sizes, batch, actor, critic, alpha=alpha, logit_coef=0.03)
     torch.testing.assert_close(loss_pi, ref_pi, rtol=1e-5, atol=1e-6)
-    for got, want in zip(torch.autograd.grad(loss_pi, actor_params),
-                         torch.autograd.grad(ref_pi, actor_params)):
+    for got, want in zip(
+        torch.autograd.grad(loss_pi, actor_params), torch.autograd.grad(ref_pi, actor_params)
+    ):
         torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-6)
     assert all(torch.isfinite(v).all() for v in meta_pi.values(True, True))
 
@@ -204,8 +211,10 @@ def test_fast_path_equals_functional_calls():
         loss.__dict__["_direct"] = {"actor_network": direct, "critic_network": direct}
         torch.manual_seed(2)
         out = loss(batch.clone())
-        grads = torch.autograd.grad(out["loss_qvalue"] + out["loss_actor"],
-                                    [p for p in loss.parameters() if p.requires_grad])
+        grads = torch.autograd.grad(
+            out["loss_qvalue"] + out["loss_actor"],
+            [p for p in loss.parameters() if p.requires_grad],
+        )
         results.append((out, grads))
     (out_a, grads_a), (out_b, grads_b) = results
     for key in out_a.keys(True, True):
@@ -221,8 +230,9 @@ def test_without_target_networks():
     torch.manual_seed(7)
     loss_q, _ = loss.qvalue_loss(batch)
     torch.manual_seed(7)
-    ref, _ = _reference_qvalue(ONE_GROUP, batch, actor, critic, actor, critic,
-                               alpha=0.05, gamma=0.99, att_coef=1e-3)
+    ref, _ = _reference_qvalue(
+        ONE_GROUP, batch, actor, critic, actor, critic, alpha=0.05, gamma=0.99, att_coef=1e-3
+    )
     torch.testing.assert_close(loss_q, ref, rtol=1e-5, atol=1e-6)
 
 
@@ -256,8 +266,9 @@ def test_gradient_isolation_and_untouched_targets():
     for p in critic.parameters():
         if p.grad is not None:
             torch.testing.assert_close(combined[id(p)], p.grad)
-    for before, params in zip(target_before, (loss.target_critic_network_params,
-                                              loss.target_actor_network_params)):
+    for before, params in zip(
+        target_before, (loss.target_critic_network_params, loss.target_actor_network_params)
+    ):
         for key, value in params.items(True, True):
             assert not value.requires_grad and value.grad is None
             if key[-1] in ("weight", "bias"):
@@ -274,8 +285,10 @@ def test_soft_update_moves_targets_by_tau():
     out = loss(batch)
     (out["loss_qvalue"] + out["loss_actor"]).backward()
     optim.step()
-    pairs = ((loss.critic_network_params, loss.target_critic_network_params),
-             (loss.actor_network_params, loss.target_actor_network_params))
+    pairs = (
+        (loss.critic_network_params, loss.target_critic_network_params),
+        (loss.actor_network_params, loss.target_actor_network_params),
+    )
     befores = [target.clone() for _, target in pairs]
     updater.step()
     for (live, target), before in zip(pairs, befores):
@@ -626,13 +639,15 @@ def _clip_per_agent_(params, n_agents, max_norm):
 def test_learns_a_cooperative_game(normalizer, gamma):
     torch.manual_seed(0)
     specs = {g: AttentionCriticGroupSpec(*s) for g, s in GAME.items()}
-    critic = SparseAttentionCritic(specs, normalizer=normalizer, gamma=gamma, hidden_dim=32,
-                                   n_heads=2, return_attention=True)
+    critic = SparseAttentionCritic(
+        specs, normalizer=normalizer, gamma=gamma, hidden_dim=32, n_heads=2, return_attention=True
+    )
     actor = make_maac_actor({g: MAACActorGroupSpec(*s) for g, s in GAME.items()}, hidden_dim=32)
     loss = MAACLoss(actor, critic)
     updater = SoftUpdate(loss, tau=0.001)
-    critic_opt = torch.optim.Adam(list(loss.critic_network_params.values(True, True)), lr=1e-3,
-                                  weight_decay=1e-3)
+    critic_opt = torch.optim.Adam(
+        list(loss.critic_network_params.values(True, True)), lr=1e-3, weight_decay=1e-3
+    )
     actor_opt = torch.optim.Adam(list(loss.actor_network_params.values(True, True)), lr=1e-3)
     rb = make_standardized_replay_buffer(4096, groups=list(GAME), batch_size=256)
     rb.set_rng(torch.Generator().manual_seed(0))

@@ -8,6 +8,7 @@ sort-based prefix formula for 1.5-entmax):
 * 1.5-entmax, as defined by Peters et al. (2019): ``p_i = [(alpha - 1) z_i - tau]_+ **
   (1 / (alpha - 1))`` with ``alpha = 1.5`` and ``sum(p) = 1``.
 """
+
 from __future__ import annotations
 
 import doctest
@@ -110,8 +111,11 @@ def _with_gamma(gamma):
 # (implementation, reference, id): sparsemax, γ-sparsemax at gamma = 0.3, and 1.5-entmax
 SPARSE = [
     (sparsemax, lambda z, dim=-1, mask=None: ref_gamma_sparsemax(z, 1.0, dim, mask), "sparsemax"),
-    (_with_gamma(0.3), lambda z, dim=-1, mask=None: ref_gamma_sparsemax(z, 0.3, dim, mask),
-     "gamma_sparsemax(0.3)"),
+    (
+        _with_gamma(0.3),
+        lambda z, dim=-1, mask=None: ref_gamma_sparsemax(z, 0.3, dim, mask),
+        "gamma_sparsemax(0.3)",
+    ),
     (entmax15, ref_entmax15, "entmax15"),
 ]
 ALL = SPARSE + [
@@ -183,9 +187,7 @@ def test_entmax15_matches_reference(k, masked, scale):
     p = entmax15(z, mask=mask)
     torch.testing.assert_close(p, ref_entmax15(z, mask=mask), atol=1e-9, rtol=0)
     p32 = entmax15(z.float(), mask=mask)
-    torch.testing.assert_close(
-        p32.double(), ref_entmax15(z.float(), mask=mask), atol=2e-5, rtol=0
-    )
+    torch.testing.assert_close(p32.double(), ref_entmax15(z.float(), mask=mask), atol=2e-5, rtol=0)
 
 
 def test_entmax15_reference_is_the_paper_definition():
@@ -234,8 +236,9 @@ def _staircases(k):
 @pytest.mark.parametrize("gamma", [0.1, 1.0, 30.0])
 def test_gamma_sparsemax_slowly_converging_rows(k, gamma):
     z = _staircases(k)
-    torch.testing.assert_close(gamma_sparsemax(z, gamma), ref_gamma_sparsemax(z, gamma),
-                               atol=1e-10, rtol=0)
+    torch.testing.assert_close(
+        gamma_sparsemax(z, gamma), ref_gamma_sparsemax(z, gamma), atol=1e-10, rtol=0
+    )
 
 
 @pytest.mark.parametrize("fn,ref,name", SPARSE, ids=_ids(SPARSE))
@@ -258,8 +261,9 @@ def test_huge_values(fn, ref, name):
 @pytest.mark.parametrize("gamma", [1e-3, 1.0, 1e3])
 def test_gamma_sparsemax_huge_values_every_gamma(gamma):
     z = 1e4 + torch.randn(30, 7, generator=_gen(8), dtype=F64)
-    torch.testing.assert_close(gamma_sparsemax(z, gamma), ref_gamma_sparsemax(z, gamma),
-                               atol=1e-8, rtol=0)
+    torch.testing.assert_close(
+        gamma_sparsemax(z, gamma), ref_gamma_sparsemax(z, gamma), atol=1e-8, rtol=0
+    )
 
 
 @pytest.mark.parametrize("fn,ref,name", ALL, ids=_ids(ALL))
@@ -268,8 +272,9 @@ def test_tiny_values(fn, ref, name):
         z = _scores(20, 7, seed=11, scale=scale, dtype=dtype)
         p = fn(z)
         torch.testing.assert_close(p.double(), ref(z), atol=1e-6, rtol=0)
-        torch.testing.assert_close(p.double(), torch.full_like(p, 1 / 7, dtype=F64), atol=1e-6,
-                                   rtol=0)
+        torch.testing.assert_close(
+            p.double(), torch.full_like(p, 1 / 7, dtype=F64), atol=1e-6, rtol=0
+        )
 
 
 # --------------------------------------------------------------------------------------------
@@ -410,9 +415,7 @@ def test_gradcheck_gamma_sparsemax(k):
     z.requires_grad_(True)
     torch.autograd.gradcheck(lambda t: gamma_sparsemax(t, gamma), (z,), check_forward_ad=True)
     g = torch.tensor([[0.7], [0.7], [0.7]], dtype=F64, requires_grad=True)
-    torch.autograd.gradcheck(
-        lambda t, gg: gamma_sparsemax(t, gg), (z, g), check_forward_ad=True
-    )
+    torch.autograd.gradcheck(lambda t, gg: gamma_sparsemax(t, gg), (z, g), check_forward_ad=True)
     torch.autograd.gradcheck(lambda t: sparsemax(t / gamma), (z,), check_forward_ad=True)
 
 
@@ -470,7 +473,7 @@ def test_gamma_gradient_by_finite_differences():
         (auto,) = torch.autograd.grad(loss(gamma), gamma)
         h = 1e-6 * g0
         with torch.no_grad():
-            fd = (loss(torch.tensor(g0 + h, dtype=F64)) - loss(torch.tensor(g0 - h, dtype=F64)))
+            fd = loss(torch.tensor(g0 + h, dtype=F64)) - loss(torch.tensor(g0 - h, dtype=F64))
             fd = fd / (2 * h)
         assert abs(float(auto) - float(fd)) < 1e-6 * max(1.0, abs(float(fd))), (g0, auto, fd)
         if g0 >= 0.5:  # at 0.05 every row is one-hot and the derivative is truly 0
@@ -504,15 +507,19 @@ def test_gamma_tensor_shapes():
     for h in range(4):
         torch.testing.assert_close(p[:, h], gamma_sparsemax(z[:, h], float(per_head[h])))
     per_row = torch.rand(3, 4, 5, 1, generator=_gen(41), dtype=F64) + 0.1
-    torch.testing.assert_close(p := gamma_sparsemax(z, per_row), ref_gamma_sparsemax(z, per_row),
-                               atol=1e-9, rtol=0)
+    torch.testing.assert_close(
+        p := gamma_sparsemax(z, per_row), ref_gamma_sparsemax(z, per_row), atol=1e-9, rtol=0
+    )
     assert p.shape == z.shape
     scalar = torch.tensor(0.25, dtype=F64)
     torch.testing.assert_close(gamma_sparsemax(z, scalar), gamma_sparsemax(z, 0.25))
     # gamma along another dim
-    torch.testing.assert_close(gamma_sparsemax(z, per_head.view(1, 4, 1, 1), dim=2),
-                               ref_gamma_sparsemax(z, per_head.view(1, 4, 1, 1), dim=2),
-                               atol=1e-9, rtol=0)
+    torch.testing.assert_close(
+        gamma_sparsemax(z, per_head.view(1, 4, 1, 1), dim=2),
+        ref_gamma_sparsemax(z, per_head.view(1, 4, 1, 1), dim=2),
+        atol=1e-9,
+        rtol=0,
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -615,17 +622,20 @@ def test_vmap_with_batched_gamma():
     loop = torch.stack([gamma_sparsemax(z[i], float(gammas[i])) for i in range(5)])
     torch.testing.assert_close(out, loop, atol=1e-14, rtol=0)
     rows = torch.rand(5, 3, 1, generator=_gen(102), dtype=F64) + 0.1
-    torch.testing.assert_close(vmap(gamma_sparsemax)(z, rows), gamma_sparsemax(z, rows),
-                               atol=1e-14, rtol=0)
+    torch.testing.assert_close(
+        vmap(gamma_sparsemax)(z, rows), gamma_sparsemax(z, rows), atol=1e-14, rtol=0
+    )
     # only gamma batched: a sweep over temperatures for fixed scores
     sweep = vmap(lambda g: gamma_sparsemax(z[0], g))(gammas)
     for i in range(5):
-        torch.testing.assert_close(sweep[i], gamma_sparsemax(z[0], float(gammas[i])),
-                                   atol=0, rtol=0)
+        torch.testing.assert_close(
+            sweep[i], gamma_sparsemax(z[0], float(gammas[i])), atol=0, rtol=0
+        )
     # a gamma shared by the batch, and the gradient with respect to a batched gamma
     shared = torch.tensor(0.4, dtype=F64)
-    torch.testing.assert_close(vmap(lambda a: gamma_sparsemax(a, shared))(z),
-                               gamma_sparsemax(z, 0.4), atol=1e-14, rtol=0)
+    torch.testing.assert_close(
+        vmap(lambda a: gamma_sparsemax(a, shared))(z), gamma_sparsemax(z, 0.4), atol=1e-14, rtol=0
+    )
     w = torch.randn(3, 7, generator=_gen(103), dtype=F64)
     dg = vmap(grad(lambda a, g: (gamma_sparsemax(a, g) * w).sum(), argnums=1))(z, gammas)
     for i in range(5):
@@ -823,8 +833,9 @@ def test_masked_softmax_critic_shape_matches_torch_and_is_row_local():
     assert torch.equal(dz[~mask], torch.zeros_like(dz[~mask]))
     assert torch.equal(p[:3], torch.zeros_like(p[:3]))
     for rows in (slice(0, 1), slice(5, 12), slice(100, 357)):
-        torch.testing.assert_close(masked_softmax(z[rows], mask=mask[rows]), p[rows].detach(),
-                                   atol=0, rtol=0)
+        torch.testing.assert_close(
+            masked_softmax(z[rows], mask=mask[rows]), p[rows].detach(), atol=0, rtol=0
+        )
 
 
 def test_docstring_examples():

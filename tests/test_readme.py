@@ -1,4 +1,5 @@
 """The README's promises: the two set-up commands up front, and the own-loop snippet runs as written."""
+
 from __future__ import annotations
 
 import os
@@ -27,10 +28,18 @@ def test_own_loop_snippet_is_short_and_runs(tmp_path):
     assert len(code.strip().splitlines()) <= 30
     script = tmp_path / "snippet.py"
     script.write_text(code)
-    proc = subprocess.run([sys.executable, str(script)], cwd=tmp_path, capture_output=True, text=True,
-                          timeout=300, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    proc = subprocess.run(
+        [sys.executable, str(script)],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
-    lines = [l for l in proc.stdout.splitlines() if re.match(r"^\d+ \S+$", l)]  # skip torchrl INFO lines
+    lines = [
+        l for l in proc.stdout.splitlines() if re.match(r"^\d+ \S+$", l)
+    ]  # skip torchrl INFO lines
     # one line per collected batch once the buffer holds a batch: 300..1000 frames
     assert [int(l.split()[0]) for l in lines] == list(range(300, 1001, 100))
     assert all(float(l.split()[1]) == float(l.split()[1]) for l in lines)  # finite, not NaN

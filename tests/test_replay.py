@@ -1,4 +1,5 @@
 """Tests for MAAC's per-agent reward standardization over the replay buffer."""
+
 from __future__ import annotations
 
 import doctest
@@ -47,7 +48,7 @@ class _MAACStyleBuffer:
                 shift = self.capacity - self.cursor
                 self.rows[group] = np.roll(self.rows[group], shift, axis=0)
             start = 0 if self.cursor + n > self.capacity else self.cursor
-            self.rows[group][start:start + n] = new
+            self.rows[group][start : start + n] = new
         if self.cursor + n > self.capacity:
             self.cursor, self.filled = n, self.capacity
         else:
@@ -125,8 +126,14 @@ def test_large_offset_is_stable_over_many_wraps():
     rb = make_standardized_replay_buffer(capacity, groups=list(GROUPS))
     transform = rb.transform[0]
     for _ in range(300):
-        rb.extend(_batch(int(torch.randint(1, 20, (1,), generator=generator)), generator,
-                         offset=1e5, scale=1e-2))
+        rb.extend(
+            _batch(
+                int(torch.randint(1, 20, (1,), generator=generator)),
+                generator,
+                offset=1e5,
+                scale=1e-2,
+            )
+        )
     for group in GROUPS:
         _, std = transform.stats(("next", group, "reward"))
         _, ref_std = _storage_stats(rb, group)

@@ -1,4 +1,5 @@
 """End-to-end tests of train.py: smoke runs, multirun, compose errors, kill-and-resume, schedule."""
+
 from __future__ import annotations
 
 import csv
@@ -43,11 +44,18 @@ def _rows(path):
 
 def _run_cli(args, timeout=300, cwd=None):
     return subprocess.run(
-        [sys.executable, TRAIN, *args], cwd=cwd or ROOT, env=ENV, capture_output=True, text=True, timeout=timeout
+        [sys.executable, TRAIN, *args],
+        cwd=cwd or ROOT,
+        env=ENV,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
     )
 
 
-def maac_reference_counts(n_episodes, n_threads, episode_length, batch_size, steps_per_update, num_updates):
+def maac_reference_counts(
+    n_episodes, n_threads, episode_length, batch_size, steps_per_update, num_updates
+):
     """MAAC's main loop (main.py of the reference code), counting instead of learning."""
     t = 0
     buffer_len = 0
@@ -65,7 +73,12 @@ def maac_reference_counts(n_episodes, n_threads, episode_length, batch_size, ste
 
 @pytest.mark.parametrize(
     "episodes,n_threads,length,batch,spu,nu",
-    [(50_000, 12, 25, 1024, 100, 4), (50_000, 12, 100, 1024, 100, 4), (37, 5, 7, 40, 13, 3), (16, 4, 10, 32, 20, 4)],
+    [
+        (50_000, 12, 25, 1024, 100, 4),
+        (50_000, 12, 100, 1024, 100, 4),
+        (37, 5, 7, 40, 13, 3),
+        (16, 4, 10, 32, 20, 4),
+    ],
 )
 def test_schedule_counts_match_maac_loop(episodes, n_threads, length, batch, spu, nu):
     ref = maac_reference_counts(episodes, n_threads, length, batch, spu, nu)
@@ -87,17 +100,31 @@ ATTNS = [["attn=softmax"], ["attn=sparsemax", "attn.gamma=0.1"], ["attn=entmax15
 @pytest.mark.parametrize("env_name", ENVS)
 @pytest.mark.parametrize("attn", ATTNS, ids=["softmax", "sparsemax", "entmax15"])
 def test_smoke_every_env_and_normalizer(train_module, tmp_path, env_name, attn):
-    cfg = _compose(["experiment=smoke", f"env={env_name}", "env.backend=vectorized", "progress=false", *attn])
+    cfg = _compose(
+        ["experiment=smoke", f"env={env_name}", "env.backend=vectorized", "progress=false", *attn]
+    )
     out = str(tmp_path)
     with open(os.path.join(out, "config.yaml"), "w") as f:
         f.write("smoke\n")
     row = train_module.run(cfg, out).last_row
     rows = _rows(os.path.join(out, "metrics.csv"))
     assert rows and int(rows[-1]["episodes"]) == 16
-    schedule = MAACSchedule(16, cfg.env.episode_length, cfg.env.num_envs, cfg.algo.steps_per_update,
-                            cfg.algo.num_updates, cfg.algo.batch_size)
+    schedule = MAACSchedule(
+        16,
+        cfg.env.episode_length,
+        cfg.env.num_envs,
+        cfg.algo.steps_per_update,
+        cfg.algo.num_updates,
+        cfg.algo.batch_size,
+    )
     assert int(rows[-1]["updates"]) == schedule.counts()["updates"] > 0
-    for key in ("loss_qvalue", "loss_actor", "train_return", "eval_greedy_return", "eval_sampled_return"):
+    for key in (
+        "loss_qvalue",
+        "loss_actor",
+        "train_return",
+        "eval_greedy_return",
+        "eval_sampled_return",
+    ):
         assert rows[-1][key] not in ("", "nan"), key
         assert torch.isfinite(torch.tensor(float(rows[-1][key])))
     state = load_checkpoint(os.path.join(out, "checkpoint.pt"))
@@ -126,8 +153,17 @@ def test_cli_smoke_writes_config_log_checkpoint(tmp_path):
 
 def test_multirun_two_seeds(tmp_path):
     sweep = tmp_path / "sweep"
-    proc = _run_cli(["-m", "experiment=smoke", "env.backend=vectorized", "progress=false", "seed=0,1",
-                     f"hydra.sweep.dir={sweep}", "hydra.sweep.subdir=seed${seed}"])
+    proc = _run_cli(
+        [
+            "-m",
+            "experiment=smoke",
+            "env.backend=vectorized",
+            "progress=false",
+            "seed=0,1",
+            f"hydra.sweep.dir={sweep}",
+            "hydra.sweep.subdir=seed${seed}",
+        ]
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     finals = []
     for seed in (0, 1):
@@ -151,14 +187,22 @@ def test_multirun_two_seeds(tmp_path):
     ],
 )
 def test_bad_overrides_fail_naming_the_key(tmp_path, override, needle):
-    proc = _run_cli(["experiment=smoke", override, f"hydra.run.dir={tmp_path / 'run'}"], timeout=120)
+    proc = _run_cli(
+        ["experiment=smoke", override, f"hydra.run.dir={tmp_path / 'run'}"], timeout=120
+    )
     assert proc.returncode != 0
     assert needle in proc.stderr + proc.stdout
     assert not (tmp_path / "run" / "checkpoint.pt").exists()
 
 
-RESUME_ARGS = ["experiment=smoke", "env.backend=vectorized", "progress=false", "experiment.episodes=48",
-               "experiment.checkpoint_every_updates=8", "seed=5"]
+RESUME_ARGS = [
+    "experiment=smoke",
+    "env.backend=vectorized",
+    "progress=false",
+    "experiment.episodes=48",
+    "experiment.checkpoint_every_updates=8",
+    "seed=5",
+]
 
 
 def _final_params(run_dir):
@@ -171,8 +215,13 @@ def test_kill_and_resume_is_exact(tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
 
     killed = tmp_path / "killed"
-    p = subprocess.Popen([sys.executable, TRAIN, *RESUME_ARGS, f"hydra.run.dir={killed}"], cwd=ROOT, env=ENV,
-                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    p = subprocess.Popen(
+        [sys.executable, TRAIN, *RESUME_ARGS, f"hydra.run.dir={killed}"],
+        cwd=ROOT,
+        env=ENV,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     deadline = time.time() + 240
     ckpt = killed / "checkpoint.pt"
     while time.time() < deadline and p.poll() is None:
@@ -186,7 +235,9 @@ def test_kill_and_resume_is_exact(tmp_path):
     p.wait()
     assert not (killed / "final_model.pt").exists()
 
-    proc = _run_cli([*RESUME_ARGS, f"resume={killed}", f"hydra.run.dir={tmp_path / 'resume_hydra'}"])
+    proc = _run_cli(
+        [*RESUME_ARGS, f"resume={killed}", f"hydra.run.dir={tmp_path / 'resume_hydra'}"]
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     a, b = _final_params(full), _final_params(killed)
     for part in ("actor", "critic"):
@@ -202,13 +253,27 @@ def test_resume_refuses_corrupt_or_foreign_checkpoint(tmp_path):
     proc = _run_cli([*RESUME_ARGS, "experiment.episodes=16", f"hydra.run.dir={run}"])
     assert proc.returncode == 0, proc.stderr[-3000:]
     # a different config is refused
-    proc = _run_cli([*RESUME_ARGS, "experiment.episodes=16", "seed=6", f"resume={run}",
-                     f"hydra.run.dir={tmp_path / 'h1'}"])
+    proc = _run_cli(
+        [
+            *RESUME_ARGS,
+            "experiment.episodes=16",
+            "seed=6",
+            f"resume={run}",
+            f"hydra.run.dir={tmp_path / 'h1'}",
+        ]
+    )
     assert proc.returncode != 0 and "different configuration" in proc.stderr
     # a truncated file is refused, the previous good checkpoint is kept
     data = (run / "checkpoint.pt").read_bytes()
     (run / "checkpoint.pt").write_bytes(data[: len(data) // 2])
-    proc = _run_cli([*RESUME_ARGS, "experiment.episodes=16", f"resume={run}", f"hydra.run.dir={tmp_path / 'h2'}"])
+    proc = _run_cli(
+        [
+            *RESUME_ARGS,
+            "experiment.episodes=16",
+            f"resume={run}",
+            f"hydra.run.dir={tmp_path / 'h2'}",
+        ]
+    )
     assert proc.returncode != 0 and "truncated or corrupt" in proc.stderr
     assert load_checkpoint(str(run / "checkpoint.pt.prev"))["counters"]["updates"] > 0
     with pytest.raises(CheckpointError, match="truncated or corrupt"):
@@ -216,11 +281,23 @@ def test_resume_refuses_corrupt_or_foreign_checkpoint(tmp_path):
 
 
 def test_joblib_launcher_runs_seeds_in_parallel(tmp_path):
-    pytest.importorskip("hydra_plugins.hydra_joblib_launcher", reason="the `sweep` extra is not installed")
+    pytest.importorskip(
+        "hydra_plugins.hydra_joblib_launcher", reason="the `sweep` extra is not installed"
+    )
     sweep = tmp_path / "sweep"
-    proc = _run_cli(["-m", "hydra/launcher=joblib", "hydra.launcher.n_jobs=2", "experiment=smoke",
-                     "env.backend=vectorized", "progress=false", "seed=0,1", f"hydra.sweep.dir={sweep}",
-                     "hydra.sweep.subdir=seed${seed}"])
+    proc = _run_cli(
+        [
+            "-m",
+            "hydra/launcher=joblib",
+            "hydra.launcher.n_jobs=2",
+            "experiment=smoke",
+            "env.backend=vectorized",
+            "progress=false",
+            "seed=0,1",
+            f"hydra.sweep.dir={sweep}",
+            "hydra.sweep.subdir=seed${seed}",
+        ]
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     for seed in (0, 1):
         assert (sweep / f"seed{seed}" / "final_model.pt").exists()
@@ -236,8 +313,18 @@ def test_threads_follow_the_number_of_parallel_jobs(train_module, monkeypatch):
 
 def test_a_failing_multirun_job_does_not_stop_the_others(tmp_path):
     sweep = tmp_path / "sweep"
-    proc = _run_cli(["-m", "experiment=smoke", "env.backend=vectorized", "progress=false", "attn=sparsemax",
-                     "attn.gamma=-1,0.5", f"hydra.sweep.dir={sweep}", "hydra.sweep.subdir=g${attn.gamma}"])
+    proc = _run_cli(
+        [
+            "-m",
+            "experiment=smoke",
+            "env.backend=vectorized",
+            "progress=false",
+            "attn=sparsemax",
+            "attn.gamma=-1,0.5",
+            f"hydra.sweep.dir={sweep}",
+            "hydra.sweep.subdir=g${attn.gamma}",
+        ]
+    )
     assert "attn.gamma=-1.0 is invalid" in proc.stderr
     assert not (sweep / "g-1.0" / "checkpoint.pt").exists()
     assert (sweep / "g0.5" / "final_model.pt").exists()

@@ -1,4 +1,5 @@
 """Unit tests of the trainer's pieces: per-agent clipping, policy groups, schedule, update step."""
+
 from __future__ import annotations
 
 import pytest
@@ -6,7 +7,12 @@ import torch
 
 from envs.torchrl import make_torchrl_env
 from torchrl_sparse_attn import MAACLoss, SparseAttentionCritic, make_maac_actor
-from torchrl_sparse_attn.trainer import MAACOptimConfig, MAACSchedule, MAACTrainer, clip_grad_norm_per_agent
+from torchrl_sparse_attn.trainer import (
+    MAACOptimConfig,
+    MAACSchedule,
+    MAACTrainer,
+    clip_grad_norm_per_agent,
+)
 
 
 def test_clip_per_agent_equals_clipping_separate_policies():
@@ -62,7 +68,9 @@ def _trainer(env, **kw):
 def test_update_scales_shared_grads_clips_and_moves_targets():
     torch.manual_seed(0)
     env = make_torchrl_env("rover_tower", num_envs=4, backend="vectorized", seed=0)
-    trainer, actor, critic = _trainer(env, optim=MAACOptimConfig(policy_grad_clip=1e-3, critic_grad_clip_per_agent=1e-4))
+    trainer, actor, critic = _trainer(
+        env, optim=MAACOptimConfig(policy_grad_clip=1e-3, critic_grad_clip_per_agent=1e-4)
+    )
     data = env.rollout(25, break_when_any_done=False).reshape(-1)
     trainer.replay_buffer.extend(data.select(*trainer._stored_keys()))
     batch = trainer.replay_buffer.sample()
@@ -70,7 +78,9 @@ def test_update_scales_shared_grads_clips_and_moves_targets():
     before_actor = {n: p.detach().clone() for n, p in actor.named_parameters()}
     target_before = trainer.loss.target_critic_network_params.clone()
     out = trainer.update(batch)
-    assert torch.isfinite(torch.tensor(out["loss_qvalue"])) and torch.isfinite(torch.tensor(out["loss_actor"]))
+    assert torch.isfinite(torch.tensor(out["loss_qvalue"])) and torch.isfinite(
+        torch.tensor(out["loss_actor"])
+    )
     # the clip (1e-4 * 8 agents) bounds the critic's gradient norm, so Adam's first step is
     # lr-sized: every parameter with a gradient moved, by at most lr (plus weight decay)
     moved = [n for n, p in critic.named_parameters() if not torch.equal(p.detach(), before[n])]
@@ -79,8 +89,11 @@ def test_update_scales_shared_grads_clips_and_moves_targets():
         assert (p.detach() - before[n]).abs().max() <= 1e-3 * 1.01 + 1e-6
     assert any(not torch.equal(p.detach(), before_actor[n]) for n, p in actor.named_parameters())
     after = trainer.loss.target_critic_network_params
-    diffs = [(a - b).abs().max() for a, b in zip(after.values(True, True), target_before.values(True, True))
-             if a.dtype.is_floating_point]
+    diffs = [
+        (a - b).abs().max()
+        for a, b in zip(after.values(True, True), target_before.values(True, True))
+        if a.dtype.is_floating_point
+    ]
     assert max(diffs) > 0, "the soft update did not move the targets"
 
 
@@ -89,8 +102,9 @@ def test_shared_critic_gradients_are_scaled_by_one_over_n():
     grads = {}
     for flag in (True, False):
         torch.manual_seed(0)
-        trainer, actor, critic = _trainer(env, optim=MAACOptimConfig(scale_shared_grads=flag,
-                                                                     critic_grad_clip_per_agent=1e9))
+        trainer, actor, critic = _trainer(
+            env, optim=MAACOptimConfig(scale_shared_grads=flag, critic_grad_clip_per_agent=1e9)
+        )
         env.set_seed(0)
         torch.manual_seed(1)
         data = env.rollout(25, break_when_any_done=False).reshape(-1)
@@ -100,7 +114,9 @@ def test_shared_critic_gradients_are_scaled_by_one_over_n():
         step = trainer.critic_optim.step
 
         def capture_then_step(captured=captured, step=step, critic=critic):
-            captured.update({n: p.grad.clone() for n, p in critic.named_parameters() if p.grad is not None})
+            captured.update(
+                {n: p.grad.clone() for n, p in critic.named_parameters() if p.grad is not None}
+            )
             return step()
 
         trainer.critic_optim.step = capture_then_step
@@ -132,7 +148,9 @@ def test_checkpoints_hold_only_the_filled_part_of_the_buffer_and_restore_it(tmp_
     saved = load_checkpoint(str(tmp_path / "checkpoint.pt"))["replay_buffer"]["_storage"]
     assert saved["_capacity"] == 1000
     assert saved["_storage"]["rover.observation"].shape[0] == 50
-    fresh, _, _ = _trainer(make_torchrl_env("rover_tower", num_envs=2, backend="vectorized", seed=0))
+    fresh, _, _ = _trainer(
+        make_torchrl_env("rover_tower", num_envs=2, backend="vectorized", seed=0)
+    )
     fresh.resume(str(tmp_path))
     assert len(fresh.replay_buffer) == 50
     stored = fresh.replay_buffer.storage[:50]

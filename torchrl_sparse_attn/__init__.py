@@ -5,6 +5,7 @@ critic with a pluggable normalizer, MAAC's per-agent categorical policies, the m
 actor-critic loss with the counterfactual baseline, MAAC's replay-buffer reward standardization,
 and a trainer running MAAC's schedule over TorchRL collectors and replay buffers.
 """
+
 from .actor import MAACActor, MAACActorGroupSpec, make_maac_actor
 from .critic import AttentionCriticGroupSpec, SparseAttentionCritic
 from .loss import MAACLoss

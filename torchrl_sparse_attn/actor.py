@@ -4,6 +4,7 @@ References:
     - Iqbal, S. and Sha, F. *Actor-Attention-Critic for Multi-Agent Reinforcement Learning.*
       ICML 2019. https://arxiv.org/abs/1810.02912
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -15,14 +16,15 @@ from tensordict.utils import NestedKey
 from torch import nn
 from torch.distributions import Categorical
 from torch.nn import functional as F
-from torchrl.data import Categorical as CategoricalSpec, OneHot
+from torchrl.data import Categorical as CategoricalSpec
+from torchrl.data import OneHot
 from torchrl.modules import OneHotCategorical, ProbabilisticActor
 
 from torchrl_sparse_attn.critic import (
+    AttentionCriticGroupSpec,
     _make_norm,
     _per_group_flags,
     _StackedLinear,
-    AttentionCriticGroupSpec,
     group_specs_from_env,
 )
 

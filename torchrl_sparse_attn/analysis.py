@@ -14,6 +14,7 @@ Example:
     >>> attention_mass_on(w, relevant).tolist()
     [0.625]
 """
+
 from __future__ import annotations
 
 import csv
@@ -49,10 +50,14 @@ def attention_mass_on(attention: torch.Tensor, relevant: torch.Tensor) -> torch.
         ``[heads]`` tensor in ``[0, 1]``.
     """
     if attention.dim() < 3:
-        raise ValueError(f"attention must be [*batch, n_agents, heads, N], got {tuple(attention.shape)}")
+        raise ValueError(
+            f"attention must be [*batch, n_agents, heads, N], got {tuple(attention.shape)}"
+        )
     expected = attention.shape[:-2] + attention.shape[-1:]
     if tuple(relevant.shape) != tuple(expected):
-        raise ValueError(f"relevant must have shape {tuple(expected)} to match attention, got {tuple(relevant.shape)}")
+        raise ValueError(
+            f"relevant must have shape {tuple(expected)} to match attention, got {tuple(relevant.shape)}"
+        )
     relevant = relevant.to(torch.bool)
     mass = (attention.float() * relevant.unsqueeze(-2)).sum(-1)  # [*batch, n, H]
     has = relevant.any(-1)  # [*batch, n]
@@ -66,7 +71,9 @@ def load_metrics(run_dir: str) -> dict[str, list[float]]:
     """``metrics.csv`` of a run as columns of floats (missing entries are NaN)."""
     path = os.path.join(run_dir, "metrics.csv")
     if not os.path.isfile(path):
-        raise FileNotFoundError(f"{run_dir!r} has no metrics.csv: is it a finished or running train.py run?")
+        raise FileNotFoundError(
+            f"{run_dir!r} has no metrics.csv: is it a finished or running train.py run?"
+        )
     with open(path, newline="") as f:
         rows = list(csv.DictReader(f))
     columns: dict[str, list[float]] = {k: [] for k in (rows[0].keys() if rows else [])}
@@ -123,7 +130,9 @@ def snapshot_statistics(
         stats = attention_statistics(w, self_index=torch.arange(offset, offset + n))
         stats.pop("uniform_entropy")
         if relevance is not None:
-            stats["mass_on_relevant"] = attention_mass_on(w, relevance[:, offset : offset + n, :].to(torch.bool))
+            stats["mass_on_relevant"] = attention_mass_on(
+                w, relevance[:, offset : offset + n, :].to(torch.bool)
+            )
         out[g] = stats
         offset += n
     return out
@@ -161,7 +170,9 @@ def load_trained_modules(run_dir: str, env):
         return_attention=True,
     )
     actor = make_maac_actor(
-        env, hidden_dim=algo["policy_hidden_dim"], share_params=algo["share_policy_params"],
+        env,
+        hidden_dim=algo["policy_hidden_dim"],
+        share_params=algo["share_policy_params"],
         input_norm=algo["input_norm"],
     )
     actor.load_state_dict(saved["actor"])
@@ -174,7 +185,9 @@ def _enum_value(v: Any) -> Any:
 
 
 @torch.no_grad()
-def rollout_attention(actor, critic, env, steps: int, *, deterministic: bool = True) -> TensorDictBase:
+def rollout_attention(
+    actor, critic, env, steps: int, *, deterministic: bool = True
+) -> TensorDictBase:
     """Run ``actor`` in ``env`` and evaluate the critic's attention at every step.
 
     Args:
@@ -193,10 +206,15 @@ def rollout_attention(actor, critic, env, steps: int, *, deterministic: bool = T
 
     actor.eval()
     critic.eval()
-    with set_exploration_type(ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM):
+    with set_exploration_type(
+        ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM
+    ):
         rollout = env.rollout(steps, policy=actor, break_when_any_done=False)
     flat = rollout.reshape(-1)
     out = critic(flat.clone(False))
     for g in critic.group_names:
-        rollout.set((g, "attention"), out.get((g, "attention")).reshape(*rollout.shape, *out.get((g, "attention")).shape[1:]))
+        rollout.set(
+            (g, "attention"),
+            out.get((g, "attention")).reshape(*rollout.shape, *out.get((g, "attention")).shape[1:]),
+        )
     return rollout

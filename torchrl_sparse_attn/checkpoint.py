@@ -17,6 +17,7 @@ Example:
     >>> load_checkpoint(path, fingerprint="abc")["weights"]
     tensor([1., 1.])
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -79,13 +80,17 @@ def _read_manifest(path: str) -> dict:
         with open(path, "rb") as f:
             manifest = json.loads(f.read().decode())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise CheckpointError(f"checkpoint {path!r} is truncated or corrupt and cannot be read ({err})") from err
+        raise CheckpointError(
+            f"checkpoint {path!r} is truncated or corrupt and cannot be read ({err})"
+        ) from err
     if not isinstance(manifest, dict) or manifest.get("magic") != _MAGIC:
         raise CheckpointError(f"{path!r} is not a torchrl_sparse_attn checkpoint")
     return manifest
 
 
-def save_checkpoint(path: str, payload: dict, *, fingerprint: str, keep_previous: bool = True) -> None:
+def save_checkpoint(
+    path: str, payload: dict, *, fingerprint: str, keep_previous: bool = True
+) -> None:
     """Save ``payload`` atomically with its digest and the config fingerprint.
 
     Args:
@@ -133,7 +138,9 @@ def save_checkpoint(path: str, payload: dict, *, fingerprint: str, keep_previous
                 pass
 
 
-def load_checkpoint(path: str, *, fingerprint: str | None = None, map_location: Any = "cpu") -> dict:
+def load_checkpoint(
+    path: str, *, fingerprint: str | None = None, map_location: Any = "cpu"
+) -> dict:
     """Load and verify a checkpoint written by :func:`save_checkpoint`.
 
     Args:
@@ -152,9 +159,13 @@ def load_checkpoint(path: str, *, fingerprint: str | None = None, map_location: 
     manifest = _read_manifest(path)
     data = os.path.join(os.path.dirname(os.path.abspath(path)), manifest["data"])
     if not os.path.isfile(data):
-        raise CheckpointError(f"checkpoint {path!r} is corrupt: its payload {manifest['data']!r} is missing")
+        raise CheckpointError(
+            f"checkpoint {path!r} is corrupt: its payload {manifest['data']!r} is missing"
+        )
     if _file_sha256(data) != manifest["sha256"]:
-        raise CheckpointError(f"checkpoint {path!r} is corrupt: its payload does not match its SHA-256 digest")
+        raise CheckpointError(
+            f"checkpoint {path!r} is corrupt: its payload does not match its SHA-256 digest"
+        )
     if fingerprint is not None and manifest["fingerprint"] != fingerprint:
         raise CheckpointError(
             f"checkpoint {path!r} was written by a different configuration (fingerprint "
@@ -163,4 +174,6 @@ def load_checkpoint(path: str, *, fingerprint: str | None = None, map_location: 
     try:
         return torch.load(data, map_location=map_location, weights_only=False)
     except Exception as err:  # torch raises several types for a damaged zip
-        raise CheckpointError(f"checkpoint {path!r} is truncated or corrupt and cannot be read ({err})") from err
+        raise CheckpointError(
+            f"checkpoint {path!r} is truncated or corrupt and cannot be read ({err})"
+        ) from err

@@ -17,6 +17,7 @@ Example:
     >>> cfg.attn.normalizer.name, cfg.attn.gamma
     ('sparsemax', 0.1)
 """
+
 from __future__ import annotations
 
 import enum
@@ -216,7 +217,13 @@ def register_configs() -> None:
 
 def _positive(cfg: DictConfig, key: str, *, strict: bool = True) -> None:
     value = OmegaConf.select(cfg, key)
-    if value is None or value < 0 or (strict and value == 0) or value != value or value == float("inf"):
+    if (
+        value is None
+        or value < 0
+        or (strict and value == 0)
+        or value != value
+        or value == float("inf")
+    ):
         expected = "> 0" if strict else ">= 0"
         raise ConfigError(f"{key}={value!r} is invalid: expected a finite value {expected}.")
 
@@ -263,7 +270,9 @@ def validate_config(cfg: DictConfig) -> None:
     ):
         _positive(cfg, key, strict=False)
     if not 0.0 <= cfg.algo.discount <= 1.0:
-        raise ConfigError(f"algo.discount={cfg.algo.discount!r} is invalid: expected a value in [0, 1].")
+        raise ConfigError(
+            f"algo.discount={cfg.algo.discount!r} is invalid: expected a value in [0, 1]."
+        )
     if not 0.0 < cfg.algo.tau <= 1.0:
         raise ConfigError(f"algo.tau={cfg.algo.tau!r} is invalid: expected a value in (0, 1].")
     if cfg.algo.batch_size > cfg.algo.buffer_size:
@@ -278,7 +287,11 @@ def validate_config(cfg: DictConfig) -> None:
         )
     unknown = [name for name in cfg.loggers if name not in _LOGGERS]
     if unknown:
-        raise ConfigError(f"loggers={list(cfg.loggers)} has unknown entries {unknown}: expected any of {list(_LOGGERS)}.")
+        raise ConfigError(
+            f"loggers={list(cfg.loggers)} has unknown entries {unknown}: expected any of {list(_LOGGERS)}."
+        )
     device = str(cfg.device)
     if not (device == "cpu" or device.startswith("cuda") or device.startswith("mps")):
-        raise ConfigError(f"device={device!r} is invalid: expected 'cpu', 'cuda', 'cuda:N' or 'mps'.")
+        raise ConfigError(
+            f"device={device!r} is invalid: expected 'cpu', 'cuda', 'cuda:N' or 'mps'."
+        )

@@ -10,6 +10,7 @@ References:
       ICML 2019. https://arxiv.org/abs/1810.02912
     - *SparseMAAC: Sparse Attention for Multi-agent Reinforcement Learning.*
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -143,9 +144,7 @@ class _StackedLinear(nn.Module):
         self.out_features = out_features
         self.shared = shared
         n_copies = 1 if shared else n_agents
-        self.weight = nn.Parameter(
-            torch.empty(n_copies, in_features, out_features, device=device)
-        )
+        self.weight = nn.Parameter(torch.empty(n_copies, in_features, out_features, device=device))
         if bias:
             self.bias = nn.Parameter(torch.empty(n_copies, 1, out_features, device=device))
         else:
@@ -252,9 +251,7 @@ class _AgentBatchNorm(nn.Module):
                 # mul_/add_ rather than lerp_: they have vmap batching rules.
                 keep = 1.0 - self.momentum
                 self.running_mean.mul_(keep).add_(mean.squeeze(1), alpha=self.momentum)
-                self.running_var.mul_(keep).add_(
-                    var.squeeze(1), alpha=self.momentum * m / (m - 1)
-                )
+                self.running_var.mul_(keep).add_(var.squeeze(1), alpha=self.momentum * m / (m - 1))
         return mean, var
 
     def _masked_batch_stats(

@@ -2,6 +2,7 @@
 #
 # This source code is licensed under the MIT license.
 """MAAC's multi-agent soft actor-critic loss (and SparseMAAC's: the same loss) for TorchRL."""
+
 from __future__ import annotations
 
 import itertools
@@ -10,12 +11,12 @@ from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDict, TensorDictBase, TensorDictParams
-from tensordict.nn import dispatch, TensorDictModule, TensorDictModuleBase, TensorDictSequential
+from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential, dispatch
 from tensordict.utils import NestedKey, unravel_key
 from torch import Tensor
 from torch.nn import functional as F
 from torchrl.objectives.common import LossModule
-from torchrl.objectives.utils import _cache_values, dispatch_value_estimator, ValueEstimators
+from torchrl.objectives.utils import ValueEstimators, _cache_values, dispatch_value_estimator
 
 __all__ = ["MAACLoss"]
 
@@ -558,7 +559,10 @@ class MAACLoss(LossModule):
                 )
                 terminated = _per_agent(
                     next_td.get(self.group_key("terminated", g)),
-                    batch_shape, n, "terminated", g,
+                    batch_shape,
+                    n,
+                    "terminated",
+                    g,
                 ).bool()
                 est_in = TensorDict(
                     {
@@ -613,7 +617,9 @@ class MAACLoss(LossModule):
                 reg = _agent_mean(out.get(spec.attention_reg_key), mask).sum()
                 reg_total = reg_total + reg
                 ent, sup = self._attention_stats(
-                    out.get(spec.attention_key).detach(), mask, len(self._batch_shape(tensordict)),
+                    out.get(spec.attention_key).detach(),
+                    mask,
+                    len(self._batch_shape(tensordict)),
                     self.diagnostic_samples,
                 )
                 meta.set((g, "attention_entropy"), ent)

@@ -12,6 +12,7 @@ Example:
     >>> stats["support"].tolist(), stats["zero_fraction"].tolist()
     ([1.5], [0.25])
 """
+
 from __future__ import annotations
 
 import math
@@ -57,7 +58,9 @@ def attention_statistics(
         other agents' weights that are exactly 0), ``max_weight`` (the largest weight of a row).
     """
     if attention.dim() < 3:
-        raise ValueError(f"attention must be [*batch, n_agents, heads, N], got shape {tuple(attention.shape)}")
+        raise ValueError(
+            f"attention must be [*batch, n_agents, heads, N], got shape {tuple(attention.shape)}"
+        )
     n_agents, heads, n_total = attention.shape[-3:]
     w = attention.detach().float()
     others = other_agents_mask(n_agents, n_total, self_index).to(w.device)[:, None, :]
@@ -68,7 +71,9 @@ def attention_statistics(
     positive = (w > 0) & others
     support = positive.sum(-1).float()
     zero_fraction = 1.0 - support / count
-    plogp = torch.where(positive, w * torch.log(w.clamp_min(torch.finfo(w.dtype).tiny)), torch.zeros_like(w))
+    plogp = torch.where(
+        positive, w * torch.log(w.clamp_min(torch.finfo(w.dtype).tiny)), torch.zeros_like(w)
+    )
     entropy = -plogp.sum(-1)
     max_weight = torch.where(others, w, torch.zeros_like(w)).amax(-1)
     # every dim but heads: batch dims and agents

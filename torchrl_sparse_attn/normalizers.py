@@ -41,6 +41,7 @@ et al., as specified.
 
 Use :func:`make_normalizer` to pick one from a config name.
 """
+
 from __future__ import annotations
 
 import math
@@ -78,9 +79,7 @@ def _normalize_dim(dim: int, ndim: int, name: str) -> int:
         raise TypeError(f"{name}: dim must be an int, got {type(dim).__name__}")
     dim = int(dim)
     if not -ndim <= dim < ndim:
-        raise IndexError(
-            f"{name}: dim {dim} is out of range for a tensor with {ndim} dimension(s)"
-        )
+        raise IndexError(f"{name}: dim {dim} is out of range for a tensor with {ndim} dimension(s)")
     # Negative dims stay valid when a vmap rule prepends the batch dimension.
     return dim - ndim if dim >= 0 else dim
 
@@ -152,9 +151,7 @@ def _row_max(z: torch.Tensor, dim: int, name: str) -> torch.Tensor:
 
 def _check_gamma_float(gamma: float, name: str) -> float:
     if isinstance(gamma, bool) or not isinstance(gamma, numbers.Real):
-        raise TypeError(
-            f"{name}: gamma must be a float or a tensor, got {type(gamma).__name__}"
-        )
+        raise TypeError(f"{name}: gamma must be a float or a tensor, got {type(gamma).__name__}")
     gamma = float(gamma)
     if not math.isfinite(gamma):
         raise ValueError(f"{name}: gamma must be finite, got {gamma}")
@@ -169,9 +166,7 @@ def _check_gamma_tensor(gamma: torch.Tensor, z: torch.Tensor, dim: int, name: st
     if not bool(torch.isfinite(gamma).all()):
         raise ValueError(f"{name}: gamma must be finite, got a tensor with non-finite entries")
     if bool((gamma <= 0).any()):
-        raise ValueError(
-            f"{name}: gamma must be > 0, got a tensor with min {float(gamma.min())}"
-        )
+        raise ValueError(f"{name}: gamma must be > 0, got a tensor with min {float(gamma.min())}")
     try:
         shape = torch.broadcast_shapes(gamma.shape, z.shape)
     except RuntimeError:
@@ -418,9 +413,7 @@ def gamma_sparsemax(
     return _GammaSparsemaxFn.apply(z, gamma, dim, name)
 
 
-def sparsemax(
-    z: torch.Tensor, dim: int = -1, mask: Optional[torch.Tensor] = None
-) -> torch.Tensor:
+def sparsemax(z: torch.Tensor, dim: int = -1, mask: Optional[torch.Tensor] = None) -> torch.Tensor:
     """Sparsemax (Martins & Astudillo, 2016): the Euclidean projection of ``z`` onto the simplex.
 
     Same as :func:`gamma_sparsemax` with ``gamma = 1``.
@@ -523,9 +516,7 @@ class _Entmax15Fn(torch.autograd.Function):
         return _Entmax15Fn.apply(z, dim), 0
 
 
-def entmax15(
-    z: torch.Tensor, dim: int = -1, mask: Optional[torch.Tensor] = None
-) -> torch.Tensor:
+def entmax15(z: torch.Tensor, dim: int = -1, mask: Optional[torch.Tensor] = None) -> torch.Tensor:
     """1.5-entmax (Peters, Niculae & Martins, 2019), exact, sort-based.
 
     ``p_i = [(alpha - 1) z_i - tau]_+ ** (1 / (alpha - 1))`` with ``alpha = 1.5``, i.e.

@@ -2,6 +2,7 @@
 #
 # This source code is licensed under the MIT license.
 """Replay-buffer pieces for MAAC: per-agent reward standardization over the stored data."""
+
 from __future__ import annotations
 
 from collections.abc import Sequence
@@ -347,8 +348,9 @@ class RewardStandardization(Transform):
 
     # Checkpointing -------------------------------------------------------------------
 
-    def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing_keys,
-                              unexpected_keys, error_msgs):
+    def _load_from_state_dict(
+        self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
+    ):
         # The per-key tensors are allocated lazily; give them the checkpoint's shapes first so
         # that a fresh transform can load a checkpoint (and a used one can load a fresh one).
         for i in range(len(self.reward_keys)):
@@ -358,8 +360,9 @@ class RewardStandardization(Transform):
                     setattr(self, name, None)
                 else:
                     setattr(self, name, torch.empty_like(saved))
-        super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, missing_keys,
-                                      unexpected_keys, error_msgs)
+        super()._load_from_state_dict(
+            state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
+        )
 
     def __repr__(self) -> str:
         return (

@@ -14,6 +14,7 @@ Example:
     >>> counts["env_steps"], counts["transitions"]
     (50, 600)
 """
+
 from __future__ import annotations
 
 import csv
@@ -36,8 +37,8 @@ from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives import SoftUpdate
 
-from .checkpoint import atomic_write_bytes, load_checkpoint, save_checkpoint
 from .analysis import snapshot_statistics
+from .checkpoint import atomic_write_bytes, load_checkpoint, save_checkpoint
 from .replay import make_standardized_replay_buffer
 
 __all__ = ["MAACSchedule", "MAACOptimConfig", "MAACTrainer", "clip_grad_norm_per_agent"]
@@ -66,10 +67,19 @@ class MAACSchedule:
     batch_size: int = 1024
 
     def __post_init__(self) -> None:
-        for name in ("episodes", "episode_length", "num_envs", "steps_per_update", "num_updates", "batch_size"):
+        for name in (
+            "episodes",
+            "episode_length",
+            "num_envs",
+            "steps_per_update",
+            "num_updates",
+            "batch_size",
+        ):
             value = getattr(self, name)
             if not isinstance(value, (int, np.integer)) or value < 1:
-                raise ValueError(f"MAACSchedule.{name}={value!r} is invalid: expected an integer >= 1")
+                raise ValueError(
+                    f"MAACSchedule.{name}={value!r} is invalid: expected an integer >= 1"
+                )
 
     @property
     def rounds(self) -> int:
@@ -126,7 +136,9 @@ class MAACOptimConfig:
     tau: float = 1e-3
 
 
-def clip_grad_norm_per_agent(params: Iterable[torch.Tensor], n_agents: int, max_norm: float) -> torch.Tensor:
+def clip_grad_norm_per_agent(
+    params: Iterable[torch.Tensor], n_agents: int, max_norm: float
+) -> torch.Tensor:
     """Clip the gradient norm of each agent separately when parameters are stacked over agents.
 
     Every tensor's leading dimension indexes agents (as in TorchRL's multi-agent nets with
@@ -141,7 +153,9 @@ def clip_grad_norm_per_agent(params: Iterable[torch.Tensor], n_agents: int, max_
         return torch.zeros(n_agents)
     for g in grads:
         if g.shape[:1] != (n_agents,):
-            raise ValueError(f"a stacked parameter has leading shape {tuple(g.shape[:1])}, expected ({n_agents},)")
+            raise ValueError(
+                f"a stacked parameter has leading shape {tuple(g.shape[:1])}, expected ({n_agents},)"
+            )
     sq = torch.stack([g.reshape(n_agents, -1).float().pow(2).sum(-1) for g in grads]).sum(0)
     norms = sq.sqrt()
     scale = (max_norm / (norms + 1e-6)).clamp(max=1.0)
@@ -229,7 +243,9 @@ class MAACTrainer:
         self.n_agents = {g: critic.group_specs[g].n_agents for g in self.groups}
         self.total_agents = sum(self.n_agents.values())
         if report_group is not None and report_group not in self.groups:
-            raise ValueError(f"report_group={report_group!r} is not a group of the critic: {self.groups}")
+            raise ValueError(
+                f"report_group={report_group!r} is not a group of the critic: {self.groups}"
+            )
         self.report_group = report_group or self.groups[0]
         if tuple(env.batch_size) != (schedule.num_envs,):
             raise ValueError(
@@ -249,7 +265,9 @@ class MAACTrainer:
         self._set_env_rng_state = set_env_rng_state
         self.progress = progress
 
-        self.replay_buffer = replay_buffer or self._make_replay_buffer(buffer_size, standardize_rewards)
+        self.replay_buffer = replay_buffer or self._make_replay_buffer(
+            buffer_size, standardize_rewards
+        )
         self.replay_buffer.set_rng(torch.Generator().manual_seed(seed))
         o = self.optim_cfg
         # The modules' parameters are the loss's live parameters (convert_to_functional shares them).
@@ -279,8 +297,12 @@ class MAACTrainer:
             "collect_time": 0.0,
             "update_time": 0.0,
         }
-        self._episode_returns: dict[str, deque] = {g: deque(maxlen=max(self.log_every, schedule.num_envs)) for g in self.groups}
-        self._running_return = {g: torch.zeros(schedule.num_envs, self.n_agents[g]) for g in self.groups}
+        self._episode_returns: dict[str, deque] = {
+            g: deque(maxlen=max(self.log_every, schedule.num_envs)) for g in self.groups
+        }
+        self._running_return = {
+            g: torch.zeros(schedule.num_envs, self.n_agents[g]) for g in self.groups
+        }
         self._last_losses: dict[str, float] = {}
         self._last_eval: dict[str, float] = {}
         self._recent = deque(maxlen=max(1, math.ceil(attention_samples / schedule.num_envs)))
@@ -292,9 +314,14 @@ class MAACTrainer:
         storage = LazyTensorStorage(buffer_size, device=self.device)
         if standardize:
             return make_standardized_replay_buffer(
-                buffer_size, groups=self.groups, batch_size=self.schedule.batch_size, storage=storage
+                buffer_size,
+                groups=self.groups,
+                batch_size=self.schedule.batch_size,
+                storage=storage,
             )
-        return TensorDictReplayBuffer(storage=storage, sampler=RandomSampler(), batch_size=self.schedule.batch_size)
+        return TensorDictReplayBuffer(
+            storage=storage, sampler=RandomSampler(), batch_size=self.schedule.batch_size
+        )
 
     def _make_policy_clip_groups(self) -> list[tuple[list[torch.Tensor], int]]:
         """Parameters of each policy: per group, stacked over agents or shared by the group."""
@@ -306,8 +333,15 @@ class MAACTrainer:
     def _stored_keys(self) -> list:
         keys = []
         for g in self.groups:
-            keys += [(g, "observation"), (g, "action"), ("next", g, "observation"), ("next", g, "reward"),
-                     ("next", g, "terminated"), ("next", g, "truncated"), ("next", g, "done")]
+            keys += [
+                (g, "observation"),
+                (g, "action"),
+                ("next", g, "observation"),
+                ("next", g, "reward"),
+                ("next", g, "terminated"),
+                ("next", g, "truncated"),
+                ("next", g, "done"),
+            ]
         return keys
 
     # ------------------------------------------------------------------ update
@@ -326,7 +360,8 @@ class MAACTrainer:
                 if p.grad is not None:
                     p.grad.mul_(1.0 / self.total_agents)
         critic_norm = torch.nn.utils.clip_grad_norm_(
-            self.critic_optim.param_groups[0]["params"], o.critic_grad_clip_per_agent * self.total_agents
+            self.critic_optim.param_groups[0]["params"],
+            o.critic_grad_clip_per_agent * self.total_agents,
         )
         self.critic_optim.step()
 
@@ -341,8 +376,11 @@ class MAACTrainer:
         self.actor_optim.step()
         self.target_updater.step()
 
-        out = {"loss_qvalue": float(loss_q.detach()), "loss_actor": float(loss_pi.detach()),
-               "critic_grad_norm": float(critic_norm)}
+        out = {
+            "loss_qvalue": float(loss_q.detach()),
+            "loss_actor": float(loss_pi.detach()),
+            "critic_grad_norm": float(critic_norm),
+        }
         for meta in (meta_q, meta_pi):
             for k, v in _flat_scalars(meta).items():
                 out[k] = v
@@ -358,7 +396,10 @@ class MAACTrainer:
         self.actor.eval()
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(self.seed + 7919)
-            for mode, exploration in (("greedy", ExplorationType.DETERMINISTIC), ("sampled", ExplorationType.RANDOM)):
+            for mode, exploration in (
+                ("greedy", ExplorationType.DETERMINISTIC),
+                ("sampled", ExplorationType.RANDOM),
+            ):
                 self.eval_env.set_seed(self.seed + 100_003)
                 with set_exploration_type(exploration):
                     rollout = self.eval_env.rollout(
@@ -379,7 +420,9 @@ class MAACTrainer:
         td = torch.cat(list(self._recent), 0)[: self.attention_samples].to(self.device)
         self.critic.eval()
         out = self.critic(td.clone(False))
-        snap = {g: out[g, "attention"].cpu() for g in self.groups if (g, "attention") in out.keys(True)}
+        snap = {
+            g: out[g, "attention"].cpu() for g in self.groups if (g, "attention") in out.keys(True)
+        }
         # The observations let an analysis recover ground truth (e.g. Rover-Tower's pairing).
         snap["_observation"] = {g: td[g, "observation"].cpu() for g in self.groups}
         return snap
@@ -390,7 +433,11 @@ class MAACTrainer:
         has_attention = all(g in snap for g in self.groups)
         if has_attention:
             per_group = snapshot_statistics(
-                {"groups": self.groups, "n_agents": self.n_agents, "attention": {g: snap[g] for g in self.groups}}
+                {
+                    "groups": self.groups,
+                    "n_agents": self.n_agents,
+                    "attention": {g: snap[g] for g in self.groups},
+                }
             )
             for g, s in per_group.items():
                 for key in ("entropy", "support", "zero_fraction"):
@@ -398,12 +445,20 @@ class MAACTrainer:
                         stats[f"attn_{key}/{g}/head{h}"] = v
                     stats[f"attn_{key}/{g}"] = float(s[key].mean())
         if self.out_dir is not None and has_attention:
-            path = os.path.join(self.out_dir, "attention", f"episode_{self.counters['episodes']:07d}.pt")
+            path = os.path.join(
+                self.out_dir, "attention", f"episode_{self.counters['episodes']:07d}.pt"
+            )
             # float32: float16 would flush tiny softmax weights to 0 and fake sparsity
             payload = {g: snap[g].float() for g in self.groups if g in snap}
-            payload["_observation"] = {g: o.to(torch.float16) for g, o in snap["_observation"].items()}
-            payload["_meta"] = {"episodes": self.counters["episodes"], "updates": self.counters["updates"],
-                                "groups": self.groups, "n_agents": self.n_agents}
+            payload["_observation"] = {
+                g: o.to(torch.float16) for g, o in snap["_observation"].items()
+            }
+            payload["_meta"] = {
+                "episodes": self.counters["episodes"],
+                "updates": self.counters["updates"],
+                "groups": self.groups,
+                "n_agents": self.n_agents,
+            }
             buf = io.BytesIO()
             torch.save(payload, buf)
             atomic_write_bytes(path, buf.getvalue())
@@ -413,7 +468,9 @@ class MAACTrainer:
     def _log_row(self, extra: Mapping[str, float]) -> dict[str, float]:
         c = self.counters
         row: dict[str, float] = {
-            "episodes": c["episodes"], "frames": c["transitions"], "updates": c["updates"],
+            "episodes": c["episodes"],
+            "frames": c["transitions"],
+            "updates": c["updates"],
             "wall_time": round(c["wall_time"], 3),
             "frames_per_s": c["transitions"] / max(c["wall_time"], 1e-9),
             "collect_share": c["collect_time"] / max(c["wall_time"], 1e-9),
@@ -491,7 +548,11 @@ class MAACTrainer:
             "counters": dict(self.counters),
             "episode_returns": {g: list(v) for g, v in self._episode_returns.items()},
             "last_losses": dict(self._last_losses),
-            "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()},
+            "rng": {
+                "torch": torch.get_rng_state(),
+                "numpy": np.random.get_state(),
+                "python": random.getstate(),
+            },
             "schedule": asdict(self.schedule),
             "recent": list(self._recent),
         }
@@ -529,7 +590,9 @@ class MAACTrainer:
         path = os.path.join(run_dir, "checkpoint.pt")
         state = load_checkpoint(path, fingerprint=self.fingerprint, map_location=self.device)
         if "replay_buffer" not in state:
-            warnings.warn("the checkpoint holds no replay buffer: the resumed run restarts from an empty one")
+            warnings.warn(
+                "the checkpoint holds no replay buffer: the resumed run restarts from an empty one"
+            )
         self.load_state_dict(state)
         if self.out_dir is not None:
             csv_path = os.path.join(self.out_dir, "metrics.csv")
@@ -559,10 +622,15 @@ class MAACTrainer:
         """Run (or continue) the schedule; returns the final log row."""
         s = self.schedule
         c = self.counters
-        if getattr(self, "_resume_env_rng", None) is not None and self._set_env_rng_state is not None:
+        if (
+            getattr(self, "_resume_env_rng", None) is not None
+            and self._set_env_rng_state is not None
+        ):
             self._set_env_rng_state(self.env, self._resume_env_rng)
         elif getattr(self, "_resume_rng", None) is not None:
-            warnings.warn("no env random-stream hooks: the resumed run is not an exact continuation")
+            warnings.warn(
+                "no env random-stream hooks: the resumed run is not an exact continuation"
+            )
         self.actor.eval()
         collector = self._make_collector()
         if getattr(self, "_resume_rng", None) is not None:
@@ -575,7 +643,9 @@ class MAACTrainer:
         if self.progress:
             from tqdm.auto import tqdm
 
-            bar = tqdm(total=s.rounds * s.num_envs, initial=c["episodes"], unit="ep", dynamic_ncols=True)
+            bar = tqdm(
+                total=s.rounds * s.num_envs, initial=c["episodes"], unit="ep", dynamic_ncols=True
+            )
         keys = self._stored_keys()
         start = time.perf_counter() - c["wall_time"]
         last_row: dict[str, float] = {}
@@ -634,7 +704,10 @@ class MAACTrainer:
                     while c["next_log"] <= c["episodes"]:
                         c["next_log"] += self.log_every
                     if bar is not None:
-                        bar.set_postfix(ret=f"{last_row['train_return']:.2f}", fps=f"{last_row['frames_per_s']:.0f}")
+                        bar.set_postfix(
+                            ret=f"{last_row['train_return']:.2f}",
+                            fps=f"{last_row['frames_per_s']:.0f}",
+                        )
                 if (self.checkpoint_every and c["updates"] >= c["next_checkpoint"] > 0) or final:
                     while self.checkpoint_every and c["next_checkpoint"] <= c["updates"]:
                         c["next_checkpoint"] += self.checkpoint_every
@@ -651,7 +724,9 @@ class MAACTrainer:
         """Accumulate per-world returns; finished episodes go to the log window. Returns ``done``."""
         done = data["next", "done"].reshape(self.schedule.num_envs, -1).any(-1)
         for g in self.groups:
-            self._running_return[g] += data["next", g, "reward"].reshape(self.schedule.num_envs, -1).float()
+            self._running_return[g] += (
+                data["next", g, "reward"].reshape(self.schedule.num_envs, -1).float()
+            )
             if done.any():
                 for ret in self._running_return[g][done].mean(-1).tolist():
                     self._episode_returns[g].append(ret)
@@ -662,7 +737,13 @@ class MAACTrainer:
 def _map_storage_tensors(storage_state: dict, fn) -> dict:
     out = OrderedDict()
     for k, v in storage_state.items():
-        out[k] = _map_storage_tensors(v, fn) if isinstance(v, Mapping) else fn(v) if isinstance(v, torch.Tensor) else v
+        out[k] = (
+            _map_storage_tensors(v, fn)
+            if isinstance(v, Mapping)
+            else fn(v)
+            if isinstance(v, torch.Tensor)
+            else v
+        )
     # A TensorDict state dict keeps the batch sizes in `_metadata`, as nn.Module state dicts do.
     if hasattr(storage_state, "_metadata"):
         out._metadata = storage_state._metadata
