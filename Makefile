@@ -6,7 +6,7 @@ ARGS ?=
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: setup train test bench clean
+.PHONY: setup train test lint bench clean
 
 # One set-up target shared by `train` and `test`: idempotent, re-run only when the metadata changes.
 setup: $(STAMP)
@@ -15,7 +15,7 @@ $(STAMP): setup.cfg pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet "$(TORCH)"
-	$(PY) -m pip install --quiet -e '.[test]'
+	$(PY) -m pip install --quiet -e '.[test,lint]'
 	touch $(STAMP)
 
 train: setup
@@ -23,6 +23,11 @@ train: setup
 
 test: setup
 	OMP_NUM_THREADS=1 $(PY) -m pytest -q $(ARGS)
+
+# ruff: pyflakes/pycodestyle rules, imports sorted, 100 columns, and the formatting (pyproject.toml).
+lint: setup
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
 
 bench: setup
 	$(PY) -m pytest -q -m benchmark $(ARGS)

@@ -1,10 +1,12 @@
 """Time the attention normalizers against ``torch.softmax`` at the critic's shapes.
 
-Rows = 1024 (batch) x 4 (heads) x N (agents), each over K = N - 1 scores (the other agents),
-for N = 8 and N = 32; forward alone (no autograd graph) and forward + backward (one
-``torch.autograd.grad``), float32, with 1 and 2 intra-op threads.  Every configuration is timed
-``--reps`` times, the methods interleaved round-robin so that load from other processes falls on
-all of them alike, and the median is reported with the ratio to ``torch.softmax``.
+Every normalizer in the registry (``normalizer_names()``, built with ``make_normalizer``; γ at
+its default 1 and at 0.1 and 0.01) is timed on rows = 1024 (batch) x 4 (heads) x N (agents),
+each over K = N - 1 scores (the other agents), for N = 8 and N = 32; forward alone (no
+autograd graph) and forward + backward (one ``torch.autograd.grad``), float32, with 1 and 2
+intra-op threads.  Every configuration is timed ``--reps`` times, the methods interleaved
+round-robin so that load from other processes falls on all of them alike, and the median is
+reported with the ratio to ``torch.softmax``.
 
 The goal (issue 2): γ-sparsemax forward + backward within 2x ``torch.softmax`` at N = 8.
 
@@ -38,25 +40,50 @@ if str(REPO) not in sys.path:  # works from a checkout without `pip install -e .
 import torch  # noqa: E402
 
 from torchrl_sparse_attn.normalizers import (  # noqa: E402
-    entmax15,
-    gamma_sparsemax,
-    masked_softmax,
-    sparsemax,
+    make_normalizer,
+    normalizer_names,
+    normalizer_spec,
 )
 
 BATCH, HEADS = 1024, 4
 GOAL_N, GOAL_RATIO = 8, 2.0
 
 
+# Values timed for a normalizer parameter besides its default (γ-sparsemax gets sparser).
+SWEEPS = {"gamma": (0.1, 0.01)}
+SYMBOLS = {"gamma": "γ"}
+
+
+def _param_sets(spec):
+    """The defaults, then each swept parameter at each of its SWEEPS values."""
+    defaults = dict(spec.params)
+    yield defaults
+    for key in defaults:
+        for value in SWEEPS.get(key, ()):
+            yield {**defaults, key: value}
+
+
+def _label(spec, params) -> str:
+    """``masked_softmax``, ``sparsemax (γ=1)``, ``γ-sparsemax (γ=0.1)``, ``entmax15``, ..."""
+    if not params:
+        return getattr(spec.fn, "__name__", spec.name)
+    # A parameter away from its default names the variant, as in "γ-sparsemax".
+    prefix = "".join(f"{SYMBOLS.get(k, k)}-" for k, v in params.items() if v != spec.params[k])
+    shown = ", ".join(f"{SYMBOLS.get(k, k)}={_fmt(v)}" for k, v in params.items())
+    return f"{prefix}{spec.name} ({shown})"
+
+
+def _fmt(value) -> str:
+    return f"{value:g}" if isinstance(value, float) else str(value)
+
+
 def _methods():
-    methods = {
-        "torch.softmax": lambda z: torch.softmax(z, -1),
-        "masked_softmax": masked_softmax,
-        "sparsemax (γ=1)": sparsemax,
-        "γ-sparsemax (γ=0.1)": lambda z: gamma_sparsemax(z, 0.1),
-        "γ-sparsemax (γ=0.01)": lambda z: gamma_sparsemax(z, 0.01),
-        "entmax15": entmax15,
-    }
+    methods = {"torch.softmax": lambda z: torch.softmax(z, -1)}
+    # Every registered normalizer, built through the same entry point as the critic's.
+    for name in normalizer_names():
+        spec = normalizer_spec(name)
+        for params in _param_sets(spec):
+            methods[_label(spec, params)] = make_normalizer(name, **params)
     try:
         import entmax as entmax_pkg  # optional reference implementation, never installed by us
     except ImportError:

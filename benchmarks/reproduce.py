@@ -105,7 +105,7 @@ def run_sweeps(commands: list[list[str]], workers: int, log_dir: str) -> int:
 
 # --------------------------------------------------------------------------- analysis
 def find_runs(root: str) -> list[str]:
-    """Directories under ``root`` (or ``root`` itself) holding a ``metrics.csv`` and a ``config.yaml``."""
+    """The directories under ``root`` (or ``root``) holding a metrics.csv and a config.yaml."""
     runs = []
     for dirpath, _dirnames, filenames in os.walk(root):
         if "metrics.csv" in filenames and "config.yaml" in filenames:
@@ -258,8 +258,10 @@ def _fmt(x, digits=2):
 
 def write_table(rows: list[dict], out: str) -> str:
     lines = [
-        f"| env | normalizer | seeds | episodes | final greedy return (last {FINAL_EVALS} evaluations, mean ± std over seeds) "
-        f"| final training return (last {FINAL_EVALS} log rows) | episodes to 80% | exact-zero weights | attention on ground truth |",
+        f"| env | normalizer | seeds | episodes "
+        f"| final greedy return (last {FINAL_EVALS} evaluations, mean ± std over seeds) "
+        f"| final training return (last {FINAL_EVALS} log rows) | episodes to 80% "
+        "| exact-zero weights | attention on ground truth |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
@@ -269,8 +271,9 @@ def write_table(rows: list[dict], out: str) -> str:
             else ""
         )
         lines.append(
-            f"| {r['env']} | {r['normalizer']} | {r['seeds']} | {r['episodes']} | {_fmt(r['final_return_mean'])} ± "
-            f"{_fmt(r['final_return_std'])} | {_fmt(r['final_train_return_mean'])} ± {_fmt(r['final_train_return_std'])} "
+            f"| {r['env']} | {r['normalizer']} | {r['seeds']} | {r['episodes']} "
+            f"| {_fmt(r['final_return_mean'])} ± {_fmt(r['final_return_std'])} "
+            f"| {_fmt(r['final_train_return_mean'])} ± {_fmt(r['final_train_return_std'])} "
             f"| {_fmt(r['episodes_to_80pct'], 0)}{reached} | "
             f"{_fmt(100 * r['zero_fraction'], 1)}% | {_fmt(r['mass_on_ground_truth'], 3)} |"
         )
@@ -363,7 +366,8 @@ def make_figures(data: dict, out: str) -> list[str]:
             ax.set_ylim(-0.02, 1.08)
         axes[0][0].set_ylabel("agent 0's attention weights")
         fig.suptitle(
-            f"{env}: distribution of agent 0's attention weights over training (label: share of exact zeros)",
+            f"{env}: distribution of agent 0's attention weights over training "
+            "(label: share of exact zeros)",
             fontsize=9,
         )
         written.append(
@@ -417,7 +421,7 @@ def make_figures(data: dict, out: str) -> list[str]:
                     gt = attention_ground_truth(
                         env, {g: snap["observation"][g].numpy() for g in snap["groups"]}
                     )
-                # Rover-Tower pairings change per episode: show one sample so the pairing is well defined.
+                # Rover-Tower pairings change per episode: one sample keeps the pairing defined.
                 sample = 0
                 for h in range(heads):
                     row[h].imshow(full[sample, :, h].numpy(), vmin=0, vmax=1, cmap="viridis")

@@ -1,11 +1,12 @@
 """Training throughput: frames/s, updates/s and the collect/update split of fixed-budget runs.
 
-Runs ``train.py``'s pipeline (the same composition, in-process) with MAAC's paper schedule
+Runs ``train.py``'s pipeline (the same composition, in-process, so the updates timed are the
+trainer's own :class:`~torchrl_sparse_attn.updater.MAACUpdater`) with MAAC's paper schedule
 (12 worlds, 4 updates of batch 1024 every 100 transitions) for a fixed number of episodes, for
 each environment and backend, and reports end-to-end frames per second, updates per second,
 and the share of wall time spent collecting (env steps + policy) vs updating.
 
-    python benchmarks/train.py                 # Rover-Tower 600 episodes, CTC/GCTC 60, both backends
+    python benchmarks/train.py             # Rover-Tower 600 episodes, CTC/GCTC 60, both backends
     python benchmarks/train.py --quick         # a smaller budget
     python benchmarks/train.py --threads 2
 
@@ -55,6 +56,8 @@ def main() -> None:
     import torch
     from hydra import compose, initialize_config_dir
 
+    from torchrl_sparse_attn.updater import MAACUpdater
+
     torch.set_num_threads(args.threads)
     train = _train_module()
     budgets = {
@@ -87,6 +90,7 @@ def main() -> None:
                     t0 = time.perf_counter()
                     trainer = train.run(cfg, out_dir)
                     wall = time.perf_counter() - t0
+                assert isinstance(trainer.updater, MAACUpdater)
                 last = trainer.last_row
                 ckpt = trainer.counters
                 frames, updates = ckpt["transitions"], ckpt["updates"]
@@ -104,6 +108,8 @@ def main() -> None:
                     "updates_per_s": round(updates / loop, 2),
                     "collect_share": round(collect / loop, 3),
                     "update_share": round(ckpt["update_time"] / loop, 3),
+                    # the trainer's own MAACUpdater, sampling from the replay buffer included
+                    "ms_per_update": round(1e3 * ckpt["update_time"] / max(updates, 1), 1),
                     "train_return": float(last["train_return"]),
                 }
                 if env_name == "rover_tower":
@@ -131,13 +137,15 @@ def main() -> None:
     lines = [
         f"Machine: {machine}; {args.threads} torch thread(s). Command: `{command}`.",
         "",
-        "| env | backend | episodes | frames | updates | frames/s | updates/s | collect share | update share | × MAAC (RT) |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| env | backend | episodes | frames | updates | frames/s | updates/s | ms/update "
+        "| collect share | update share | × MAAC (RT) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in results:
         lines.append(
-            f"| {r['env']} | {r['backend']} | {r['episodes']} | {r['frames']} | {r['updates']} | {r['frames_per_s']:.0f} "
-            f"| {r['updates_per_s']:.2f} | {100 * r['collect_share']:.1f}% | {100 * r['update_share']:.1f}% "
+            f"| {r['env']} | {r['backend']} | {r['episodes']} | {r['frames']} | {r['updates']} "
+            f"| {r['frames_per_s']:.0f} | {r['updates_per_s']:.2f} | {r['ms_per_update']:.1f} "
+            f"| {100 * r['collect_share']:.1f}% | {100 * r['update_share']:.1f}% "
             f"| {r.get('speedup_vs_maac', '')} |"
         )
     with open(args.out + ".md", "w") as f:

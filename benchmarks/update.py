@@ -5,10 +5,11 @@ Run by path (TorchRL ships a top-level ``benchmarks`` package, so this folder is
     OMP_NUM_THREADS=2 .venv/bin/python benchmarks/update.py
     .venv/bin/python benchmarks/update.py --configs rover_tower --threads 1 --profile
 
-One update is what MAAC's ``update_critic`` + ``update_policies`` + ``update_all_targets`` do,
-on the project's modules: ``MAACLoss.qvalue_loss`` → backward → shared-parameter gradients
-scaled by ``1/N`` → global clip at ``10·N`` → Adam (weight decay 1e-3); ``MAACLoss.actor_loss``
-→ backward → each agent's policy gradient clipped at 0.5 → Adam; ``SoftUpdate(tau=0.001)``.
+One update is ``MAACUpdater.update``, the very code ``MAACTrainer`` runs (what MAAC's
+``update_critic`` + ``update_policies`` + ``update_all_targets`` do): ``MAACLoss.qvalue_loss``
+→ backward → shared-parameter gradients scaled by ``1/N`` → global clip at ``10·N`` → Adam
+(weight decay 1e-3); ``MAACLoss.actor_loss`` → backward → each agent's policy gradient clipped
+at 0.5 → Adam; ``SoftUpdate(tau=0.001)``.
 
 Achieved GFLOP/s counts the update's matmul FLOPs analytically (every Linear / bmm of the
 critic and the policies, attention logits and weighted sums included; forward + backward
@@ -39,11 +40,11 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from torchrl.objectives import SoftUpdate  # noqa: E402
-
 from torchrl_sparse_attn.actor import MAACActorGroupSpec, make_maac_actor  # noqa: E402
 from torchrl_sparse_attn.critic import AttentionCriticGroupSpec, SparseAttentionCritic  # noqa: E402
 from torchrl_sparse_attn.loss import MAACLoss  # noqa: E402
+from torchrl_sparse_attn.normalizers import normalizer_names, normalizer_spec  # noqa: E402
+from torchrl_sparse_attn.updater import MAACUpdater  # noqa: E402
 
 # name -> {group: (n_agents, obs_dim, n_actions)}
 CONFIGS = {
@@ -87,28 +88,24 @@ def make_batch(groups: dict, batch: int, gen: torch.Generator) -> TensorDict:
     return TensorDict(data, batch_size=[batch])
 
 
-def clip_per_agent_(params, n_agents: int, max_norm: float) -> None:
-    """Clips each agent's slice of stacked parameters at ``max_norm`` (one policy per agent)."""
-    grads = [p.grad for p in params if p.grad is not None]
-    if not grads:
-        return
-    sq = torch.stack([g.reshape(n_agents, -1).square().sum(-1) for g in grads]).sum(0)
-    scale = (max_norm / (sq.sqrt() + 1e-6)).clamp(max=1.0)
-    for g in grads:
-        g.mul_(scale.view(-1, *([1] * (g.ndim - 1))))
-
-
 class Update:
-    """The modules, optimizers and one full MAAC update for one configuration."""
+    """The modules of one configuration and the trainer's own :class:`MAACUpdater`, timed.
+
+    A call runs ``MAACUpdater.update`` (what ``MAACTrainer`` runs per update) with its critic,
+    policy and target steps wrapped by timers, and returns ``(critic_s, policy_s, target_s,
+    total_s, cpu_s)``; ``total_s`` is the whole ``update`` call (moving the batch, the logged
+    scalars included).
+    """
 
     def __init__(self, groups: dict, normalizer: str, seed: int = 0) -> None:
         torch.manual_seed(seed)
-        gamma = GAMMA_SPARSE if normalizer == "sparsemax" else 1.0
+        # the sparse setting the paper uses, for every normalizer that takes a gamma
+        takes_gamma = "gamma" in normalizer_spec(normalizer).params
         self.groups = groups
         self.critic = SparseAttentionCritic(
             {g: AttentionCriticGroupSpec(*s) for g, s in groups.items()},
             normalizer=normalizer,
-            gamma=gamma,
+            gamma=GAMMA_SPARSE if takes_gamma else 1.0,
             hidden_dim=HIDDEN,
             n_heads=HEADS,
             return_attention=True,
@@ -118,55 +115,29 @@ class Update:
         )
         self.loss = MAACLoss(self.actor, self.critic)
         self.loss.make_value_estimator(gamma=0.99)
-        self.updater = SoftUpdate(self.loss, tau=0.001)
-        self.n_agents = self.loss.n_agents
-        self.critic_params = [
-            p for p in self.loss.critic_network_params.values(True, True) if p.requires_grad
-        ]
-        self.actor_params = [
-            p for p in self.loss.actor_network_params.values(True, True) if p.requires_grad
-        ]
-        # fused: one kernel over all tensors (5x faster than the default per-tensor loop on CPU).
-        self.critic_opt = torch.optim.Adam(
-            self.critic_params, lr=1e-3, weight_decay=1e-3, fused=True
-        )
-        self.actor_opt = torch.optim.Adam(self.actor_params, lr=1e-3, fused=True)
-        self.shared = self.loss.critic_shared_parameters()
-        self.policy_groups = [
-            (list(self.actor.group_actor(g).parameters()), n) for g, (n, _, _) in groups.items()
-        ]
-        self.actor.train()
-        self.critic.train()
+        self.updater = MAACUpdater(self.loss)
+        self._times = [0.0, 0.0, 0.0]
+        for slot, name in enumerate(("critic_step", "policy_step", "target_step")):
+            setattr(self.updater, name, self._timed(getattr(self.updater, name), slot))
 
-    def critic_step(self, batch: TensorDict) -> None:
-        self.critic_opt.zero_grad(set_to_none=True)
-        loss_q, _ = self.loss.qvalue_loss(batch)
-        loss_q.backward()
-        for p in self.shared:
-            p.grad.mul_(1.0 / self.n_agents)
-        torch.nn.utils.clip_grad_norm_(self.critic_params, 10.0 * self.n_agents)
-        self.critic_opt.step()
+    def _timed(self, fn, slot: int):
+        def timed(*args, **kwargs):
+            t = time.perf_counter()
+            out = fn(*args, **kwargs)
+            self._times[slot] += time.perf_counter() - t
+            return out
 
-    def actor_step(self, batch: TensorDict) -> None:
-        self.actor_opt.zero_grad(set_to_none=True)
-        loss_pi, _ = self.loss.actor_loss(batch)
-        loss_pi.backward()
-        for params, n in self.policy_groups:
-            clip_per_agent_(params, n, 0.5)
-        self.actor_opt.step()
+        return timed
 
-    def __call__(self, batch: TensorDict) -> tuple[float, float, float, float]:
+    def __call__(self, batch: TensorDict) -> tuple[float, float, float, float, float]:
+        self._times[:] = [0.0, 0.0, 0.0]
         c0 = time.process_time()
         t0 = time.perf_counter()
-        self.critic_step(batch)
-        t1 = time.perf_counter()
-        self.actor_step(batch)
-        t2 = time.perf_counter()
-        self.updater.step()
-        t3 = time.perf_counter()
+        self.updater.update(batch)
+        total = time.perf_counter() - t0
         # CPU seconds of this process: with one thread, close to the wall time on an idle
         # machine, hence a check on wall times taken while other jobs share the cores.
-        return t1 - t0, t2 - t1, t3 - t2, time.process_time() - c0
+        return (*self._times, total, time.process_time() - c0)
 
 
 def matmul_gflops(
@@ -199,7 +170,7 @@ def run_one(
     for _ in range(warmup):
         upd(data)
     times = [upd(data) for _ in range(repeats)]
-    totals = [sum(t[:3]) for t in times]
+    totals = [t[3] for t in times]
     ms = statistics.median(totals) * 1e3
     best = min(totals) * 1e3
     flops = update_flops(groups, batch)["update"]
@@ -213,7 +184,7 @@ def run_one(
         "batch": batch,
         "ms_median": round(ms, 2),
         "ms_min": round(best, 2),
-        "cpu_ms_min": round(min(t[3] for t in times) * 1e3, 2),
+        "cpu_ms_min": round(min(t[4] for t in times) * 1e3, 2),
         "critic_step_ms": round(statistics.median(t[0] for t in times) * 1e3, 2),
         "actor_step_ms": round(statistics.median(t[1] for t in times) * 1e3, 2),
         "target_update_ms": round(statistics.median(t[2] for t in times) * 1e3, 2),
@@ -365,7 +336,7 @@ def main(argv=None) -> None:
         "--normalizers",
         nargs="+",
         default=["softmax", "sparsemax"],
-        choices=["softmax", "sparsemax"],
+        choices=list(normalizer_names()),
     )
     parser.add_argument("--threads", nargs="+", type=int, default=[1, 2])
     parser.add_argument("--batch", type=int, default=1024)

@@ -21,6 +21,8 @@ resume: null
 loggers: [csv]
 # Progress bar on stderr.
 progress: true
+# Modules imported first, e.g. one registering a normalizer or a logger: plugins=[mypkg.norms].
+plugins: []
 
 hydra:
   run:

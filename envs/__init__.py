@@ -3,7 +3,8 @@
 Layers, bottom up: :mod:`envs.physics` (the fork's particle dynamics, batched over worlds),
 :mod:`envs.streams` (one random stream per world, vectorized draws), the batched scenarios
 (:mod:`envs.rover_tower`, :mod:`envs.treasure_collection`, interface in :mod:`envs.scenario`),
-and the one-world PettingZoo shells of :mod:`envs.parallel_env`.
+each the single declaration of its environment and registered in :mod:`envs.registry`, and the
+one-world PettingZoo shells of :mod:`envs.parallel_env`.
 
 Example:
     >>> import envs
@@ -13,8 +14,8 @@ Example:
     ('deposit_1', dtype('float64'))
 """
 
+from .ground_truth import attention_ground_truth
 from .parallel_env import (
-    ENV_NAMES,
     GroupedTreasureCollectionEnv,
     RoverTowerEnv,
     ScenarioParallelEnv,
@@ -22,17 +23,19 @@ from .parallel_env import (
     make_env,
 )
 from .physics import ParticlePhysics
+from .registry import (
+    ENV_NAMES,
+    SCENARIOS,
+    register_scenario,
+    scenario_class,
+    scenario_defaults,
+    scenario_options,
+    unregister_scenario,
+)
 from .rover_tower import RoverTowerScenario
 from .scenario import BatchedScenario
 from .streams import RandomStreams
 from .treasure_collection import GroupedTreasureCollectionScenario, TreasureCollectionScenario
-
-#: Registry name -> batched scenario class (what the vectorized backends step).
-SCENARIOS = {
-    "rover_tower": RoverTowerScenario,
-    "treasure_collection": TreasureCollectionScenario,
-    "grouped_treasure_collection": GroupedTreasureCollectionScenario,
-}
 
 __all__ = [
     "BatchedScenario",
@@ -47,5 +50,11 @@ __all__ = [
     "ScenarioParallelEnv",
     "TreasureCollectionEnv",
     "TreasureCollectionScenario",
+    "attention_ground_truth",
     "make_env",
+    "register_scenario",
+    "scenario_class",
+    "scenario_defaults",
+    "scenario_options",
+    "unregister_scenario",
 ]

@@ -14,6 +14,7 @@ import numpy as np
 from gymnasium import logger, spaces
 from pettingzoo import ParallelEnv
 
+from .registry import ENV_NAMES, scenario_class, scenario_options
 from .rover_tower import RoverTowerScenario
 from .scenario import BatchedScenario, check_count
 from .streams import RandomStreams
@@ -282,21 +283,24 @@ class GroupedTreasureCollectionEnv(ScenarioParallelEnv):
         )
 
 
-_REGISTRY = {
-    "rover_tower": RoverTowerEnv,
-    "treasure_collection": TreasureCollectionEnv,
-    "grouped_treasure_collection": GroupedTreasureCollectionEnv,
-}
-#: The names :func:`make_env` accepts.
-ENV_NAMES = tuple(_REGISTRY)
+# Options every env takes besides its scenario's (whose episode_length is max_cycles).
+_ENV_OPTIONS = ("max_cycles", "render_mode")
 
 
 def make_env(name: str, **kwargs) -> ScenarioParallelEnv:
-    """Build one of the three envs by name.
+    """Build the PettingZoo env of a registered scenario (see :data:`ENV_NAMES`) by name.
+
+    The env is a :class:`ScenarioParallelEnv` over ``scenario_class(name)(**options)``, its
+    episode length the scenario's default unless ``max_cycles`` is given; it behaves exactly as
+    the scenario's named class (:class:`RoverTowerEnv`, ...) with the same options.
 
     Args:
-        name: ``"rover_tower"``, ``"treasure_collection"`` or ``"grouped_treasure_collection"``.
-        **kwargs: the env class's constructor options.
+        name: a registered name: ``"rover_tower"``, ``"treasure_collection"``,
+            ``"grouped_treasure_collection"``, or one added with
+            :func:`envs.registry.register_scenario`.
+        **kwargs: ``max_cycles`` (steps per episode), ``render_mode`` (``None`` or
+            ``"rgb_array"``) and the scenario's constructor options (e.g. ``n_teams``), bar
+            ``episode_length``.
 
     Raises:
         ValueError: for an unknown name (listing the valid ones) or a bad option.
@@ -306,11 +310,21 @@ def make_env(name: str, **kwargs) -> ScenarioParallelEnv:
         >>> len(env.possible_agents)
         12
     """
+    cls = scenario_class(name, what="env")
+    options = scenario_options(name)
+    unknown = [k for k in kwargs if k not in _ENV_OPTIONS and k not in options]
+    if unknown:
+        raise ValueError(
+            f"bad option for {name!r}: unexpected option(s) {unknown}; its options are "
+            f"{list(_ENV_OPTIONS) + list(options)}"
+        )
+    render_mode = kwargs.pop("render_mode", None)
+    max_cycles = None
+    if "max_cycles" in kwargs:
+        max_cycles = check_count("max_cycles", kwargs.pop("max_cycles"))
+        kwargs["episode_length"] = max_cycles
     try:
-        cls = _REGISTRY[name]
-    except (KeyError, TypeError):
-        raise ValueError(f"unknown env {name!r}; valid names are {list(ENV_NAMES)}") from None
-    try:
-        return cls(**kwargs)
+        scenario = cls(**kwargs)
     except TypeError as err:
         raise ValueError(f"bad option for {name!r}: {err}") from None
+    return ScenarioParallelEnv(scenario, max_cycles, render_mode)

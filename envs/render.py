@@ -1,8 +1,14 @@
-"""Headless rendering of the three particle worlds, and a CLI that saves an episode as GIF/MP4.
+"""Headless rendering of the particle worlds, and a CLI that saves an episode as GIF/MP4.
 
 Frames are drawn with PIL straight from a world-state dict (the layout of
 ``env.world_state()``), so rendering needs no display, no window system and no OpenGL, and
 any recorded or injected state can be drawn, not only the live one.
+
+Which function draws a scenario is the scenario's declaration: its class attribute ``drawing``,
+``"module:function"`` naming ``function(canvas, state, name)`` (this module's
+:func:`draw_rover_tower`, :func:`draw_treasure_collection` and
+:func:`draw_grouped_treasure_collection` for the built-in ones), which gets a :class:`Canvas` and
+the state's fields the scenario's ``state_fields`` list, checks their shapes and draws.
 
 Run an episode and save it::
 
@@ -21,9 +27,23 @@ from pathlib import Path
 import numpy as np
 from PIL import Image, ImageDraw, ImageFont
 
-__all__ = ["SCENARIOS", "render_frame", "rollout_states", "save_episode", "main"]
+from .registry import ENV_NAMES, scenario_class
 
-SCENARIOS = ("rover_tower", "treasure_collection", "grouped_treasure_collection")
+__all__ = [
+    "SCENARIOS",
+    "Canvas",
+    "draw_grouped_treasure_collection",
+    "draw_rover_tower",
+    "draw_treasure_collection",
+    "render_frame",
+    "rollout_states",
+    "save_episode",
+    "main",
+]
+
+#: The registered scenario names (live; those without a ``drawing`` are refused by
+#: :func:`render_frame`).
+SCENARIOS = ENV_NAMES
 
 # Sizes from the spec, in world units: they set the drawn radii.
 _ROVER_SIZE = 0.075
@@ -56,37 +76,11 @@ _EMPTY_HANDED = (215, 215, 215)
 # Drawn at this multiple of the output size, then downsampled: PIL draws without antialiasing.
 _SUPERSAMPLE = 2
 
-_REQUIRED = {
-    "rover_tower": (
-        "agent_pos",
-        "agent_vel",
-        "agent_comm",
-        "landmark_pos",
-        "tower_rover",
-        "tower_goal",
-    ),
-    "treasure_collection": (
-        "agent_pos",
-        "agent_vel",
-        "treasure_pos",
-        "treasure_type",
-        "treasure_alive",
-        "holding",
-    ),
-    "grouped_treasure_collection": (
-        "agent_pos",
-        "agent_vel",
-        "treasure_pos",
-        "treasure_type",
-        "treasure_team",
-        "treasure_alive",
-        "holding",
-    ),
-}
 
-
-class _Canvas:
-    """Maps world coordinates to pixels of a square, supersampled RGB image."""
+class Canvas:
+    """Maps world coordinates to pixels of a square, supersampled RGB image; what a drawing
+    function draws on (``disc``, ``square``, ``line``, ``text``, ``velocity`` take world
+    coordinates and sizes; ``draw`` is the underlying ``PIL.ImageDraw``)."""
 
     def __init__(self, size: int, extent: float):
         self.px = size * _SUPERSAMPLE
@@ -160,47 +154,82 @@ def _visible(p) -> bool:
     return bool(np.all(np.abs(np.asarray(p)) < _PARKED))
 
 
-def _check_state(scenario_name: str, state: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
-    if scenario_name not in _REQUIRED:
-        raise ValueError(f"unknown scenario {scenario_name!r}; valid: {', '.join(SCENARIOS)}")
-    missing = [k for k in _REQUIRED[scenario_name] if k not in state]
+def _check_state(scenario_name: str, state: Mapping[str, np.ndarray]):
+    """The scenario's drawing function and the state's fields it lists, as arrays."""
+    cls = scenario_class(scenario_name)
+    if cls.drawing is None:
+        raise ValueError(f"scenario {scenario_name!r} has no drawing (its class sets none)")
+    required = list(cls().state_fields)
+    missing = [k for k in required if k not in state]
     if missing:
-        raise ValueError(
-            f"{scenario_name} state lacks {missing}; it needs {list(_REQUIRED[scenario_name])}"
-        )
-    s = {k: np.asarray(state[k]) for k in _REQUIRED[scenario_name]}
-    n = s["agent_pos"].shape[0]
-    expect = {"agent_pos": (n, 2), "agent_vel": (n, 2)}
-    if scenario_name == "rover_tower":
-        n_rovers = s["tower_rover"].shape[0]
-        expect.update(
-            agent_comm=(n, s["agent_comm"].shape[-1]),
-            landmark_pos=(s["landmark_pos"].shape[0], 2),
-            tower_rover=(n_rovers,),
-            tower_goal=(n_rovers,),
-        )
-        if 2 * n_rovers != n:
-            raise ValueError(f"rover_tower state has {n} agents but {n_rovers} towers")
-    else:
-        n_t = s["treasure_pos"].shape[0]
-        expect.update(treasure_pos=(n_t, 2), treasure_type=(n_t,), treasure_alive=(n_t,))
-        if "treasure_team" in s:
-            expect["treasure_team"] = (n_t,)
-        n_col = s["holding"].shape[0] if s["holding"].ndim == 1 else -1
-        if not 0 < n_col < n:
-            raise ValueError(
-                f"{scenario_name} state: holding must be (n_collectors,) with "
-                f"fewer collectors than the {n} agents, got {s['holding'].shape}"
-            )
+        raise ValueError(f"{scenario_name} state lacks {missing}; it needs {required}")
+    module, _, attr = cls.drawing.partition(":")
+    draw = getattr(importlib.import_module(module), attr)
+    return draw, {k: np.asarray(state[k]) for k in required}
+
+
+def _expect_shapes(scenario_name: str, s: Mapping[str, np.ndarray], expect: dict) -> None:
     for k, shape in expect.items():
         if s[k].shape != shape:
             raise ValueError(
                 f"{scenario_name} state field {k!r} has shape {s[k].shape}, expected {shape}"
             )
-    return s
 
 
-def _draw_rover_tower(c: _Canvas, s: dict[str, np.ndarray]) -> None:
+def draw_rover_tower(c: Canvas, s: dict[str, np.ndarray], scenario_name: str) -> None:
+    """Draws a Rover-Tower state (see :func:`render_frame`); any number of pairs."""
+    n = s["agent_pos"].shape[0]
+    n_rovers = s["tower_rover"].shape[0]
+    expect = {
+        "agent_pos": (n, 2),
+        "agent_vel": (n, 2),
+        "agent_comm": (n, s["agent_comm"].shape[-1]),
+        "landmark_pos": (s["landmark_pos"].shape[0], 2),
+        "tower_rover": (n_rovers,),
+        "tower_goal": (n_rovers,),
+    }
+    if 2 * n_rovers != n:
+        raise ValueError(f"{scenario_name} state has {n} agents but {n_rovers} towers")
+    _expect_shapes(scenario_name, s, expect)
+    _draw_rover_tower(c, s)
+
+
+def draw_treasure_collection(c: Canvas, s: dict[str, np.ndarray], scenario_name: str) -> None:
+    """Draws a CTC state (see :func:`render_frame`); any numbers of agents and treasures."""
+    _check_treasures(scenario_name, s)
+    _draw_treasures(c, s, grouped=False)
+
+
+def draw_grouped_treasure_collection(
+    c: Canvas, s: dict[str, np.ndarray], scenario_name: str
+) -> None:
+    """Draws a Grouped CTC state (see :func:`render_frame`); any number of teams."""
+    _check_treasures(scenario_name, s)
+    _draw_treasures(c, s, grouped=True)
+
+
+def _check_treasures(scenario_name: str, s: dict[str, np.ndarray]) -> None:
+    n = s["agent_pos"].shape[0]
+    n_t = s["treasure_pos"].shape[0]
+    expect = {
+        "agent_pos": (n, 2),
+        "agent_vel": (n, 2),
+        "treasure_pos": (n_t, 2),
+        "treasure_type": (n_t,),
+        "treasure_alive": (n_t,),
+    }
+    if "treasure_team" in s:
+        expect["treasure_team"] = (n_t,)
+    n_col = s["holding"].shape[0] if s["holding"].ndim == 1 else -1
+    if not 0 < n_col < n:
+        raise ValueError(
+            f"{scenario_name} state: holding must be (n_collectors,) with "
+            f"fewer collectors than the {n} agents, got {s['holding'].shape}"
+        )
+    _expect_shapes(scenario_name, s, expect)
+
+
+def _draw_rover_tower(c: Canvas, s: dict[str, np.ndarray]) -> None:
     pos, vel, comm = s["agent_pos"], s["agent_vel"], s["agent_comm"]
     n_pairs = s["tower_rover"].shape[0]
     colour = [_PAIR_COLOURS[i % len(_PAIR_COLOURS)] for i in range(n_pairs)]
@@ -228,7 +257,7 @@ def _draw_rover_tower(c: _Canvas, s: dict[str, np.ndarray]) -> None:
         c.velocity(pos[rover], vel[rover])
 
 
-def _draw_message(c: _Canvas, p, message: np.ndarray, colour) -> None:
+def _draw_message(c: Canvas, p, message: np.ndarray, colour) -> None:
     """Draws a tower's one-hot message as a row of cells above it, the sent symbol filled."""
     n = message.shape[0]
     x, y = c.xy(p)
@@ -245,7 +274,7 @@ def _draw_message(c: _Canvas, p, message: np.ndarray, colour) -> None:
         )
 
 
-def _draw_treasures(c: _Canvas, s: dict[str, np.ndarray], grouped: bool) -> None:
+def _draw_treasures(c: Canvas, s: dict[str, np.ndarray], grouped: bool) -> None:
     n_col = s["holding"].shape[0]
     n = s["agent_pos"].shape[0]
     pos, vel = s["agent_pos"], s["agent_vel"]
@@ -289,13 +318,15 @@ def _draw_treasures(c: _Canvas, s: dict[str, np.ndarray], grouped: bool) -> None
 
 
 def _auto_extent(scenario_name: str, states: Sequence[Mapping[str, np.ndarray]]) -> float:
+    # Every position field ("..._pos", [..., 2]) is fitted; a misshapen one is left to the
+    # drawing function's check.
     pts = []
     for s in states:
-        pts.append(np.asarray(s["agent_pos"]).reshape(-1, 2))
-        for key in ("landmark_pos", "treasure_pos"):
-            if key in s:
-                pts.append(np.asarray(s[key]).reshape(-1, 2))
-    allp = np.concatenate(pts)
+        for key, value in s.items():
+            value = np.asarray(value)
+            if key.endswith("_pos") and value.ndim >= 1 and value.shape[-1] == 2:
+                pts.append(value.reshape(-1, 2))
+    allp = np.concatenate(pts) if pts else np.zeros((0, 2))
     allp = allp[np.all(np.abs(allp) < _PARKED, axis=1)]
     far = float(np.abs(allp).max()) if allp.size else 1.0
     # Fixed 1.25 shows the whole spawn square with room for the goal zones; grow only if needed.
@@ -319,22 +350,27 @@ def render_frame(
     type it holds. Grouped CTC additionally outlines agents and treasures in their team's
     colour. Treasures parked off-map after a pickup are not drawn.
 
+    Other registered scenarios are drawn by the function their class's ``drawing`` names.
+
     Args:
-        scenario_name: ``"rover_tower"``, ``"treasure_collection"`` or
-            ``"grouped_treasure_collection"``.
-        state: the world state, as ``env.world_state()`` returns it.
+        scenario_name: a registered scenario with a drawing: ``"rover_tower"``,
+            ``"treasure_collection"``, ``"grouped_treasure_collection"``, ...
+        state: the world state, as ``env.world_state()`` returns it (fields the scenario's
+            ``state_fields`` does not list are ignored).
 
     Keyword Args:
         size: width and height of the frame in pixels. Defaults to ``400``.
         extent: half-width of the shown square of the world, centred on the origin.
-            Defaults to ``None``: 1.25, grown to fit the entities of this state.
+            Defaults to ``None``: 1.25, grown to fit the entities (the ``..._pos`` fields) of
+            this state.
         caption: text drawn in the top-left corner (e.g. the step). Defaults to ``None``.
 
     Returns:
         ``np.ndarray`` of shape ``(size, size, 3)`` and dtype ``uint8``.
 
     Raises:
-        ValueError: unknown scenario, missing field or badly shaped field.
+        ValueError: unknown scenario or one without a drawing, missing field or badly shaped
+            field.
 
     Examples:
         >>> import numpy as np
@@ -349,16 +385,13 @@ def render_frame(
     """
     if not isinstance(size, (int, np.integer)) or size < 16:
         raise ValueError(f"size must be an int >= 16, got {size!r}")
-    s = _check_state(scenario_name, state)
+    draw, s = _check_state(scenario_name, state)
     if extent is None:
         extent = _auto_extent(scenario_name, [s])
     elif not extent > 0:
         raise ValueError(f"extent must be positive, got {extent!r}")
-    canvas = _Canvas(int(size), float(extent))
-    if scenario_name == "rover_tower":
-        _draw_rover_tower(canvas, s)
-    else:
-        _draw_treasures(canvas, s, grouped=scenario_name == "grouped_treasure_collection")
+    canvas = Canvas(int(size), float(extent))
+    draw(canvas, s, scenario_name)
     return canvas.finish(caption)
 
 

@@ -12,6 +12,7 @@ from typing import Mapping, Optional
 import numpy as np
 
 from .physics import ParticlePhysics
+from .registry import register_scenario
 from .scenario import BatchedScenario, check_count
 from .streams import RandomStreams
 
@@ -27,6 +28,7 @@ GOAL_THRESHOLD = (AGENT_SIZE + LANDMARK_SIZE) * 1.5
 GOAL_BONUS = 10.0
 
 
+@register_scenario
 class RoverTowerScenario(BatchedScenario):
     """Rover-Tower as a batched scenario (groups ``rover`` and ``tower``).
 
@@ -54,6 +56,9 @@ class RoverTowerScenario(BatchedScenario):
     """
 
     name = "rover_tower"
+    # A rover and its tower share their reward; the paper reports the rovers' mean return.
+    report_group = "rover"
+    drawing = "envs.render:draw_rover_tower"
 
     def __init__(self, episode_length: int = 25) -> None:
         self.episode_length = check_count("episode_length", episode_length)
@@ -184,3 +189,30 @@ class RoverTowerScenario(BatchedScenario):
         out[rows, towers, state["tower_rover"]] = True
         out[rows, state["tower_rover"], towers] = True
         return out
+
+    def attention_ground_truth(self, observations: Mapping[str, np.ndarray]) -> np.ndarray:
+        """:meth:`relevance` from the observations: each agent's observation starts with the
+        one-hot index of its partner.
+
+        Raises:
+            ValueError: observations of other sizes than this scenario's.
+        """
+        rover, tower = observations["rover"], observations["tower"]
+        n = rover.shape[1]
+        if (
+            rover.shape[-1] != self.obs_dims["rover"]
+            or tower.shape[-1] != self.obs_dims["tower"]
+            or tower.shape[1] != n
+        ):
+            raise ValueError(
+                f"unexpected Rover-Tower observation shapes {rover.shape} and {tower.shape}"
+            )
+        s = rover.shape[0]
+        rel = np.zeros((s, 2 * n, 2 * n), dtype=bool)
+        rows = np.arange(s)[:, None]
+        agents = np.arange(n)[None, :]
+        rover_partner = rover[..., :n].argmax(-1)  # the tower of rover i
+        tower_partner = tower[..., :n].argmax(-1)  # the rover of tower t
+        rel[rows, agents, n + rover_partner] = True
+        rel[rows, n + agents, tower_partner] = True
+        return rel

@@ -39,11 +39,20 @@ def check_count(name: str, value, minimum: int = 1) -> int:
 class BatchedScenario:
     """Base class of the batched scenarios.
 
-    Subclasses set the attributes below in ``__init__`` and implement :meth:`reset_worlds`,
-    :meth:`observe` and :meth:`step`.
+    A subclass is the single declaration of an environment: it sets ``name``, ``report_group``
+    and optionally ``drawing`` on the class, the other attributes below in ``__init__`` (whose
+    keyword options, each with a default, are the environment's options; one of them is
+    ``episode_length``), implements :meth:`reset_worlds`, :meth:`observe` and :meth:`step`,
+    optionally :meth:`relevance` and :meth:`attention_ground_truth`, and is registered with
+    :func:`envs.registry.register_scenario` (see CONTRIBUTING.md, "Add an environment").
 
     Attributes:
-        name: the scenario's registry name (``"rover_tower"``, ...).
+        name: the scenario's registry name (``"rover_tower"``, ...); class attribute.
+        report_group: the group whose mean return the paper reports (``"rover"``, ...); class
+            attribute.
+        drawing: how :func:`envs.render.render_frame` draws a world state, a
+            ``"module:function"`` naming ``function(canvas, state, name)`` (imported only when
+            drawing), or ``None`` for a scenario that is not drawn; class attribute.
         agents: all agent names, in agent-axis order.
         groups: role -> agent names of that role, in order; concatenated they give ``agents``.
         obs_dims: role -> observation size of each agent of the role.
@@ -63,6 +72,8 @@ class BatchedScenario:
     """
 
     name: str
+    report_group: Optional[str] = None
+    drawing: Optional[str] = None
     agents: tuple[str, ...]
     groups: dict[str, tuple[str, ...]]
     obs_dims: dict[str, int]
@@ -142,6 +153,20 @@ class BatchedScenario:
     def relevance(self, state: Mapping[str, np.ndarray]) -> Optional[np.ndarray]:
         """Ground truth for attention: ``[B, N, N]`` bool, ``[b, i, j]`` True where agent ``j``
         is relevant to agent ``i``; ``None`` where the scenario defines none."""
+        return None
+
+    def attention_ground_truth(
+        self, observations: Mapping[str, np.ndarray]
+    ) -> Optional[np.ndarray]:
+        """:meth:`relevance` recovered from observations alone (what attention analysis has).
+
+        Args:
+            observations: group -> ``[S, n_group, obs_dim]`` float64 numpy observations.
+
+        Returns:
+            ``[S, N, N]`` bool (row attends, column is relevant, agents in group order), or
+            ``None`` where the scenario defines none.
+        """
         return None
 
     # ---- world states -------------------------------------------------------------------

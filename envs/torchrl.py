@@ -1,4 +1,4 @@
-"""Batched TorchRL environments for Rover-Tower, CTC and Grouped CTC.
+"""Batched TorchRL environments for Rover-Tower, CTC, Grouped CTC and any registered scenario.
 
 Two backends with the same specs, keys and trajectories:
 
@@ -36,7 +36,8 @@ from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase, ParallelEnv, SerialEnv, TransformedEnv
 from torchrl.envs.libs.pettingzoo import PettingZooWrapper
 
-from .parallel_env import ENV_NAMES, ScenarioParallelEnv, make_env
+from .parallel_env import ScenarioParallelEnv, make_env
+from .registry import scenario_class
 from .streams import RandomStreams
 
 __all__ = [
@@ -73,8 +74,7 @@ def _check_num_envs(num_envs) -> int:
 
 
 def _check_name(name) -> str:
-    if name not in ENV_NAMES:
-        raise ValueError(f"unknown env {name!r}; valid names are {list(ENV_NAMES)}")
+    scenario_class(name, what="env")  # raises, listing the registered names
     return name
 
 
@@ -231,7 +231,8 @@ class VectorizedParticleEnv(EnvBase):
     ``"_reset"`` (root or per group) reset only the selected worlds.
 
     Args:
-        name: ``"rover_tower"``, ``"treasure_collection"`` or ``"grouped_treasure_collection"``.
+        name: a registered scenario name (``envs.ENV_NAMES``: ``"rover_tower"``,
+            ``"treasure_collection"``, ``"grouped_treasure_collection"``, ...).
         num_envs: number of worlds ``B`` (the batch size). Defaults to ``12``.
 
     Keyword Args:
@@ -484,14 +485,17 @@ def make_torchrl_env(
     observation_dtype: torch.dtype = torch.float32,
     **kwargs,
 ) -> EnvBase:
-    """A batched TorchRL env of ``num_envs`` worlds of one of the three scenarios.
+    """A batched TorchRL env of ``num_envs`` worlds of a registered scenario.
 
     One group per role (``rover``/``tower``, ``collector``/``deposit``); keys and specs are in
     the module docstring. Both backends give identical trajectories for the same seed and
     actions.
 
     Args:
-        name: ``"rover_tower"``, ``"treasure_collection"`` or ``"grouped_treasure_collection"``.
+        name: a registered scenario name (``envs.ENV_NAMES``: ``"rover_tower"``,
+            ``"treasure_collection"``, ``"grouped_treasure_collection"``, or one added with
+            ``envs.register_scenario``; under ``parallel=True`` with the ``"spawn"`` start
+            method, the workers know only the scenarios that importing ``envs`` registers).
         num_envs: number of worlds (the batch size). Defaults to ``12``.
         backend: ``"pettingzoo"`` (PettingZooWrapper per world, batched by TorchRL) or
             ``"vectorized"`` (:class:`VectorizedParticleEnv`). Defaults to ``"pettingzoo"``.
@@ -506,8 +510,9 @@ def make_torchrl_env(
             ``"spawn"``). Defaults to ``None`` (TorchRL's choice).
         observation_dtype: ``torch.float32`` or ``torch.float64``. Defaults to
             ``torch.float32``.
-        **kwargs: the PettingZoo env's options (``max_cycles``; ``n_collectors``,
-            ``n_deposits``, ``n_treasures`` for CTC; ``n_teams`` for Grouped CTC).
+        **kwargs: the PettingZoo env's options, as for ``envs.make_env`` (``max_cycles``;
+            ``n_collectors``, ``n_deposits``, ``n_treasures`` for CTC; ``n_teams`` for Grouped
+            CTC).
 
     Returns:
         An ``EnvBase`` with batch size ``[num_envs]``.

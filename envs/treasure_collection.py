@@ -22,6 +22,7 @@ from typing import Mapping, Optional
 import numpy as np
 
 from .physics import ParticlePhysics, pairwise_delta
+from .registry import register_scenario
 from .scenario import BatchedScenario, check_count
 from .streams import RandomStreams
 
@@ -393,6 +394,7 @@ class _TreasureScenario(BatchedScenario):
         return state, obs, rewards
 
 
+@register_scenario
 class TreasureCollectionScenario(_TreasureScenario):
     """Cooperative Treasure Collection as a batched scenario (groups ``collector``, ``deposit``).
 
@@ -427,6 +429,9 @@ class TreasureCollectionScenario(_TreasureScenario):
     """
 
     name = "treasure_collection"
+    # The paper reports the collectors' mean return.
+    report_group = "collector"
+    drawing = "envs.render:draw_treasure_collection"
 
     def __init__(
         self,
@@ -450,6 +455,7 @@ class TreasureCollectionScenario(_TreasureScenario):
         )
 
 
+@register_scenario
 class GroupedTreasureCollectionScenario(_TreasureScenario):
     """Grouped CTC as a batched scenario (groups ``collector``, ``deposit``).
 
@@ -475,6 +481,9 @@ class GroupedTreasureCollectionScenario(_TreasureScenario):
     """
 
     name = "grouped_treasure_collection"
+    # The paper reports the collectors' mean return.
+    report_group = "collector"
+    drawing = "envs.render:draw_grouped_treasure_collection"
 
     def __init__(self, n_teams: int = 2, episode_length: int = 100) -> None:
         n_teams = check_count("n_teams", n_teams)
@@ -495,3 +504,13 @@ class GroupedTreasureCollectionScenario(_TreasureScenario):
         team = self._agent_team
         mask = (team[:, None] == team[None, :]) & ~np.eye(len(team), dtype=bool)
         return np.broadcast_to(mask, (state["agent_pos"].shape[0],) + mask.shape).copy()
+
+    def attention_ground_truth(self, observations: Mapping[str, np.ndarray]) -> np.ndarray:
+        """:meth:`relevance` from the observations: an agent's encoding, right after its
+        position and velocity, starts with its team one-hot."""
+        team = np.concatenate(
+            [obs[..., 4 : 4 + self.n_teams].argmax(-1) for obs in observations.values()], axis=1
+        )  # [S, N]
+        rel = team[:, :, None] == team[:, None, :]
+        rel &= ~np.eye(team.shape[1], dtype=bool)[None]
+        return rel

@@ -3,22 +3,17 @@ log-probabilities, agreement with per-agent torch layers, parameter sharing, fro
 
 from __future__ import annotations
 
-import doctest
 import warnings
 
-import numpy as np
 import pytest
 import torch
-from gymnasium.spaces import Box, Discrete
-from pettingzoo import ParallelEnv
 from tensordict import TensorDict
 from torch import nn
-from torchrl.envs.libs.pettingzoo import PettingZooWrapper
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-import torchrl_sparse_attn.actor as actor_module
 from torchrl_sparse_attn.actor import MAACActor, MAACActorGroupSpec, make_maac_actor
 from torchrl_sparse_attn.critic import AttentionCriticGroupSpec, SparseAttentionCritic
+from torchrl_sparse_attn.testing import make_random_teams_env
 
 LAYOUTS = {
     "rover_tower": {"rover": (4, 13, 5), "tower": (4, 8, 5)},
@@ -240,59 +235,15 @@ def test_built_from_critic_group_specs_uses_the_same_keys():
     assert td["rover", "action_value"].shape == (7, 4, 5)
 
 
-def test_docstring_examples_run():
-    finder = doctest.DocTestFinder(exclude_empty=True)
-    runner = doctest.DocTestRunner(optionflags=doctest.ELLIPSIS | doctest.NORMALIZE_WHITESPACE)
-    n_examples = 0
-    for test in finder.find(actor_module, globs={}):
-        n_examples += len(test.examples)
-        runner.run(test)
-    assert n_examples > 0
-    assert runner.failures == 0
-
-
 # --------------------------------------------------------------------------------------------
 # from_env
-
-
-class _TinyTeams(ParallelEnv):
-    """Two scouts (6-d observations, 4 actions) and one base (3-d, 2 actions), random obs."""
-
-    metadata = {"name": "tiny_teams_v0", "render_modes": []}
-
-    def __init__(self):
-        self.possible_agents = ["scout_0", "scout_1", "base_0"]
-        self.agents = list(self.possible_agents)
-        self._rng = np.random.default_rng(0)
-
-    def observation_space(self, agent):
-        return Box(-1.0, 1.0, (6 if agent.startswith("scout") else 3,), np.float32)
-
-    def action_space(self, agent):
-        return Discrete(4 if agent.startswith("scout") else 2)
-
-    def _obs(self):
-        return {
-            a: self._rng.uniform(-1, 1, self.observation_space(a).shape).astype(np.float32)
-            for a in self.agents
-        }
-
-    def reset(self, seed=None, options=None):
-        self.agents = list(self.possible_agents)
-        self._rng = np.random.default_rng(seed)
-        return self._obs(), {a: {} for a in self.agents}
-
-    def step(self, actions):
-        flags = {a: False for a in self.agents}
-        rewards = {a: 0.0 for a in self.agents}
-        return self._obs(), rewards, flags, dict(flags), {a: {} for a in self.agents}
 
 
 @pytest.mark.parametrize("categorical", [True, False])
 def test_from_env_rollout(categorical):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        env = PettingZooWrapper(_TinyTeams(), categorical_actions=categorical, seed=0)
+        env = make_random_teams_env(categorical_actions=categorical)
     actor = make_maac_actor(env, hidden_dim=16).eval()
     assert actor.group_names == ["scout", "base"]
     assert actor.group_specs["scout"].one_hot == (not categorical)

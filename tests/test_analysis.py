@@ -18,7 +18,6 @@ from envs.ground_truth import attention_ground_truth
 from torchrl_sparse_attn.analysis import (
     attention_mass_on,
     load_attention_snapshots,
-    snapshot_statistics,
 )
 from torchrl_sparse_attn.metrics import attention_statistics
 
@@ -152,17 +151,26 @@ def test_snapshot_statistics_agree_with_the_logged_ones(smoke_runs):
     run_dir = os.path.join(smoke_runs, "rover_tower", "sparsemax-g0.1", "seed0")
     snaps = load_attention_snapshots(run_dir)
     assert [s["episodes"] for s in snaps] == sorted(s["episodes"] for s in snaps)
-    stats = snapshot_statistics(snaps[-1])
     import csv
 
     with open(os.path.join(run_dir, "metrics.csv")) as f:
         last = [r for r in csv.DictReader(f) if r.get("attn_zero_fraction/rover")][-1]
-    assert float(last["attn_zero_fraction/rover"]) == pytest.approx(
-        float(stats["rover"]["zero_fraction"].mean()), abs=1e-5
-    )
-    assert float(last["attn_support/tower"]) == pytest.approx(
-        float(stats["tower"]["support"].mean()), abs=1e-5
-    )
+    assert int(last["episodes"]) == snaps[-1]["episodes"]
+    # Recomputed from the saved weights by hand, not through the function the trainer logs
+    # with: rover i attends columns 0..7 except its own (column i); tower t except 4 + t.
+    for group, offset in (("rover", 0), ("tower", 4)):
+        w = snaps[-1]["attention"][group].double()  # [S, 4, heads, 8]
+        others = torch.ones(4, 8, dtype=torch.bool)
+        others[torch.arange(4), offset + torch.arange(4)] = False
+        entries = w.permute(0, 2, 1, 3)[:, :, others]  # [S, heads, 4 * 7] attendable weights
+        zero_fraction = float((entries == 0).double().mean())
+        support = float((entries > 0).double().sum(-1).mean() / 4)
+        assert float(last[f"attn_zero_fraction/{group}"]) == pytest.approx(zero_fraction, abs=1e-5)
+        assert float(last[f"attn_support/{group}"]) == pytest.approx(support, abs=1e-4)
+        # the saved rows are distributions over the attendable agents, exactly 0 on oneself
+        assert torch.allclose(entries.sum(-1), torch.full_like(entries.sum(-1), 4.0), atol=1e-5)
+        for i in range(4):
+            assert bool((w[:, i, :, offset + i] == 0).all())
 
 
 def test_analyse_refuses_an_empty_directory(tmp_path):

@@ -1,4 +1,4 @@
-"""Checkpoint files: atomic replacement, the previous one kept, damage and foreign configs refused."""
+"""Checkpoint files: atomic replacement, the previous one kept, damage and foreign configs."""
 
 from __future__ import annotations
 

@@ -3,24 +3,13 @@ agreement with a per-agent per-head loop, gradients, vmap, from_env and input er
 
 from __future__ import annotations
 
-import doctest
-import warnings
-
-import numpy as np
 import pytest
 import torch
-from gymnasium.spaces import Box, Discrete
-from pettingzoo import ParallelEnv
 from tensordict import TensorDict
-from torchrl.envs.libs.pettingzoo import PettingZooWrapper
 
-import torchrl_sparse_attn.critic as critic_module
-from torchrl_sparse_attn.critic import (
-    AttentionCriticGroupSpec,
-    SparseAttentionCritic,
-    _AgentBatchNorm,
-    _ReferenceLoopAttentionCritic,
-)
+from torchrl_sparse_attn.critic import AttentionCriticGroupSpec, SparseAttentionCritic
+from torchrl_sparse_attn.layers import AgentBatchNorm
+from torchrl_sparse_attn.testing import ReferenceLoopAttentionCritic, make_random_teams_env
 
 # The three environments' group layouts (n_agents, obs_dim, n_actions) and one single group.
 LAYOUTS = {
@@ -303,7 +292,7 @@ def test_agrees_with_per_agent_per_head_loop(layout, normalizer, gamma, share, m
     critic.train()
     critic(make_td(specs, batch=(20,), seed=11))
     critic.train(train)
-    ref = _ReferenceLoopAttentionCritic.from_net(critic.module)
+    ref = ReferenceLoopAttentionCritic.from_net(critic.module)
     td = make_td(specs, batch=(4, 5), seed=12)
     obs, act, masks = inputs_of(critic, td)
     got = critic.module.compute(obs, act, masks)
@@ -327,7 +316,7 @@ def test_agrees_with_loop_without_input_norm_and_without_running_stats():
         critic = SparseAttentionCritic(specs, return_attention=True, **SMALL, **kwargs)
         for mode in (True, False):
             critic.train(mode)
-            ref = _ReferenceLoopAttentionCritic.from_net(critic.module)
+            ref = ReferenceLoopAttentionCritic.from_net(critic.module)
             obs, act, masks = inputs_of(critic, td)
             got, want = critic.module.compute(obs, act, masks), ref.compute(obs, act, masks)
             for g_t, w_t in zip(got[0] + got[1] + got[2], want[0] + want[1] + want[2]):
@@ -336,7 +325,7 @@ def test_agrees_with_loop_without_input_norm_and_without_running_stats():
 
 
 def test_batch_norm_matches_torch_batchnorm1d_per_agent():
-    bn = _AgentBatchNorm(3, 5)
+    bn = AgentBatchNorm(3, 5)
     torch_bns = [torch.nn.BatchNorm1d(5, affine=False) for _ in range(3)]
     for step in range(3):
         x = torch.randn(3, 17, 5) * (step + 1) + step
@@ -499,59 +488,15 @@ def test_vmap_over_data_in_eval_mode():
 
 
 # --------------------------------------------------------------------------------------------
-# docstrings
-
-
-def test_docstring_examples_run():
-    finder = doctest.DocTestFinder(exclude_empty=True)
-    runner = doctest.DocTestRunner(optionflags=doctest.ELLIPSIS | doctest.NORMALIZE_WHITESPACE)
-    n_examples = 0
-    for test in finder.find(critic_module, globs={}):
-        n_examples += len(test.examples)
-        runner.run(test)
-    assert n_examples > 0
-    assert runner.failures == 0
-
-
-# --------------------------------------------------------------------------------------------
 # from_env
 
 
-class _TinyRoverTower(ParallelEnv):
-    """Two rovers (13-d observations, 5 actions) and three towers (8-d, 3 actions), random obs."""
-
-    metadata = {"name": "tiny_rover_tower_v0", "render_modes": []}
-
-    def __init__(self):
-        self.possible_agents = ["rover_0", "rover_1", "tower_0", "tower_1", "tower_2"]
-        self.agents = list(self.possible_agents)
-        self._dims = {a: 13 if a.startswith("rover") else 8 for a in self.possible_agents}
-        self._rng = np.random.default_rng(0)
-
-    def observation_space(self, agent):
-        return Box(-1.0, 1.0, (self._dims[agent],), np.float32)
-
-    def action_space(self, agent):
-        return Discrete(5 if agent.startswith("rover") else 3)
-
-    def _obs(self):
-        return {a: self._rng.uniform(-1, 1, self._dims[a]).astype(np.float32) for a in self.agents}
-
-    def reset(self, seed=None, options=None):
-        self.agents = list(self.possible_agents)
-        self._rng = np.random.default_rng(seed)
-        return self._obs(), {a: {} for a in self.agents}
-
-    def step(self, actions):
-        flags = {a: False for a in self.agents}
-        rewards = {a: 0.0 for a in self.agents}
-        return self._obs(), rewards, flags, dict(flags), {a: {} for a in self.agents}
+# Two rovers (13-d observations, 5 actions) and three towers (8-d, 3 actions), random obs.
+TINY_ROVER_TOWER = {"rover": (2, 13, 5), "tower": (3, 8, 3)}
 
 
 def make_tiny_env(**kwargs):
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        return PettingZooWrapper(_TinyRoverTower(), seed=0, **kwargs)
+    return make_random_teams_env(TINY_ROVER_TOWER, **kwargs)
 
 
 @pytest.mark.parametrize("categorical", [True, False])

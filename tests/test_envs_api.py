@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import doctest
-import importlib
 import warnings
 
 import numpy as np
@@ -393,20 +391,3 @@ def test_first_claims_is_the_sequential_rule():
     for density in (0.1, 0.3, 0.6, 0.9):
         cand = rng.random((300, 6, 6)) < density
         np.testing.assert_array_equal(first_claims(cand), _claims_one_by_one(cand))
-
-
-@pytest.mark.parametrize(
-    "module",
-    [
-        "envs",
-        "envs.physics",
-        "envs.streams",
-        "envs.scenario",
-        "envs.rover_tower",
-        "envs.treasure_collection",
-        "envs.parallel_env",
-    ],
-)
-def test_docstring_examples_run(module):
-    result = doctest.testmod(importlib.import_module(module))
-    assert result.attempted > 0 and result.failed == 0

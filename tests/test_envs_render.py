@@ -212,12 +212,3 @@ def test_mp4_needs_imageio_ffmpeg(tmp_path):
 def test_save_episode_rejects_unknown_formats(tmp_path):
     with pytest.raises(ValueError, match=".gif or .mp4"):
         save_episode("rover_tower", tmp_path / "episode.avi", steps=1)
-
-
-def test_docstring_examples_run():
-    import doctest
-
-    import envs.render
-
-    result = doctest.testmod(envs.render)
-    assert result.attempted >= 5 and result.failed == 0

@@ -348,12 +348,3 @@ def test_module_name_does_not_shadow_torchrl_and_envs_does_not_import_it():
     assert torchrl.__file__ != ours.__file__ and "site-packages" in torchrl.__file__
     code = "import sys, envs, envs.render; sys.exit('torchrl' in sys.modules)"
     assert subprocess.run([sys.executable, "-c", code], capture_output=True).returncode == 0
-
-
-def test_docstring_examples_run():
-    import doctest
-
-    import envs.torchrl
-
-    result = doctest.testmod(envs.torchrl)
-    assert result.attempted >= 5 and result.failed == 0

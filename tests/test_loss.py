@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import copy
-import doctest
 
 import pytest
 import torch
@@ -13,11 +12,11 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives import SoftUpdate
 from torchrl.objectives.utils import ValueEstimators
 
-import torchrl_sparse_attn.loss as loss_module
 from torchrl_sparse_attn.actor import MAACActorGroupSpec, make_maac_actor
 from torchrl_sparse_attn.critic import AttentionCriticGroupSpec, SparseAttentionCritic
 from torchrl_sparse_attn.loss import MAACLoss
 from torchrl_sparse_attn.replay import make_standardized_replay_buffer
+from torchrl_sparse_attn.updater import MAACUpdater
 
 # group -> (n_agents, obs_dim, n_actions)
 ONE_GROUP = {"agents": (3, 5, 4)}
@@ -580,11 +579,6 @@ def test_bad_input():
         loss.qvalue_loss(wrong)
 
 
-def test_docstring_examples():
-    failures, tried = doctest.testmod(loss_module, optionflags=doctest.ELLIPSIS)
-    assert tried > 0 and failures == 0
-
-
 # A small cooperative task -------------------------------------------------------------------
 #
 # Three agents in two groups see a shared context k ∈ {0, 1, 2} (one-hot, plus private noise)
@@ -627,14 +621,6 @@ def _play(actor, n_samples, gen, greedy):
     return k, obs, actions, _game_reward(k, actions)
 
 
-def _clip_per_agent_(params, n_agents, max_norm):
-    grads = [p.grad for p in params if p.grad is not None]
-    norms = torch.stack([g.reshape(n_agents, -1).square().sum(-1) for g in grads]).sum(0).sqrt()
-    scale = (max_norm / (norms + 1e-6)).clamp(max=1.0)
-    for g in grads:
-        g.mul_(scale.view(-1, *([1] * (g.ndim - 1))))
-
-
 @pytest.mark.parametrize("normalizer,gamma", [("softmax", 1.0), ("sparsemax", 0.5)])
 def test_learns_a_cooperative_game(normalizer, gamma):
     torch.manual_seed(0)
@@ -644,11 +630,8 @@ def test_learns_a_cooperative_game(normalizer, gamma):
     )
     actor = make_maac_actor({g: MAACActorGroupSpec(*s) for g, s in GAME.items()}, hidden_dim=32)
     loss = MAACLoss(actor, critic)
-    updater = SoftUpdate(loss, tau=0.001)
-    critic_opt = torch.optim.Adam(
-        list(loss.critic_network_params.values(True, True)), lr=1e-3, weight_decay=1e-3
-    )
-    actor_opt = torch.optim.Adam(list(loss.actor_network_params.values(True, True)), lr=1e-3)
+    # MAAC's update as the trainer runs it: 1/N scaling, both clips, Adam, soft targets
+    updater = MAACUpdater(loss)
     rb = make_standardized_replay_buffer(4096, groups=list(GAME), batch_size=256)
     rb.set_rng(torch.Generator().manual_seed(0))
     gen = torch.Generator().manual_seed(1)
@@ -668,23 +651,7 @@ def test_learns_a_cooperative_game(normalizer, gamma):
         rb.extend(TensorDict(data, batch_size=[32]))
         if len(rb) < 256:
             continue
-        actor.train()
-        critic.train()
-        batch = rb.sample()
-        critic_opt.zero_grad(set_to_none=True)
-        loss_q, _ = loss.qvalue_loss(batch)
-        loss_q.backward()
-        for p in loss.critic_shared_parameters():
-            p.grad.mul_(1.0 / N_GAME)
-        torch.nn.utils.clip_grad_norm_(critic.parameters(), 10.0 * N_GAME)
-        critic_opt.step()
-        actor_opt.zero_grad(set_to_none=True)
-        loss_pi, _ = loss.actor_loss(batch)
-        loss_pi.backward()
-        for g, (n, _, _) in GAME.items():
-            _clip_per_agent_(list(actor.group_actor(g).parameters()), n, 0.5)
-        actor_opt.step()
-        updater.step()
+        updater.update(rb.sample())
     actor.eval()
     greedy_return = _play(actor, 2000, torch.Generator().manual_seed(3), greedy=True)[3].mean()
     assert random_return < 0.25

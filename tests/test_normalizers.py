@@ -11,7 +11,7 @@ sort-based prefix formula for 1.5-entmax):
 
 from __future__ import annotations
 
-import doctest
+import dataclasses
 import math
 
 import pytest
@@ -20,11 +20,16 @@ from torch.func import grad, jacfwd, jacrev, vmap
 
 from torchrl_sparse_attn import normalizers as nz
 from torchrl_sparse_attn.normalizers import (
+    NormalizerSpec,
     entmax15,
     gamma_sparsemax,
     make_normalizer,
     masked_softmax,
+    normalizer_names,
+    normalizer_spec,
+    register_normalizer,
     sparsemax,
+    unregister_normalizer,
 )
 
 # forward-mode gradcheck makes torch load its TorchScript jvp decompositions, which warn
@@ -838,14 +843,199 @@ def test_masked_softmax_critic_shape_matches_torch_and_is_row_local():
         )
 
 
-def test_docstring_examples():
-    results = doctest.testmod(nz, optionflags=doctest.NORMALIZE_WHITESPACE)
-    assert results.attempted >= 10
-    assert results.failed == 0
-
-
 def test_public_functions_documented():
+    # The examples themselves run under `pytest --doctest-modules`.
     for fn in (gamma_sparsemax, sparsemax, entmax15, masked_softmax, make_normalizer):
         doc = fn.__doc__
         assert "Args:" in doc and "Returns:" in doc and ">>>" in doc, fn.__name__
     assert nz.__doc__ and "γ-sparsemax" in nz.__doc__
+    registry_api = (register_normalizer, unregister_normalizer, normalizer_spec, normalizer_names)
+    for fn in registry_api:
+        assert "Returns:" in fn.__doc__ and ">>>" in fn.__doc__, fn.__name__
+    assert "Attributes:" in NormalizerSpec.__doc__ and ">>>" in NormalizerSpec.__doc__
+    for name in ("NormalizerSpec", *(fn.__name__ for fn in registry_api)):
+        assert name in nz.__all__
+
+
+# --------------------------------------------------------------------------------------------
+# the normalizer registry
+
+
+@pytest.fixture
+def registry():
+    """Leaves the registry as the test found it, whatever the test registered or removed."""
+    saved = dict(nz._REGISTRY)
+    yield
+    nz._REGISTRY.clear()
+    nz._REGISTRY.update(saved)
+
+
+def _tempered(z, dim=-1, mask=None, temperature=1.0):
+    return masked_softmax(z / temperature, dim=dim, mask=mask)
+
+
+def _check_temperature(params):
+    t = params["temperature"]
+    if isinstance(t, bool) or not isinstance(t, (int, float)) or not t > 0:
+        raise ValueError(f"temperature must be a float > 0, got {t!r}")
+    return {**params, "temperature": float(t)}
+
+
+@pytest.fixture
+def toy(registry):
+    return register_normalizer(
+        "Tempered ",
+        _tempered,
+        params={"temperature": 1.0},
+        check=_check_temperature,
+        description="softmax(z / temperature)",
+    )
+
+
+def test_builtin_registry():
+    assert normalizer_names()[:3] == ("softmax", "sparsemax", "entmax15")
+    expected = {
+        "softmax": (masked_softmax, {}),
+        "sparsemax": (gamma_sparsemax, {"gamma": 1.0}),
+        "entmax15": (entmax15, {}),
+    }
+    for name, (fn, params) in expected.items():
+        spec = normalizer_spec(name)
+        assert isinstance(spec, NormalizerSpec)
+        assert spec.name == name and spec.fn is fn and dict(spec.params) == params
+        assert spec.description
+    assert normalizer_spec("softmax").check is None
+    assert normalizer_spec("sparsemax").check({"gamma": 2}) == {"gamma": 2.0}
+    learnable = torch.tensor(0.5, requires_grad=True)
+    assert normalizer_spec("sparsemax").check({"gamma": learnable})["gamma"] is learnable
+    with pytest.raises(ValueError, match="gamma must be > 0, got -1.0"):
+        normalizer_spec("sparsemax").check({"gamma": -1.0})
+    # specs are read-only
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        normalizer_spec("sparsemax").fn = entmax15
+    with pytest.raises(TypeError):
+        normalizer_spec("sparsemax").params["gamma"] = 0.1
+    assert normalizer_spec("sparsemax").params["gamma"] == 1.0
+
+
+def test_make_normalizer_reads_the_registry():
+    z = _scores(10, 7, seed=180, scale=2.0)
+    mask = _random_mask(10, 7, seed=181)
+    f = make_normalizer("sparsemax", gamma=0.5)
+    assert repr(f) == "make_normalizer('sparsemax', gamma=0.5)"
+    assert f.name == "sparsemax" and f.params == {"gamma": 0.5} and f.gamma == 0.5
+    assert torch.equal(f(z, mask=mask), gamma_sparsemax(z, 0.5, mask=mask))
+    d = make_normalizer("sparsemax")
+    assert d.params == {"gamma": 1.0} and d.gamma == 1.0
+    assert repr(d) == "make_normalizer('sparsemax', gamma=1.0)"
+    assert torch.equal(d(z, dim=0), sparsemax(z, dim=0))
+    s = make_normalizer("softmax")
+    assert repr(s) == "make_normalizer('softmax')" and s.params == {} and s.gamma is None
+    assert torch.equal(s(z, mask=mask), masked_softmax(z, mask=mask))
+    assert make_normalizer("entmax15").gamma is None
+    tensor_gamma = make_normalizer("sparsemax", gamma=torch.tensor(0.3, dtype=F64))
+    assert repr(tensor_gamma) == "make_normalizer('sparsemax', gamma=<tensor>)"
+    # each call gets its own params dict
+    f.params["gamma"] = 2.0
+    assert make_normalizer("sparsemax", gamma=0.5).params == {"gamma": 0.5}
+
+
+def test_register_toy_normalizer(toy):
+    assert toy.name == "tempered" and normalizer_spec("TEMPERED") is toy
+    assert normalizer_names() == ("softmax", "sparsemax", "entmax15", "tempered")
+    z = _scores(6, 5, seed=190, scale=2.0)
+    mask = _random_mask(6, 5, seed=191)
+    # with the parameter, normalized by the check ...
+    f = make_normalizer("tempered", temperature=2)
+    assert f.params == {"temperature": 2.0} and isinstance(f.params["temperature"], float)
+    assert f.gamma is None and f.name == "tempered"
+    assert repr(f) == "make_normalizer('tempered', temperature=2.0)"
+    assert torch.equal(f(z, mask=mask), masked_softmax(z / 2.0, mask=mask))
+    # ... and without it: the declared default
+    g = make_normalizer("tempered")
+    assert g.params == {"temperature": 1.0}
+    assert torch.equal(g(z, dim=0), masked_softmax(z, dim=0))
+
+
+def test_register_unknown_param_and_check_errors(toy):
+    with pytest.raises(TypeError, match="'tempered' got unexpected keyword.*gamma.*temperature"):
+        make_normalizer("tempered", gamma=0.5)
+    with pytest.raises(ValueError, match=r"temperature must be a float > 0, got -1\.0"):
+        make_normalizer("tempered", temperature=-1.0)
+    with pytest.raises(ValueError, match="temperature must be a float > 0, got 'hot'"):
+        make_normalizer("tempered", temperature="hot")
+
+
+def test_register_duplicate_name(registry, toy):
+    with pytest.raises(ValueError, match="'tempered' is already registered.*overwrite=True"):
+        register_normalizer("tempered", masked_softmax)
+    with pytest.raises(ValueError, match="'softmax' is already registered"):
+        register_normalizer("SoftMax", _tempered, params={"temperature": 1.0})
+    assert normalizer_spec("tempered") is toy
+    # overwrite replaces the spec and keeps its place
+    register_normalizer("late", entmax15)
+    new = register_normalizer("tempered", entmax15, overwrite=True)
+    assert normalizer_spec("tempered") is new and dict(new.params) == {}
+    assert normalizer_names() == ("softmax", "sparsemax", "entmax15", "tempered", "late")
+    with pytest.raises(TypeError, match="takes no keyword arguments"):
+        make_normalizer("tempered", temperature=2.0)
+
+
+def test_unregister_normalizer(registry, toy):
+    assert unregister_normalizer(" Tempered") is toy
+    assert "tempered" not in normalizer_names()
+    with pytest.raises(ValueError, match="unknown normalizer 'tempered'"):
+        make_normalizer("tempered")
+    with pytest.raises(ValueError, match="unknown normalizer 'tempered'; valid names: 'softmax'"):
+        unregister_normalizer("tempered")
+    # a removed spec registers again from its fields
+    again = register_normalizer(**vars(toy))
+    assert again == toy and normalizer_names()[-1] == "tempered"
+    # built-ins can be removed too (a plugin replacing one)
+    unregister_normalizer("softmax")
+    assert normalizer_names()[:3] == ("sparsemax", "entmax15", "tempered")
+
+
+def test_normalizer_names_in_registration_order(registry):
+    for name in ("zeta", "alpha", "mid"):
+        register_normalizer(name, masked_softmax)
+    assert normalizer_names() == ("softmax", "sparsemax", "entmax15", "zeta", "alpha", "mid")
+    unregister_normalizer("alpha")
+    assert normalizer_names()[3:] == ("zeta", "mid")
+
+
+def test_unknown_normalizer_name_message(toy):
+    valid = "valid names: 'softmax', 'sparsemax', 'entmax15', 'tempered'"
+    for call in (normalizer_spec, make_normalizer, unregister_normalizer):
+        with pytest.raises(ValueError, match=f"unknown normalizer 'sparsmax'; {valid}$"):
+            call("sparsmax")
+        with pytest.raises(ValueError, match=f"must be a string; {valid}; got 3"):
+            call(3)
+
+
+def test_register_normalizer_validates_its_arguments(registry):
+    with pytest.raises(ValueError, match="must not be empty"):
+        register_normalizer("  ", masked_softmax)
+    with pytest.raises(ValueError, match="must be a string"):
+        register_normalizer(None, masked_softmax)
+    with pytest.raises(TypeError, match="fn must be callable"):
+        register_normalizer("bad", "masked_softmax")
+    with pytest.raises(TypeError, match="check must be callable"):
+        register_normalizer("bad", masked_softmax, check={"gamma": 1.0})
+    for reserved in ("dim", "mask", "z", "not an identifier"):
+        with pytest.raises(ValueError, match=f"parameter name '{reserved}'"):
+            register_normalizer("bad", _tempered, params={reserved: 1})
+    # fn must take dim, mask and every declared parameter as keywords
+    with pytest.raises(TypeError, match=r"fn must take \(z, dim, mask, gamma\)"):
+        register_normalizer("bad", _tempered, params={"gamma": 1.0})
+    with pytest.raises(TypeError, match=r"fn must take \(z, dim, mask\)"):
+        register_normalizer("bad", lambda z, dim=-1: z)
+    # the defaults must pass the check, and the check must return the params
+    with pytest.raises(ValueError, match="temperature must be a float > 0, got 0.0"):
+        register_normalizer("bad", _tempered, params={"temperature": 0.0}, check=_check_temperature)
+    with pytest.raises(TypeError, match="must return the params dict, got NoneType"):
+        register_normalizer("bad", _tempered, params={"temperature": 1.0}, check=lambda p: None)
+    assert "bad" not in normalizer_names()
+    # a **kwargs function takes any declared parameter
+    spec = register_normalizer("kw", lambda z, dim=-1, mask=None, **kw: z, params={"a": 1})
+    assert dict(spec.params) == {"a": 1}

@@ -1,7 +1,8 @@
-"""The README's promises: the two set-up commands up front, and the own-loop snippet runs as written."""
+"""The README's promises: the set-up commands up front, the own-loop snippet runs as written."""
 
 from __future__ import annotations
 
+import math
 import os
 import re
 import subprocess
@@ -42,4 +43,4 @@ def test_own_loop_snippet_is_short_and_runs(tmp_path):
     ]  # skip torchrl INFO lines
     # one line per collected batch once the buffer holds a batch: 300..1000 frames
     assert [int(l.split()[0]) for l in lines] == list(range(300, 1001, 100))
-    assert all(float(l.split()[1]) == float(l.split()[1]) for l in lines)  # finite, not NaN
+    assert all(math.isfinite(float(l.split()[1])) for l in lines)  # no NaN, no inf

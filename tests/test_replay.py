@@ -2,15 +2,12 @@
 
 from __future__ import annotations
 
-import doctest
-
 import numpy as np
 import pytest
 import torch
 from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, ListStorage, TensorDictReplayBuffer
 
-import torchrl_sparse_attn.replay as replay_module
 from torchrl_sparse_attn.replay import RewardStandardization, make_standardized_replay_buffer
 
 GROUPS = {"rover": 3, "tower": 2}
@@ -263,11 +260,6 @@ def test_bad_input():
         make_standardized_replay_buffer(5, groups=["a"], storage=LazyTensorStorage(5, ndim=2))
     # A ListStorage of the right size is accepted: the transform only needs FIFO order.
     make_standardized_replay_buffer(5, groups=["a"], storage=ListStorage(5))
-
-
-def test_docstring_examples():
-    failures, tried = doctest.testmod(replay_module, optionflags=doctest.ELLIPSIS)
-    assert tried > 0 and failures == 0
 
 
 if __name__ == "__main__":

@@ -166,10 +166,29 @@ def test_multirun_two_seeds(tmp_path):
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     finals = []
+    timing = {"wall_time", "frames_per_s", "collect_share"}
     for seed in (0, 1):
         rows = _rows(sweep / f"seed{seed}" / "metrics.csv")
         finals.append(rows[-1]["loss_qvalue"])
         assert "seed: %d" % seed in (sweep / f"seed{seed}" / "config.yaml").read_text()
+        # each job is the run its seed alone gives: nothing leaks from one job to the next
+        single = tmp_path / f"single{seed}"
+        alone = _run_cli(
+            [
+                "experiment=smoke",
+                "env.backend=vectorized",
+                "progress=false",
+                f"seed={seed}",
+                f"hydra.run.dir={single}",
+            ]
+        )
+        assert alone.returncode == 0, alone.stderr[-3000:]
+        expected = _rows(single / "metrics.csv")
+        assert len(rows) == len(expected) > 0
+        for got, want in zip(rows, expected):
+            assert {k: v for k, v in got.items() if k not in timing} == {
+                k: v for k, v in want.items() if k not in timing
+            }
     assert finals[0] != finals[1], "two seeds gave identical runs"
 
 

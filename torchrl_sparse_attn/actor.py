@@ -7,82 +7,29 @@ References:
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Mapping, Sequence
 
 import torch
 from tensordict.nn import TensorDictModule, TensorDictSequential
-from tensordict.utils import NestedKey
 from torch import nn
 from torch.distributions import Categorical
 from torch.nn import functional as F
-from torchrl.data import Categorical as CategoricalSpec
 from torchrl.data import OneHot
 from torchrl.modules import OneHotCategorical, ProbabilisticActor
 
-from torchrl_sparse_attn.critic import (
+from torchrl_sparse_attn.layers import (
+    StackedLinear,
+    append_agent_id,
+    make_input_norm,
+    per_group_flags,
+)
+from torchrl_sparse_attn.specs import (
     AttentionCriticGroupSpec,
-    _make_norm,
-    _per_group_flags,
-    _StackedLinear,
+    MAACActorGroupSpec,
     group_specs_from_env,
 )
 
 __all__ = ["MAACActor", "MAACActorGroupSpec", "make_maac_actor"]
-
-
-@dataclasses.dataclass
-class MAACActorGroupSpec:
-    """Sizes and tensordict keys of one agent group for :class:`MAACActor`.
-
-    Keys left to ``None`` are filled in from the group name ``g``.
-
-    Args:
-        n_agents (int): number of agents in the group.
-        obs_dim (int): size of each agent's (flat) observation.
-        n_actions (int): number of discrete actions of each agent.
-        obs_key (NestedKey, optional): observations ``[*B, n_agents, obs_dim]``.
-            Defaults to ``(g, "observation")``.
-        action_key (NestedKey, optional): where the action is written. Defaults to
-            ``(g, "action")``.
-        logits_key (NestedKey, optional): where the logits ``[*B, n_agents, n_actions]`` are
-            written. Defaults to ``(g, "logits")``.
-        log_prob_key (NestedKey, optional): where ``log π(a | o)`` ``[*B, n_agents]`` is
-            written. Defaults to ``(g, "action_log_prob")``.
-        one_hot (bool): write one-hot actions ``[*B, n_agents, n_actions]`` instead of
-            int64 indices ``[*B, n_agents]``. Defaults to ``False``.
-
-    Examples:
-        >>> from torchrl_sparse_attn.actor import MAACActorGroupSpec
-        >>> MAACActorGroupSpec(n_agents=2, obs_dim=84, n_actions=5).resolve("deposit").logits_key
-        ('deposit', 'logits')
-    """
-
-    n_agents: int
-    obs_dim: int
-    n_actions: int
-    obs_key: NestedKey | None = None
-    action_key: NestedKey | None = None
-    logits_key: NestedKey | None = None
-    log_prob_key: NestedKey | None = None
-    one_hot: bool = False
-
-    def resolve(self, group: str) -> MAACActorGroupSpec:
-        """Returns a copy with every default key filled in for the group named ``group``."""
-        defaults = {
-            "obs_key": (group, "observation"),
-            "action_key": (group, "action"),
-            "logits_key": (group, "logits"),
-            "log_prob_key": (group, "action_log_prob"),
-        }
-        filled = {k: v for k, v in defaults.items() if getattr(self, k) is None}
-        return dataclasses.replace(self, **filled)
-
-    def action_spec(self) -> CategoricalSpec | OneHot:
-        """The TorchRL spec of one group's action, per the ``one_hot`` layout."""
-        if self.one_hot:
-            return OneHot(self.n_actions, shape=(self.n_agents, self.n_actions), dtype=torch.int64)
-        return CategoricalSpec(self.n_actions, shape=(self.n_agents,), dtype=torch.int64)
 
 
 class _MAACPolicyNet(nn.Module):
@@ -116,12 +63,12 @@ class _MAACPolicyNet(nn.Module):
         self.shared = shared
         self.negative_slope = negative_slope
         id_dim = n_agents if shared else 0
-        self.norm = _make_norm(input_norm, n_agents, obs_dim, device=device, **norm_kwargs)
-        self.fc1 = _StackedLinear(
+        self.norm = make_input_norm(input_norm, n_agents, obs_dim, device=device, **norm_kwargs)
+        self.fc1 = StackedLinear(
             n_agents, obs_dim + id_dim, hidden_dim, shared=shared, device=device
         )
-        self.fc2 = _StackedLinear(n_agents, hidden_dim, hidden_dim, shared=shared, device=device)
-        self.fc3 = _StackedLinear(n_agents, hidden_dim, n_actions, shared=shared, device=device)
+        self.fc2 = StackedLinear(n_agents, hidden_dim, hidden_dim, shared=shared, device=device)
+        self.fc3 = StackedLinear(n_agents, hidden_dim, n_actions, shared=shared, device=device)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         n, d = self.n_agents, self.obs_dim
@@ -132,9 +79,7 @@ class _MAACPolicyNet(nn.Module):
         lead = obs.shape[:-2]
         x = self.norm(obs.reshape(-1, n, d).transpose(0, 1))  # agent-major [n, M, d]
         if self.shared:
-            m = x.shape[1]
-            ids = torch.eye(n, dtype=x.dtype, device=x.device).unsqueeze(1).expand(n, m, n)
-            x = torch.cat([x, ids], dim=-1)
+            x = append_agent_id(x)
         x = F.leaky_relu(self.fc1(x), self.negative_slope)
         x = F.leaky_relu(self.fc2(x), self.negative_slope)
         logits = self.fc3(x)
@@ -237,15 +182,11 @@ class MAACActor(TensorDictSequential):
         if hidden_dim < 1:
             raise ValueError(f"hidden_dim must be >= 1, got {hidden_dim}.")
         resolved = {name: _as_actor_spec(name, spec) for name, spec in group_specs.items()}
-        for name, spec in resolved.items():
-            for field in ("n_agents", "obs_dim", "n_actions"):
-                if int(getattr(spec, field)) < 1:
-                    raise ValueError(f"group_specs[{name!r}].{field} must be >= 1.")
         action_specs = dict(action_specs or {})
         unknown = sorted(set(action_specs) - set(resolved))
         if unknown:
             raise ValueError(f"action_specs names unknown group(s) {unknown}.")
-        shared = _per_group_flags(share_params, list(resolved), "share_params")
+        shared = per_group_flags(share_params, list(resolved), "share_params")
         norm_kwargs = {"momentum": norm_momentum, "track_running_stats": norm_track_running_stats}
         actors = []
         for (name, spec), share in zip(resolved.items(), shared):
@@ -333,7 +274,10 @@ class MAACActor(TensorDictSequential):
             **kwargs: forwarded to :class:`MAACActor`.
 
         Examples:
-            >>> actor = MAACActor.from_env(env)  # doctest: +SKIP
+            >>> from torchrl_sparse_attn.testing import make_random_teams_env
+            >>> actor = MAACActor.from_env(make_random_teams_env(), hidden_dim=16)
+            >>> actor.group_names
+            ['scout', 'base']
         """
         critic_specs = group_specs_from_env(
             env, groups=groups, obs_key=obs_key, action_key=action_key, mask_key=None

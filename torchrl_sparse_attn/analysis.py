@@ -9,7 +9,8 @@ attend to) is passed in by the caller, e.g. from ``envs.attention_ground_truth``
 
 Example:
     >>> import torch
-    >>> w = torch.tensor([[[[0.0, 0.75, 0.25]], [[0.5, 0.0, 0.5]]]])  # 1 sample, 2 agents, 1 head, N=3
+    >>> # 1 sample, 2 agents, 1 head, N = 3
+    >>> w = torch.tensor([[[[0.0, 0.75, 0.25]], [[0.5, 0.0, 0.5]]]])
     >>> relevant = torch.tensor([[[False, True, False], [True, False, False]]])
     >>> attention_mass_on(w, relevant).tolist()
     [0.625]
@@ -56,7 +57,8 @@ def attention_mass_on(attention: torch.Tensor, relevant: torch.Tensor) -> torch.
     expected = attention.shape[:-2] + attention.shape[-1:]
     if tuple(relevant.shape) != tuple(expected):
         raise ValueError(
-            f"relevant must have shape {tuple(expected)} to match attention, got {tuple(relevant.shape)}"
+            f"relevant must have shape {tuple(expected)} to match attention, "
+            f"got {tuple(relevant.shape)}"
         )
     relevant = relevant.to(torch.bool)
     mass = (attention.float() * relevant.unsqueeze(-2)).sum(-1)  # [*batch, n, H]
@@ -150,38 +152,17 @@ def load_trained_modules(run_dir: str, env):
         ``(actor, critic, config)``: modules in eval mode, the critic returning attention, and
         the run's resolved config as a dict.
     """
-    from .actor import make_maac_actor
-    from .critic import SparseAttentionCritic
+    from .build import build_modules
 
     path = os.path.join(run_dir, "final_model.pt")
     if not os.path.isfile(path):
         raise FileNotFoundError(f"no final_model.pt in {run_dir!r}: has the run finished?")
     saved = torch.load(path, map_location="cpu", weights_only=False)
     cfg = saved["config"]
-    algo, attn = cfg["algo"], cfg["attn"]
-    critic = SparseAttentionCritic.from_env(
-        env,
-        normalizer=_enum_value(attn["normalizer"]),
-        gamma=attn["gamma"],
-        hidden_dim=algo["critic_hidden_dim"],
-        n_heads=algo["attention_heads"],
-        input_norm=algo["input_norm"],
-        share_params=algo["share_critic_params"],
-        return_attention=True,
-    )
-    actor = make_maac_actor(
-        env,
-        hidden_dim=algo["policy_hidden_dim"],
-        share_params=algo["share_policy_params"],
-        input_norm=algo["input_norm"],
-    )
+    actor, critic, _ = build_modules(cfg, env, device="cpu")
     actor.load_state_dict(saved["actor"])
     critic.load_state_dict(saved["critic"])
     return actor.eval(), critic.eval(), cfg
-
-
-def _enum_value(v: Any) -> Any:
-    return getattr(v, "value", v)
 
 
 @torch.no_grad()
@@ -192,7 +173,8 @@ def rollout_attention(
 
     Args:
         actor: the trained policy.
-        critic: the trained :class:`~torchrl_sparse_attn.SparseAttentionCritic` (``return_attention=True``).
+        critic: the trained :class:`~torchrl_sparse_attn.SparseAttentionCritic`
+            (``return_attention=True``).
         env: a batched TorchRL env.
         steps (int): rollout length.
 

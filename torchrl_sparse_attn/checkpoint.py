@@ -23,11 +23,20 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+from collections import OrderedDict
+from collections.abc import Mapping
 from typing import Any
 
 import torch
 
-__all__ = ["CheckpointError", "save_checkpoint", "load_checkpoint", "config_fingerprint"]
+__all__ = [
+    "CheckpointError",
+    "config_fingerprint",
+    "load_checkpoint",
+    "pad_buffer_state",
+    "save_checkpoint",
+    "trim_buffer_state",
+]
 
 _MAGIC = "torchrl_sparse_attn.checkpoint.v2"
 
@@ -147,7 +156,8 @@ def load_checkpoint(
         path (str): the checkpoint's manifest (``checkpoint.pt`` or ``checkpoint.pt.prev``).
 
     Keyword Args:
-        fingerprint (str, optional): the expected configuration fingerprint; ``None`` skips the check.
+        fingerprint (str, optional): the expected configuration fingerprint; ``None`` skips
+            the check.
         map_location: forwarded to ``torch.load``. Defaults to ``"cpu"``.
 
     Raises:
@@ -169,7 +179,8 @@ def load_checkpoint(
     if fingerprint is not None and manifest["fingerprint"] != fingerprint:
         raise CheckpointError(
             f"checkpoint {path!r} was written by a different configuration (fingerprint "
-            f"{manifest['fingerprint']}, this run {fingerprint}); resume with the same config or start a new run"
+            f"{manifest['fingerprint']}, this run {fingerprint}); resume with the same config or "
+            "start a new run"
         )
     try:
         return torch.load(data, map_location=map_location, weights_only=False)
@@ -177,3 +188,60 @@ def load_checkpoint(
         raise CheckpointError(
             f"checkpoint {path!r} is truncated or corrupt and cannot be read ({err})"
         ) from err
+
+
+def _map_storage_tensors(storage_state: dict, fn) -> dict:
+    out = OrderedDict()
+    for k, v in storage_state.items():
+        out[k] = (
+            _map_storage_tensors(v, fn)
+            if isinstance(v, Mapping)
+            else fn(v)
+            if isinstance(v, torch.Tensor)
+            else v
+        )
+    # A TensorDict state dict keeps the batch sizes in `_metadata`, as nn.Module state dicts do.
+    if hasattr(storage_state, "_metadata"):
+        out._metadata = storage_state._metadata
+    return out
+
+
+def trim_buffer_state(state: dict) -> dict:
+    """A replay buffer's ``state_dict`` with only the filled rows of its storage.
+
+    TorchRL's lazy tensor storage is preallocated to its capacity; a checkpoint needs only
+    the rows written so far. :func:`pad_buffer_state` restores the full-capacity layout.
+    """
+    storage = state.get("_storage", {})
+    inner = storage.get("_storage") if isinstance(storage, Mapping) else None
+    if not isinstance(inner, Mapping) or not storage.get("initialized"):
+        return state
+    filled = int(storage["_len"])
+    capacity = None
+
+    def trim(t: torch.Tensor) -> torch.Tensor:
+        nonlocal capacity
+        capacity = t.shape[0]
+        return t[:filled].clone()
+
+    trimmed = _map_storage_tensors(inner, trim)
+    if capacity is None or filled >= capacity:
+        return state
+    return {**state, "_storage": {**storage, "_storage": trimmed, "_capacity": capacity}}
+
+
+def pad_buffer_state(state: dict) -> dict:
+    """Undo :func:`trim_buffer_state`: rows past the filled ones come back as zeros."""
+    storage = state.get("_storage", {})
+    if not isinstance(storage, Mapping) or "_capacity" not in storage:
+        return state
+    capacity = storage["_capacity"]
+
+    def pad(t: torch.Tensor) -> torch.Tensor:
+        full = torch.zeros((capacity, *t.shape[1:]), dtype=t.dtype, device=t.device)
+        full[: t.shape[0]] = t
+        return full
+
+    padded = {k: v for k, v in storage.items() if k != "_capacity"}
+    padded["_storage"] = _map_storage_tensors(storage["_storage"], pad)
+    return {**state, "_storage": padded}

@@ -14,17 +14,21 @@ Example:
     >>> with initialize_config_dir(os.path.abspath(conf_dir), version_base="1.3"):
     ...     cfg = compose("config", overrides=["attn=sparsemax", "attn.gamma=0.1"])
     >>> validate_config(cfg)
-    >>> cfg.attn.normalizer.name, cfg.attn.gamma
+    >>> cfg.attn.normalizer, cfg.attn.gamma
     ('sparsemax', 0.1)
 """
 
 from __future__ import annotations
 
 import enum
+from collections.abc import Collection
 from dataclasses import dataclass, field
 from typing import Any, Dict, List, Optional
 
 from omegaconf import MISSING, DictConfig, OmegaConf
+
+from .normalizers import make_normalizer, normalizer_names, normalizer_spec
+from .run_logger import logger_names
 
 __all__ = [
     "AlgoConfig",
@@ -32,21 +36,13 @@ __all__ = [
     "Backend",
     "ConfigError",
     "EnvConfig",
-    "EnvName",
     "ExperimentConfig",
-    "Normalizer",
     "TrainConfig",
+    "import_plugins",
+    "normalizer_kwargs",
     "register_configs",
     "validate_config",
 ]
-
-
-class EnvName(enum.Enum):
-    """The paper's environments, by their ``make_env`` names."""
-
-    rover_tower = "rover_tower"
-    treasure_collection = "treasure_collection"
-    grouped_treasure_collection = "grouped_treasure_collection"
 
 
 class Backend(enum.Enum):
@@ -56,21 +52,14 @@ class Backend(enum.Enum):
     vectorized = "vectorized"
 
 
-class Normalizer(enum.Enum):
-    """Attention normalizers accepted by :func:`torchrl_sparse_attn.make_normalizer`."""
-
-    softmax = "softmax"
-    sparsemax = "sparsemax"
-    entmax15 = "entmax15"
-
-
 @dataclass
 class EnvConfig:
     """Schema of ``conf/env/*.yaml``."""
 
-    # Environment name passed to make_torchrl_env (rover_tower | treasure_collection | grouped_treasure_collection).
-    name: EnvName = MISSING
-    # pettingzoo: each world is the ParallelEnv through TorchRL's PettingZooWrapper; vectorized: native batched env.
+    # Environment name, a scenario of the envs registry (envs.SCENARIOS).
+    name: str = MISSING
+    # pettingzoo: each world is the ParallelEnv through TorchRL's PettingZooWrapper;
+    # vectorized: the native batched env.
     backend: Backend = Backend.pettingzoo
     # Number of parallel worlds used for collection (MAAC: 12).
     num_envs: int = 12
@@ -86,10 +75,15 @@ class EnvConfig:
 class AttentionConfig:
     """Schema of ``conf/attn/*.yaml``."""
 
-    # Attention normalizer of the critic: softmax (MAAC), sparsemax (SparseMAAC), entmax15.
-    normalizer: Normalizer = Normalizer.softmax
-    # Temperature of gamma-sparsemax, sparsemax(z / gamma); ignored by softmax and entmax15. Must be > 0.
+    # Attention normalizer of the critic, a name of the normalizer registry
+    # (torchrl_sparse_attn.normalizers.normalizer_names(): softmax = MAAC, sparsemax = SparseMAAC,
+    # entmax15, and any a plugin registers).
+    normalizer: str = "softmax"
+    # Temperature of gamma-sparsemax, sparsemax(z / gamma), for the normalizers that take a gamma
+    # (ignored by the others). Must be > 0.
     gamma: float = 1.0
+    # Further keyword arguments of the normalizer, checked against the ones it declares.
+    options: Dict[str, Any] = field(default_factory=dict)
 
 
 @dataclass
@@ -154,7 +148,8 @@ class ExperimentConfig:
     eval_episodes: int = 12
     # Write a log row every this many training episodes.
     log_every_episodes: int = 120
-    # Save a checkpoint at the first episode boundary after every this many updates (0 = only at the end).
+    # Save a checkpoint at the first episode boundary after every this many updates
+    # (0 = only at the end).
     checkpoint_every_updates: int = 2_000
     # Save the critic's attention weights every this many training episodes (0 = never).
     attention_every_episodes: int = 1_000
@@ -171,8 +166,8 @@ class TrainConfig:
     env: EnvConfig = MISSING
     attn: AttentionConfig = MISSING
     algo: AlgoConfig = MISSING
-    experiment: ExperimentConfig = MISSING
-    # Run seed: torch and numpy are seeded with it, world k of the collection env with seed + 1000 k.
+    experiment: ExperimentConfig = field(default_factory=ExperimentConfig)
+    # Run seed: torch and numpy get it, world k of the collection env gets seed + 1000 k.
     seed: int = 0
     # Device of the learner (networks, losses, replay storage); environments always run on the CPU.
     device: str = "cpu"
@@ -184,6 +179,9 @@ class TrainConfig:
     loggers: List[str] = field(default_factory=lambda: ["csv"])
     # Show a progress bar.
     progress: bool = True
+    # Modules imported before anything is built, e.g. one that registers a normalizer or a
+    # logger: plugins=[mypkg.my_normalizer].
+    plugins: List[str] = field(default_factory=list)
 
 
 class ConfigError(ValueError):
@@ -196,8 +194,6 @@ _SCHEMAS = {
     "algo": AlgoConfig,
     "experiment": ExperimentConfig,
 }
-
-_LOGGERS = ("csv", "tensorboard", "wandb")
 
 
 def register_configs() -> None:
@@ -228,11 +224,36 @@ def _positive(cfg: DictConfig, key: str, *, strict: bool = True) -> None:
         raise ConfigError(f"{key}={value!r} is invalid: expected a finite value {expected}.")
 
 
-def validate_config(cfg: DictConfig) -> None:
+def import_plugins(cfg: DictConfig) -> None:
+    """Imports the modules of ``cfg.plugins`` (they register normalizers, loggers, ...).
+
+    Raises:
+        ConfigError: a module that cannot be imported.
+    """
+    import importlib
+
+    for name in cfg.get("plugins", None) or ():
+        try:
+            importlib.import_module(name)
+        except Exception as err:  # any failure of the plugin's own import is its config's fault
+            raise ConfigError(
+                f"plugins={list(cfg.plugins)}: cannot import {name!r} "
+                f"({type(err).__name__}: {err})."
+            ) from err
+
+
+def validate_config(cfg: DictConfig, *, env_names: Collection[str] | None = None) -> None:
     """Check the constraints the schema types cannot express.
+
+    The registries (normalizers, loggers) are read as they are, so plugins must be imported
+    first (:func:`import_plugins`).
 
     Args:
         cfg (DictConfig): the composed configuration.
+
+    Keyword Args:
+        env_names (Collection[str], optional): the valid ``env.name`` values (the training
+            script passes the envs registry's); ``None`` skips that check.
 
     Raises:
         ConfigError: naming the first invalid key, its value and what was expected.
@@ -285,13 +306,52 @@ def validate_config(cfg: DictConfig) -> None:
             f"algo.critic_hidden_dim={cfg.algo.critic_hidden_dim} is not divisible by "
             f"algo.attention_heads={cfg.algo.attention_heads}."
         )
-    unknown = [name for name in cfg.loggers if name not in _LOGGERS]
+    known = logger_names()
+    unknown = [name for name in cfg.loggers if name not in known]
     if unknown:
         raise ConfigError(
-            f"loggers={list(cfg.loggers)} has unknown entries {unknown}: expected any of {list(_LOGGERS)}."
+            f"loggers={list(cfg.loggers)} has unknown entries {unknown}: expected any of "
+            f"{list(known)}."
+        )
+    _check_normalizer(cfg)
+    if env_names is not None and cfg.env.name not in env_names:
+        raise ConfigError(
+            f"env.name={cfg.env.name!r} is not a known environment: expected one of "
+            f"{sorted(env_names)}."
         )
     device = str(cfg.device)
     if not (device == "cpu" or device.startswith("cuda") or device.startswith("mps")):
         raise ConfigError(
             f"device={device!r} is invalid: expected 'cpu', 'cuda', 'cuda:N' or 'mps'."
         )
+
+
+def _check_normalizer(cfg: DictConfig) -> None:
+    names = normalizer_names()
+    name = cfg.attn.normalizer
+    if name not in names:
+        raise ConfigError(
+            f"attn.normalizer={name!r} is not a registered normalizer: expected one of "
+            f"{list(names)} (a plugin can register more: plugins=[module])."
+        )
+    declared = normalizer_spec(name).params
+    unknown = sorted(set(cfg.attn.options) - set(declared))
+    if unknown:
+        takes = sorted(declared) or "no options"
+        raise ConfigError(
+            f"attn.options={dict(cfg.attn.options)} has {unknown}, which normalizer {name!r} "
+            f"does not take (it takes {takes})."
+        )
+    try:
+        make_normalizer(name, **normalizer_kwargs(cfg.attn))
+    except (TypeError, ValueError) as err:
+        raise ConfigError(f"attn: {err}") from err
+
+
+def normalizer_kwargs(attn) -> dict:
+    """The keyword arguments of ``attn.normalizer``: ``attn.options``, plus ``attn.gamma`` for a
+    normalizer that declares a ``gamma`` (an explicit ``attn.options.gamma`` wins)."""
+    kwargs = dict(attn.get("options", None) or {})
+    if "gamma" in normalizer_spec(attn.normalizer).params:
+        kwargs.setdefault("gamma", float(attn.gamma))
+    return kwargs

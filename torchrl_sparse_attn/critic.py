@@ -13,290 +13,47 @@ References:
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from collections.abc import Callable, Mapping, Sequence
-from typing import Literal
 
 import torch
 from tensordict.nn import TensorDictModule
-from tensordict.utils import NestedKey
 from torch import nn
 from torch.nn import functional as F
-from torchrl.data import Categorical, OneHot
 
-from torchrl_sparse_attn.normalizers import make_normalizer
+from torchrl_sparse_attn.layers import (
+    StackedLinear,
+    action_one_hot,
+    append_agent_id,
+    make_input_norm,
+    per_group_flags,
+)
+from torchrl_sparse_attn.normalizers import make_normalizer, normalizer_spec
+from torchrl_sparse_attn.specs import AttentionCriticGroupSpec, group_specs_from_env
 
-__all__ = ["AttentionCriticGroupSpec", "SparseAttentionCritic"]
+__all__ = ["AttentionCriticGroupSpec", "SparseAttentionCritic", "group_specs_from_env"]
 
 Normalizer = Callable[..., torch.Tensor]
 
 
-@dataclasses.dataclass
-class AttentionCriticGroupSpec:
-    """Sizes and tensordict keys of one agent group for :class:`SparseAttentionCritic`.
-
-    Keys left to ``None`` are filled in by the critic from the group name ``g``.
-
-    Args:
-        n_agents (int): number of agents in the group.
-        obs_dim (int): size of each agent's (flat) observation.
-        n_actions (int): number of discrete actions of each agent.
-        obs_key (NestedKey, optional): observations, ``[*B, n_agents, obs_dim]``.
-            Defaults to ``(g, "observation")``.
-        action_key (NestedKey, optional): actions, categorical ``[*B, n_agents]`` or one-hot
-            ``[*B, n_agents, n_actions]``. Defaults to ``(g, "action")``.
-        value_key (NestedKey, optional): where Q for every action is written,
-            ``[*B, n_agents, n_actions]``. Defaults to ``(g, "action_value")``.
-        attention_key (NestedKey, optional): where the attention weights are written when the
-            critic returns them, ``[*B, n_agents, n_heads, N]``. Defaults to ``(g, "attention")``.
-        attention_reg_key (NestedKey, optional): where the per-agent attention-logit
-            regularizer is written when the critic returns attention, ``[*B, n_agents]``.
-            Defaults to ``(g, "attention_reg")``.
-        mask_key (NestedKey, optional): boolean ``[*B, n_agents]``, ``True`` for agents that are
-            present. ``None`` (the default) means every agent is always present.
-
-    Examples:
-        >>> from torchrl_sparse_attn.critic import AttentionCriticGroupSpec
-        >>> spec = AttentionCriticGroupSpec(n_agents=4, obs_dim=13, n_actions=5)
-        >>> spec.resolve("rover").value_key
-        ('rover', 'action_value')
-    """
-
-    n_agents: int
-    obs_dim: int
-    n_actions: int
-    obs_key: NestedKey | None = None
-    action_key: NestedKey | None = None
-    value_key: NestedKey | None = None
-    attention_key: NestedKey | None = None
-    attention_reg_key: NestedKey | None = None
-    mask_key: NestedKey | None = None
-
-    def resolve(self, group: str) -> AttentionCriticGroupSpec:
-        """Returns a copy with every default key filled in for the group named ``group``."""
-        defaults = {
-            "obs_key": (group, "observation"),
-            "action_key": (group, "action"),
-            "value_key": (group, "action_value"),
-            "attention_key": (group, "attention"),
-            "attention_reg_key": (group, "attention_reg"),
-        }
-        filled = {k: v for k, v in defaults.items() if getattr(self, k) is None}
-        return dataclasses.replace(self, **filled)
-
-
-def _resolve_normalizer(normalizer: str | Normalizer, gamma: float) -> Normalizer:
+def _resolve_normalizer(
+    normalizer: str | Normalizer, gamma: float, normalizer_kwargs: Mapping | None
+) -> Normalizer:
     if isinstance(gamma, bool) or not isinstance(gamma, (int, float)) or not gamma > 0:
         raise ValueError(f"gamma must be a positive number, got {gamma!r}.")
+    kwargs = dict(normalizer_kwargs or {})
     if callable(normalizer):
-        return normalizer
-    # make_normalizer owns the list of names (and rejects unknown ones with the valid list).
-    if isinstance(normalizer, str) and normalizer.strip().lower() == "sparsemax":
-        return make_normalizer(normalizer, gamma=float(gamma))
-    return make_normalizer(normalizer)
-
-
-def _per_group_flags(
-    value: bool | Mapping[str, bool], group_names: Sequence[str], what: str
-) -> list[bool]:
-    if isinstance(value, Mapping):
-        unknown = sorted(set(value) - set(group_names))
-        if unknown:
+        if kwargs:
             raise ValueError(
-                f"{what} names unknown group(s) {unknown}; the groups are {list(group_names)}."
+                f"normalizer_kwargs {sorted(kwargs)} given with a callable normalizer: bind "
+                "them into the callable instead."
             )
-        return [bool(value.get(g, False)) for g in group_names]
-    return [bool(value)] * len(group_names)
-
-
-def _uniform_(tensor: torch.Tensor, fan_in: int) -> None:
-    # nn.Linear's default initialization amounts to U(-1/sqrt(fan_in), 1/sqrt(fan_in)) for both
-    # weight and bias; the stacked layers use the same so that they train like MAAC's.
-    bound = 1.0 / math.sqrt(fan_in) if fan_in > 0 else 0.0
-    nn.init.uniform_(tensor, -bound, bound)
-
-
-# Output widths up to which _StackedLinear computes the transposed product (see its forward).
-_NARROW_OUT = 16
-
-
-class _StackedLinear(nn.Module):
-    """One affine layer per agent (or one shared by all), applied to agent-major inputs.
-
-    Inputs are ``[n_agents, M, in_features]`` and outputs ``[n_agents, M, out_features]``; the
-    per-agent case is a single batched matmul over the agent dimension.
-    """
-
-    def __init__(
-        self,
-        n_agents: int,
-        in_features: int,
-        out_features: int,
-        *,
-        shared: bool,
-        bias: bool = True,
-        device: torch.device | str | None = None,
-    ) -> None:
-        super().__init__()
-        self.n_agents = n_agents
-        self.in_features = in_features
-        self.out_features = out_features
-        self.shared = shared
-        n_copies = 1 if shared else n_agents
-        self.weight = nn.Parameter(torch.empty(n_copies, in_features, out_features, device=device))
-        if bias:
-            self.bias = nn.Parameter(torch.empty(n_copies, 1, out_features, device=device))
-        else:
-            self.register_parameter("bias", None)
-        self.reset_parameters()
-
-    def reset_parameters(self) -> None:
-        _uniform_(self.weight, self.in_features)
-        if self.bias is not None:
-            _uniform_(self.bias, self.in_features)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if self.shared:
-            # One large GEMM over agents x batch beats a broadcast bmm.
-            n, m, _ = x.shape
-            flat = x.reshape(n * m, self.in_features)
-            if self.bias is None:
-                out = flat @ self.weight[0]
-            else:
-                out = torch.addmm(self.bias[0], flat, self.weight[0])
-            return out.reshape(n, m, self.out_features)
-        if self.out_features <= _NARROW_OUT:
-            # A narrow output (the Q head's |A| columns) as [M, in] x [in, out] runs an order of
-            # magnitude below peak on CPU, and so does its weight gradient x^T g; the transposed
-            # products W^T x^T and g^T x stream the long M dimension instead.
-            w_t, x_t = self.weight.transpose(1, 2), x.transpose(1, 2)
-            if self.bias is None:
-                return torch.bmm(w_t, x_t).transpose(1, 2)
-            return torch.baddbmm(self.bias.transpose(1, 2), w_t, x_t).transpose(1, 2)
-        if self.bias is None:
-            return torch.bmm(x, self.weight)
-        return torch.baddbmm(self.bias, x, self.weight)
-
-    def extra_repr(self) -> str:
-        return (
-            f"n_agents={self.n_agents}, in_features={self.in_features}, "
-            f"out_features={self.out_features}, shared={self.shared}, "
-            f"bias={self.bias is not None}"
-        )
-
-
-class _AgentBatchNorm(nn.Module):
-    """``BatchNorm1d(affine=False)`` with separate statistics per agent, on ``[n, M, d]`` inputs.
-
-    Statistics are taken over the flattened batch ``M`` for each agent and feature, as MAAC's
-    per-agent ``BatchNorm1d`` does (biased variance to normalize, unbiased variance in the
-    running statistics, as torch). Differences from ``nn.BatchNorm1d``:
-
-    - with a ``present`` mask ``[n, M]``, only the samples where the agent is present count:
-      placeholder observations of absent agents neither shift the statistics nor, through
-      them, anybody's output;
-    - fewer than two (present) samples in train mode (e.g. a single environment step) have no
-      variance, so the running statistics are used (and left unchanged) instead of raising;
-    - with ``track_running_stats=False`` there are no buffers and batch statistics are used in
-      both modes (what ``torch.func.replace_all_batch_norm_modules_`` does to torch's layers),
-      which makes the module stateless and safe under any ``torch.vmap``.
-
-    The running statistics are updated in place in train mode. The statistics only depend on
-    the inputs, so under ``torch.vmap`` over parameter copies (TorchRL's losses) every copy
-    gets the same update: into its own buffers when they are vmapped with the parameters
-    (``TensorDict.from_module`` includes them), or once into the shared buffers otherwise.
-    Vmapping over the *inputs* in train mode with unvmapped buffers raises (an unbatched
-    buffer cannot absorb a batched update); use eval mode or ``track_running_stats=False``.
-    """
-
-    def __init__(
-        self,
-        n_agents: int,
-        num_features: int,
-        *,
-        momentum: float = 0.1,
-        eps: float = 1e-5,
-        track_running_stats: bool = True,
-        device: torch.device | str | None = None,
-    ) -> None:
-        super().__init__()
-        self.n_agents = n_agents
-        self.num_features = num_features
-        self.momentum = momentum
-        self.eps = eps
-        self.track_running_stats = track_running_stats
-        if track_running_stats:
-            self.register_buffer("running_mean", torch.zeros(n_agents, num_features, device=device))
-            self.register_buffer("running_var", torch.ones(n_agents, num_features, device=device))
-        else:
-            self.register_buffer("running_mean", None)
-            self.register_buffer("running_var", None)
-
-    def forward(self, x: torch.Tensor, present: torch.Tensor | None = None) -> torch.Tensor:
-        if present is None:
-            mean, var = self._full_batch_stats(x)
-        else:
-            mean, var = self._masked_batch_stats(x, present)
-        return (x - mean) * torch.rsqrt(var + self.eps)
-
-    def _full_batch_stats(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        m = x.shape[1]
-        if self.track_running_stats and not (self.training and m > 1):
-            return self.running_mean.unsqueeze(1), self.running_var.unsqueeze(1)
-        # One pass over x for both statistics instead of two.
-        var, mean = torch.var_mean(x, dim=1, unbiased=False, keepdim=True)
-        if self.training and self.track_running_stats:
-            with torch.no_grad():
-                # mul_/add_ rather than lerp_: they have vmap batching rules.
-                keep = 1.0 - self.momentum
-                self.running_mean.mul_(keep).add_(mean.squeeze(1), alpha=self.momentum)
-                self.running_var.mul_(keep).add_(var.squeeze(1), alpha=self.momentum * m / (m - 1))
-        return mean, var
-
-    def _masked_batch_stats(
-        self, x: torch.Tensor, present: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        if self.track_running_stats and not self.training:
-            return self.running_mean.unsqueeze(1), self.running_var.unsqueeze(1)
-        w = present.to(x.dtype).unsqueeze(-1)  # [n, M, 1]
-        count = w.sum(dim=1, keepdim=True)  # [n, 1, 1]
-        mean = (x * w).sum(dim=1, keepdim=True) / count.clamp_min(1.0)
-        var = ((x - mean).square() * w).sum(dim=1, keepdim=True) / count.clamp_min(1.0)
-        if not self.track_running_stats:
-            return mean, var
-        # Same rule as the unmasked path, per agent: fewer than two samples -> running stats.
-        enough = count > 1
-        run_mean = self.running_mean.unsqueeze(1)
-        run_var = self.running_var.unsqueeze(1)
-        with torch.no_grad():
-            keep = 1.0 - self.momentum
-            unbiased = var * count / (count - 1).clamp_min(1.0)
-            new_mean = torch.where(enough, keep * run_mean + self.momentum * mean, run_mean)
-            new_var = torch.where(enough, keep * run_var + self.momentum * unbiased, run_var)
-            self.running_mean.copy_(new_mean.squeeze(1))
-            self.running_var.copy_(new_var.squeeze(1))
-        return torch.where(enough, mean, run_mean), torch.where(enough, var, run_var)
-
-    def extra_repr(self) -> str:
-        return (
-            f"n_agents={self.n_agents}, num_features={self.num_features}, "
-            f"momentum={self.momentum}, eps={self.eps}, "
-            f"track_running_stats={self.track_running_stats}"
-        )
-
-
-class _NoNorm(nn.Module):
-    """Stands in for :class:`_AgentBatchNorm` when input normalization is switched off."""
-
-    def forward(self, x: torch.Tensor, present: torch.Tensor | None = None) -> torch.Tensor:
-        return x
-
-
-def _make_norm(enabled: bool, n_agents: int, num_features: int, **kwargs) -> nn.Module:
-    if enabled:
-        return _AgentBatchNorm(n_agents, num_features, **kwargs)
-    return _NoNorm()
+        return normalizer
+    # The registry owns the list of names and each normalizer's keyword arguments (it
+    # rejects unknown names and arguments with the valid ones); gamma goes to those that take it.
+    if "gamma" in normalizer_spec(normalizer).params:
+        kwargs.setdefault("gamma", float(gamma))
+    return make_normalizer(normalizer, **kwargs)
 
 
 def _check_obs(obs: torch.Tensor, group: str, n_agents: int, obs_dim: int) -> None:
@@ -307,29 +64,6 @@ def _check_obs(obs: torch.Tensor, group: str, n_agents: int, obs_dim: int) -> No
         )
     if not obs.is_floating_point():
         raise ValueError(f"Group {group!r}: observations must be floating point, got {obs.dtype}.")
-
-
-def _action_one_hot(
-    action: torch.Tensor, obs: torch.Tensor, group: str, n_actions: int
-) -> torch.Tensor:
-    """Returns the actions of one group as a float one-hot ``[*B, n, A]`` in ``obs``'s dtype."""
-    batch_agents = obs.shape[:-1]
-    if action.shape == batch_agents:
-        if action.is_floating_point() or action.dtype == torch.bool:
-            raise ValueError(
-                f"Group {group!r}: categorical actions of shape {tuple(action.shape)} must be "
-                f"integer indices, got {action.dtype}."
-            )
-        # Compared against arange rather than F.one_hot, which reads the values (not vmap-safe).
-        classes = torch.arange(n_actions, device=action.device)
-        return (action.unsqueeze(-1) == classes).to(obs.dtype)
-    if action.shape == (*batch_agents, n_actions):
-        return action.to(obs.dtype)
-    raise ValueError(
-        f"Group {group!r}: expected actions as categorical indices [*B, n_agents] = "
-        f"{tuple(batch_agents)} or one-hot [*B, n_agents, n_actions] = "
-        f"{(*batch_agents, n_actions)}, got {tuple(action.shape)}."
-    )
 
 
 def _check_mask(mask: torch.Tensor, obs: torch.Tensor, group: str) -> torch.Tensor:
@@ -365,21 +99,15 @@ class _GroupCriticNet(nn.Module):
         # A shared network needs to know which agent it is computing for: the agent's one-hot
         # index is appended to its (normalized) inputs.
         id_dim = n if shared else 0
-        self.sa_norm = _make_norm(input_norm, n, d + a, device=device, **norm_kwargs)
-        self.sa_encoder = _StackedLinear(
-            n, d + a + id_dim, hidden_dim, shared=shared, device=device
-        )
-        self.s_norm = _make_norm(input_norm, n, d, device=device, **norm_kwargs)
-        self.s_encoder = _StackedLinear(n, d + id_dim, hidden_dim, shared=shared, device=device)
-        self.q_hidden = _StackedLinear(n, 2 * hidden_dim, hidden_dim, shared=shared, device=device)
-        self.q_out = _StackedLinear(n, hidden_dim, a, shared=shared, device=device)
+        self.sa_norm = make_input_norm(input_norm, n, d + a, device=device, **norm_kwargs)
+        self.sa_encoder = StackedLinear(n, d + a + id_dim, hidden_dim, shared=shared, device=device)
+        self.s_norm = make_input_norm(input_norm, n, d, device=device, **norm_kwargs)
+        self.s_encoder = StackedLinear(n, d + id_dim, hidden_dim, shared=shared, device=device)
+        self.q_hidden = StackedLinear(n, 2 * hidden_dim, hidden_dim, shared=shared, device=device)
+        self.q_out = StackedLinear(n, hidden_dim, a, shared=shared, device=device)
 
     def _with_agent_id(self, x: torch.Tensor) -> torch.Tensor:
-        if not self.shared:
-            return x
-        n, m, _ = x.shape
-        ids = torch.eye(n, dtype=x.dtype, device=x.device).unsqueeze(1).expand(n, m, n)
-        return torch.cat([x, ids], dim=-1)
+        return append_agent_id(x) if self.shared else x
 
     def encode(
         self,
@@ -511,7 +239,7 @@ class _AttentionCriticNet(nn.Module):
                     f"Group {name!r}: batch shape {tuple(obs.shape[:-2])} differs from the "
                     f"first group's {tuple(batch_shape)}."
                 )
-            one_hot = _action_one_hot(action, obs, name, spec.n_actions)
+            one_hot = action_one_hot(action, obs, name, spec.n_actions)
             # Agent-major [n, M, d] so that every per-agent layer is one bmm over agents.
             obs_am = obs.reshape(-1, spec.n_agents, spec.obs_dim).transpose(0, 1)
             act_am = one_hot.reshape(-1, spec.n_agents, spec.n_actions).transpose(0, 1)
@@ -606,11 +334,16 @@ class SparseAttentionCritic(TensorDictModule):
             the order the agents are laid out in the attention's last dimension.
 
     Keyword Args:
-        normalizer (str or callable): ``"softmax"``, ``"sparsemax"`` (γ-sparsemax with
-            ``gamma``) or ``"entmax15"``, built with
-            :func:`torchrl_sparse_attn.normalizers.make_normalizer`; or any callable
+        normalizer (str or callable): a name of the normalizer registry
+            (:func:`torchrl_sparse_attn.normalizers.normalizer_names`: ``"softmax"``,
+            ``"sparsemax"`` for γ-sparsemax, ``"entmax15"``, and any registered with
+            :func:`~torchrl_sparse_attn.normalizers.register_normalizer`), built with
+            :func:`~torchrl_sparse_attn.normalizers.make_normalizer`; or any callable
             ``f(z, dim=-1, mask=None)``. Defaults to ``"softmax"``.
-        gamma (float): γ of γ-sparsemax, > 0 (smaller is sparser). Defaults to ``1.0``.
+        gamma (float): γ of γ-sparsemax, > 0 (smaller is sparser), passed to every registered
+            normalizer that declares a ``gamma`` parameter. Defaults to ``1.0``.
+        normalizer_kwargs (Mapping, optional): further keyword arguments of a registered
+            normalizer (checked against the ones it declares). Defaults to ``None``.
         hidden_dim (int): width of the encoders, the Q head and the attention (all heads
             together). Defaults to ``128``.
         n_heads (int): number of attention heads; must divide ``hidden_dim``. Defaults to ``4``.
@@ -695,8 +428,9 @@ class SparseAttentionCritic(TensorDictModule):
         self,
         group_specs: Mapping[str, AttentionCriticGroupSpec],
         *,
-        normalizer: Literal["softmax", "sparsemax", "entmax15"] | Normalizer = "softmax",
+        normalizer: str | Normalizer = "softmax",
         gamma: float = 1.0,
+        normalizer_kwargs: Mapping | None = None,
         hidden_dim: int = 128,
         n_heads: int = 4,
         input_norm: bool = True,
@@ -715,16 +449,13 @@ class SparseAttentionCritic(TensorDictModule):
                 raise TypeError(
                     f"group_specs[{name!r}] must be an AttentionCriticGroupSpec, got {type(spec)}."
                 )
-            for field in ("n_agents", "obs_dim", "n_actions"):
-                if int(getattr(spec, field)) < 1:
-                    raise ValueError(f"group_specs[{name!r}].{field} must be >= 1.")
             resolved[name] = spec.resolve(name)
         if hidden_dim < 1 or n_heads < 1 or hidden_dim % n_heads:
             raise ValueError(
                 f"hidden_dim ({hidden_dim}) must be a positive multiple of n_heads ({n_heads})."
             )
-        norm_fn = _resolve_normalizer(normalizer, gamma)
-        shared = _per_group_flags(share_params, list(resolved), "share_params")
+        norm_fn = _resolve_normalizer(normalizer, gamma, normalizer_kwargs)
+        shared = per_group_flags(share_params, list(resolved), "share_params")
         net = _AttentionCriticNet(
             resolved,
             normalizer=norm_fn,
@@ -814,272 +545,12 @@ class SparseAttentionCritic(TensorDictModule):
             **kwargs: forwarded to :class:`SparseAttentionCritic`.
 
         Examples:
-            >>> critic = SparseAttentionCritic.from_env(env)  # doctest: +SKIP
+            >>> from torchrl_sparse_attn.testing import make_random_teams_env
+            >>> critic = SparseAttentionCritic.from_env(make_random_teams_env(), hidden_dim=16)
+            >>> critic.group_names, critic.n_agents
+            (['scout', 'base'], 3)
         """
         specs = group_specs_from_env(
             env, groups=groups, obs_key=obs_key, action_key=action_key, mask_key=mask_key
         )
         return cls(specs, **kwargs)
-
-
-def _n_actions_from_spec(spec, group: str) -> int:
-    if isinstance(spec, OneHot):
-        return int(spec.shape[-1])
-    if isinstance(spec, Categorical):
-        return int(spec.space.n)
-    raise ValueError(
-        f"Group {group!r}: the action spec must be Categorical or OneHot (discrete actions), "
-        f"got {type(spec).__name__}."
-    )
-
-
-def group_specs_from_env(
-    env,
-    *,
-    groups: Sequence[str] | None = None,
-    obs_key: str = "observation",
-    action_key: str = "action",
-    mask_key: str | None = "mask",
-) -> dict[str, AttentionCriticGroupSpec]:
-    """Reads each group's sizes and keys from a TorchRL multi-agent env.
-
-    Args:
-        env (EnvBase): a TorchRL env with a ``group_map``.
-
-    Keyword Args:
-        groups (sequence of str, optional): a subset (and order) of the env's groups.
-            Defaults to all, in ``group_map`` order.
-        obs_key (str): the observation entry inside each group. Defaults to ``"observation"``.
-        action_key (str): the action entry inside each group. Defaults to ``"action"``.
-        mask_key (str, optional): the mask entry inside each group, used when the env has one.
-            Defaults to ``"mask"``.
-
-    Returns:
-        dict[str, AttentionCriticGroupSpec]: one resolved spec per group.
-
-    Examples:
-        >>> specs = group_specs_from_env(env)  # doctest: +SKIP
-    """
-    group_map = getattr(env, "group_map", None)
-    if not group_map:
-        raise ValueError("The env has no group_map: is it a TorchRL multi-agent env?")
-    if groups is None:
-        groups = list(group_map)
-    unknown = [g for g in groups if g not in group_map]
-    if unknown:
-        raise ValueError(f"Unknown group(s) {unknown}; the env's groups are {list(group_map)}.")
-    obs_specs = env.full_observation_spec_unbatched
-    action_specs = env.full_action_spec_unbatched
-    specs = {}
-    for g in groups:
-        n_agents = len(group_map[g])
-        if (g, obs_key) not in obs_specs.keys(include_nested=True):
-            raise ValueError(f"Group {g!r}: the env has no observation entry {(g, obs_key)}.")
-        obs_spec = obs_specs[g, obs_key]
-        if len(obs_spec.shape) != 2 or obs_spec.shape[0] != n_agents:
-            raise ValueError(
-                f"Group {g!r}: expected a flat observation spec [n_agents={n_agents}, obs_dim], "
-                f"got {tuple(obs_spec.shape)}."
-            )
-        if (g, action_key) not in action_specs.keys(include_nested=True):
-            raise ValueError(f"Group {g!r}: the env has no action entry {(g, action_key)}.")
-        n_actions = _n_actions_from_spec(action_specs[g, action_key], g)
-        has_mask = mask_key is not None and (g, mask_key) in obs_specs.keys(include_nested=True)
-        specs[g] = AttentionCriticGroupSpec(
-            n_agents=n_agents,
-            obs_dim=int(obs_spec.shape[-1]),
-            n_actions=n_actions,
-            obs_key=(g, obs_key),
-            action_key=(g, action_key),
-            mask_key=(g, mask_key) if has_mask else None,
-        ).resolve(g)
-    return specs
-
-
-class _ReferenceLoopAttentionCritic(nn.Module):
-    """A deliberately plain per-agent, per-head implementation of the same critic.
-
-    It holds one ``nn.Linear`` per agent and per head and loops over both in Python, the way
-    MAAC's reference code is written, with torch's own ``F.batch_norm`` for the input
-    normalization. It exists to check (tests) and to time (benchmarks) the batched
-    :class:`_AttentionCriticNet`. Build it with :meth:`from_net`, which copies every weight and
-    running statistic.
-    """
-
-    def __init__(self, net: _AttentionCriticNet) -> None:
-        super().__init__()
-        self.specs = list(net.specs)
-        self.shared = [g.shared for g in net.groups]
-        self.n_heads = net.n_heads
-        self.head_dim = net.head_dim
-        self.slope = net.negative_slope
-        self.normalizer = net.normalizer
-        hidden = net.hidden_dim
-        first_norm = net.groups[0].sa_norm
-        self.input_norm = isinstance(first_norm, _AgentBatchNorm)
-        self.track = self.input_norm and first_norm.track_running_stats
-        self.momentum = first_norm.momentum if self.input_norm else 0.1
-        self.eps = first_norm.eps if self.input_norm else 1e-5
-        self.agents = nn.ModuleList()
-        for spec, shared in zip(self.specs, self.shared):
-            id_dim = spec.n_agents if shared else 0
-            d, a = spec.obs_dim, spec.n_actions
-            for _ in range(spec.n_agents):
-                agent = nn.Module()
-                agent.sa_encoder = nn.Linear(d + a + id_dim, hidden)
-                agent.s_encoder = nn.Linear(d + id_dim, hidden)
-                agent.q_hidden = nn.Linear(2 * hidden, hidden)
-                agent.q_out = nn.Linear(hidden, a)
-                track = self.track
-                agent.register_buffer("sa_mean", torch.zeros(d + a) if track else None)
-                agent.register_buffer("sa_var", torch.ones(d + a) if track else None)
-                agent.register_buffer("s_mean", torch.zeros(d) if track else None)
-                agent.register_buffer("s_var", torch.ones(d) if track else None)
-                self.agents.append(agent)
-        self.key_heads = nn.ModuleList(
-            nn.Linear(hidden, self.head_dim, bias=False) for _ in range(self.n_heads)
-        )
-        self.query_heads = nn.ModuleList(
-            nn.Linear(hidden, self.head_dim, bias=False) for _ in range(self.n_heads)
-        )
-        self.value_heads = nn.ModuleList(
-            nn.Linear(hidden, self.head_dim) for _ in range(self.n_heads)
-        )
-
-    @classmethod
-    def from_net(cls, net: _AttentionCriticNet) -> _ReferenceLoopAttentionCritic:
-        """A loop implementation holding copies of ``net``'s parameters and statistics."""
-        ref = cls(net)
-        ref.load_from(net)
-        ref.train(net.training)
-        return ref
-
-    @torch.no_grad()
-    def load_from(self, net: _AttentionCriticNet) -> None:
-        """Copies every parameter and running statistic of ``net`` into this module."""
-        i = 0
-        for group in net.groups:
-            for k in range(group.n_agents):
-                agent = self.agents[i]
-                i += 1
-                w = 0 if group.shared else k
-                for name in ("sa_encoder", "s_encoder", "q_hidden", "q_out"):
-                    src, dst = getattr(group, name), getattr(agent, name)
-                    dst.weight.copy_(src.weight[w].T)
-                    dst.bias.copy_(src.bias[w, 0])
-                if self.track:
-                    agent.sa_mean.copy_(group.sa_norm.running_mean[k])
-                    agent.sa_var.copy_(group.sa_norm.running_var[k])
-                    agent.s_mean.copy_(group.s_norm.running_mean[k])
-                    agent.s_var.copy_(group.s_norm.running_var[k])
-        dh = self.head_dim
-        for h in range(self.n_heads):
-            rows = slice(h * dh, (h + 1) * dh)
-            self.key_heads[h].weight.copy_(net.key.weight[rows])
-            self.query_heads[h].weight.copy_(net.query.weight[rows])
-            self.value_heads[h].weight.copy_(net.value.weight[rows])
-            self.value_heads[h].bias.copy_(net.value.bias[rows])
-
-    def _norm(self, x, mean, var, present):
-        """Torch's batch norm on one agent's ``[M, d]`` inputs, over its present rows only."""
-        if not self.input_norm:
-            return x
-        if self.track and not self.training:
-            return F.batch_norm(x, mean, var, training=False, eps=self.eps)
-        rows = x if present is None else x[present]
-        if self.track and rows.shape[0] < 2:
-            return F.batch_norm(x, mean, var, training=False, eps=self.eps)
-        # torch's layer on the present rows updates the running statistics; the rows of absent
-        # samples are normalized with the same statistics.
-        F.batch_norm(rows, mean, var, training=True, momentum=self.momentum, eps=self.eps)
-        mu = rows.mean(0)
-        sigma2 = rows.var(0, unbiased=False)
-        return (x - mu) / torch.sqrt(sigma2 + self.eps)
-
-    def compute(self, observations, actions, masks=None):
-        """Same inputs and outputs as :meth:`_AttentionCriticNet.compute`."""
-        if masks is None:
-            masks = [None] * len(self.specs)
-        batch_shape = observations[0].shape[:-2]
-        obs_l, act_l, present_l, mask_l, id_l = [], [], [], [], []
-        for spec, shared, obs, action, mask in zip(
-            self.specs, self.shared, observations, actions, masks
-        ):
-            one_hot = _action_one_hot(action, obs, "reference", spec.n_actions)
-            obs2 = obs.reshape(-1, spec.n_agents, spec.obs_dim)
-            act2 = one_hot.reshape(-1, spec.n_agents, spec.n_actions)
-            m = obs2.shape[0]
-            for k in range(spec.n_agents):
-                obs_l.append(obs2[:, k])
-                act_l.append(act2[:, k])
-                if mask is None:
-                    mask_l.append(None)
-                    present_l.append(torch.ones(m, dtype=torch.bool))
-                else:
-                    mask_l.append(mask.reshape(m, spec.n_agents)[:, k].bool())
-                    present_l.append(mask_l[-1])
-                agent_id = None
-                if shared:
-                    agent_id = torch.zeros(m, spec.n_agents, dtype=obs.dtype)
-                    agent_id[:, k] = 1.0
-                id_l.append(agent_id)
-        n_total = len(obs_l)
-
-        def with_id(x, agent_id):
-            return x if agent_id is None else torch.cat([x, agent_id], dim=-1)
-
-        e, s = [], []
-        for i, agent in enumerate(self.agents):
-            sa = torch.cat([obs_l[i], act_l[i]], -1)
-            sa = self._norm(sa, agent.sa_mean, agent.sa_var, mask_l[i])
-            so = self._norm(obs_l[i], agent.s_mean, agent.s_var, mask_l[i])
-            e.append(F.leaky_relu(agent.sa_encoder(with_id(sa, id_l[i])), self.slope))
-            s.append(F.leaky_relu(agent.s_encoder(with_id(so, id_l[i])), self.slope))
-
-        m = e[0].shape[0]
-        keys = [[self.key_heads[h](e[j]) for j in range(n_total)] for h in range(self.n_heads)]
-        vals = [
-            [F.leaky_relu(self.value_heads[h](e[j]), self.slope) for j in range(n_total)]
-            for h in range(self.n_heads)
-        ]
-        q_rows, attn_rows, reg_rows = [], [], []
-        for i, agent in enumerate(self.agents):
-            others = [j for j in range(n_total) if j != i]
-            head_out, head_w, reg = [], [], e[0].new_zeros(m)
-            for h in range(self.n_heads):
-                full = e[0].new_zeros(m, n_total)
-                if not others:
-                    head_out.append(e[0].new_zeros(m, self.head_dim))
-                    head_w.append(full)
-                    continue
-                query = self.query_heads[h](s[i])
-                k_o = torch.stack([keys[h][j] for j in others], dim=1)  # [M, N-1, dh]
-                v_o = torch.stack([vals[h][j] for j in others], dim=1)
-                ok = torch.stack([present_l[j] for j in others], dim=1)  # [M, N-1]
-                logit = (k_o * query.unsqueeze(1)).sum(-1)
-                w = self.normalizer(logit / math.sqrt(self.head_dim), dim=-1, mask=ok)
-                head_out.append((w.unsqueeze(-1) * v_o).sum(1))
-                okf = ok.to(logit.dtype)
-                reg = reg + (logit.square() * okf).sum(-1) / okf.sum(-1).clamp_min(1.0)
-                full[:, others] = w
-                head_w.append(full)
-            x = torch.cat(head_out, dim=-1)
-            hid = F.leaky_relu(agent.q_hidden(torch.cat([s[i], x], -1)), self.slope)
-            q_rows.append(agent.q_out(hid))
-            attn_rows.append(torch.stack(head_w, dim=1))
-            reg_rows.append(reg)
-
-        values, attentions, regs = [], [], []
-        i = 0
-        lead = tuple(batch_shape)
-        for spec in self.specs:
-            n = spec.n_agents
-            values.append(torch.stack(q_rows[i : i + n], 1).reshape(*lead, n, spec.n_actions))
-            attentions.append(
-                torch.stack(attn_rows[i : i + n], 1).reshape(*lead, n, self.n_heads, n_total)
-            )
-            regs.append(torch.stack(reg_rows[i : i + n], 1).reshape(*lead, n))
-            i += n
-        return values, attentions, regs
-
-    forward = compute

@@ -7,7 +7,8 @@ sparsity.
 
 Example:
     >>> import torch
-    >>> w = torch.tensor([[[[0.0, 1.0, 0.0]]], [[[0.0, 0.5, 0.5]]]])  # 2 samples, 1 agent, 1 head, N = 3
+    >>> # 2 samples, 1 agent, 1 head, N = 3
+    >>> w = torch.tensor([[[[0.0, 1.0, 0.0]]], [[[0.0, 0.5, 0.5]]]])
     >>> stats = attention_statistics(w, self_index=torch.tensor([0]))
     >>> stats["support"].tolist(), stats["zero_fraction"].tolist()
     ([1.5], [0.25])

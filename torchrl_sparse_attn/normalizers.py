@@ -39,18 +39,36 @@ this is a handful of elementwise passes; ``torch.sort`` on CPU is several times 
 ``torch.softmax`` at these shapes.  1.5-entmax uses the exact sort-based algorithm of Peters
 et al., as specified.
 
-Use :func:`make_normalizer` to pick one from a config name.
+Config names map to normalizers through one registry: :func:`register_normalizer` declares a
+name, its function and the keyword arguments it takes (with defaults and a validator);
+:func:`make_normalizer` builds one from a name and options, :func:`normalizer_spec` and
+:func:`normalizer_names` read the registry.  The three above are registered here as
+``"softmax"``, ``"sparsemax"`` (with ``gamma``) and ``"entmax15"``.
 """
 
 from __future__ import annotations
 
+import inspect
 import math
 import numbers
-from typing import Callable, Optional, Union
+from dataclasses import dataclass, field
+from types import MappingProxyType
+from typing import Any, Callable, Mapping, Optional, Union
 
 import torch
 
-__all__ = ["gamma_sparsemax", "sparsemax", "entmax15", "masked_softmax", "make_normalizer"]
+__all__ = [
+    "gamma_sparsemax",
+    "sparsemax",
+    "entmax15",
+    "masked_softmax",
+    "make_normalizer",
+    "NormalizerSpec",
+    "register_normalizer",
+    "unregister_normalizer",
+    "normalizer_spec",
+    "normalizer_names",
+]
 
 GammaLike = Union[float, torch.Tensor]
 
@@ -196,6 +214,156 @@ def _vmap_move(info, in_dims, z, gamma):
     return z, gamma
 
 
+def _prepare_and_apply(
+    fn_cls: type,
+    z: torch.Tensor,
+    gamma: Optional[GammaLike],
+    dim: int,
+    mask: Optional[torch.Tensor],
+    name: str,
+) -> torch.Tensor:
+    """The preamble every public normalizer shares, then ``fn_cls.apply(z, gamma, dim, name)``.
+
+    Checks ``z`` and ``dim`` (made negative), a float ``gamma`` (``None``: the normalizer has no
+    temperature; a tensor one is checked inside the Function, where vmap shows its values),
+    turns ``mask`` into ``-inf`` scores, and answers an empty ``z`` with zeros.
+    """
+    _check_scores(z, name)
+    dim = _normalize_dim(dim, z.dim(), name)
+    if gamma is not None and not isinstance(gamma, torch.Tensor):
+        gamma = _check_gamma_float(gamma, name)
+    z = _apply_mask(z, mask, name)
+    if z.numel() == 0:
+        return torch.zeros_like(z)
+    return fn_cls.apply(z, gamma, dim, name)
+
+
+def _scaled(gamma: Optional[GammaLike]) -> bool:
+    return isinstance(gamma, torch.Tensor) or (gamma is not None and gamma != 1.0)
+
+
+# --------------------------------------------------------------------------------------------
+# the autograd.Function scaffolding shared by every normalizer
+
+
+class _SimplexFn(torch.autograd.Function):
+    """A normalizer along one dimension as an ``autograd.Function``; one subclass per normalizer.
+
+    ``apply(z, gamma, dim, name)``: ``gamma`` is ``None`` for a normalizer without a temperature,
+    a float, or a tensor (one value per row, differentiable); ``dim`` is negative; ``name``
+    prefixes the error messages.  This class owns what all of them share: the compute dtype
+    (:func:`_compute_dtype`), saving ``p`` (and a tensor ``gamma``), backward (with
+    ``dL/dgamma`` for a tensor ``gamma``), forward-mode ``jvp``, and the ``vmap`` rule, which
+    hands the physical batch to the same Function so that ``forward`` and its value checks
+    always see plain tensors.
+
+    A subclass supplies its math, everything in the compute dtype (``pc`` is the saved output):
+
+    * ``_forward(z, gamma, dim, name) -> p``.
+    * ``_jvp(pc, v, gamma, dim) -> J v``, out of place.  The Jacobians are symmetric, so by
+      default it is the backward ``J^T g`` too.
+    * Optionally ``_vjp(pc, g, gamma, dim)``: the backward inside functorch transforms (a
+      vmapped backward: jacrev, vmap of grad), where ``out=`` has no batching rule and an
+      in-place op fails when its target is less batched than its operand.  Default ``_jvp``.
+    * Optionally ``_vjp_inplace(pc, g, gamma, dim)``: the backward everywhere else, free to
+      work in place on its own temporaries (never on ``pc`` or ``g``).  Default ``_vjp``.
+    * With a tensor ``gamma``: ``_gamma_vjp(pc, g, gamma, dim)``, ``dL/dgamma`` per row, and
+      ``_gamma_jvp(out, pc, gamma, gamma_t, dim)``, ``out`` plus gamma's tangent.
+
+    ``forward``, ``backward``, ``jvp`` and ``vmap`` are classmethods (as in the ``entmax``
+    package's bisection Functions) so that they reach the subclass's hooks; torch calls them
+    through the class, exactly like the usual staticmethods.
+    """
+
+    @staticmethod
+    def _forward(z, gamma, dim, name):
+        raise NotImplementedError
+
+    @staticmethod
+    def _jvp(pc, v, gamma, dim):
+        raise NotImplementedError
+
+    @classmethod
+    def _vjp(cls, pc, g, gamma, dim):
+        return cls._jvp(pc, g, gamma, dim)
+
+    @classmethod
+    def _vjp_inplace(cls, pc, g, gamma, dim):
+        return cls._vjp(pc, g, gamma, dim)
+
+    @staticmethod
+    def _gamma_vjp(pc, g, gamma, dim):
+        raise NotImplementedError
+
+    @staticmethod
+    def _gamma_jvp(out, pc, gamma, gamma_t, dim):
+        raise NotImplementedError
+
+    @classmethod
+    def forward(cls, z, gamma, dim, name):
+        cdt = _compute_dtype(z.dtype)
+        if isinstance(gamma, torch.Tensor):
+            _check_gamma_tensor(gamma, z, dim, name)
+            gamma = gamma.to(cdt)
+        return cls._forward(z.to(cdt), gamma, dim, name).to(z.dtype)
+
+    @staticmethod
+    def setup_context(ctx, inputs, output):
+        _, gamma, dim, _ = inputs
+        ctx.dim = dim
+        ctx.gamma_is_tensor = isinstance(gamma, torch.Tensor)
+        if ctx.gamma_is_tensor:
+            ctx.gamma_shape = gamma.shape
+            ctx.gamma_dtype = gamma.dtype
+            ctx.save_for_backward(output, gamma)
+            ctx.save_for_forward(output, gamma)
+        else:
+            ctx.gamma = gamma
+            ctx.save_for_backward(output)
+            ctx.save_for_forward(output)
+
+    @staticmethod
+    def _saved(ctx):
+        """``(p, gamma)`` in the compute dtype, and ``p``'s own dtype."""
+        if ctx.gamma_is_tensor:
+            p, gamma = ctx.saved_tensors
+        else:
+            (p,), gamma = ctx.saved_tensors, ctx.gamma
+        cdt = _compute_dtype(p.dtype)
+        if isinstance(gamma, torch.Tensor):
+            gamma = gamma.to(cdt)
+        return p.to(cdt), gamma, p.dtype
+
+    @classmethod
+    def backward(cls, ctx, grad):
+        pc, gamma, dtype = cls._saved(ctx)
+        g = grad.to(pc.dtype)
+        dz = dgamma = None
+        if ctx.needs_input_grad[0]:
+            vjp = cls._vjp if _transforms_active() else cls._vjp_inplace
+            dz = vjp(pc, g, gamma, ctx.dim).to(dtype)
+        if ctx.needs_input_grad[1]:
+            per_row = cls._gamma_vjp(pc, g, gamma, ctx.dim)
+            dgamma = per_row.sum_to_size(ctx.gamma_shape).to(ctx.gamma_dtype)
+        return dz, dgamma, None, None
+
+    @classmethod
+    def jvp(cls, ctx, z_t, gamma_t, _dim_t, _name_t):
+        pc, gamma, dtype = cls._saved(ctx)
+        if z_t is None:
+            out = torch.zeros_like(pc)
+        else:
+            out = cls._jvp(pc, z_t.to(pc.dtype), gamma, ctx.dim)
+        if gamma_t is not None and ctx.gamma_is_tensor:
+            out = cls._gamma_jvp(out, pc, gamma, gamma_t.to(pc.dtype), ctx.dim)
+        return out.to(dtype)
+
+    @classmethod
+    def vmap(cls, info, in_dims, z, gamma, dim, name):
+        z, gamma = _vmap_move(info, in_dims, z, gamma)
+        return cls.apply(z, gamma, dim, name), 0
+
+
 # --------------------------------------------------------------------------------------------
 # γ-sparsemax
 
@@ -269,95 +437,55 @@ def _sparsemax_forward(z: torch.Tensor, gamma: GammaLike, dim: int, name: str) -
     return p if dim == -1 else p.contiguous()
 
 
-class _GammaSparsemaxFn(torch.autograd.Function):
-    @staticmethod
-    def forward(z, gamma, dim, name):
-        cdt = _compute_dtype(z.dtype)
-        if isinstance(gamma, torch.Tensor):
-            _check_gamma_tensor(gamma, z, dim, name)
-            gamma = gamma.to(cdt)
-        p = _sparsemax_forward(z.to(cdt), gamma, dim, name)
-        return p.to(z.dtype)
+def _support_mean(pc: torch.Tensor, g: torch.Tensor, dim: int):
+    """Support indicator ``s``, ``g * s`` and the mean of ``g`` over the support, per row."""
+    s = torch.sign(pc)  # support indicator, since p >= 0
+    cnt = _rowsum(s, dim).clamp_min_(1.0)
+    gs = g * s
+    gbar = _rowsum(gs, dim).div_(cnt)
+    return s, gs, gbar
+
+
+class _GammaSparsemaxFn(_SimplexFn):
+    """γ-sparsemax; ``J = (diag(s) - s s^T / |s|) / gamma`` with ``s`` the support indicator."""
 
     @staticmethod
-    def setup_context(ctx, inputs, output):
-        _, gamma, dim, _ = inputs
-        ctx.dim = dim
-        ctx.gamma_is_tensor = isinstance(gamma, torch.Tensor)
-        if ctx.gamma_is_tensor:
-            ctx.gamma_shape = gamma.shape
-            ctx.gamma_dtype = gamma.dtype
-            ctx.save_for_backward(output, gamma)
-            ctx.save_for_forward(output, gamma)
-        else:
-            ctx.gamma = gamma
-            ctx.save_for_backward(output)
-            ctx.save_for_forward(output)
+    def _forward(z, gamma, dim, name):
+        return _sparsemax_forward(z, gamma, dim, name)
 
     @staticmethod
-    def backward(ctx, grad):
-        if ctx.gamma_is_tensor:
-            p, gamma = ctx.saved_tensors
-        else:
-            (p,), gamma = ctx.saved_tensors, ctx.gamma
-        cdt = _compute_dtype(p.dtype)
-        pc, g = p.to(cdt), grad.to(cdt)
-        if isinstance(gamma, torch.Tensor):
-            gamma = gamma.to(cdt)
-        scaled = isinstance(gamma, torch.Tensor) or gamma != 1.0
-        s = torch.sign(pc)  # support indicator, since p >= 0
-        cnt = _rowsum(s, ctx.dim).clamp_min_(1.0)
-        gs = g * s
-        gbar = _rowsum(gs, ctx.dim).div_(cnt)
-        dz = None
-        if not ctx.needs_input_grad[0]:
-            pass
-        elif _transforms_active():
-            # A vmapped backward (jacrev, vmap of grad) has no batching rule for out=, and an
-            # in-place op fails when its target is less batched than its operand.
-            dz = (g - gbar) * s
-            if scaled:
-                dz = dz / gamma
-        else:
-            dz = torch.sub(g, gbar, out=gs).mul_(s)
-            if scaled:
-                dz.div_(gamma)
-        dgamma = None
-        if ctx.needs_input_grad[1]:
-            # dL/dgamma = -(1/gamma) sum_i (g_i - gbar) u_i over the support, and u_i = p_i + tau
-            # there with sum(g_i - gbar) = 0, so the huge or -inf scores never enter.
-            per_row = _rowsum(g * pc, ctx.dim).sub_(gbar).div_(gamma).neg_()
-            dgamma = per_row.sum_to_size(ctx.gamma_shape).to(ctx.gamma_dtype)
-        return (None if dz is None else dz.to(p.dtype)), dgamma, None, None
-
-    @staticmethod
-    def jvp(ctx, z_t, gamma_t, _dim_t, _name_t):
-        if ctx.gamma_is_tensor:
-            p, gamma = ctx.saved_tensors
-        else:
-            (p,), gamma = ctx.saved_tensors, ctx.gamma
-        cdt = _compute_dtype(p.dtype)
-        pc = p.to(cdt)
-        if isinstance(gamma, torch.Tensor):
-            gamma = gamma.to(cdt)
-        dim = ctx.dim
+    def _jvp(pc, v, gamma, dim):
         supp = pc > 0
         cnt = supp.sum(dim, keepdim=True).clamp_min_(1)
-        if z_t is None:
-            out = torch.zeros_like(pc)
-        else:
-            zt = torch.where(supp, z_t.to(cdt), 0.0)
-            out = torch.where(supp, zt - zt.sum(dim, keepdim=True) / cnt, 0.0) / gamma
-        if gamma_t is not None and ctx.gamma_is_tensor:
-            # dp/dgamma = -(p - s / |s|) / gamma, the same identity as in backward.
-            centred = pc - torch.where(supp, 1.0 / cnt, 0.0)
-            out = out - centred * (gamma_t.to(cdt) / gamma)
-        return out.to(p.dtype)
+        vs = torch.where(supp, v, 0.0)
+        return torch.where(supp, vs - vs.sum(dim, keepdim=True) / cnt, 0.0) / gamma
 
     @staticmethod
-    def vmap(info, in_dims, z, gamma, dim, name):
-        z, gamma = _vmap_move(info, in_dims, z, gamma)
-        return _GammaSparsemaxFn.apply(z, gamma, dim, name), 0
+    def _vjp(pc, g, gamma, dim):
+        s, _, gbar = _support_mean(pc, g, dim)
+        dz = (g - gbar) * s
+        return dz / gamma if _scaled(gamma) else dz
+
+    @staticmethod
+    def _vjp_inplace(pc, g, gamma, dim):
+        s, gs, gbar = _support_mean(pc, g, dim)
+        dz = torch.sub(g, gbar, out=gs).mul_(s)
+        return dz.div_(gamma) if _scaled(gamma) else dz
+
+    @staticmethod
+    def _gamma_vjp(pc, g, gamma, dim):
+        # dL/dgamma = -(1/gamma) sum_i (g_i - gbar) u_i over the support, and u_i = p_i + tau
+        # there with sum(g_i - gbar) = 0, so the huge or -inf scores never enter.
+        _, _, gbar = _support_mean(pc, g, dim)
+        return _rowsum(g * pc, dim).sub_(gbar).div_(gamma).neg_()
+
+    @staticmethod
+    def _gamma_jvp(out, pc, gamma, gamma_t, dim):
+        # dp/dgamma = -(p - s / |s|) / gamma, the same identity as in _gamma_vjp.
+        supp = pc > 0
+        cnt = supp.sum(dim, keepdim=True).clamp_min_(1)
+        centred = pc - torch.where(supp, 1.0 / cnt, 0.0)
+        return out - centred * (gamma_t / gamma)
 
 
 def gamma_sparsemax(
@@ -402,15 +530,7 @@ def gamma_sparsemax(
         >>> gamma_sparsemax(z, mask=torch.tensor([[False, True, True]]))
         tensor([[0., 1., 0.]])
     """
-    name = "gamma_sparsemax"
-    _check_scores(z, name)
-    dim = _normalize_dim(dim, z.dim(), name)
-    if not isinstance(gamma, torch.Tensor):
-        gamma = _check_gamma_float(gamma, name)
-    z = _apply_mask(z, mask, name)
-    if z.numel() == 0:
-        return torch.zeros_like(z)
-    return _GammaSparsemaxFn.apply(z, gamma, dim, name)
+    return _prepare_and_apply(_GammaSparsemaxFn, z, gamma, dim, mask, "gamma_sparsemax")
 
 
 def sparsemax(z: torch.Tensor, dim: int = -1, mask: Optional[torch.Tensor] = None) -> torch.Tensor:
@@ -437,13 +557,7 @@ def sparsemax(z: torch.Tensor, dim: int = -1, mask: Optional[torch.Tensor] = Non
         tensor([[1.],
                 [0.]])
     """
-    name = "sparsemax"
-    _check_scores(z, name)
-    dim = _normalize_dim(dim, z.dim(), name)
-    z = _apply_mask(z, mask, name)
-    if z.numel() == 0:
-        return torch.zeros_like(z)
-    return _GammaSparsemaxFn.apply(z, 1.0, dim, name)
+    return _prepare_and_apply(_GammaSparsemaxFn, z, 1.0, dim, mask, "sparsemax")
 
 
 # --------------------------------------------------------------------------------------------
@@ -478,42 +592,21 @@ def _entmax15_forward(z: torch.Tensor, dim: int, name: str) -> torch.Tensor:
     return p
 
 
-class _Entmax15Fn(torch.autograd.Function):
-    @staticmethod
-    def forward(z, dim):
-        cdt = _compute_dtype(z.dtype)
-        return _entmax15_forward(z.to(cdt), dim, "entmax15").to(z.dtype)
+class _Entmax15Fn(_SimplexFn):
+    """1.5-entmax; ``J = diag(r) - r r^T / sum(r)`` with ``r = sqrt(p)``."""
 
     @staticmethod
-    def setup_context(ctx, inputs, output):
-        ctx.dim = inputs[1]
-        ctx.save_for_backward(output)
-        ctx.save_for_forward(output)
+    def _forward(z, gamma, dim, name):
+        return _entmax15_forward(z, dim, name)
 
     @staticmethod
-    def _jacobian_product(ctx, v):
-        (p,) = ctx.saved_tensors
-        cdt = _compute_dtype(p.dtype)
-        r = p.to(cdt).sqrt()
-        rv = r * v.to(cdt)
+    def _jvp(pc, v, gamma, dim):
+        r = pc.sqrt()
+        rv = r * v
         # rsum >= 1 on any non-empty row (sum r >= sqrt(sum r^2) = 1); the clamp only keeps
         # all-masked rows at 0 / 1.
-        rsum = _rowsum(r, ctx.dim).clamp_min_(1.0)
-        out = rv - r * (_rowsum(rv, ctx.dim) / rsum)
-        return out.to(p.dtype)
-
-    @staticmethod
-    def backward(ctx, grad):
-        return _Entmax15Fn._jacobian_product(ctx, grad), None
-
-    @staticmethod
-    def jvp(ctx, z_t, _dim_t):
-        return _Entmax15Fn._jacobian_product(ctx, z_t)
-
-    @staticmethod
-    def vmap(info, in_dims, z, dim):
-        z, _ = _vmap_move(info, (in_dims[0], None), z, None)
-        return _Entmax15Fn.apply(z, dim), 0
+        rsum = _rowsum(r, dim).clamp_min_(1.0)
+        return rv - r * (_rowsum(rv, dim) / rsum)
 
 
 def entmax15(z: torch.Tensor, dim: int = -1, mask: Optional[torch.Tensor] = None) -> torch.Tensor:
@@ -544,13 +637,7 @@ def entmax15(z: torch.Tensor, dim: int = -1, mask: Optional[torch.Tensor] = None
         >>> float(p.sum())
         1.0
     """
-    name = "entmax15"
-    _check_scores(z, name)
-    dim = _normalize_dim(dim, z.dim(), name)
-    z = _apply_mask(z, mask, name)
-    if z.numel() == 0:
-        return torch.zeros_like(z)
-    return _Entmax15Fn.apply(z, dim)
+    return _prepare_and_apply(_Entmax15Fn, z, None, dim, mask, "entmax15")
 
 
 # --------------------------------------------------------------------------------------------
@@ -572,47 +659,24 @@ def _softmax_forward(z: torch.Tensor, dim: int, name: str) -> torch.Tensor:
     return e.div_(e.sum(dim, keepdim=True).clamp_min_(1.0))
 
 
-class _SoftmaxFn(torch.autograd.Function):
-    @staticmethod
-    def forward(z, dim):
-        cdt = _compute_dtype(z.dtype)
-        return _softmax_forward(z.to(cdt), dim, "masked_softmax").to(z.dtype)
+class _SoftmaxFn(_SimplexFn):
+    """Softmax; ``J = diag(p) - p p^T``."""
 
     @staticmethod
-    def setup_context(ctx, inputs, output):
-        ctx.dim = inputs[1]
-        ctx.save_for_backward(output)
-        ctx.save_for_forward(output)
+    def _forward(z, gamma, dim, name):
+        return _softmax_forward(z, dim, name)
 
     @staticmethod
-    def _jacobian_product(ctx, v):
-        (p,) = ctx.saved_tensors
-        cdt = _compute_dtype(p.dtype)
-        pc = p.to(cdt)
-        pv = pc * v.to(cdt)
-        return (pv - pc * _rowsum(pv, ctx.dim)).to(p.dtype)
+    def _jvp(pc, v, gamma, dim):
+        pv = pc * v
+        return pv - pc * _rowsum(pv, dim)
 
     @staticmethod
-    def backward(ctx, grad):
-        if _transforms_active():
-            # A vmapped backward needs out-of-place ops on possibly less-batched operands.
-            return _SoftmaxFn._jacobian_product(ctx, grad), None
-        (p,) = ctx.saved_tensors
-        cdt = _compute_dtype(p.dtype)
-        pc, g = p.to(cdt), grad.to(cdt)
+    def _vjp_inplace(pc, g, gamma, dim):
         # p * (g - sum(p g)): masked and all-masked entries have p = 0, so their gradient is 0.
         # torch._softmax_backward_data has the same short-row slowness as the forward.
-        dot = _rowsum(pc * g, ctx.dim)
-        return torch.sub(g, dot).mul_(pc).to(p.dtype), None
-
-    @staticmethod
-    def jvp(ctx, z_t, _dim_t):
-        return _SoftmaxFn._jacobian_product(ctx, z_t)
-
-    @staticmethod
-    def vmap(info, in_dims, z, dim):
-        z, _ = _vmap_move(info, (in_dims[0], None), z, None)
-        return _SoftmaxFn.apply(z, dim), 0
+        dot = _rowsum(pc * g, dim)
+        return torch.sub(g, dot).mul_(pc)
 
 
 def masked_softmax(
@@ -641,63 +705,274 @@ def masked_softmax(
         >>> masked_softmax(torch.zeros(2), mask=torch.zeros(2, dtype=torch.bool))
         tensor([0., 0.])
     """
-    name = "masked_softmax"
-    _check_scores(z, name)
-    dim = _normalize_dim(dim, z.dim(), name)
-    z = _apply_mask(z, mask, name)
-    if z.numel() == 0:
-        return torch.zeros_like(z)
-    return _SoftmaxFn.apply(z, dim)
+    return _prepare_and_apply(_SoftmaxFn, z, None, dim, mask, "masked_softmax")
 
 
 # --------------------------------------------------------------------------------------------
-# config entry point
+# the normalizer registry (config names)
+
+
+@dataclass(frozen=True)
+class NormalizerSpec:
+    """A registered normalizer: what a config name stands for and which options it takes.
+
+    Attributes:
+        name: The config name (lower case), e.g. ``"sparsemax"``.
+        fn: The normalizer, called as ``fn(z, dim=dim, mask=mask, **params)``.
+        params: The keyword arguments it takes, each mapped to its default value (read-only),
+            e.g. ``{"gamma": 1.0}`` for ``"sparsemax"`` and ``{}`` for ``"softmax"``.
+        check: ``None``, or a function that takes the full params dict (defaults filled in)
+            and returns it validated and normalized; it raises :class:`ValueError` naming the
+            bad parameter, its value and what was expected.
+        description: One line for listings.
+
+    Example:
+        >>> spec = normalizer_spec("sparsemax")
+        >>> spec.name, spec.fn.__name__, dict(spec.params)
+        ('sparsemax', 'gamma_sparsemax', {'gamma': 1.0})
+        >>> spec.check({"gamma": 2})
+        {'gamma': 2.0}
+        >>> dict(normalizer_spec("softmax").params)
+        {}
+    """
+
+    name: str
+    fn: Callable[..., torch.Tensor]
+    params: Mapping[str, Any] = field(default_factory=dict)
+    check: Optional[Callable[[dict], dict]] = None
+    description: str = ""
+
+    def __post_init__(self):
+        object.__setattr__(self, "params", MappingProxyType(dict(self.params)))
+
+
+_REGISTRY: dict[str, NormalizerSpec] = {}
+
+# Keyword names a normalizer's params may not use: ``fn`` is called as fn(z, dim=, mask=).
+_RESERVED = ("z", "dim", "mask")
+
+
+def _valid_names() -> str:
+    return ", ".join(repr(n) for n in _REGISTRY)
+
+
+def _key(name: Any) -> str:
+    if not isinstance(name, str):
+        raise ValueError(
+            f"normalizer name must be a string; valid names: {_valid_names()}; got {name!r}"
+        )
+    return name.strip().lower()
+
+
+def _run_check(spec: NormalizerSpec, params: dict) -> dict:
+    if spec.check is None:
+        return params
+    checked = spec.check(dict(params))
+    if not isinstance(checked, Mapping):
+        raise TypeError(
+            f"the check of normalizer {spec.name!r} must return the params dict, got "
+            f"{type(checked).__name__}"
+        )
+    return dict(checked)
+
+
+def register_normalizer(
+    name: str,
+    fn: Callable[..., torch.Tensor],
+    *,
+    params: Optional[Mapping[str, Any]] = None,
+    check: Optional[Callable[[dict], dict]] = None,
+    description: str = "",
+    overwrite: bool = False,
+) -> NormalizerSpec:
+    """Register ``fn`` under a config name, for :func:`make_normalizer` and the configs.
+
+    ``fn(z, dim=-1, mask=None, **params)`` must map the scores ``z`` along ``dim`` onto the
+    simplex and follow the module's conventions: ``mask`` (bool, broadcastable, True = may be
+    attended) and ``-inf`` scores give exactly 0 with a zero gradient, a fully masked row gives
+    zeros, and the result has the shape and dtype of ``z``.
+
+    Args:
+        name: Config name; stripped and lower-cased.
+        fn: The normalizer.  It must accept ``dim``, ``mask`` and every key of ``params`` as
+            keyword arguments.
+        params: Keyword arguments ``fn`` takes from the config, each with its default value
+            (e.g. ``{"gamma": 1.0}``); none by default.  ``z``, ``dim`` and ``mask`` are taken.
+        check: Optional validator: takes the params dict (defaults filled in) and returns it,
+            normalized; raises :class:`ValueError` naming the bad parameter, its value and what
+            was expected.  The defaults must pass it (checked here).
+        description: One line for listings.
+        overwrite: Replace an existing registration of ``name`` (keeping its place in
+            :func:`normalizer_names`) instead of raising.
+
+    Returns:
+        The stored :class:`NormalizerSpec`.
+
+    Raises:
+        ValueError: ``name`` is empty or already registered (without ``overwrite``), a
+            ``params`` key is reserved or not an identifier, or the defaults fail ``check``.
+        TypeError: ``fn`` or ``check`` is not callable, or ``fn`` does not take the keywords.
+
+    Example:
+        >>> import torch
+        >>> def tempered_softmax(z, dim=-1, mask=None, temperature=1.0):
+        ...     return masked_softmax(z / temperature, dim=dim, mask=mask)
+        >>> spec = register_normalizer("tempered", tempered_softmax, params={"temperature": 1.0})
+        >>> "tempered" in normalizer_names()
+        True
+        >>> f = make_normalizer("tempered", temperature=2.0)
+        >>> f
+        make_normalizer('tempered', temperature=2.0)
+        >>> f(torch.tensor([2.0, 0.0]))
+        tensor([0.7311, 0.2689])
+        >>> _ = unregister_normalizer("tempered")
+    """
+    key = _key(name)
+    if not key:
+        raise ValueError(f"register_normalizer: name must not be empty, got {name!r}")
+    if not callable(fn):
+        raise TypeError(f"register_normalizer({key!r}): fn must be callable, got {fn!r}")
+    if check is not None and not callable(check):
+        raise TypeError(f"register_normalizer({key!r}): check must be callable, got {check!r}")
+    params = dict(params or {})
+    for param in params:
+        if not isinstance(param, str) or not param.isidentifier() or param in _RESERVED:
+            raise ValueError(
+                f"register_normalizer({key!r}): parameter name {param!r} must be an identifier "
+                f"other than {', '.join(_RESERVED)}"
+            )
+    try:
+        signature = inspect.signature(fn)
+    except (TypeError, ValueError):  # some builtins have none; they are called as they are
+        signature = None
+    if signature is not None:
+        try:
+            signature.bind(None, dim=-1, mask=None, **params)
+        except TypeError as err:
+            takes = ", ".join(["dim", "mask", *params])
+            raise TypeError(
+                f"register_normalizer({key!r}): fn must take (z, {takes}) as keyword "
+                f"arguments: {err}"
+            ) from None
+    if key in _REGISTRY and not overwrite:
+        raise ValueError(
+            f"normalizer {key!r} is already registered (pass overwrite=True to replace it)"
+        )
+    spec = NormalizerSpec(key, fn, params, check, description)
+    _run_check(spec, params)  # the defaults must be valid
+    _REGISTRY[key] = spec
+    return spec
+
+
+def unregister_normalizer(name: str) -> NormalizerSpec:
+    """Remove a registered normalizer (for tests and plugins); returns its spec.
+
+    Args:
+        name: A registered name (case-insensitive).
+
+    Returns:
+        The removed :class:`NormalizerSpec`; ``register_normalizer(**vars(spec))`` would put it
+        back (at the end of :func:`normalizer_names`).
+
+    Raises:
+        ValueError: ``name`` is not registered (the message lists the valid names).
+
+    Example:
+        >>> spec = register_normalizer("plain", masked_softmax)
+        >>> unregister_normalizer("Plain") is spec
+        True
+        >>> "plain" in normalizer_names()
+        False
+    """
+    return _REGISTRY.pop(normalizer_spec(name).name)
+
+
+def normalizer_spec(name: str) -> NormalizerSpec:
+    """The :class:`NormalizerSpec` registered under ``name``.
+
+    Args:
+        name: A registered name (case-insensitive, surrounding spaces ignored).
+
+    Returns:
+        Its spec; ``normalizer_spec(name).params`` tells which keyword arguments (e.g.
+        ``gamma``) the normalizer takes.
+
+    Raises:
+        ValueError: ``name`` is not a string or not registered (the message lists the valid
+            names).
+
+    Example:
+        >>> normalizer_spec(" SparseMax ").name
+        'sparsemax'
+        >>> "gamma" in normalizer_spec("entmax15").params
+        False
+    """
+    key = _key(name)
+    if key not in _REGISTRY:
+        raise ValueError(f"unknown normalizer {name!r}; valid names: {_valid_names()}")
+    return _REGISTRY[key]
+
+
+def normalizer_names() -> tuple[str, ...]:
+    """The registered normalizer names, in registration order (the built-ins first).
+
+    Returns:
+        A tuple of names, e.g. ``('softmax', 'sparsemax', 'entmax15')``.
+
+    Example:
+        >>> normalizer_names()[:3]
+        ('softmax', 'sparsemax', 'entmax15')
+    """
+    return tuple(_REGISTRY)
 
 
 class _Normalizer:
     """A named normalizer ``(z, dim=-1, mask=None) -> p`` as returned by :func:`make_normalizer`."""
 
-    def __init__(self, name: str, fn: Callable, gamma: Optional[GammaLike] = None):
+    def __init__(self, name: str, fn: Callable, params: Optional[Mapping[str, Any]] = None):
         self.name = name
-        self.gamma = gamma
+        self.params = dict(params or {})
         self._fn = fn
+
+    @property
+    def gamma(self) -> Optional[GammaLike]:
+        """The ``gamma`` parameter, or ``None`` for a normalizer without one."""
+        return self.params.get("gamma")
 
     def __call__(
         self, z: torch.Tensor, dim: int = -1, mask: Optional[torch.Tensor] = None
     ) -> torch.Tensor:
-        if self.gamma is None:
-            return self._fn(z, dim=dim, mask=mask)
-        return self._fn(z, gamma=self.gamma, dim=dim, mask=mask)
+        return self._fn(z, dim=dim, mask=mask, **self.params)
 
     def __repr__(self) -> str:
-        if self.gamma is None:
-            return f"make_normalizer({self.name!r})"
-        gamma = self.gamma if not isinstance(self.gamma, torch.Tensor) else "<tensor>"
-        return f"make_normalizer({self.name!r}, gamma={gamma})"
-
-
-_NORMALIZERS = {
-    "softmax": (masked_softmax, ()),
-    "sparsemax": (gamma_sparsemax, ("gamma",)),
-    "entmax15": (entmax15, ()),
-}
+        args = [repr(self.name)]
+        for key, value in self.params.items():
+            shown = "<tensor>" if isinstance(value, torch.Tensor) else repr(value)
+            args.append(f"{key}={shown}")
+        return f"make_normalizer({', '.join(args)})"
 
 
 def make_normalizer(name: str, **kwargs) -> Callable[..., torch.Tensor]:
-    """Build a normalizer ``f(z, dim=-1, mask=None)`` from a config name.
+    """Build a normalizer ``f(z, dim=-1, mask=None)`` from a registered config name.
 
     Args:
-        name: ``"softmax"`` (MAAC), ``"sparsemax"`` (SparseMAAC; accepts ``gamma``, default 1.0)
-            or ``"entmax15"``.  Case-insensitive.
-        **kwargs: Only ``gamma`` for ``"sparsemax"``: a positive finite float or a tensor (see
-            :func:`gamma_sparsemax`).
+        name: A name from :func:`normalizer_names`, case-insensitive: built in are
+            ``"softmax"`` (MAAC), ``"sparsemax"`` (SparseMAAC; takes ``gamma``, default 1.0)
+            and ``"entmax15"``.
+        **kwargs: The normalizer's parameters (``normalizer_spec(name).params``, which also
+            gives the defaults for those left out), e.g. ``gamma`` for ``"sparsemax"``: a
+            positive finite float or a tensor (see :func:`gamma_sparsemax`).
 
     Returns:
-        A callable ``f(z, dim=-1, mask=None) -> torch.Tensor``.
+        A callable ``f(z, dim=-1, mask=None) -> torch.Tensor``, with attributes ``name``,
+        ``params`` (the checked parameters, defaults included) and ``gamma`` (``None`` for a
+        normalizer without one).
 
     Raises:
-        ValueError: Unknown ``name`` (the message lists the valid names) or a bad ``gamma``.
-        TypeError: A keyword argument the chosen normalizer does not take.
+        ValueError: Unknown ``name`` (the message lists the valid names) or a parameter
+            rejected by the normalizer's check (e.g. ``gamma`` not finite or not > 0).
+        TypeError: A keyword argument the chosen normalizer does not take, or a parameter of
+            the wrong type.
 
     Example:
         >>> import torch
@@ -708,24 +983,35 @@ def make_normalizer(name: str, **kwargs) -> Callable[..., torch.Tensor]:
         tensor([0.7000, 0.3000, 0.0000])
         >>> make_normalizer("softmax")(torch.zeros(4))
         tensor([0.2500, 0.2500, 0.2500, 0.2500])
+        >>> make_normalizer("sparsemax").params, make_normalizer("entmax15").gamma is None
+        ({'gamma': 1.0}, True)
     """
-    valid = ", ".join(repr(n) for n in _NORMALIZERS)
-    if not isinstance(name, str):
-        raise ValueError(f"normalizer name must be a string; valid names: {valid}; got {name!r}")
-    key = name.strip().lower()
-    if key not in _NORMALIZERS:
-        raise ValueError(f"unknown normalizer {name!r}; valid names: {valid}")
-    fn, accepted = _NORMALIZERS[key]
-    unknown = sorted(set(kwargs) - set(accepted))
+    spec = normalizer_spec(name)
+    unknown = sorted(set(kwargs) - set(spec.params))
     if unknown:
-        takes = ", ".join(accepted) if accepted else "no keyword arguments"
+        takes = ", ".join(spec.params) if spec.params else "no keyword arguments"
         raise TypeError(
-            f"normalizer {key!r} got unexpected keyword argument(s) {', '.join(unknown)}; "
+            f"normalizer {spec.name!r} got unexpected keyword argument(s) {', '.join(unknown)}; "
             f"it takes {takes}"
         )
-    if key == "sparsemax":
-        gamma = kwargs.get("gamma", 1.0)
-        if not isinstance(gamma, torch.Tensor):
-            gamma = _check_gamma_float(gamma, "make_normalizer('sparsemax')")
-        return _Normalizer(key, fn, gamma)
-    return _Normalizer(key, fn)
+    params = _run_check(spec, {**spec.params, **kwargs})
+    return _Normalizer(spec.name, spec.fn, params)
+
+
+def _check_sparsemax_params(params: dict) -> dict:
+    gamma = params["gamma"]
+    if not isinstance(gamma, torch.Tensor):
+        # A tensor gamma is checked where it is used (its values may change, e.g. learnable).
+        gamma = _check_gamma_float(gamma, "normalizer 'sparsemax'")
+    return {**params, "gamma": gamma}
+
+
+register_normalizer("softmax", masked_softmax, description="MAAC: dense softmax attention")
+register_normalizer(
+    "sparsemax",
+    gamma_sparsemax,
+    params={"gamma": 1.0},
+    check=_check_sparsemax_params,
+    description="SparseMAAC: γ-sparsemax, sparsemax(z / gamma); smaller gamma is sparser",
+)
+register_normalizer("entmax15", entmax15, description="1.5-entmax (Peters et al., 2019)")

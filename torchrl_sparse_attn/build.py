@@ -1,0 +1,122 @@
+"""From a training config to the library's pieces: modules, loss, optimizer settings, schedule.
+
+One place turns the typed config (:mod:`torchrl_sparse_attn.config`) into objects, so that
+``train.py`` and :func:`torchrl_sparse_attn.analysis.load_trained_modules` build a run's
+networks the same way. ``cfg`` is a composed ``DictConfig`` or the plain dict a run saves in
+``config.yaml`` / ``final_model.pt``.
+
+Example:
+    >>> from omegaconf import OmegaConf
+    >>> from torchrl_sparse_attn.config import AlgoConfig, AttentionConfig
+    >>> from torchrl_sparse_attn.testing import make_random_teams_env
+    >>> cfg = OmegaConf.create({"algo": OmegaConf.structured(AlgoConfig(critic_hidden_dim=16,
+    ...     policy_hidden_dim=16)), "attn": AttentionConfig(normalizer="sparsemax", gamma=0.1)})
+    >>> actor, critic, loss = build_modules(cfg, make_random_teams_env())
+    >>> critic.group_names, critic.module.normalizer
+    (['scout', 'base'], make_normalizer('sparsemax', gamma=0.1))
+"""
+
+from __future__ import annotations
+
+import enum
+from collections.abc import Mapping
+from typing import Any
+
+from omegaconf import DictConfig, OmegaConf
+
+from .actor import MAACActor, make_maac_actor
+from .config import normalizer_kwargs
+from .critic import SparseAttentionCritic
+from .loss import MAACLoss
+from .schedule import MAACSchedule
+from .updater import MAACOptimConfig
+
+__all__ = ["build_modules", "optim_config", "schedule_from_config"]
+
+
+def _plain(obj: Any) -> Any:
+    # Configs saved by earlier versions hold enum members (env name, normalizer, backend).
+    if isinstance(obj, Mapping):
+        return {k: _plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_plain(v) for v in obj]
+    if isinstance(obj, enum.Enum):
+        return obj.value
+    return obj
+
+
+def _as_config(cfg: DictConfig | Mapping) -> DictConfig:
+    if isinstance(cfg, DictConfig):
+        return cfg
+    return OmegaConf.create(_plain(cfg))
+
+
+def build_modules(
+    cfg: DictConfig | Mapping, env, *, device: Any = None
+) -> tuple[MAACActor, SparseAttentionCritic, MAACLoss]:
+    """The critic (returning attention), the actor and the loss of a run, for ``env``'s groups.
+
+    Args:
+        cfg: the run's config (``algo`` and ``attn`` are read).
+        env: a TorchRL multi-agent env whose specs give the groups and sizes.
+
+    Keyword Args:
+        device: where the modules go. Defaults to ``cfg.device`` if set, else the CPU.
+    """
+    cfg = _as_config(cfg)
+    a, attn = cfg.algo, cfg.attn
+    device = device if device is not None else cfg.get("device", None) or "cpu"
+    # The critic is built first: the order of parameter initialization is part of a seeded run.
+    critic = SparseAttentionCritic.from_env(
+        env,
+        normalizer=attn.normalizer,
+        normalizer_kwargs=normalizer_kwargs(attn),
+        hidden_dim=a.critic_hidden_dim,
+        n_heads=a.attention_heads,
+        input_norm=a.input_norm,
+        share_params=a.share_critic_params,
+        return_attention=True,
+    ).to(device)
+    actor = make_maac_actor(
+        env,
+        hidden_dim=a.policy_hidden_dim,
+        share_params=a.share_policy_params,
+        input_norm=a.input_norm,
+    ).to(device)
+    loss = MAACLoss(
+        actor,
+        critic,
+        alpha=a.alpha,
+        attention_reg=a.attention_reg,
+        policy_logit_reg=a.policy_logit_reg,
+    )
+    loss.make_value_estimator(gamma=a.discount)
+    return actor, critic, loss
+
+
+def optim_config(cfg: DictConfig | Mapping) -> MAACOptimConfig:
+    """The :class:`~torchrl_sparse_attn.updater.MAACOptimConfig` of ``cfg.algo``."""
+    a = _as_config(cfg).algo
+    return MAACOptimConfig(
+        policy_lr=a.policy_lr,
+        critic_lr=a.critic_lr,
+        critic_weight_decay=a.critic_weight_decay,
+        critic_grad_clip_per_agent=a.critic_grad_clip_per_agent,
+        policy_grad_clip=a.policy_grad_clip,
+        scale_shared_grads=a.scale_shared_grads,
+        tau=a.tau,
+    )
+
+
+def schedule_from_config(cfg: DictConfig | Mapping) -> MAACSchedule:
+    """The :class:`~torchrl_sparse_attn.schedule.MAACSchedule` of ``cfg`` (budget and updates)."""
+    cfg = _as_config(cfg)
+    a = cfg.algo
+    return MAACSchedule(
+        episodes=cfg.experiment.episodes,
+        episode_length=cfg.env.episode_length,
+        num_envs=cfg.env.num_envs,
+        steps_per_update=a.steps_per_update,
+        num_updates=a.num_updates,
+        batch_size=a.batch_size,
+    )

@@ -1,0 +1,272 @@
+"""Layers shared by the critic and the actor: per-agent linear maps and input normalization.
+
+Every layer works on *agent-major* inputs ``[n_agents, M, features]`` (``M`` = all leading batch
+dimensions flattened), so that one batched matmul covers every agent: MAAC's per-agent networks
+without a Python loop over agents.
+
+Example:
+    >>> import torch
+    >>> layer = StackedLinear(3, 5, 2, shared=False)
+    >>> layer(torch.randn(3, 7, 5)).shape
+    torch.Size([3, 7, 2])
+    >>> append_agent_id(torch.zeros(3, 7, 5)).shape  # a shared network is told which agent it is
+    torch.Size([3, 7, 8])
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+
+import torch
+from torch import nn
+
+__all__ = [
+    "AgentBatchNorm",
+    "NoNorm",
+    "StackedLinear",
+    "action_one_hot",
+    "append_agent_id",
+    "make_input_norm",
+    "per_group_flags",
+]
+
+
+def per_group_flags(
+    value: bool | Mapping[str, bool], group_names: Sequence[str], what: str
+) -> list[bool]:
+    """One flag per group from a single bool or a ``{group: bool}`` mapping (missing = False).
+
+    ``what`` names the option in the error for an unknown group.
+    """
+    if isinstance(value, Mapping):
+        unknown = sorted(set(value) - set(group_names))
+        if unknown:
+            raise ValueError(
+                f"{what} names unknown group(s) {unknown}; the groups are {list(group_names)}."
+            )
+        return [bool(value.get(g, False)) for g in group_names]
+    return [bool(value)] * len(group_names)
+
+
+def _uniform_(tensor: torch.Tensor, fan_in: int) -> None:
+    # nn.Linear's default initialization amounts to U(-1/sqrt(fan_in), 1/sqrt(fan_in)) for both
+    # weight and bias; the stacked layers use the same so that they train like MAAC's.
+    bound = 1.0 / math.sqrt(fan_in) if fan_in > 0 else 0.0
+    nn.init.uniform_(tensor, -bound, bound)
+
+
+# Output widths up to which StackedLinear computes the transposed product (see its forward).
+_NARROW_OUT = 16
+
+
+class StackedLinear(nn.Module):
+    """One affine layer per agent (or one shared by all), applied to agent-major inputs.
+
+    Inputs are ``[n_agents, M, in_features]`` and outputs ``[n_agents, M, out_features]``; the
+    per-agent case is a single batched matmul over the agent dimension.
+    """
+
+    def __init__(
+        self,
+        n_agents: int,
+        in_features: int,
+        out_features: int,
+        *,
+        shared: bool,
+        bias: bool = True,
+        device: torch.device | str | None = None,
+    ) -> None:
+        super().__init__()
+        self.n_agents = n_agents
+        self.in_features = in_features
+        self.out_features = out_features
+        self.shared = shared
+        n_copies = 1 if shared else n_agents
+        self.weight = nn.Parameter(torch.empty(n_copies, in_features, out_features, device=device))
+        if bias:
+            self.bias = nn.Parameter(torch.empty(n_copies, 1, out_features, device=device))
+        else:
+            self.register_parameter("bias", None)
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        _uniform_(self.weight, self.in_features)
+        if self.bias is not None:
+            _uniform_(self.bias, self.in_features)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.shared:
+            # One large GEMM over agents x batch beats a broadcast bmm.
+            n, m, _ = x.shape
+            flat = x.reshape(n * m, self.in_features)
+            if self.bias is None:
+                out = flat @ self.weight[0]
+            else:
+                out = torch.addmm(self.bias[0], flat, self.weight[0])
+            return out.reshape(n, m, self.out_features)
+        if self.out_features <= _NARROW_OUT:
+            # A narrow output (the Q head's |A| columns) as [M, in] x [in, out] runs an order of
+            # magnitude below peak on CPU, and so does its weight gradient x^T g; the transposed
+            # products W^T x^T and g^T x stream the long M dimension instead.
+            w_t, x_t = self.weight.transpose(1, 2), x.transpose(1, 2)
+            if self.bias is None:
+                return torch.bmm(w_t, x_t).transpose(1, 2)
+            return torch.baddbmm(self.bias.transpose(1, 2), w_t, x_t).transpose(1, 2)
+        if self.bias is None:
+            return torch.bmm(x, self.weight)
+        return torch.baddbmm(self.bias, x, self.weight)
+
+    def extra_repr(self) -> str:
+        return (
+            f"n_agents={self.n_agents}, in_features={self.in_features}, "
+            f"out_features={self.out_features}, shared={self.shared}, "
+            f"bias={self.bias is not None}"
+        )
+
+
+class AgentBatchNorm(nn.Module):
+    """``BatchNorm1d(affine=False)`` with separate statistics per agent, on ``[n, M, d]`` inputs.
+
+    Statistics are taken over the flattened batch ``M`` for each agent and feature, as MAAC's
+    per-agent ``BatchNorm1d`` does (biased variance to normalize, unbiased variance in the
+    running statistics, as torch). Differences from ``nn.BatchNorm1d``:
+
+    - with a ``present`` mask ``[n, M]``, only the samples where the agent is present count:
+      placeholder observations of absent agents neither shift the statistics nor, through
+      them, anybody's output;
+    - fewer than two (present) samples in train mode (e.g. a single environment step) have no
+      variance, so the running statistics are used (and left unchanged) instead of raising;
+    - with ``track_running_stats=False`` there are no buffers and batch statistics are used in
+      both modes (what ``torch.func.replace_all_batch_norm_modules_`` does to torch's layers),
+      which makes the module stateless and safe under any ``torch.vmap``.
+
+    The running statistics are updated in place in train mode. The statistics only depend on
+    the inputs, so under ``torch.vmap`` over parameter copies (TorchRL's losses) every copy
+    gets the same update: into its own buffers when they are vmapped with the parameters
+    (``TensorDict.from_module`` includes them), or once into the shared buffers otherwise.
+    Vmapping over the *inputs* in train mode with unvmapped buffers raises (an unbatched
+    buffer cannot absorb a batched update); use eval mode or ``track_running_stats=False``.
+    """
+
+    def __init__(
+        self,
+        n_agents: int,
+        num_features: int,
+        *,
+        momentum: float = 0.1,
+        eps: float = 1e-5,
+        track_running_stats: bool = True,
+        device: torch.device | str | None = None,
+    ) -> None:
+        super().__init__()
+        self.n_agents = n_agents
+        self.num_features = num_features
+        self.momentum = momentum
+        self.eps = eps
+        self.track_running_stats = track_running_stats
+        if track_running_stats:
+            self.register_buffer("running_mean", torch.zeros(n_agents, num_features, device=device))
+            self.register_buffer("running_var", torch.ones(n_agents, num_features, device=device))
+        else:
+            self.register_buffer("running_mean", None)
+            self.register_buffer("running_var", None)
+
+    def forward(self, x: torch.Tensor, present: torch.Tensor | None = None) -> torch.Tensor:
+        if present is None:
+            mean, var = self._full_batch_stats(x)
+        else:
+            mean, var = self._masked_batch_stats(x, present)
+        return (x - mean) * torch.rsqrt(var + self.eps)
+
+    def _full_batch_stats(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        m = x.shape[1]
+        if self.track_running_stats and not (self.training and m > 1):
+            return self.running_mean.unsqueeze(1), self.running_var.unsqueeze(1)
+        # One pass over x for both statistics instead of two.
+        var, mean = torch.var_mean(x, dim=1, unbiased=False, keepdim=True)
+        if self.training and self.track_running_stats:
+            with torch.no_grad():
+                # mul_/add_ rather than lerp_: they have vmap batching rules.
+                keep = 1.0 - self.momentum
+                self.running_mean.mul_(keep).add_(mean.squeeze(1), alpha=self.momentum)
+                self.running_var.mul_(keep).add_(var.squeeze(1), alpha=self.momentum * m / (m - 1))
+        return mean, var
+
+    def _masked_batch_stats(
+        self, x: torch.Tensor, present: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        if self.track_running_stats and not self.training:
+            return self.running_mean.unsqueeze(1), self.running_var.unsqueeze(1)
+        w = present.to(x.dtype).unsqueeze(-1)  # [n, M, 1]
+        count = w.sum(dim=1, keepdim=True)  # [n, 1, 1]
+        mean = (x * w).sum(dim=1, keepdim=True) / count.clamp_min(1.0)
+        var = ((x - mean).square() * w).sum(dim=1, keepdim=True) / count.clamp_min(1.0)
+        if not self.track_running_stats:
+            return mean, var
+        # Same rule as the unmasked path, per agent: fewer than two samples -> running stats.
+        enough = count > 1
+        run_mean = self.running_mean.unsqueeze(1)
+        run_var = self.running_var.unsqueeze(1)
+        with torch.no_grad():
+            keep = 1.0 - self.momentum
+            unbiased = var * count / (count - 1).clamp_min(1.0)
+            new_mean = torch.where(enough, keep * run_mean + self.momentum * mean, run_mean)
+            new_var = torch.where(enough, keep * run_var + self.momentum * unbiased, run_var)
+            self.running_mean.copy_(new_mean.squeeze(1))
+            self.running_var.copy_(new_var.squeeze(1))
+        return torch.where(enough, mean, run_mean), torch.where(enough, var, run_var)
+
+    def extra_repr(self) -> str:
+        return (
+            f"n_agents={self.n_agents}, num_features={self.num_features}, "
+            f"momentum={self.momentum}, eps={self.eps}, "
+            f"track_running_stats={self.track_running_stats}"
+        )
+
+
+class NoNorm(nn.Module):
+    """Stands in for :class:`AgentBatchNorm` when input normalization is switched off."""
+
+    def forward(self, x: torch.Tensor, present: torch.Tensor | None = None) -> torch.Tensor:
+        return x
+
+
+def make_input_norm(enabled: bool, n_agents: int, num_features: int, **kwargs) -> nn.Module:
+    """MAAC's per-agent input ``BatchNorm1d(affine=False)``, or an identity when disabled."""
+    if enabled:
+        return AgentBatchNorm(n_agents, num_features, **kwargs)
+    return NoNorm()
+
+
+def append_agent_id(x: torch.Tensor) -> torch.Tensor:
+    """Appends each agent's one-hot index to agent-major ``x`` ``[n, M, d]`` -> ``[n, M, d + n]``.
+
+    A network shared by the agents of a group needs to know which agent it computes for.
+    """
+    n, m, _ = x.shape
+    ids = torch.eye(n, dtype=x.dtype, device=x.device).unsqueeze(1).expand(n, m, n)
+    return torch.cat([x, ids], dim=-1)
+
+
+def action_one_hot(
+    action: torch.Tensor, obs: torch.Tensor, group: str, n_actions: int
+) -> torch.Tensor:
+    """Returns the actions of one group as a float one-hot ``[*B, n, A]`` in ``obs``'s dtype."""
+    batch_agents = obs.shape[:-1]
+    if action.shape == batch_agents:
+        if action.is_floating_point() or action.dtype == torch.bool:
+            raise ValueError(
+                f"Group {group!r}: categorical actions of shape {tuple(action.shape)} must be "
+                f"integer indices, got {action.dtype}."
+            )
+        # Compared against arange rather than F.one_hot, which reads the values (not vmap-safe).
+        classes = torch.arange(n_actions, device=action.device)
+        return (action.unsqueeze(-1) == classes).to(obs.dtype)
+    if action.shape == (*batch_agents, n_actions):
+        return action.to(obs.dtype)
+    raise ValueError(
+        f"Group {group!r}: expected actions as categorical indices [*B, n_agents] = "
+        f"{tuple(batch_agents)} or one-hot [*B, n_agents, n_actions] = "
+        f"{(*batch_agents, n_actions)}, got {tuple(action.shape)}."
+    )

@@ -1,0 +1,282 @@
+"""One MAAC update: critic step, policy step, soft target update, and the optimizers they use.
+
+:class:`MAACUpdater` is the single implementation of MAAC's update used by the trainer, the
+benchmarks and the tests. Per update, as the reference code's ``update_critic``,
+``update_policies`` and ``update_all_targets``:
+
+1. critic: :meth:`~torchrl_sparse_attn.MAACLoss.qvalue_loss` → backward → the gradients of the
+   parameters every agent's Q depends on (``loss.critic_shared_parameters()``) scaled by
+   ``1/N`` → the critic's global gradient norm clipped at ``critic_grad_clip_per_agent · N`` →
+   Adam with weight decay;
+2. policies: :meth:`~torchrl_sparse_attn.MAACLoss.actor_loss` → backward → each agent's policy
+   gradient clipped at ``policy_grad_clip`` separately (:func:`clip_grad_norm_per_agent` on
+   parameters stacked over agents; a network shared by a group is one policy) → Adam;
+3. targets: Polyak averaging with ``tau`` (TorchRL's ``SoftUpdate``).
+
+Example:
+    >>> import torch
+    >>> from tensordict import TensorDict
+    >>> from torchrl_sparse_attn import (
+    ...     AttentionCriticGroupSpec, MAACLoss, SparseAttentionCritic, make_maac_actor)
+    >>> specs = {"agent": AttentionCriticGroupSpec(n_agents=3, obs_dim=4, n_actions=2)}
+    >>> critic = SparseAttentionCritic(specs, hidden_dim=8, n_heads=2, return_attention=True)
+    >>> loss = MAACLoss(make_maac_actor(specs, hidden_dim=8), critic)
+    >>> updater = MAACUpdater(loss)
+    >>> batch = TensorDict({
+    ...     ("agent", "observation"): torch.randn(16, 3, 4),
+    ...     ("agent", "action"): torch.randint(2, (16, 3)),
+    ...     ("next", "agent", "observation"): torch.randn(16, 3, 4),
+    ...     ("next", "agent", "reward"): torch.randn(16, 3, 1),
+    ...     ("next", "agent", "terminated"): torch.zeros(16, 3, 1, dtype=torch.bool),
+    ... }, batch_size=[16])
+    >>> out = updater.update(batch)
+    >>> sorted(k for k in out if k.startswith("loss_"))
+    ['loss_actor', 'loss_qvalue']
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, fields
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.objectives import SoftUpdate
+
+__all__ = ["MAACOptimConfig", "MAACUpdater", "clip_grad_norm_per_agent"]
+
+
+@dataclass
+class MAACOptimConfig:
+    """Optimizer settings of MAAC (Adam for both, critic weight decay, the clip norms).
+
+    Args:
+        policy_lr (float): Defaults to ``1e-3``.
+        critic_lr (float): Defaults to ``1e-3``.
+        critic_weight_decay (float): Defaults to ``1e-3``.
+        critic_grad_clip_per_agent (float): the critic's clip is this times the agent count.
+            Defaults to ``10.0``.
+        policy_grad_clip (float): clip of each agent's policy gradient. Defaults to ``0.5``.
+        scale_shared_grads (bool): scale the critic's shared gradients by ``1 / n_agents``.
+            Defaults to ``True``.
+        tau (float): Polyak factor of the targets, in ``(0, 1]``. Defaults to ``1e-3``.
+
+    Examples:
+        >>> MAACOptimConfig(tau=0.01).tau
+        0.01
+        >>> MAACOptimConfig(policy_lr=0)
+        Traceback (most recent call last):
+        ...
+        ValueError: MAACOptimConfig.policy_lr=0 is invalid: expected a finite number > 0
+    """
+
+    policy_lr: float = 1e-3
+    critic_lr: float = 1e-3
+    critic_weight_decay: float = 1e-3
+    critic_grad_clip_per_agent: float = 10.0
+    policy_grad_clip: float = 0.5
+    scale_shared_grads: bool = True
+    tau: float = 1e-3
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if f.name == "scale_shared_grads":
+                if not isinstance(value, bool):
+                    raise ValueError(
+                        f"MAACOptimConfig.{f.name}={value!r} is invalid: expected a bool"
+                    )
+                continue
+            ok = not isinstance(value, bool) and isinstance(value, (int, float))
+            ok = ok and math.isfinite(value) if ok else False
+            if f.name == "critic_weight_decay":
+                ok, expected = ok and value >= 0, "a finite number >= 0"
+            elif f.name == "tau":
+                ok, expected = ok and 0 < value <= 1, "a number in (0, 1]"
+            else:
+                ok, expected = ok and value > 0, "a finite number > 0"
+            if not ok:
+                raise ValueError(
+                    f"MAACOptimConfig.{f.name}={value!r} is invalid: expected {expected}"
+                )
+
+
+def clip_grad_norm_per_agent(
+    params: Iterable[torch.Tensor], n_agents: int, max_norm: float
+) -> torch.Tensor:
+    """Clip the gradient norm of each agent separately when parameters are stacked over agents.
+
+    Every tensor's leading dimension indexes agents (as in TorchRL's multi-agent nets with
+    unshared parameters); agent ``k``'s norm is taken over the ``k``-th slice of all of them,
+    which is what clipping ``n_agents`` separate policies would do.
+
+    Returns:
+        the ``[n_agents]`` norms before clipping.
+
+    Examples:
+        >>> w = torch.nn.Parameter(torch.zeros(2, 2))
+        >>> w.grad = torch.tensor([[3.0, 4.0], [0.3, 0.4]])
+        >>> clip_grad_norm_per_agent([w], 2, 1.0)
+        tensor([5.0000, 0.5000])
+        >>> w.grad.norm(dim=1)
+        tensor([1.0000, 0.5000])
+    """
+    grads = [p.grad for p in params if p.grad is not None]
+    if not grads:
+        return torch.zeros(n_agents)
+    for g in grads:
+        if g.shape[:1] != (n_agents,):
+            raise ValueError(
+                f"a stacked parameter has leading shape {tuple(g.shape[:1])}, "
+                f"expected ({n_agents},)"
+            )
+    sq = torch.stack([g.reshape(n_agents, -1).float().pow(2).sum(-1) for g in grads]).sum(0)
+    norms = sq.sqrt()
+    scale = (max_norm / (norms + 1e-6)).clamp(max=1.0)
+    for g in grads:
+        g.mul_(scale.to(g.dtype).view(-1, *([1] * (g.dim() - 1))))
+    return norms
+
+
+class MAACUpdater:
+    """MAAC's update of a :class:`~torchrl_sparse_attn.MAACLoss`'s networks, with its optimizers.
+
+    The optimizers are Adam (fused where the device has the kernel) over the loss's actor and
+    critic modules' parameters, which are the loss's live parameters. The update puts both
+    networks in train mode (batch statistics in the input normalization, as MAAC's update).
+
+    Args:
+        loss (MAACLoss): the loss whose ``actor_network`` and ``critic_network`` are updated.
+
+    Keyword Args:
+        optim (MAACOptimConfig, optional): Defaults to MAAC's settings.
+        device (torch.device, optional): where batches are moved before the update. Defaults
+            to the critic's parameters' device.
+    """
+
+    def __init__(self, loss, *, optim: MAACOptimConfig | None = None, device: Any = None) -> None:
+        self.loss = loss
+        self.optim_cfg = optim or MAACOptimConfig()
+        if not isinstance(self.optim_cfg, MAACOptimConfig):
+            raise TypeError(f"optim must be a MAACOptimConfig, got {type(self.optim_cfg).__name__}")
+        self.actor = loss.actor_network
+        self.critic = loss.critic_network
+        critic_params = list(self.critic.parameters())
+        self.device = torch.device(device) if device is not None else critic_params[0].device
+        o = self.optim_cfg
+        # fused Adam: one kernel for all tensors instead of a dozen small ops per parameter
+        fused = {"fused": True} if self.device.type in ("cpu", "cuda") else {}
+        self.critic_optim = torch.optim.Adam(
+            critic_params, lr=o.critic_lr, weight_decay=o.critic_weight_decay, **fused
+        )
+        self.actor_optim = torch.optim.Adam(self.actor.parameters(), lr=o.policy_lr, **fused)
+        self.target_updater = SoftUpdate(loss, tau=o.tau)
+        self.n_agents = int(loss.n_agents)
+        self._shared_critic_params = list(loss.critic_shared_parameters())
+        self.policy_clip_groups = self._policy_clip_groups()
+
+    def _policy_clip_groups(self) -> list[tuple[list[torch.Tensor], int]]:
+        """Parameters of each policy: per group, stacked over agents or shared by the group."""
+        groups = getattr(self.actor, "policy_parameter_groups", None)
+        if groups is None:  # another actor: clip it as one policy
+            return [(list(self.actor.parameters()), 1)]
+        return [(list(params), n) for params, n in groups()]
+
+    @property
+    def critic_max_norm(self) -> float:
+        """The critic's clip: ``critic_grad_clip_per_agent · N``."""
+        return self.optim_cfg.critic_grad_clip_per_agent * self.n_agents
+
+    def critic_step(self, batch: TensorDictBase) -> tuple[torch.Tensor, Any, torch.Tensor]:
+        """Critic loss, backward, ``1/N`` scaling, clip, Adam step.
+
+        Returns:
+            ``(loss, metadata, grad_norm)``, the norm taken before clipping.
+        """
+        self.critic_optim.zero_grad(set_to_none=True)
+        loss_q, meta_q = self.loss.qvalue_loss(batch)
+        loss_q.backward()
+        if self.optim_cfg.scale_shared_grads:
+            for p in self._shared_critic_params:
+                if p.grad is not None:
+                    p.grad.mul_(1.0 / self.n_agents)
+        norm = torch.nn.utils.clip_grad_norm_(
+            self.critic_optim.param_groups[0]["params"], self.critic_max_norm
+        )
+        self.critic_optim.step()
+        return loss_q, meta_q, norm
+
+    def policy_step(self, batch: TensorDictBase) -> tuple[torch.Tensor, Any]:
+        """Policy loss, backward, each policy's gradient clipped separately, Adam step."""
+        self.actor_optim.zero_grad(set_to_none=True)
+        loss_pi, meta_pi = self.loss.actor_loss(batch)
+        loss_pi.backward()
+        clip = self.optim_cfg.policy_grad_clip
+        for params, n in self.policy_clip_groups:
+            if n > 1:
+                clip_grad_norm_per_agent(params, n, clip)
+            else:
+                torch.nn.utils.clip_grad_norm_(params, clip)
+        self.actor_optim.step()
+        return loss_pi, meta_pi
+
+    def target_step(self) -> None:
+        """Polyak averaging of the target networks."""
+        self.target_updater.step()
+
+    def update(self, batch: TensorDictBase) -> dict[str, float]:
+        """One MAAC update: critic step, policy step, target update; returns the scalars logged."""
+        self.actor.train()
+        self.critic.train()
+        batch = batch.to(self.device)
+        loss_q, meta_q, critic_norm = self.critic_step(batch)
+        loss_pi, meta_pi = self.policy_step(batch)
+        self.target_step()
+        out = {
+            "loss_qvalue": float(loss_q.detach()),
+            "loss_actor": float(loss_pi.detach()),
+            "critic_grad_norm": float(critic_norm),
+        }
+        for meta in (meta_q, meta_pi):
+            out.update(flat_scalars(meta))
+        return out
+
+    __call__ = update
+
+    def state_dict(self) -> dict:
+        """The optimizers' and target updater's states (the networks are the loss's)."""
+        return {
+            "critic_optim": self.critic_optim.state_dict(),
+            "actor_optim": self.actor_optim.state_dict(),
+            "target_updater": self.target_updater.state_dict(),
+        }
+
+    def load_state_dict(self, state: Mapping) -> None:
+        self.critic_optim.load_state_dict(state["critic_optim"])
+        self.actor_optim.load_state_dict(state["actor_optim"])
+        self.target_updater.load_state_dict(state["target_updater"])
+
+
+def flat_scalars(meta: Any) -> dict[str, float]:
+    """The one-element entries of a loss's metadata (tensordict or mapping) as floats.
+
+    Nested tensordict keys are joined with ``/``.
+    """
+    if meta is None:
+        return {}
+    if isinstance(meta, TensorDictBase):
+        items = meta.items(True, True)
+        items = [("/".join(k) if isinstance(k, tuple) else k, v) for k, v in items]
+    elif isinstance(meta, Mapping):
+        items = list(meta.items())
+    else:
+        return {}
+    out = {}
+    for k, v in items:
+        if isinstance(v, torch.Tensor) and v.numel() == 1:
+            out[str(k)] = float(v.detach())
+        elif isinstance(v, (int, float)):
+            out[str(k)] = float(v)
+    return out
