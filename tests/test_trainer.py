@@ -57,3 +57,59 @@ def test_checkpoints_hold_only_the_filled_part_of_the_buffer_and_restore_it(tmp_
     # the restored storage has its full capacity again: it can keep filling up
     fresh.replay_buffer.extend(data.select(*trainer._stored_keys))
     assert len(fresh.replay_buffer) == 100
+
+
+def _renamed_teams_env():
+    """The foreign test env with every observation under "obs" and every reward under "rew"."""
+    from torchrl.envs import RenameTransform, TransformedEnv
+
+    from torchrl_sparse_attn.testing import make_random_teams_env
+
+    env = make_random_teams_env(max_cycles=5, use_mask=True)
+    groups = ("scout", "base")
+    return TransformedEnv(
+        env,
+        RenameTransform(
+            in_keys=[(g, "observation") for g in groups] + [(g, "reward") for g in groups],
+            out_keys=[(g, "obs") for g in groups] + [(g, "rew") for g in groups],
+        ),
+    )
+
+
+def test_the_trainer_stores_and_reads_the_keys_of_the_loss_and_specs(tmp_path):
+    from torchrl.envs import SerialEnv
+
+    from torchrl_sparse_attn.analysis import load_attention_snapshots
+
+    probe = _renamed_teams_env()
+    critic = SparseAttentionCritic.from_env(
+        probe, obs_key="obs", hidden_dim=8, n_heads=2, return_attention=True
+    )
+    assert critic.group_specs["scout"].mask_key == ("scout", "mask")
+    actor = make_maac_actor(probe, obs_key="obs", hidden_dim=8)
+    loss = MAACLoss(actor, critic)
+    loss.set_keys(reward=("{group}", "rew"))
+    sched = MAACSchedule(episodes=4, episode_length=5, num_envs=2, batch_size=8, steps_per_update=4)
+    trainer = MAACTrainer(
+        SerialEnv(2, _renamed_teams_env),
+        actor,
+        critic,
+        loss,
+        sched,
+        buffer_size=100,
+        eval_env=SerialEnv(2, _renamed_teams_env),
+        log_every_episodes=2,
+        attention_every_episodes=2,
+        attention_samples=4,
+        out_dir=str(tmp_path),
+    )
+    row = trainer.train()
+    assert row["episodes"] == 4 and trainer.counters["updates"] > 0
+    stored = set(trainer.replay_buffer[:1].keys(True, True))
+    assert {("scout", "obs"), ("scout", "mask"), ("next", "base", "rew")} <= stored
+    assert not any("observation" in k or "reward" in k for k in map(str, stored))
+    assert row["eval_greedy_return"] == 0.0  # the env's rewards are all 0, read under "rew"
+    snaps = load_attention_snapshots(str(tmp_path))
+    assert snaps and snaps[-1]["observation"]["scout"].shape[-2:] == (2, 6)
+    # 2 scouts + 1 base, all present: each row attends the 2 others
+    assert row["attn_support/scout"] == pytest.approx(2.0)

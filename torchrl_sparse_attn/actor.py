@@ -74,7 +74,7 @@ class _MAACPolicyNet(nn.Module):
         n, d = self.n_agents, self.obs_dim
         if obs.ndim < 2 or tuple(obs.shape[-2:]) != (n, d):
             raise ValueError(
-                f"Expected observations of shape [*B, {n}, {d}], got {tuple(obs.shape)}."
+                f"Expected observations of shape [*B, {n}, {d}], got {tuple(obs.shape)}"
             )
         lead = obs.shape[:-2]
         x = self.norm(obs.reshape(-1, n, d).transpose(0, 1))  # agent-major [n, M, d]
@@ -100,7 +100,7 @@ def _as_actor_spec(name: str, spec) -> MAACActorGroupSpec:
         ).resolve(name)
     raise TypeError(
         f"group_specs[{name!r}] must be a MAACActorGroupSpec or an AttentionCriticGroupSpec, "
-        f"got {type(spec).__name__}."
+        f"got {type(spec).__name__}"
     )
 
 
@@ -178,14 +178,14 @@ class MAACActor(TensorDictSequential):
         device: torch.device | str | None = None,
     ) -> None:
         if not isinstance(group_specs, Mapping) or not group_specs:
-            raise ValueError("group_specs must be a non-empty mapping of group name -> spec.")
+            raise ValueError("group_specs must be a non-empty mapping of group name -> spec")
         if hidden_dim < 1:
-            raise ValueError(f"hidden_dim must be >= 1, got {hidden_dim}.")
+            raise ValueError(f"hidden_dim must be >= 1, got {hidden_dim}")
         resolved = {name: _as_actor_spec(name, spec) for name, spec in group_specs.items()}
         action_specs = dict(action_specs or {})
         unknown = sorted(set(action_specs) - set(resolved))
         if unknown:
-            raise ValueError(f"action_specs names unknown group(s) {unknown}.")
+            raise ValueError(f"action_specs names unknown group(s) {unknown}")
         shared = per_group_flags(share_params, list(resolved), "share_params")
         norm_kwargs = {"momentum": norm_momentum, "track_running_stats": norm_track_running_stats}
         actors = []
@@ -246,7 +246,7 @@ class MAACActor(TensorDictSequential):
     def group_actor(self, group: str) -> ProbabilisticActor:
         """The :class:`~torchrl.modules.ProbabilisticActor` of one group (e.g. for ``get_dist``)."""
         if group not in self._group_specs:
-            raise ValueError(f"Unknown group {group!r}; the groups are {self.group_names}.")
+            raise ValueError(f"Unknown group {group!r}; the groups are {self.group_names}")
         return self.module[self.group_names.index(group)]
 
     @classmethod
@@ -337,5 +337,5 @@ def make_maac_actor(
         return MAACActor.from_env(env_or_group_specs, **common, **kwargs)
     raise TypeError(
         "make_maac_actor expects a TorchRL multi-agent env or a mapping of group specs, "
-        f"got {type(env_or_group_specs).__name__}."
+        f"got {type(env_or_group_specs).__name__}"
     )

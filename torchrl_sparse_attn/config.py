@@ -221,7 +221,7 @@ def _positive(cfg: DictConfig, key: str, *, strict: bool = True) -> None:
         or value == float("inf")
     ):
         expected = "> 0" if strict else ">= 0"
-        raise ConfigError(f"{key}={value!r} is invalid: expected a finite value {expected}.")
+        raise ConfigError(f"{key}={value!r} is invalid: expected a finite value {expected}")
 
 
 def import_plugins(cfg: DictConfig) -> None:
@@ -237,8 +237,7 @@ def import_plugins(cfg: DictConfig) -> None:
             importlib.import_module(name)
         except Exception as err:  # any failure of the plugin's own import is its config's fault
             raise ConfigError(
-                f"plugins={list(cfg.plugins)}: cannot import {name!r} "
-                f"({type(err).__name__}: {err})."
+                f"plugins={list(cfg.plugins)}: cannot import {name!r} ({type(err).__name__}: {err})"
             ) from err
 
 
@@ -292,37 +291,37 @@ def validate_config(cfg: DictConfig, *, env_names: Collection[str] | None = None
         _positive(cfg, key, strict=False)
     if not 0.0 <= cfg.algo.discount <= 1.0:
         raise ConfigError(
-            f"algo.discount={cfg.algo.discount!r} is invalid: expected a value in [0, 1]."
+            f"algo.discount={cfg.algo.discount!r} is invalid: expected a value in [0, 1]"
         )
     if not 0.0 < cfg.algo.tau <= 1.0:
-        raise ConfigError(f"algo.tau={cfg.algo.tau!r} is invalid: expected a value in (0, 1].")
+        raise ConfigError(f"algo.tau={cfg.algo.tau!r} is invalid: expected a value in (0, 1]")
     if cfg.algo.batch_size > cfg.algo.buffer_size:
         raise ConfigError(
             f"algo.batch_size={cfg.algo.batch_size} is larger than algo.buffer_size="
-            f"{cfg.algo.buffer_size}: a batch cannot be drawn from a buffer smaller than itself."
+            f"{cfg.algo.buffer_size}: a batch cannot be drawn from a buffer smaller than itself"
         )
     if cfg.algo.critic_hidden_dim % cfg.algo.attention_heads:
         raise ConfigError(
             f"algo.critic_hidden_dim={cfg.algo.critic_hidden_dim} is not divisible by "
-            f"algo.attention_heads={cfg.algo.attention_heads}."
+            f"algo.attention_heads={cfg.algo.attention_heads}"
         )
     known = logger_names()
     unknown = [name for name in cfg.loggers if name not in known]
     if unknown:
         raise ConfigError(
             f"loggers={list(cfg.loggers)} has unknown entries {unknown}: expected any of "
-            f"{list(known)}."
+            f"{list(known)}"
         )
     _check_normalizer(cfg)
     if env_names is not None and cfg.env.name not in env_names:
         raise ConfigError(
             f"env.name={cfg.env.name!r} is not a known environment: expected one of "
-            f"{sorted(env_names)}."
+            f"{sorted(env_names)}"
         )
     device = str(cfg.device)
     if not (device == "cpu" or device.startswith("cuda") or device.startswith("mps")):
         raise ConfigError(
-            f"device={device!r} is invalid: expected 'cpu', 'cuda', 'cuda:N' or 'mps'."
+            f"device={device!r} is invalid: expected 'cpu', 'cuda', 'cuda:N' or 'mps'"
         )
 
 
@@ -332,7 +331,7 @@ def _check_normalizer(cfg: DictConfig) -> None:
     if name not in names:
         raise ConfigError(
             f"attn.normalizer={name!r} is not a registered normalizer: expected one of "
-            f"{list(names)} (a plugin can register more: plugins=[module])."
+            f"{list(names)} (a plugin can register more: plugins=[module])"
         )
     declared = normalizer_spec(name).params
     unknown = sorted(set(cfg.attn.options) - set(declared))
@@ -340,7 +339,7 @@ def _check_normalizer(cfg: DictConfig) -> None:
         takes = sorted(declared) or "no options"
         raise ConfigError(
             f"attn.options={dict(cfg.attn.options)} has {unknown}, which normalizer {name!r} "
-            f"does not take (it takes {takes})."
+            f"does not take (it takes {takes})"
         )
     try:
         make_normalizer(name, **normalizer_kwargs(cfg.attn))

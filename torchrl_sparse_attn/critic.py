@@ -40,13 +40,13 @@ def _resolve_normalizer(
     normalizer: str | Normalizer, gamma: float, normalizer_kwargs: Mapping | None
 ) -> Normalizer:
     if isinstance(gamma, bool) or not isinstance(gamma, (int, float)) or not gamma > 0:
-        raise ValueError(f"gamma must be a positive number, got {gamma!r}.")
+        raise ValueError(f"gamma must be a positive number, got {gamma!r}")
     kwargs = dict(normalizer_kwargs or {})
     if callable(normalizer):
         if kwargs:
             raise ValueError(
                 f"normalizer_kwargs {sorted(kwargs)} given with a callable normalizer: bind "
-                "them into the callable instead."
+                "them into the callable instead"
             )
         return normalizer
     # The registry owns the list of names and each normalizer's keyword arguments (it
@@ -60,10 +60,10 @@ def _check_obs(obs: torch.Tensor, group: str, n_agents: int, obs_dim: int) -> No
     if obs.ndim < 2 or tuple(obs.shape[-2:]) != (n_agents, obs_dim):
         raise ValueError(
             f"Group {group!r}: expected observations of shape [*B, {n_agents}, {obs_dim}], "
-            f"got {tuple(obs.shape)}."
+            f"got {tuple(obs.shape)}"
         )
     if not obs.is_floating_point():
-        raise ValueError(f"Group {group!r}: observations must be floating point, got {obs.dtype}.")
+        raise ValueError(f"Group {group!r}: observations must be floating point, got {obs.dtype}")
 
 
 def _check_mask(mask: torch.Tensor, obs: torch.Tensor, group: str) -> torch.Tensor:
@@ -72,7 +72,7 @@ def _check_mask(mask: torch.Tensor, obs: torch.Tensor, group: str) -> torch.Tens
     if mask.shape != obs.shape[:-1]:
         raise ValueError(
             f"Group {group!r}: expected a mask of shape [*B, n_agents] = {tuple(obs.shape[:-1])}, "
-            f"got {tuple(mask.shape)}."
+            f"got {tuple(mask.shape)}"
         )
     return mask.to(torch.bool)
 
@@ -187,7 +187,7 @@ class _AttentionCriticNet(nn.Module):
         per_group = 2
         expected = sum(per_group + int(m) for m in self.has_mask)
         if len(inputs) != expected:
-            raise ValueError(f"Expected {expected} input tensors, got {len(inputs)}.")
+            raise ValueError(f"Expected {expected} input tensors, got {len(inputs)}")
         observations, actions, masks = [], [], []
         it = iter(inputs)
         for has_mask in self.has_mask:
@@ -224,7 +224,7 @@ class _AttentionCriticNet(nn.Module):
         if not (len(observations) == len(actions) == len(masks) == len(self.specs)):
             raise ValueError(
                 f"Expected one observation, action and mask entry for each of the "
-                f"{len(self.specs)} groups {self.group_names}."
+                f"{len(self.specs)} groups {self.group_names}"
             )
         batch_shape = None
         enc_e, enc_s, presence = [], [], []
@@ -237,7 +237,7 @@ class _AttentionCriticNet(nn.Module):
             elif obs.shape[:-2] != batch_shape:
                 raise ValueError(
                     f"Group {name!r}: batch shape {tuple(obs.shape[:-2])} differs from the "
-                    f"first group's {tuple(batch_shape)}."
+                    f"first group's {tuple(batch_shape)}"
                 )
             one_hot = action_one_hot(action, obs, name, spec.n_actions)
             # Agent-major [n, M, d] so that every per-agent layer is one bmm over agents.
@@ -442,17 +442,17 @@ class SparseAttentionCritic(TensorDictModule):
         device: torch.device | str | None = None,
     ) -> None:
         if not isinstance(group_specs, Mapping) or not group_specs:
-            raise ValueError("group_specs must be a non-empty mapping of group name -> spec.")
+            raise ValueError("group_specs must be a non-empty mapping of group name -> spec")
         resolved = {}
         for name, spec in group_specs.items():
             if not isinstance(spec, AttentionCriticGroupSpec):
                 raise TypeError(
-                    f"group_specs[{name!r}] must be an AttentionCriticGroupSpec, got {type(spec)}."
+                    f"group_specs[{name!r}] must be an AttentionCriticGroupSpec, got {type(spec)}"
                 )
             resolved[name] = spec.resolve(name)
         if hidden_dim < 1 or n_heads < 1 or hidden_dim % n_heads:
             raise ValueError(
-                f"hidden_dim ({hidden_dim}) must be a positive multiple of n_heads ({n_heads})."
+                f"hidden_dim ({hidden_dim}) must be a positive multiple of n_heads ({n_heads})"
             )
         norm_fn = _resolve_normalizer(normalizer, gamma, normalizer_kwargs)
         shared = per_group_flags(share_params, list(resolved), "share_params")

@@ -43,7 +43,7 @@ def per_group_flags(
         unknown = sorted(set(value) - set(group_names))
         if unknown:
             raise ValueError(
-                f"{what} names unknown group(s) {unknown}; the groups are {list(group_names)}."
+                f"{what} names unknown group(s) {unknown}; the groups are {list(group_names)}"
             )
         return [bool(value.get(g, False)) for g in group_names]
     return [bool(value)] * len(group_names)
@@ -258,7 +258,7 @@ def action_one_hot(
         if action.is_floating_point() or action.dtype == torch.bool:
             raise ValueError(
                 f"Group {group!r}: categorical actions of shape {tuple(action.shape)} must be "
-                f"integer indices, got {action.dtype}."
+                f"integer indices, got {action.dtype}"
             )
         # Compared against arange rather than F.one_hot, which reads the values (not vmap-safe).
         classes = torch.arange(n_actions, device=action.device)
@@ -268,5 +268,5 @@ def action_one_hot(
     raise ValueError(
         f"Group {group!r}: expected actions as categorical indices [*B, n_agents] = "
         f"{tuple(batch_agents)} or one-hot [*B, n_agents, n_actions] = "
-        f"{(*batch_agents, n_actions)}, got {tuple(action.shape)}."
+        f"{(*batch_agents, n_actions)}, got {tuple(action.shape)}"
     )

@@ -52,7 +52,7 @@ def _per_agent(x: Tensor, batch_shape: torch.Size, n: int, what: str, group: str
         return x.reshape(*lead, 1).expand(*lead, n)
     raise ValueError(
         f"Group {group!r}: expected {what} of shape [*B, {n}, 1], [*B, {n}], [*B, 1] or [*B] "
-        f"with B = {lead}, got {shape}."
+        f"with B = {lead}, got {shape}"
     )
 
 
@@ -65,12 +65,12 @@ def _chosen(values: Tensor, action: Tensor, group: str) -> Tensor:
     if action.shape == values.shape[:-1]:
         if action.is_floating_point():
             raise ValueError(
-                f"Group {group!r}: categorical actions must be integers, got {action.dtype}."
+                f"Group {group!r}: categorical actions must be integers, got {action.dtype}"
             )
         return values.gather(-1, action.long().unsqueeze(-1)).squeeze(-1)
     raise ValueError(
         f"Group {group!r}: actions of shape {tuple(action.shape)} match neither indices "
-        f"{tuple(values.shape[:-1])} nor one-hot {tuple(values.shape)}."
+        f"{tuple(values.shape[:-1])} nor one-hot {tuple(values.shape)}"
     )
 
 
@@ -298,20 +298,20 @@ class MAACLoss(LossModule):
             ("policy_logit_reg", policy_logit_reg),
         ):
             if isinstance(value, bool) or not isinstance(value, (int, float)):
-                raise ValueError(f"{name} must be a number, got {value!r}.")
+                raise ValueError(f"{name} must be a number, got {value!r}")
             if not (math.isfinite(value) and value >= 0):
-                raise ValueError(f"{name} must be finite and >= 0, got {value}.")
+                raise ValueError(f"{name} must be finite and >= 0, got {value}")
         if diagnostic_samples is not None and (
             isinstance(diagnostic_samples, bool)
             or not isinstance(diagnostic_samples, int)
             or diagnostic_samples < 1
         ):
             raise ValueError(
-                f"diagnostic_samples must be a positive int or None, got {diagnostic_samples!r}."
+                f"diagnostic_samples must be a positive int or None, got {diagnostic_samples!r}"
             )
         if not isinstance(actor_network, TensorDictModuleBase):
             raise ValueError(
-                f"actor_network must be a TensorDictModuleBase, got {type(actor_network).__name__}."
+                f"actor_network must be a TensorDictModuleBase, got {type(actor_network).__name__}"
             )
         specs = getattr(critic_network, "group_specs", None)
         if (
@@ -321,12 +321,12 @@ class MAACLoss(LossModule):
         ):
             raise ValueError(
                 "critic_network must be a SparseAttentionCritic (a TensorDictModule with "
-                f"`group_specs`), got {type(critic_network).__name__}."
+                f"`group_specs`), got {type(critic_network).__name__}"
             )
         if attention_reg > 0 and not getattr(critic_network, "return_attention", False):
             raise ValueError(
                 "attention_reg > 0 needs the critic's attention regularizer: build the critic "
-                "with return_attention=True (or pass attention_reg=0)."
+                "with return_attention=True (or pass attention_reg=0)"
             )
         actor_groups = getattr(actor_network, "group_names", None)
         if actor_groups is not None:
@@ -335,7 +335,7 @@ class MAACLoss(LossModule):
             if unknown or missing:
                 raise ValueError(
                     f"The actor's groups {list(actor_groups)} differ from the critic's "
-                    f"{list(specs)} (unknown group(s): {unknown}, missing: {missing})."
+                    f"{list(specs)} (unknown group(s): {unknown}, missing: {missing})"
                 )
         self._in_keys = None
         super().__init__()
@@ -381,11 +381,11 @@ class MAACLoss(LossModule):
     def group_key(self, name: str, group: str) -> NestedKey:
         """The key ``name`` (a field of ``_AcceptedKeys``) resolved for ``group``."""
         if group not in self._group_specs:
-            raise ValueError(f"Unknown group {group!r}; the groups are {self.group_names}.")
+            raise ValueError(f"Unknown group {group!r}; the groups are {self.group_names}")
         if name not in self._AcceptedKeys.__dataclass_fields__:
             raise ValueError(
                 f"Unknown key name {name!r}; expected one of "
-                f"{list(self._AcceptedKeys.__dataclass_fields__)}."
+                f"{list(self._AcceptedKeys.__dataclass_fields__)}"
             )
         return _format_key(getattr(self.tensor_keys, name), group)
 
@@ -412,7 +412,7 @@ class MAACLoss(LossModule):
                 raise ValueError(
                     f"The actor does not write the logits of group {g!r} under {logits_key!r} "
                     f"(it writes {sorted(map(str, actor_out))}); set the template with "
-                    "loss.set_keys(logits=...)."
+                    "loss.set_keys(logits=...)"
                 )
         state_keys = [unravel_key(k) for k in self.actor_network.in_keys]
         state_keys += self._critic_inputs(with_actions=False)
@@ -446,7 +446,7 @@ class MAACLoss(LossModule):
         if missing:
             raise ValueError(
                 f"MAACLoss: the input lacks {missing}. The groups are {self.group_names}; keys "
-                "come from the critic's group specs and the loss's templates (set_keys)."
+                "come from the critic's group specs and the loss's templates (set_keys)"
             )
 
     # Networks ------------------------------------------------------------------------

@@ -116,30 +116,30 @@ class RewardStandardization(Transform):
         eps: float = 1e-8,
     ) -> None:
         if not isinstance(capacity, int) or isinstance(capacity, bool) or capacity < 1:
-            raise ValueError(f"capacity must be a positive int, got {capacity!r}.")
+            raise ValueError(f"capacity must be a positive int, got {capacity!r}")
         if (groups is None) == (reward_keys is None):
-            raise ValueError("Pass exactly one of `groups` and `reward_keys`.")
+            raise ValueError("Pass exactly one of `groups` and `reward_keys`")
         if groups is not None:
             if isinstance(groups, str):
                 raise ValueError(
-                    f"groups must be a sequence of group names, got the string {groups!r}."
+                    f"groups must be a sequence of group names, got the string {groups!r}"
                 )
             reward_keys = _group_reward_keys(groups, "reward")
         reward_keys = [unravel_key(key) for key in reward_keys]
         if not reward_keys:
-            raise ValueError("At least one reward key is needed.")
+            raise ValueError("At least one reward key is needed")
         if len(set(reward_keys)) != len(reward_keys):
-            raise ValueError(f"Duplicate reward keys: {reward_keys}.")
+            raise ValueError(f"Duplicate reward keys: {reward_keys}")
         if out_keys is None:
             out_keys = list(reward_keys)
         out_keys = [unravel_key(key) for key in out_keys]
         if len(out_keys) != len(reward_keys):
             raise ValueError(
                 f"out_keys must have one key per reward key, got {len(out_keys)} for "
-                f"{len(reward_keys)}."
+                f"{len(reward_keys)}"
             )
         if not eps >= 0:
-            raise ValueError(f"eps must be >= 0, got {eps}.")
+            raise ValueError(f"eps must be >= 0, got {eps}")
         super().__init__(in_keys=reward_keys, out_keys=out_keys, in_keys_inv=[], out_keys_inv=[])
         self.capacity = capacity
         self.eps = float(eps)
@@ -172,7 +172,7 @@ class RewardStandardization(Transform):
         if int(self._filled) == 0:
             raise RuntimeError(
                 "RewardStandardization has seen no data: extend the buffer through this "
-                "transform before sampling."
+                "transform before sampling"
             )
 
     def _count(self, i: int) -> int:
@@ -211,7 +211,7 @@ class RewardStandardization(Transform):
             return self.reward_keys.index(key)
         except ValueError:
             raise ValueError(
-                f"Unknown reward key {key!r}; known keys: {self.reward_keys}."
+                f"Unknown reward key {key!r}; known keys: {self.reward_keys}"
             ) from None
 
     def clear(self) -> None:
@@ -235,7 +235,7 @@ class RewardStandardization(Transform):
         if n_new > self.capacity:
             raise ValueError(
                 f"A single write of {n_new} elements exceeds the capacity {self.capacity}: "
-                "the storage would receive duplicate indices and its contents are undefined."
+                "the storage would receive duplicate indices and its contents are undefined"
             )
         values = []
         for key in self.reward_keys:
@@ -243,7 +243,7 @@ class RewardStandardization(Transform):
             if value is None:
                 raise KeyError(
                     f"RewardStandardization: reward key {key!r} not found in the data written "
-                    f"to the buffer (keys: {list(data.keys(True, True))})."
+                    f"to the buffer (keys: {list(data.keys(True, True))})"
                 )
             values.append(value)
         cursor = int(self._cursor)
@@ -278,7 +278,7 @@ class RewardStandardization(Transform):
         elif value.shape[1:] != ring.shape[1:]:
             raise ValueError(
                 f"Reward {self.reward_keys[i]!r} has per-element shape {tuple(value.shape[1:])}, "
-                f"but earlier writes had {tuple(ring.shape[1:])}."
+                f"but earlier writes had {tuple(ring.shape[1:])}"
             )
         value = value.to(device=ring.device, dtype=torch.float64)
         index = index.to(ring.device)
@@ -333,7 +333,7 @@ class RewardStandardization(Transform):
         for i, (in_key, out_key) in enumerate(zip(self.in_keys, self.out_keys)):
             reward = tensordict.get(in_key, None)
             if reward is None:
-                raise KeyError(f"RewardStandardization: {in_key!r} not found in the sampled data.")
+                raise KeyError(f"RewardStandardization: {in_key!r} not found in the sampled data")
             mean, std = self.stats(in_key)
             std = std.clamp_min(self.eps) if self.eps > 0 else std
             out = (reward.to(mean.device, torch.float64) - mean) / std
@@ -343,7 +343,7 @@ class RewardStandardization(Transform):
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
         raise RuntimeError(
             "RewardStandardization is a replay-buffer transform: append it to a replay buffer, "
-            "not to an environment."
+            "not to an environment"
         )
 
     # Checkpointing -------------------------------------------------------------------
@@ -410,15 +410,15 @@ def make_standardized_replay_buffer(
     """
     for name in ("writer", "sampler", "transform", "transform_factory"):
         if name in kwargs:
-            raise ValueError(f"make_standardized_replay_buffer sets `{name}` itself.")
+            raise ValueError(f"make_standardized_replay_buffer sets `{name}` itself")
     if storage is None:
         storage = LazyTensorStorage(capacity)
     if getattr(storage, "ndim", 1) != 1:
-        raise ValueError("Reward standardization needs a one-dimensional storage (ndim=1).")
+        raise ValueError("Reward standardization needs a one-dimensional storage (ndim=1)")
     if storage.max_size != capacity:
         raise ValueError(
             f"The storage holds {storage.max_size} elements but capacity={capacity}: the "
-            "standardization would evict different transitions than the storage."
+            "standardization would evict different transitions than the storage"
         )
     transform = RewardStandardization(capacity, groups=groups, reward_keys=reward_keys, eps=eps)
     return TensorDictReplayBuffer(

@@ -168,6 +168,7 @@ class RunLogger:
     def _append_csv(self, row: Mapping[str, Any]) -> None:
         path = self.csv_path
         if self._columns is None:
+            os.makedirs(self.out_dir, exist_ok=True)
             self._columns = self._read_columns(path) or list(row)
         new = [k for k in row if k not in self._columns]
         if new:

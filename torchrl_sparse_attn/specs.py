@@ -34,7 +34,7 @@ class _GroupSpec:
         """
         for field in ("n_agents", "obs_dim", "n_actions"):
             if int(getattr(self, field)) < 1:
-                raise ValueError(f"group_specs[{group!r}].{field} must be >= 1.")
+                raise ValueError(f"group_specs[{group!r}].{field} must be >= 1")
         filled = {
             k: (group, leaf) for k, leaf in self._DEFAULT_KEYS.items() if getattr(self, k) is None
         }
@@ -152,7 +152,7 @@ def _n_actions_from_spec(spec, group: str) -> int:
         return int(spec.space.n)
     raise ValueError(
         f"Group {group!r}: the action spec must be Categorical or OneHot (discrete actions), "
-        f"got {type(spec).__name__}."
+        f"got {type(spec).__name__}"
     )
 
 
@@ -193,22 +193,22 @@ def group_specs_from_env(
         groups = list(group_map)
     unknown = [g for g in groups if g not in group_map]
     if unknown:
-        raise ValueError(f"Unknown group(s) {unknown}; the env's groups are {list(group_map)}.")
+        raise ValueError(f"Unknown group(s) {unknown}; the env's groups are {list(group_map)}")
     obs_specs = env.full_observation_spec_unbatched
     action_specs = env.full_action_spec_unbatched
     specs = {}
     for g in groups:
         n_agents = len(group_map[g])
         if (g, obs_key) not in obs_specs.keys(include_nested=True):
-            raise ValueError(f"Group {g!r}: the env has no observation entry {(g, obs_key)}.")
+            raise ValueError(f"Group {g!r}: the env has no observation entry {(g, obs_key)}")
         obs_spec = obs_specs[g, obs_key]
         if len(obs_spec.shape) != 2 or obs_spec.shape[0] != n_agents:
             raise ValueError(
                 f"Group {g!r}: expected a flat observation spec [n_agents={n_agents}, obs_dim], "
-                f"got {tuple(obs_spec.shape)}."
+                f"got {tuple(obs_spec.shape)}"
             )
         if (g, action_key) not in action_specs.keys(include_nested=True):
-            raise ValueError(f"Group {g!r}: the env has no action entry {(g, action_key)}.")
+            raise ValueError(f"Group {g!r}: the env has no action entry {(g, action_key)}")
         n_actions = _n_actions_from_spec(action_specs[g, action_key], g)
         has_mask = mask_key is not None and (g, mask_key) in obs_specs.keys(include_nested=True)
         specs[g] = AttentionCriticGroupSpec(

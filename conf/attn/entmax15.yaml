@@ -5,5 +5,3 @@ defaults:
 
 # Attention normalizer.
 normalizer: entmax15
-# Unused by entmax15.
-gamma: 1.0

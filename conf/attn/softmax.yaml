@@ -5,5 +5,3 @@ defaults:
 
 # Attention normalizer.
 normalizer: softmax
-# Unused by softmax (kept so sweeps over gamma compose for every normalizer).
-gamma: 1.0

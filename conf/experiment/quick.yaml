@@ -15,10 +15,6 @@ experiment:
   checkpoint_every_updates: 600
   # Save attention weights every this many episodes.
   attention_every_episodes: 300
-  # Buffer samples whose attention weights are saved.
-  attention_samples: 256
-  # Keep the replay buffer in checkpoints (exact resume).
-  checkpoint_buffer: true
 env:
   # Same dynamics as the pettingzoo backend (tested), ~50x faster collection.
   backend: vectorized

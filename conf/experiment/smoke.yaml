@@ -16,8 +16,6 @@ experiment:
   attention_every_episodes: 8
   # Buffer samples whose attention weights are saved.
   attention_samples: 8
-  # Keep the replay buffer in checkpoints (exact resume).
-  checkpoint_buffer: true
 env:
   # Four worlds of ten steps keep a smoke run to seconds.
   num_envs: 4

@@ -1,0 +1,263 @@
+"""The config's defaults have one source, and the extension points work through the config.
+
+- Every library default that a config key also sets equals the schema's default (so a value
+  changed in one place and not the other fails here), and the YAML presets restate none.
+- CONTRIBUTING.md's "add a normalizer" and "add a logger" steps, followed as written from a
+  plugin module outside the package, train ``experiment=smoke`` through the config.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import importlib.util
+import inspect
+import os
+import sys
+import textwrap
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
+
+from torchrl_sparse_attn import MAACActor, MAACLoss, SparseAttentionCritic
+from torchrl_sparse_attn.config import (
+    AlgoConfig,
+    AttentionConfig,
+    ConfigError,
+    EnvConfig,
+    ExperimentConfig,
+    TrainConfig,
+    register_configs,
+    validate_config,
+)
+from torchrl_sparse_attn.normalizers import normalizer_names, unregister_normalizer
+from torchrl_sparse_attn.run_logger import LOGGERS
+from torchrl_sparse_attn.schedule import MAACSchedule
+from torchrl_sparse_attn.trainer import MAACTrainer
+from torchrl_sparse_attn.updater import MAACOptimConfig
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+CONF = os.path.join(ROOT, "conf")
+
+
+def _defaults(fn) -> dict:
+    return {
+        k: p.default
+        for k, p in inspect.signature(fn).parameters.items()
+        if p.default is not inspect.Parameter.empty
+    }
+
+
+def _compose(overrides):
+    register_configs()
+    with initialize_config_dir(CONF, version_base="1.3"):
+        return compose("config", overrides=overrides)
+
+
+def test_library_defaults_equal_the_schema_defaults():
+    algo, attn, exp = AlgoConfig(), AttentionConfig(), ExperimentConfig()
+    optim = MAACOptimConfig()
+    for f in dataclasses.fields(MAACOptimConfig):
+        assert getattr(optim, f.name) == getattr(algo, f.name), f.name
+    sched = _defaults(MAACSchedule)
+    for key in ("steps_per_update", "num_updates", "batch_size"):
+        assert sched[key] == getattr(algo, key), key
+    critic = _defaults(SparseAttentionCritic.__init__)
+    assert critic["hidden_dim"] == algo.critic_hidden_dim
+    assert critic["n_heads"] == algo.attention_heads
+    assert critic["input_norm"] == algo.input_norm
+    assert critic["share_params"] == algo.share_critic_params
+    assert critic["normalizer"] == attn.normalizer and critic["gamma"] == attn.gamma
+    actor = _defaults(MAACActor.__init__)
+    assert actor["hidden_dim"] == algo.policy_hidden_dim
+    assert actor["input_norm"] == algo.input_norm
+    assert actor["share_params"] == algo.share_policy_params
+    loss = _defaults(MAACLoss.__init__)
+    for key in ("alpha", "attention_reg", "policy_logit_reg"):
+        assert loss[key] == getattr(algo, key), key
+    trainer = _defaults(MAACTrainer.__init__)
+    assert trainer["buffer_size"] == algo.buffer_size
+    assert trainer["standardize_rewards"] == algo.standardize_rewards
+    for f in dataclasses.fields(ExperimentConfig):
+        if f.name in trainer:
+            assert trainer[f.name] == getattr(exp, f.name), f.name
+    assert {"eval_every_episodes", "checkpoint_every_updates"} <= set(trainer)
+
+
+_GROUP_SCHEMAS = {
+    "env": EnvConfig,
+    "attn": AttentionConfig,
+    "algo": AlgoConfig,
+    "experiment": ExperimentConfig,
+}
+
+
+def _schema_default(key: str):
+    group, _, rest = key.partition(".")
+    if group in _GROUP_SCHEMAS:
+        node, key = OmegaConf.structured(_GROUP_SCHEMAS[group]), rest
+    else:
+        node = OmegaConf.structured(TrainConfig)
+    return OmegaConf.select(node, key, throw_on_missing=False)
+
+
+@pytest.mark.parametrize("group", ["algo", "attn", "experiment"])
+def test_presets_restate_no_schema_default(group):
+    """A preset lists what it changes; the values themselves live in the schema only."""
+    folder = os.path.join(CONF, group)
+    for name in sorted(os.listdir(folder)):
+        data = OmegaConf.to_container(OmegaConf.load(os.path.join(folder, name)))
+        data.pop("defaults", None)
+        scope = "" if "@package _global_" in open(os.path.join(folder, name)).read() else group
+        flat = {}
+
+        def walk(d, prefix):
+            for k, v in d.items():
+                key = f"{prefix}.{k}" if prefix else k
+                if isinstance(v, dict) and v:
+                    walk(v, key)
+                elif not isinstance(v, dict):
+                    flat[key] = v
+
+        walk(data, scope)
+        for key, value in flat.items():
+            if key == "attn.normalizer":  # what names the preset
+                continue
+            default = _schema_default(key)
+            if default is None or isinstance(default, str) and default == "???":
+                continue
+            assert value != default, f"conf/{group}/{name}: {key}={value!r} is the schema default"
+
+
+def test_paper_preset_is_the_schema():
+    cfg = _compose(["experiment=paper"])
+    assert OmegaConf.to_container(cfg.algo) == dataclasses.asdict(AlgoConfig())
+    assert OmegaConf.to_container(cfg.experiment) == dataclasses.asdict(ExperimentConfig())
+
+
+def test_every_builtin_normalizer_has_a_preset():
+    presets = {os.path.splitext(n)[0] for n in os.listdir(os.path.join(CONF, "attn"))}
+    assert set(normalizer_names()) <= presets
+    for name in presets:
+        assert OmegaConf.load(os.path.join(CONF, "attn", f"{name}.yaml")).normalizer == name
+
+
+@pytest.mark.parametrize(
+    "overrides,needle",
+    [
+        (["attn.normalizer=gauss"], "attn.normalizer='gauss'"),
+        (["attn=softmax", "+attn.options.gamma=0.5"], "does not take"),
+        (["attn=sparsemax", "+attn.options.gamma=-1"], "gamma"),
+        (["loggers=[csv,nope]"], "nope"),
+        (["env.name=atlantis"], "env.name='atlantis'"),
+        (["plugins=[no_such_module_xyz]"], "no_such_module_xyz"),
+    ],
+)
+def test_registry_backed_keys_are_validated(overrides, needle):
+    from envs import ENV_NAMES
+    from torchrl_sparse_attn.config import import_plugins
+
+    cfg = _compose(overrides)
+    with pytest.raises(ConfigError, match=None) as err:
+        import_plugins(cfg)
+        validate_config(cfg, env_names=ENV_NAMES)
+    assert needle in str(err.value)
+
+
+PLUGIN = '''
+"""A toy normalizer and a toy logger, registered the way CONTRIBUTING.md says."""
+import torch
+
+from torchrl_sparse_attn.normalizers import masked_softmax, register_normalizer
+from torchrl_sparse_attn.run_logger import register_logger
+
+SEEN = []
+
+
+def tempered_softmax(z, dim=-1, mask=None, temperature=1.0):
+    return masked_softmax(z / temperature, dim=dim, mask=mask)
+
+
+def _check(params):
+    t = float(params["temperature"])
+    if not t > 0:
+        raise ValueError(f"temperature must be > 0, got {t}")
+    return {"temperature": t}
+
+
+register_normalizer(
+    "test_tempered", tempered_softmax, params={"temperature": 1.0}, check=_check,
+    description="softmax(z / temperature)", overwrite=True,
+)
+
+
+class ListLogger:
+    def __init__(self, log_dir):
+        self.log_dir = log_dir
+
+    def log_scalar(self, name, value, step=None):
+        SEEN.append((name, value, step))
+
+
+register_logger("test_list", ListLogger, overwrite=True)
+'''
+
+
+@pytest.fixture
+def plugin(tmp_path, monkeypatch):
+    path = tmp_path / "plugin_dir"
+    path.mkdir()
+    (path / "toy_plugin_for_tests.py").write_text(textwrap.dedent(PLUGIN))
+    monkeypatch.syspath_prepend(str(path))
+    yield "toy_plugin_for_tests"
+    sys.modules.pop("toy_plugin_for_tests", None)
+    if "test_tempered" in normalizer_names():
+        unregister_normalizer("test_tempered")
+    LOGGERS.pop("test_list", None)
+
+
+def _train_module():
+    spec = importlib.util.spec_from_file_location("train_script", os.path.join(ROOT, "train.py"))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_a_plugin_normalizer_and_logger_train_through_the_config(plugin, tmp_path):
+    cfg = _compose(
+        [
+            "experiment=smoke",
+            "env.backend=vectorized",
+            "progress=false",
+            f"plugins=[{plugin}]",
+            "attn.normalizer=test_tempered",
+            "+attn.options.temperature=0.5",
+            "loggers=[test_list]",
+        ]
+    )
+    out = str(tmp_path / "run")
+    trainer = _train_module().run(cfg, out)
+    norm = trainer.critic.module.normalizer
+    assert norm.name == "test_tempered" and norm.params == {"temperature": 0.5}
+    z = torch.tensor([[1.0, 0.0, -1.0]])
+    assert torch.allclose(norm(z), torch.softmax(z / 0.5, -1))
+    with open(os.path.join(out, "metrics.csv")) as f:
+        rows = list(csv.DictReader(f))
+    assert int(rows[-1]["episodes"]) == 16 and int(rows[-1]["updates"]) > 0
+    # every attention row is a distribution over the other agents
+    assert float(rows[-1]["attn_support/rover"]) == pytest.approx(7.0)
+    seen = sys.modules[plugin].SEEN
+    assert ("episodes", 16, int(rows[-1]["frames"])) in seen
+
+
+def test_plugin_options_are_checked_by_the_plugin(plugin):
+    from torchrl_sparse_attn.config import import_plugins
+
+    cfg = _compose(
+        [f"plugins=[{plugin}]", "attn.normalizer=test_tempered", "+attn.options.temperature=-2"]
+    )
+    import_plugins(cfg)
+    with pytest.raises(ConfigError, match="temperature must be > 0"):
+        validate_config(cfg)
