@@ -133,6 +133,7 @@ def run(cfg: DictConfig, out_dir: str):
         env_rng_state=env_rng_state,
         set_env_rng_state=set_env_rng_state,
         progress=cfg.progress and sys.stderr.isatty(),
+        precision=cfg.precision,
     )
     if cfg.resume:
         trainer.resume(cfg.resume)

@@ -16,6 +16,7 @@ from hydra import compose, initialize_config_dir
 
 from torchrl_sparse_attn.checkpoint import CheckpointError, load_checkpoint
 from torchrl_sparse_attn.config import register_configs
+from torchrl_sparse_attn.hardware import bf16_matmul_native
 from torchrl_sparse_attn.trainer import MAACSchedule
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -228,14 +229,27 @@ def _final_params(run_dir):
     return torch.load(os.path.join(run_dir, "final_model.pt"), weights_only=False)
 
 
-def test_kill_and_resume_is_exact(tmp_path):
+@pytest.mark.parametrize(
+    "precision",
+    [
+        "fp32",
+        pytest.param(
+            "bf16",
+            marks=pytest.mark.skipif(
+                not bf16_matmul_native("cpu"), reason="bf16 matmul is not native on this CPU"
+            ),
+        ),
+    ],
+)
+def test_kill_and_resume_is_exact(tmp_path, precision):
+    args = [*RESUME_ARGS, f"precision={precision}"]
     full = tmp_path / "full"
-    proc = _run_cli([*RESUME_ARGS, f"hydra.run.dir={full}"])
+    proc = _run_cli([*args, f"hydra.run.dir={full}"])
     assert proc.returncode == 0, proc.stderr[-3000:]
 
     killed = tmp_path / "killed"
     p = subprocess.Popen(
-        [sys.executable, TRAIN, *RESUME_ARGS, f"hydra.run.dir={killed}"],
+        [sys.executable, TRAIN, *args, f"hydra.run.dir={killed}"],
         cwd=ROOT,
         env=ENV,
         stdout=subprocess.DEVNULL,
@@ -254,9 +268,7 @@ def test_kill_and_resume_is_exact(tmp_path):
     p.wait()
     assert not (killed / "final_model.pt").exists()
 
-    proc = _run_cli(
-        [*RESUME_ARGS, f"resume={killed}", f"hydra.run.dir={tmp_path / 'resume_hydra'}"]
-    )
+    proc = _run_cli([*args, f"resume={killed}", f"hydra.run.dir={tmp_path / 'resume_hydra'}"])
     assert proc.returncode == 0, proc.stderr[-3000:]
     a, b = _final_params(full), _final_params(killed)
     for part in ("actor", "critic"):

@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import copy
+import math
 
 import pytest
 import torch
 
 from envs.torchrl import make_torchrl_env
 from torchrl_sparse_attn import MAACLoss, SparseAttentionCritic, make_maac_actor
+from torchrl_sparse_attn.hardware import bf16_matmul_native
 from torchrl_sparse_attn.replay import make_standardized_replay_buffer
 from torchrl_sparse_attn.testing import clip_each_agent_separately_
 from torchrl_sparse_attn.updater import MAACOptimConfig, MAACUpdater, clip_grad_norm_per_agent
@@ -191,3 +193,47 @@ def test_state_dict_round_trip_continues_identically():
     torch.manual_seed(11)
     b = twin.update(batch)
     assert a == b
+
+
+needs_bf16 = pytest.mark.skipif(
+    not bf16_matmul_native("cpu"), reason="bf16 matmul is not native on this CPU"
+)
+
+
+@needs_bf16
+def test_bf16_update_keeps_float32_master_weights_and_tracks_fp32():
+    updater, actor, critic, batch = _setup()
+    twin, twin_actor, twin_critic, _ = _setup()
+    twin.precision = "bf16"
+    captured = _capture_step(twin.critic_optim, twin_critic)
+    torch.manual_seed(3)
+    ref = updater.update(batch)
+    torch.manual_seed(3)
+    out = twin.update(batch)
+    for name in ("loss_qvalue", "loss_actor", "critic_grad_norm"):
+        assert math.isfinite(out[name])
+    # bf16 forward passes, float32 everything that accumulates
+    assert all(p.dtype == torch.float32 for p in twin_critic.parameters())
+    assert all(p.dtype == torch.float32 for p in twin_actor.parameters())
+    assert all(g.dtype == torch.float32 for g in captured.values())
+    for state in twin.critic_optim.state.values():
+        assert state["exp_avg"].dtype == torch.float32
+    # the same update, up to bf16 rounding of the hidden activations
+    assert out["loss_qvalue"] == pytest.approx(ref["loss_qvalue"], rel=0.05)
+    assert out["critic_grad_norm"] == pytest.approx(ref["critic_grad_norm"], rel=0.1)
+    # Q-values (and so the losses' inputs) come out of the critic in float32 under autocast
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        values = twin_critic(batch.select(*twin_critic.in_keys).clone(False))
+    assert values["rover", "action_value"].dtype == torch.float32
+    assert values["rover", "attention_reg"].dtype == torch.float32
+
+
+def test_bf16_is_refused_where_it_is_not_native(monkeypatch):
+    from torchrl_sparse_attn import hardware
+
+    loss = _setup()[0].loss
+    monkeypatch.setattr(hardware, "cpu_flags", lambda: frozenset({"avx2"}))
+    with pytest.raises(ValueError, match="bf16 matmul is not native"):
+        MAACUpdater(loss, precision="bf16")
+    with pytest.raises(ValueError, match="precision='fp16' is invalid"):
+        MAACUpdater(loss, precision="fp16")

@@ -68,7 +68,9 @@ class _MAACPolicyNet(nn.Module):
             n_agents, obs_dim + id_dim, hidden_dim, shared=shared, device=device
         )
         self.fc2 = StackedLinear(n_agents, hidden_dim, hidden_dim, shared=shared, device=device)
-        self.fc3 = StackedLinear(n_agents, hidden_dim, n_actions, shared=shared, device=device)
+        self.fc3 = StackedLinear(
+            n_agents, hidden_dim, n_actions, shared=shared, float32_output=True, device=device
+        )
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         n, d = self.n_agents, self.obs_dim
@@ -80,8 +82,9 @@ class _MAACPolicyNet(nn.Module):
         x = self.norm(obs.reshape(-1, n, d).transpose(0, 1))  # agent-major [n, M, d]
         if self.shared:
             x = append_agent_id(x)
-        x = F.leaky_relu(self.fc1(x), self.negative_slope)
-        x = F.leaky_relu(self.fc2(x), self.negative_slope)
+        # In place: a matmul's backward does not need its output, only the activation does.
+        x = F.leaky_relu_(self.fc1(x), self.negative_slope)
+        x = F.leaky_relu_(self.fc2(x), self.negative_slope)
         logits = self.fc3(x)
         return logits.transpose(0, 1).reshape(*lead, n, self.n_actions)
 

@@ -27,6 +27,7 @@ from typing import Any, Dict, List, Optional
 
 from omegaconf import MISSING, DictConfig, OmegaConf
 
+from .hardware import PRECISIONS, check_precision
 from .normalizers import make_normalizer, normalizer_names, normalizer_spec
 from .run_logger import logger_names
 
@@ -179,6 +180,9 @@ class TrainConfig:
     loggers: List[str] = field(default_factory=lambda: ["csv"])
     # Show a progress bar.
     progress: bool = True
+    # Precision of the updates: fp32, or bf16 (autocast, float32 master weights and losses;
+    # only where bf16 matmul is native: AMX / AVX512-BF16 CPUs, bf16 GPUs).
+    precision: str = "fp32"
     # Modules imported before anything is built, e.g. one that registers a normalizer or a
     # logger: plugins=[mypkg.my_normalizer].
     plugins: List[str] = field(default_factory=list)
@@ -323,6 +327,13 @@ def validate_config(cfg: DictConfig, *, env_names: Collection[str] | None = None
         raise ConfigError(
             f"device={device!r} is invalid: expected 'cpu', 'cuda', 'cuda:N' or 'mps'"
         )
+    # A CUDA device's bf16 support is checked where the device is opened (the updater).
+    try:
+        check_precision(cfg.precision, "cpu" if device.startswith("cuda") else device)
+    except ValueError as err:
+        if cfg.precision in PRECISIONS and device.startswith("cuda"):
+            return
+        raise ConfigError(str(err)) from err
 
 
 def _check_normalizer(cfg: DictConfig) -> None:

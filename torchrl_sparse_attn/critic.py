@@ -104,7 +104,9 @@ class _GroupCriticNet(nn.Module):
         self.s_norm = make_input_norm(input_norm, n, d, device=device, **norm_kwargs)
         self.s_encoder = StackedLinear(n, d + id_dim, hidden_dim, shared=shared, device=device)
         self.q_hidden = StackedLinear(n, 2 * hidden_dim, hidden_dim, shared=shared, device=device)
-        self.q_out = StackedLinear(n, hidden_dim, a, shared=shared, device=device)
+        self.q_out = StackedLinear(
+            n, hidden_dim, a, shared=shared, float32_output=True, device=device
+        )
 
     def _with_agent_id(self, x: torch.Tensor) -> torch.Tensor:
         return append_agent_id(x) if self.shared else x
@@ -119,12 +121,14 @@ class _GroupCriticNet(nn.Module):
         """Agent-major ``obs [n, M, d]``, ``action [n, M, A]`` -> ``(e, s)``, each ``[n, M, h]``."""
         sa = self._with_agent_id(self.sa_norm(torch.cat([obs, action], dim=-1), present))
         s = self._with_agent_id(self.s_norm(obs, present))
-        e = F.leaky_relu(self.sa_encoder(sa), slope)
-        s = F.leaky_relu(self.s_encoder(s), slope)
+        # In place: a matmul's backward does not need its output, only the activation does.
+        e = F.leaky_relu_(self.sa_encoder(sa), slope)
+        s = F.leaky_relu_(self.s_encoder(s), slope)
         return e, s
 
     def q_values(self, s: torch.Tensor, x: torch.Tensor, slope: float) -> torch.Tensor:
-        h = F.leaky_relu(self.q_hidden(torch.cat([s, x], dim=-1)), slope)
+        # q_hidden(s ‖ x) without materializing the concatenation
+        h = F.leaky_relu_(self.q_hidden(s, x), slope)
         return self.q_out(h)
 
 
@@ -263,7 +267,7 @@ class _AttentionCriticNet(nn.Module):
 
         q = heads(self.query(s_all))
         k = heads(self.key(e_all))
-        v = heads(F.leaky_relu(self.value(e_all), self.negative_slope))
+        v = heads(F.leaky_relu_(self.value(e_all), self.negative_slope))
         logits = q @ k.transpose(-1, -2)  # [M, H, N(query), N(key)], unscaled
 
         allowed = ~torch.eye(n_total, dtype=torch.bool, device=logits.device)
@@ -289,10 +293,12 @@ class _AttentionCriticNet(nn.Module):
         offsets = [0]
         for n in self.n_agents:
             offsets.append(offsets[-1] + n)
-        allowed_f = allowed.to(logits.dtype)
+        # float32 at least (under bf16 autocast the logits are bf16), like the Q-values
+        logits_f = logits if logits.dtype == torch.float64 else logits.float()
+        allowed_f = allowed.to(logits_f.dtype)
         n_valid = allowed_f.sum(-1).clamp_min(1.0)
         # MAAC's regularizer: per head, the mean squared raw logit over the attended agents.
-        reg_all = ((logits.square() * allowed_f).sum(-1) / n_valid).sum(1)  # [M, N]
+        reg_all = ((logits_f.square() * allowed_f).sum(-1) / n_valid).sum(1)  # [M, N]
         attn_all = weights.transpose(1, 2)  # [M, N(query), H, N(key)]
         # split rather than slicing: the backward of a slice zero-fills a full-size gradient
         # per group, split's backward is one cat.

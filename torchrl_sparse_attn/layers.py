@@ -56,15 +56,12 @@ def _uniform_(tensor: torch.Tensor, fan_in: int) -> None:
     nn.init.uniform_(tensor, -bound, bound)
 
 
-# Output widths up to which StackedLinear computes the transposed product (see its forward).
-_NARROW_OUT = 16
-
-
 class StackedLinear(nn.Module):
     """One affine layer per agent (or one shared by all), applied to agent-major inputs.
 
     Inputs are ``[n_agents, M, in_features]`` and outputs ``[n_agents, M, out_features]``; the
-    per-agent case is a single batched matmul over the agent dimension.
+    per-agent case is a single batched matmul over the agent dimension. ``float32_output=True``
+    computes the layer in float32 even under autocast (for output layers).
     """
 
     def __init__(
@@ -75,10 +72,12 @@ class StackedLinear(nn.Module):
         *,
         shared: bool,
         bias: bool = True,
+        float32_output: bool = False,
         device: torch.device | str | None = None,
     ) -> None:
         super().__init__()
         self.n_agents = n_agents
+        self.float32_output = float32_output
         self.in_features = in_features
         self.out_features = out_features
         self.shared = shared
@@ -95,27 +94,46 @@ class StackedLinear(nn.Module):
         if self.bias is not None:
             _uniform_(self.bias, self.in_features)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, *parts: torch.Tensor) -> torch.Tensor:
+        """``[n, M, in]`` -> ``[n, M, out]``; several inputs are taken as their concatenation.
+
+        ``layer(a, b)`` equals ``layer(torch.cat([a, b], -1))`` without the concatenation: each
+        part meets its block of rows of the weight, accumulated into one output in place.
+        """
+        if self.float32_output and parts and torch.is_autocast_enabled(parts[0].device.type):
+            # An output layer (Q-values, logits) stays in float32 under bf16 autocast: the
+            # losses compare Q to targets and take log-softmaxes, which bf16's 8 bits would blur.
+            with torch.autocast(parts[0].device.type, enabled=False):
+                return self.forward(*(p.float() for p in parts))
+        sizes = [p.shape[-1] for p in parts]
+        if not parts or sum(sizes) != self.in_features:
+            raise ValueError(
+                f"StackedLinear: inputs with {sizes} features (sum {sum(sizes)}), "
+                f"expected {self.in_features}"
+            )
+        weights = (self.weight,) if len(parts) == 1 else self.weight.split(sizes, dim=1)
         if self.shared:
             # One large GEMM over agents x batch beats a broadcast bmm.
-            n, m, _ = x.shape
-            flat = x.reshape(n * m, self.in_features)
-            if self.bias is None:
-                out = flat @ self.weight[0]
-            else:
-                out = torch.addmm(self.bias[0], flat, self.weight[0])
+            n, m, _ = parts[0].shape
+            out = None
+            for part, w in zip(parts, weights):
+                flat = part.reshape(n * m, part.shape[-1])
+                if out is not None:
+                    out.addmm_(flat, w[0])
+                elif self.bias is None:
+                    out = flat @ w[0]
+                else:
+                    out = torch.addmm(self.bias[0], flat, w[0])
             return out.reshape(n, m, self.out_features)
-        if self.out_features <= _NARROW_OUT:
-            # A narrow output (the Q head's |A| columns) as [M, in] x [in, out] runs an order of
-            # magnitude below peak on CPU, and so does its weight gradient x^T g; the transposed
-            # products W^T x^T and g^T x stream the long M dimension instead.
-            w_t, x_t = self.weight.transpose(1, 2), x.transpose(1, 2)
-            if self.bias is None:
-                return torch.bmm(w_t, x_t).transpose(1, 2)
-            return torch.baddbmm(self.bias.transpose(1, 2), w_t, x_t).transpose(1, 2)
-        if self.bias is None:
-            return torch.bmm(x, self.weight)
-        return torch.baddbmm(self.bias, x, self.weight)
+        out = None
+        for part, w in zip(parts, weights):
+            if out is not None:
+                out.baddbmm_(part.to(out.dtype), w.to(out.dtype))
+            elif self.bias is None:
+                out = torch.bmm(part, w)
+            else:
+                out = torch.baddbmm(self.bias, part, w)
+        return out
 
     def extra_repr(self) -> str:
         return (

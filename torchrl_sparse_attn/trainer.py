@@ -107,6 +107,9 @@ class MAACTrainer:
             were before the latest reset; with ``set_env_rng_state`` it makes resuming exact.
         set_env_rng_state (callable, optional): ``(env, state) -> None``, restores it.
         progress (bool): show a tqdm progress bar. Defaults to ``False``.
+        precision (str): the updates' precision, ``"fp32"`` or ``"bf16"`` (see
+            :class:`MAACUpdater`); collection and evaluation stay float32. Defaults to
+            ``"fp32"``.
     """
 
     def __init__(
@@ -137,6 +140,7 @@ class MAACTrainer:
         env_rng_state: Callable[[EnvBase], Any] | None = None,
         set_env_rng_state: Callable[[EnvBase, Any], None] | None = None,
         progress: bool = False,
+        precision: str = "fp32",
     ) -> None:
         self.env = env
         self.eval_env = eval_env
@@ -178,7 +182,7 @@ class MAACTrainer:
             buffer_size, standardize_rewards
         )
         self.replay_buffer.set_rng(torch.Generator().manual_seed(seed))
-        self.updater = MAACUpdater(loss, optim=optim, device=self.device)
+        self.updater = MAACUpdater(loss, optim=optim, device=self.device, precision=precision)
 
         self.counters: dict[str, Any] = {
             "env_steps": 0,

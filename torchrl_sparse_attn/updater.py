@@ -45,6 +45,8 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.objectives import SoftUpdate
 
+from .hardware import autocast, check_precision
+
 __all__ = ["MAACOptimConfig", "MAACUpdater", "clip_grad_norm_per_agent"]
 
 
@@ -154,9 +156,20 @@ class MAACUpdater:
         optim (MAACOptimConfig, optional): Defaults to MAAC's settings.
         device (torch.device, optional): where batches are moved before the update. Defaults
             to the critic's parameters' device.
+        precision (str): ``"fp32"``, or ``"bf16"``: the losses' forward passes under bf16
+            autocast (:func:`torchrl_sparse_attn.hardware.autocast`), with float32 master
+            weights, gradients, optimizer state, Q-values, logits, targets and losses. Refused
+            where bf16 matmul is not native. Defaults to ``"fp32"``.
     """
 
-    def __init__(self, loss, *, optim: MAACOptimConfig | None = None, device: Any = None) -> None:
+    def __init__(
+        self,
+        loss,
+        *,
+        optim: MAACOptimConfig | None = None,
+        device: Any = None,
+        precision: str = "fp32",
+    ) -> None:
         self.loss = loss
         self.optim_cfg = optim or MAACOptimConfig()
         if not isinstance(self.optim_cfg, MAACOptimConfig):
@@ -165,6 +178,8 @@ class MAACUpdater:
         self.critic = loss.critic_network
         critic_params = list(self.critic.parameters())
         self.device = torch.device(device) if device is not None else critic_params[0].device
+        check_precision(precision, self.device)
+        self.precision = precision
         o = self.optim_cfg
         # fused Adam: one kernel for all tensors instead of a dozen small ops per parameter
         fused = {"fused": True} if self.device.type in ("cpu", "cuda") else {}
@@ -196,7 +211,8 @@ class MAACUpdater:
             ``(loss, metadata, grad_norm)``, the norm taken before clipping.
         """
         self.critic_optim.zero_grad(set_to_none=True)
-        loss_q, meta_q = self.loss.qvalue_loss(batch)
+        with autocast(self.precision, self.device):
+            loss_q, meta_q = self.loss.qvalue_loss(batch)
         loss_q.backward()
         if self.optim_cfg.scale_shared_grads:
             for p in self._shared_critic_params:
@@ -211,7 +227,8 @@ class MAACUpdater:
     def policy_step(self, batch: TensorDictBase) -> tuple[torch.Tensor, Any]:
         """Policy loss, backward, each policy's gradient clipped separately, Adam step."""
         self.actor_optim.zero_grad(set_to_none=True)
-        loss_pi, meta_pi = self.loss.actor_loss(batch)
+        with autocast(self.precision, self.device):
+            loss_pi, meta_pi = self.loss.actor_loss(batch)
         loss_pi.backward()
         clip = self.optim_cfg.policy_grad_clip
         for params, n in self.policy_clip_groups:
