@@ -42,6 +42,12 @@ if str(REPO) not in sys.path:
 
 from torchrl_sparse_attn.actor import MAACActorGroupSpec, make_maac_actor  # noqa: E402
 from torchrl_sparse_attn.critic import AttentionCriticGroupSpec, SparseAttentionCritic  # noqa: E402
+from torchrl_sparse_attn.hardware import (  # noqa: E402
+    PRECISIONS,
+    autocast,
+    bf16_matmul_native,
+    machine_line,
+)
 from torchrl_sparse_attn.loss import MAACLoss  # noqa: E402
 from torchrl_sparse_attn.normalizers import normalizer_names, normalizer_spec  # noqa: E402
 from torchrl_sparse_attn.updater import MAACUpdater  # noqa: E402
@@ -52,9 +58,13 @@ CONFIGS = {
     "ctc": {"collector": (6, 86, 5), "deposit": (2, 84, 5)},
     "agents32": {"rover": (16, 13, 5), "tower": (16, 8, 5)},
 }
-# The original MAAC code on this machine, ms per update at batch 1024: {config: {threads: ms}}.
-MAAC_REFERENCE_MS = {"rover_tower": {1: 364.0, 2: 283.0}, "ctc": {1: 414.0, 2: 276.0}}
+# The original MAAC code (shariqiqbal2810/MAAC) on a 2-vCPU Intel Xeon with AMX of this
+# project's machine kind, ms per update at batch 1024, the fastest of its measured range:
+# {config: {threads: ms}}. Ratios against it hold on that CPU model only.
+MAAC_REFERENCE_MS = {"rover_tower": {1: 347.0, 2: 256.0}, "ctc": {1: 368.0, 2: 251.0}}
+MAAC_REFERENCE_CPU = "Intel Xeon (AMX, avx512-bf16)"
 HIDDEN, HEADS, GAMMA_SPARSE = 128, 4, 0.1
+DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}
 
 
 def update_flops(groups: dict, batch: int, hidden: int = HIDDEN) -> dict:
@@ -77,7 +87,7 @@ def update_flops(groups: dict, batch: int, hidden: int = HIDDEN) -> dict:
     return {"critic_forward": critic, "actor_forward": actor, "update": total}
 
 
-def make_batch(groups: dict, batch: int, gen: torch.Generator) -> TensorDict:
+def make_batch(groups: dict, batch: int, gen: torch.Generator, device="cpu") -> TensorDict:
     data = {}
     for g, (n, d, a) in groups.items():
         data[g, "observation"] = torch.randn(batch, n, d, generator=gen)
@@ -85,7 +95,12 @@ def make_batch(groups: dict, batch: int, gen: torch.Generator) -> TensorDict:
         data["next", g, "observation"] = torch.randn(batch, n, d, generator=gen)
         data["next", g, "reward"] = torch.randn(batch, n, 1, generator=gen)
         data["next", g, "terminated"] = torch.zeros(batch, n, 1, dtype=torch.bool)
-    return TensorDict(data, batch_size=[batch])
+    return TensorDict(data, batch_size=[batch]).to(device)
+
+
+def _sync(device) -> None:
+    if torch.device(device).type == "cuda":
+        torch.cuda.synchronize()
 
 
 class Update:
@@ -97,8 +112,16 @@ class Update:
     scalars included).
     """
 
-    def __init__(self, groups: dict, normalizer: str, seed: int = 0) -> None:
+    def __init__(
+        self,
+        groups: dict,
+        normalizer: str,
+        seed: int = 0,
+        precision: str = "fp32",
+        device: str = "cpu",
+    ) -> None:
         torch.manual_seed(seed)
+        self.device = device
         # the sparse setting the paper uses, for every normalizer that takes a gamma
         takes_gamma = "gamma" in normalizer_spec(normalizer).params
         self.groups = groups
@@ -109,21 +132,24 @@ class Update:
             hidden_dim=HIDDEN,
             n_heads=HEADS,
             return_attention=True,
+            device=device,
         )
         self.actor = make_maac_actor(
             {g: MAACActorGroupSpec(*s) for g, s in groups.items()}, hidden_dim=HIDDEN
-        )
+        ).to(device)
         self.loss = MAACLoss(self.actor, self.critic)
         self.loss.make_value_estimator(gamma=0.99)
-        self.updater = MAACUpdater(self.loss)
+        self.updater = MAACUpdater(self.loss, precision=precision, device=device)
         self._times = [0.0, 0.0, 0.0]
         for slot, name in enumerate(("critic_step", "policy_step", "target_step")):
             setattr(self.updater, name, self._timed(getattr(self.updater, name), slot))
 
     def _timed(self, fn, slot: int):
         def timed(*args, **kwargs):
+            _sync(self.device)
             t = time.perf_counter()
             out = fn(*args, **kwargs)
+            _sync(self.device)
             self._times[slot] += time.perf_counter() - t
             return out
 
@@ -134,6 +160,7 @@ class Update:
         c0 = time.process_time()
         t0 = time.perf_counter()
         self.updater.update(batch)
+        _sync(self.device)
         total = time.perf_counter() - t0
         # CPU seconds of this process: with one thread, close to the wall time on an idle
         # machine, hence a check on wall times taken while other jobs share the cores.
@@ -141,32 +168,47 @@ class Update:
 
 
 def matmul_gflops(
-    threads: int, n: int = 2048, seconds: float = 1.0, clock=time.perf_counter
+    threads: int,
+    n: int = 2048,
+    seconds: float = 1.0,
+    clock=time.perf_counter,
+    dtype=torch.float32,
+    device="cpu",
 ) -> float:
-    """Best float32 ``n × n`` matmul rate; ``clock=time.process_time`` gives CPU-time GFLOP/s."""
+    """Best ``n × n`` matmul rate; ``clock=time.process_time`` gives CPU-time GFLOP/s."""
     torch.set_num_threads(threads)
-    a = torch.randn(n, n)
-    b = torch.randn(n, n)
-    out = torch.empty(n, n)
+    a = torch.randn(n, n, device=device).to(dtype)
+    b = torch.randn(n, n, device=device).to(dtype)
+    out = torch.empty(n, n, device=device, dtype=dtype)
     for _ in range(2):
         torch.mm(a, b, out=out)
     best = float("inf")
     start = time.perf_counter()
     while time.perf_counter() - start < seconds:
+        _sync(device)
         t = clock()
         torch.mm(a, b, out=out)
+        _sync(device)
         best = min(best, clock() - t)
     return 2 * n**3 / best / 1e9
 
 
 def run_one(
-    name: str, normalizer: str, threads: int, batch: int, repeats: int, warmup: int, rate: float
+    name: str,
+    normalizer: str,
+    threads: int,
+    batch: int,
+    repeats: int,
+    warmup: int,
+    rate: float,
+    precision: str = "fp32",
+    device: str = "cpu",
 ) -> dict:
     torch.set_num_threads(threads)
     groups = CONFIGS[name]
-    upd = Update(groups, normalizer)
+    upd = Update(groups, normalizer, precision=precision, device=device)
     gen = torch.Generator().manual_seed(1)
-    data = make_batch(groups, batch, gen)
+    data = make_batch(groups, batch, gen, device)
     for _ in range(warmup):
         upd(data)
     times = [upd(data) for _ in range(repeats)]
@@ -175,11 +217,13 @@ def run_one(
     best = min(totals) * 1e3
     flops = update_flops(groups, batch)["update"]
     gflops = flops / (best / 1e3) / 1e9
-    ref = MAAC_REFERENCE_MS.get(name, {}).get(threads)
+    ref = MAAC_REFERENCE_MS.get(name, {}).get(threads) if device == "cpu" else None
     return {
         "config": name,
         "groups": {g: list(s) for g, s in groups.items()},
         "normalizer": normalizer,
+        "precision": precision,
+        "device": device,
         "threads": threads,
         "batch": batch,
         "ms_median": round(ms, 2),
@@ -209,7 +253,9 @@ def _cpu_ms(fn, repeats: int = 10, warmup: int = 2) -> float:
     return best * 1e3
 
 
-def breakdown(name: str, normalizer: str, threads: int, batch: int) -> dict:
+def breakdown(
+    name: str, normalizer: str, threads: int, batch: int, precision: str = "fp32"
+) -> dict:
     """CPU ms of the update's pieces, to see which network the time goes to.
 
     Each piece is timed alone (fastest of 10) in CPU time, which other jobs on the machine
@@ -218,28 +264,33 @@ def breakdown(name: str, normalizer: str, threads: int, batch: int) -> dict:
     """
     torch.set_num_threads(threads)
     groups = CONFIGS[name]
-    upd = Update(groups, normalizer)
+    upd = Update(groups, normalizer, precision=precision)
     data = make_batch(groups, batch, torch.Generator().manual_seed(1))
     flops = update_flops(groups, batch)
     rate = matmul_gflops(threads, clock=time.process_time) * 1e9
     critic_in = data.select(*upd.critic.in_keys)
     actor_in = data.select(*upd.actor.in_keys)
 
+    # the pieces under the precision's autocast, as the updater runs them
     def critic_fwd():
-        with torch.no_grad():
+        with torch.no_grad(), autocast(precision):
             upd.critic(critic_in.clone(False))
 
     def critic_fwd_bwd():
-        out = upd.critic(critic_in.clone(False))
-        total = sum(out[g, "action_value"].sum() + out[g, "attention_reg"].sum() for g in groups)
+        with autocast(precision):
+            out = upd.critic(critic_in.clone(False))
+            total = sum(
+                out[g, "action_value"].sum() + out[g, "attention_reg"].sum() for g in groups
+            )
         total.backward()
 
     def actor_fwd():
-        with torch.no_grad():
+        with torch.no_grad(), autocast(precision):
             upd.actor(actor_in.clone(False))
 
     def actor_fwd_bwd():
-        out = upd.actor(actor_in.clone(False))
+        with autocast(precision):
+            out = upd.actor(actor_in.clone(False))
         sum(out[g, "logits"].square().sum() for g in groups).backward()
 
     n_total = sum(n for n, _, _ in groups.values())
@@ -278,13 +329,15 @@ def breakdown(name: str, normalizer: str, threads: int, batch: int) -> dict:
     return {k: round(v, 2) for k, v in pieces.items()}
 
 
-def profile(name: str, normalizer: str, threads: int, batch: int, rows: int = 25) -> str:
+def profile(
+    name: str, normalizer: str, threads: int, batch: int, precision: str = "fp32", rows: int = 25
+) -> str:
     from torch.profiler import ProfilerActivity
     from torch.profiler import profile as torch_profile
 
     torch.set_num_threads(threads)
     groups = CONFIGS[name]
-    upd = Update(groups, normalizer)
+    upd = Update(groups, normalizer, precision=precision)
     data = make_batch(groups, batch, torch.Generator().manual_seed(1))
     for _ in range(3):
         upd(data)
@@ -292,6 +345,50 @@ def profile(name: str, normalizer: str, threads: int, batch: int, rows: int = 25
         for _ in range(5):
             upd(data)
     return prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=rows)
+
+
+def _goals(results: list[dict]) -> list[str]:
+    """The issue's goals, met or missed, from the rows of this run."""
+    lines = ["", "## Goals", ""]
+
+    def rows(**kw):
+        return [r for r in results if all(r.get(k) == v for k, v in kw.items())]
+
+    for threads, factor in ((2, 4.0), (1, 3.0)):
+        for r in rows(precision="fp32", threads=threads, device="cpu"):
+            if r["speedup_vs_maac"] is None:
+                continue
+            ok = r["speedup_vs_maac"] >= factor
+            lines.append(
+                f"- float32 ≥ {factor:.0f}× the original at {threads} thread(s), {r['config']} "
+                f"{r['normalizer']}: {r['speedup_vs_maac']:.2f}× "
+                f"({r['ms_min']:.1f} ms vs {r['maac_reference_ms']:.0f}): "
+                f"{'met' if ok else 'missed'}"
+            )
+    for r in rows(precision="fp32", device="cpu"):
+        if r["config"] in MAAC_REFERENCE_MS:
+            share = r["fraction_of_matmul_bound"]
+            verdict = "met" if share >= 0.6 else "missed"
+            lines.append(
+                f"- float32 ≥ 60% of the matmul-bound limit, {r['config']} {r['normalizer']} "
+                f"{r['threads']} thread(s): {100 * share:.0f}%: {verdict}"
+            )
+    for r in rows(precision="bf16"):
+        twin = rows(
+            precision="fp32",
+            config=r["config"],
+            normalizer=r["normalizer"],
+            threads=r["threads"],
+            device=r["device"],
+        )
+        if twin:
+            gain = twin[0]["ms_min"] / r["ms_min"]
+            lines.append(
+                f"- bf16 ≥ 1.5× float32, {r['config']} {r['normalizer']} {r['threads']} "
+                f"thread(s) on {r['device']}: {gain:.2f}× ({twin[0]['ms_min']:.1f} → "
+                f"{r['ms_min']:.1f} ms): {'met' if gain >= 1.5 else 'missed'}"
+            )
+    return lines
 
 
 def markdown(results: list[dict], meta: dict) -> str:
@@ -305,27 +402,32 @@ def markdown(results: list[dict], meta: dict) -> str:
         f"{meta['warmup']} warm-up ones",
         f"- load average at start: {meta['load_average']}",
         f"- note: {meta['note']}",
+        f"- MAAC reference: the original code on {MAAC_REFERENCE_CPU}, same batch and threads",
         "",
-        "ms = fastest timed update (median in brackets); GFLOP/s from the fastest; limit = "
-        "update FLOPs / matmul rate; MAAC = the original code's ms at the same thread count; "
+        "ms = fastest timed update of `MAACUpdater.update` (median in brackets); GFLOP/s from "
+        "the fastest; limit = update FLOPs / matmul rate (float32 matmul for fp32 rows, bf16 "
+        "matmul for bf16 rows); MAAC = the original code's ms at the same thread count; "
         "CPU ms = CPU time of the fastest update summed over threads (with one thread, close to "
         "the wall time of an idle machine).",
         "",
-        "| config | normalizer | threads | ms (median) | median critic / actor / target ms "
-        "| CPU ms | GFLOP | GFLOP/s | matmul GFLOP/s | of limit | limit ms | MAAC ms | speed-up |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| config | normalizer | precision | threads | ms (median) | median critic / actor / "
+        "target ms | CPU ms | GFLOP | GFLOP/s | matmul GFLOP/s | of limit | limit ms | MAAC ms "
+        "| speed-up |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in results:
         ref = f"{r['maac_reference_ms']:.0f}" if r["maac_reference_ms"] else "–"
         speed = f"{r['speedup_vs_maac']:.2f}×" if r["speedup_vs_maac"] else "–"
+        where = r["precision"] if r["device"] == "cpu" else f"{r['precision']} ({r['device']})"
         lines.append(
-            f"| {r['config']} | {r['normalizer']} | {r['threads']} | {r['ms_min']:.1f} "
+            f"| {r['config']} | {r['normalizer']} | {where} | {r['threads']} | {r['ms_min']:.1f} "
             f"({r['ms_median']:.1f}) | {r['critic_step_ms']:.1f} / {r['actor_step_ms']:.1f} / "
             f"{r['target_update_ms']:.1f} | {r['cpu_ms_min']:.1f} | {r['gflop_per_update']:.2f} | "
             f"{r['achieved_gflops']:.1f} | {r['matmul_gflops']:.1f} | "
             f"{100 * r['fraction_of_matmul_bound']:.0f}% | {r['matmul_bound_ms']:.1f} | {ref} | "
             f"{speed} |"
         )
+    lines += _goals(results)
     return "\n".join(lines) + "\n"
 
 
@@ -339,6 +441,14 @@ def main(argv=None) -> None:
         choices=list(normalizer_names()),
     )
     parser.add_argument("--threads", nargs="+", type=int, default=[1, 2])
+    parser.add_argument(
+        "--precision",
+        nargs="+",
+        default=None,
+        choices=list(PRECISIONS),
+        help="default: fp32, and bf16 where bf16 matmul is native on the device",
+    )
+    parser.add_argument("--device", default="cpu", help="cpu or cuda")
     parser.add_argument("--batch", type=int, default=1024)
     parser.add_argument("--repeats", type=int, default=10)
     parser.add_argument("--warmup", type=int, default=3)
@@ -360,25 +470,31 @@ def main(argv=None) -> None:
     )
     args = parser.parse_args(argv)
     warnings.filterwarnings("ignore", category=UserWarning)
+    if args.device.startswith("cuda") and not torch.cuda.is_available():
+        parser.error(f"--device {args.device}: CUDA is not available on this machine")
+    if args.precision is None:
+        args.precision = ["fp32"] + (["bf16"] if bf16_matmul_native(args.device) else [])
 
     if args.breakdown:
         for name in args.configs:
             for normalizer in args.normalizers:
                 for threads in args.threads:
-                    parts = breakdown(name, normalizer, threads, args.batch)
-                    print(
-                        f"== {name} {normalizer} threads={threads}: "
-                        + ", ".join(f"{k} {v:.1f}" for k, v in parts.items()),
-                        flush=True,
-                    )
+                    for precision in args.precision:
+                        parts = breakdown(name, normalizer, threads, args.batch, precision)
+                        print(
+                            f"== {name} {normalizer} {precision} threads={threads}: "
+                            + ", ".join(f"{k} {v:.1f}" for k, v in parts.items()),
+                            flush=True,
+                        )
         return
 
     if args.profile:
         for name in args.configs:
             for normalizer in args.normalizers:
                 for threads in args.threads:
-                    print(f"== {name} {normalizer} threads={threads}")
-                    print(profile(name, normalizer, threads, args.batch))
+                    for precision in args.precision:
+                        print(f"== {name} {normalizer} {precision} threads={threads}")
+                        print(profile(name, normalizer, threads, args.batch, precision))
         return
 
     load = os.getloadavg() if hasattr(os, "getloadavg") else None
@@ -389,25 +505,41 @@ def main(argv=None) -> None:
         f"{'of lim':>7} "
         f"{'MAAC':>6} {'speedup':>7}"
     )
+    print(machine_line())
     print(header)
     for threads in args.threads:
-        rate = matmul_gflops(threads)
+        rates = {
+            p: matmul_gflops(threads, dtype=DTYPES[p], device=args.device) for p in args.precision
+        }
         for name in args.configs:
             for normalizer in args.normalizers:
-                r = run_one(name, normalizer, threads, args.batch, args.repeats, args.warmup, rate)
-                results.append(r)
-                ref = f"{r['maac_reference_ms']:.0f}" if r["maac_reference_ms"] else "-"
-                speed = f"{r['speedup_vs_maac']:.2f}x" if r["speedup_vs_maac"] else "-"
-                print(
-                    f"{name:<12} {normalizer:<9} {threads:>3} {r['ms_min']:>8.1f} "
-                    f"{r['ms_median']:>8.1f} {r['critic_step_ms']:>7.1f} "
-                    f"{r['actor_step_ms']:>7.1f} {r['target_update_ms']:>6.1f} "
-                    f"{r['cpu_ms_min']:>7.1f} "
-                    f"{r['gflop_per_update']:>6.2f} {r['achieved_gflops']:>6.1f} "
-                    f"{r['matmul_gflops']:>8.1f} {100 * r['fraction_of_matmul_bound']:>6.0f}% "
-                    f"{ref:>6} {speed:>7}",
-                    flush=True,
-                )
+                for precision in args.precision:
+                    r = run_one(
+                        name,
+                        normalizer,
+                        threads,
+                        args.batch,
+                        args.repeats,
+                        args.warmup,
+                        rates[precision],
+                        precision=precision,
+                        device=args.device,
+                    )
+                    results.append(r)
+                    ref = f"{r['maac_reference_ms']:.0f}" if r["maac_reference_ms"] else "-"
+                    speed = f"{r['speedup_vs_maac']:.2f}x" if r["speedup_vs_maac"] else "-"
+                    print(
+                        f"{name:<12} {normalizer + '/' + precision:<14} {threads:>3} "
+                        f"{r['ms_min']:>8.1f} {r['ms_median']:>8.1f} {r['critic_step_ms']:>7.1f} "
+                        f"{r['actor_step_ms']:>7.1f} {r['target_update_ms']:>6.1f} "
+                        f"{r['cpu_ms_min']:>7.1f} "
+                        f"{r['gflop_per_update']:>6.2f} {r['achieved_gflops']:>6.1f} "
+                        f"{r['matmul_gflops']:>8.1f} {100 * r['fraction_of_matmul_bound']:>6.0f}% "
+                        f"{ref:>6} {speed:>7}",
+                        flush=True,
+                    )
+    if results:
+        print("\n".join(_goals(results)))
 
     import torchrl
 
@@ -417,8 +549,8 @@ def main(argv=None) -> None:
             + [".venv/bin/python", "benchmarks/update.py"]
             + list(argv if argv is not None else sys.argv[1:])
         ),
-        "machine": f"{platform.node()}: {_cpu_name()}, {os.cpu_count()} logical CPUs, "
-        f"{platform.system()} {platform.release()}",
+        "machine": f"{platform.node()}: {machine_line()}, {os.cpu_count()} logical CPUs, "
+        f"{platform.system()} {platform.release()}, device {args.device}",
         "torch": torch.__version__,
         "torchrl": torchrl.__version__,
         "python": platform.python_version(),
@@ -436,16 +568,6 @@ def main(argv=None) -> None:
         out.with_suffix(".json").write_text(json.dumps(payload, indent=1))
         out.with_suffix(".md").write_text(markdown(results, meta))
         print(f"wrote {out.with_suffix('.json')} and {out.with_suffix('.md')}")
-
-
-def _cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown CPU"
 
 
 if __name__ == "__main__":

@@ -221,11 +221,14 @@ def test_bf16_update_keeps_float32_master_weights_and_tracks_fp32():
     # the same update, up to bf16 rounding of the hidden activations
     assert out["loss_qvalue"] == pytest.approx(ref["loss_qvalue"], rel=0.05)
     assert out["critic_grad_norm"] == pytest.approx(ref["critic_grad_norm"], rel=0.1)
-    # Q-values (and so the losses' inputs) come out of the critic in float32 under autocast
+    # under autocast the networks compute in bf16, the losses and their targets in float32
     with torch.autocast("cpu", dtype=torch.bfloat16):
         values = twin_critic(batch.select(*twin_critic.in_keys).clone(False))
-    assert values["rover", "action_value"].dtype == torch.float32
+        loss_q, meta_q = twin.loss.qvalue_loss(batch)
+        loss_pi, _ = twin.loss.actor_loss(batch)
+    assert values["rover", "action_value"].dtype == torch.bfloat16
     assert values["rover", "attention_reg"].dtype == torch.float32
+    assert loss_q.dtype == loss_pi.dtype == meta_q["rover", "td_error"].dtype == torch.float32
 
 
 def test_bf16_is_refused_where_it_is_not_native(monkeypatch):

@@ -68,9 +68,7 @@ class _MAACPolicyNet(nn.Module):
             n_agents, obs_dim + id_dim, hidden_dim, shared=shared, device=device
         )
         self.fc2 = StackedLinear(n_agents, hidden_dim, hidden_dim, shared=shared, device=device)
-        self.fc3 = StackedLinear(
-            n_agents, hidden_dim, n_actions, shared=shared, float32_output=True, device=device
-        )
+        self.fc3 = StackedLinear(n_agents, hidden_dim, n_actions, shared=shared, device=device)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         n, d = self.n_agents, self.obs_dim

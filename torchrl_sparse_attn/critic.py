@@ -104,9 +104,7 @@ class _GroupCriticNet(nn.Module):
         self.s_norm = make_input_norm(input_norm, n, d, device=device, **norm_kwargs)
         self.s_encoder = StackedLinear(n, d + id_dim, hidden_dim, shared=shared, device=device)
         self.q_hidden = StackedLinear(n, 2 * hidden_dim, hidden_dim, shared=shared, device=device)
-        self.q_out = StackedLinear(
-            n, hidden_dim, a, shared=shared, float32_output=True, device=device
-        )
+        self.q_out = StackedLinear(n, hidden_dim, a, shared=shared, device=device)
 
     def _with_agent_id(self, x: torch.Tensor) -> torch.Tensor:
         return append_agent_id(x) if self.shared else x
@@ -206,6 +204,37 @@ class _AttentionCriticNet(nn.Module):
             return (*values, *attentions, *regs)
         return tuple(values)
 
+    def _allowed(self, presence, m: int, device) -> torch.Tensor:
+        """``[M, H, N, N]`` boolean: whom each agent may attend (not itself, nobody absent)."""
+        n_total = self.n_total
+        allowed = ~torch.eye(n_total, dtype=torch.bool, device=device)
+        if any(p is not None for p in presence):
+            present = torch.cat(
+                [
+                    p if p is not None else torch.ones(m, n, dtype=torch.bool, device=device)
+                    for p, n in zip(presence, self.n_agents)
+                ],
+                dim=-1,
+            )  # [M, N]
+            allowed = allowed & present[:, None, None, :]
+        else:
+            allowed = allowed.expand(1, 1, n_total, n_total)
+        return allowed.expand(m, self.n_heads, n_total, n_total)
+
+    def _attend(self, q, k, v, allowed) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Agent-major ``q, k, v`` ``[N, M, H·dh]`` -> raw logits and weights ``[M, H, N, N]``
+        and the attended values ``[N, M, H·dh]``."""
+        n_total, m = q.shape[0], q.shape[1]
+        n_heads, head_dim = self.n_heads, self.head_dim
+
+        def heads(t: torch.Tensor) -> torch.Tensor:  # [N, M, H*dh] -> [M, H, N, dh]
+            return t.reshape(n_total, m, n_heads, head_dim).permute(1, 2, 0, 3)
+
+        logits = heads(q) @ heads(k).transpose(-1, -2)  # [M, H, N(query), N(key)], unscaled
+        weights = self.normalizer(logits / math.sqrt(head_dim), dim=-1, mask=allowed)
+        x = weights @ heads(v)  # [M, H, N, dh]
+        return logits, weights, x.permute(2, 0, 1, 3).reshape(n_total, m, n_heads * head_dim)
+
     def compute(
         self,
         observations: Sequence[torch.Tensor],
@@ -257,43 +286,22 @@ class _AttentionCriticNet(nn.Module):
             enc_e.append(e)
             enc_s.append(s)
 
-        n_total, n_heads, head_dim = self.n_total, self.n_heads, self.head_dim
         e_all = enc_e[0] if len(enc_e) == 1 else torch.cat(enc_e, dim=0)  # [N, M, hidden]
         s_all = enc_s[0] if len(enc_s) == 1 else torch.cat(enc_s, dim=0)
         m = e_all.shape[1]
 
-        def heads(t: torch.Tensor) -> torch.Tensor:  # [N, M, H*dh] -> [M, H, N, dh]
-            return t.reshape(n_total, m, n_heads, head_dim).permute(1, 2, 0, 3)
-
-        q = heads(self.query(s_all))
-        k = heads(self.key(e_all))
-        v = heads(F.leaky_relu_(self.value(e_all), self.negative_slope))
-        logits = q @ k.transpose(-1, -2)  # [M, H, N(query), N(key)], unscaled
-
-        allowed = ~torch.eye(n_total, dtype=torch.bool, device=logits.device)
-        if any(p is not None for p in presence):
-            present = torch.cat(
-                [
-                    p if p is not None else torch.ones(m, n, dtype=torch.bool, device=logits.device)
-                    for p, n in zip(presence, self.n_agents)
-                ],
-                dim=-1,
-            )  # [M, N]
-            allowed = allowed & present[:, None, None, :]
-        else:
-            allowed = allowed.expand(1, 1, n_total, n_total)
-        allowed = allowed.expand(m, n_heads, n_total, n_total)
-
-        weights = self.normalizer(logits / math.sqrt(head_dim), dim=-1, mask=allowed)
-        x = weights @ v  # [M, H, N, dh]
-        x = x.permute(2, 0, 1, 3).reshape(n_total, m, n_heads * head_dim)
+        q = self.query(s_all)
+        k = self.key(e_all)
+        v = F.leaky_relu_(self.value(e_all), self.negative_slope)
+        allowed = self._allowed(presence, m, e_all.device)
+        logits, weights, x = self._attend(q, k, v, allowed)
 
         values, attentions, regs = [], [], []
         lead = tuple(batch_shape)
         offsets = [0]
         for n in self.n_agents:
             offsets.append(offsets[-1] + n)
-        # float32 at least (under bf16 autocast the logits are bf16), like the Q-values
+        # float32 at least: under bf16 autocast the logits are bf16 (a loss term is taken here)
         logits_f = logits if logits.dtype == torch.float64 else logits.float()
         allowed_f = allowed.to(logits_f.dtype)
         n_valid = allowed_f.sum(-1).clamp_min(1.0)
@@ -307,7 +315,7 @@ class _AttentionCriticNet(nn.Module):
             n = hi - lo
             qv = net.q_values(s_g, x_g, self.negative_slope)  # [n, M, A]
             values.append(qv.transpose(0, 1).reshape(*lead, n, net.n_actions))
-            attentions.append(attn_all[:, lo:hi].reshape(*lead, n, n_heads, n_total))
+            attentions.append(attn_all[:, lo:hi].reshape(*lead, n, self.n_heads, self.n_total))
             regs.append(reg_all[:, lo:hi].reshape(*lead, n))
         return values, attentions, regs
 

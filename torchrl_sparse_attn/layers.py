@@ -60,8 +60,7 @@ class StackedLinear(nn.Module):
     """One affine layer per agent (or one shared by all), applied to agent-major inputs.
 
     Inputs are ``[n_agents, M, in_features]`` and outputs ``[n_agents, M, out_features]``; the
-    per-agent case is a single batched matmul over the agent dimension. ``float32_output=True``
-    computes the layer in float32 even under autocast (for output layers).
+    per-agent case is a single batched matmul over the agent dimension.
     """
 
     def __init__(
@@ -72,12 +71,10 @@ class StackedLinear(nn.Module):
         *,
         shared: bool,
         bias: bool = True,
-        float32_output: bool = False,
         device: torch.device | str | None = None,
     ) -> None:
         super().__init__()
         self.n_agents = n_agents
-        self.float32_output = float32_output
         self.in_features = in_features
         self.out_features = out_features
         self.shared = shared
@@ -100,11 +97,6 @@ class StackedLinear(nn.Module):
         ``layer(a, b)`` equals ``layer(torch.cat([a, b], -1))`` without the concatenation: each
         part meets its block of rows of the weight, accumulated into one output in place.
         """
-        if self.float32_output and parts and torch.is_autocast_enabled(parts[0].device.type):
-            # An output layer (Q-values, logits) stays in float32 under bf16 autocast: the
-            # losses compare Q to targets and take log-softmaxes, which bf16's 8 bits would blur.
-            with torch.autocast(parts[0].device.type, enabled=False):
-                return self.forward(*(p.float() for p in parts))
         sizes = [p.shape[-1] for p in parts]
         if not parts or sum(sizes) != self.in_features:
             raise ValueError(

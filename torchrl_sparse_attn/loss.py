@@ -85,6 +85,12 @@ def _agent_mean(x: Tensor, mask: Tensor | None) -> Tensor:
     return flat.sum(0) / m.sum(0).clamp_min(1.0)
 
 
+def _f32(x: Tensor) -> Tensor:
+    """``x`` in float32 at least: under bf16 autocast the networks' outputs are bf16, while
+    targets, log-probabilities and losses are taken in float32 (float64 stays float64)."""
+    return x if x.dtype in (torch.float32, torch.float64) else x.float()
+
+
 def _xlogx(p: Tensor, logp: Tensor) -> Tensor:
     # 0 · log 0 = 0, also where a masked action has logp = -inf.
     return torch.where(p > 0, p * logp, torch.zeros_like(p))
@@ -494,7 +500,7 @@ class MAACLoss(LossModule):
         else:
             with params.to_module(self.actor_network, preserve_module_state=False):
                 out = net(state)
-        return {g: out.get(self.group_key("logits", g)) for g in self._group_specs}
+        return {g: _f32(out.get(self.group_key("logits", g))) for g in self._group_specs}
 
     def _critic(self, state: TensorDictBase, params: TensorDictBase, live: bool) -> TensorDictBase:
         if live and self._direct["critic_network"]:
@@ -553,7 +559,7 @@ class MAACLoss(LossModule):
             targets = {}
             for g, spec in self._group_specs.items():
                 n = spec.n_agents
-                next_q = _chosen(values.get(spec.value_key), state.get(spec.action_key), g)
+                next_q = _f32(_chosen(values.get(spec.value_key), state.get(spec.action_key), g))
                 reward = _per_agent(
                     next_td.get(self.group_key("reward", g)), batch_shape, n, "reward", g
                 )
@@ -604,7 +610,7 @@ class MAACLoss(LossModule):
         att_ent_sum, att_sup_sum = 0.0, 0.0
         for g, spec in self._group_specs.items():
             mask = self._mask(tensordict, g)
-            q = _chosen(out.get(spec.value_key), tensordict.get(spec.action_key), g)
+            q = _f32(_chosen(out.get(spec.value_key), tensordict.get(spec.action_key), g))
             err = q - targets[g]
             loss = loss + _agent_mean(err.square(), mask).sum()
             abs_err = err.detach().abs()
@@ -614,7 +620,7 @@ class MAACLoss(LossModule):
             td_err_sum = td_err_sum + group_err * spec.n_agents
             n_total += spec.n_agents
             if self._has_attention:
-                reg = _agent_mean(out.get(spec.attention_reg_key), mask).sum()
+                reg = _agent_mean(_f32(out.get(spec.attention_reg_key)), mask).sum()
                 reg_total = reg_total + reg
                 ent, sup = self._attention_stats(
                     out.get(spec.attention_key).detach(),
@@ -681,7 +687,7 @@ class MAACLoss(LossModule):
         for g, spec in self._group_specs.items():
             mask = self._mask(tensordict, g)
             action, log_pi, log_probs = sampled[g]
-            all_q = values.get(spec.value_key)
+            all_q = _f32(values.get(spec.value_key))
             probs = log_probs.detach().exp()
             q = all_q.gather(-1, action.unsqueeze(-1)).squeeze(-1)
             baseline = (probs * all_q).sum(-1)
