@@ -134,6 +134,7 @@ def run(cfg: DictConfig, out_dir: str):
         set_env_rng_state=set_env_rng_state,
         progress=cfg.progress and sys.stderr.isatty(),
         precision=cfg.precision,
+        cuda_graph=cfg.cuda_graph,
     )
     if cfg.resume:
         trainer.resume(cfg.resume)

@@ -1,5 +1,6 @@
 # Root of the composition: `python train.py env=rover_tower attn=sparsemax attn.gamma=0.01`.
-# Typed by TrainConfig (torchrl_sparse_attn/config.py): unknown keys and wrong types fail at compose time.
+# Typed by TrainConfig (torchrl_sparse_attn/config.py): unknown keys and wrong types fail
+# at compose time.
 defaults:
   - train_schema
   - _self_
@@ -9,20 +10,9 @@ defaults:
   - experiment: paper
   - override hydra/job_logging: default
 
-# Run seed: torch and numpy get it, world k of the collection env gets seed + 1000 k (MAAC's scheme).
-seed: 0
-# Learner device (networks, losses, replay storage): cpu, cuda, cuda:N. Environments stay on the CPU.
-device: cpu
-# Torch threads of this job; 0 = all cores for a single job, cores / n_jobs under the joblib launcher.
-num_threads: 0
-# Run directory of an earlier run to continue from its last checkpoint.
-resume: null
-# TorchRL loggers besides metrics.csv: any of csv, tensorboard, wandb.
-loggers: [csv]
-# Progress bar on stderr.
-progress: true
-# Modules imported first, e.g. one registering a normalizer or a logger: plugins=[mypkg.norms].
-plugins: []
+# The top-level keys (seed, device, num_threads, resume, loggers, progress, precision,
+# cuda_graph, plugins) and their defaults are TrainConfig's fields, with their comments there;
+# `python train.py --cfg job` prints the composed config.
 
 hydra:
   run:

@@ -131,6 +131,16 @@ def test_presets_restate_no_schema_default(group):
             assert value != default, f"conf/{group}/{name}: {key}={value!r} is the schema default"
 
 
+def test_the_root_config_restates_no_schema_default():
+    data = OmegaConf.to_container(OmegaConf.load(os.path.join(CONF, "config.yaml")))
+    assert set(data) == {"defaults", "hydra"}, sorted(data)
+    cfg = _compose([])
+    top = {f.name: getattr(TrainConfig(), f.name) for f in dataclasses.fields(TrainConfig)}
+    for key, default in top.items():
+        if key not in _GROUP_SCHEMAS:
+            assert cfg[key] == default, key
+
+
 def test_paper_preset_is_the_schema():
     cfg = _compose(["experiment=paper"])
     assert OmegaConf.to_container(cfg.algo) == dataclasses.asdict(AlgoConfig())
@@ -153,6 +163,8 @@ def test_every_builtin_normalizer_has_a_preset():
         (["loggers=[csv,nope]"], "nope"),
         (["env.name=atlantis"], "env.name='atlantis'"),
         (["plugins=[no_such_module_xyz]"], "no_such_module_xyz"),
+        (["precision=fp16"], "precision='fp16' is invalid"),
+        (["cuda_graph=true"], "cuda_graph=true needs device=cuda"),
     ],
 )
 def test_registry_backed_keys_are_validated(overrides, needle):
@@ -261,3 +273,11 @@ def test_plugin_options_are_checked_by_the_plugin(plugin):
     import_plugins(cfg)
     with pytest.raises(ConfigError, match="temperature must be > 0"):
         validate_config(cfg)
+
+
+def test_bf16_is_refused_by_the_config_where_it_is_not_native(monkeypatch):
+    from torchrl_sparse_attn import hardware
+
+    monkeypatch.setattr(hardware, "cpu_flags", lambda: frozenset({"avx2"}))
+    with pytest.raises(ConfigError, match="bf16 matmul is not native"):
+        validate_config(_compose(["precision=bf16"]))

@@ -240,3 +240,9 @@ def test_bf16_is_refused_where_it_is_not_native(monkeypatch):
         MAACUpdater(loss, precision="bf16")
     with pytest.raises(ValueError, match="precision='fp16' is invalid"):
         MAACUpdater(loss, precision="fp16")
+
+
+def test_cuda_graph_is_refused_on_the_cpu():
+    loss = _setup()[0].loss
+    with pytest.raises(ValueError, match="cuda_graph=True needs a CUDA device"):
+        MAACUpdater(loss, cuda_graph=True)

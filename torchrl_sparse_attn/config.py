@@ -183,6 +183,8 @@ class TrainConfig:
     # Precision of the updates: fp32, or bf16 (autocast, float32 master weights and losses;
     # only where bf16 matmul is native: AMX / AVX512-BF16 CPUs, bf16 GPUs).
     precision: str = "fp32"
+    # Capture each update as one CUDA graph and replay it (device=cuda only; fixed batch size).
+    cuda_graph: bool = False
     # Modules imported before anything is built, e.g. one that registers a normalizer or a
     # logger: plugins=[mypkg.my_normalizer].
     plugins: List[str] = field(default_factory=list)
@@ -327,6 +329,8 @@ def validate_config(cfg: DictConfig, *, env_names: Collection[str] | None = None
         raise ConfigError(
             f"device={device!r} is invalid: expected 'cpu', 'cuda', 'cuda:N' or 'mps'"
         )
+    if cfg.cuda_graph and not device.startswith("cuda"):
+        raise ConfigError(f"cuda_graph=true needs device=cuda, got device={device!r}")
     # A CUDA device's bf16 support is checked where the device is opened (the updater).
     try:
         check_precision(cfg.precision, "cpu" if device.startswith("cuda") else device)

@@ -95,9 +95,11 @@ def check_precision(precision: str, device: Any = "cpu") -> None:
         )
 
 
-def autocast(precision: str, device: Any = "cpu"):
+def autocast(precision: str, device: Any = "cpu", *, cache_enabled: bool = True):
     """The context the update's forward passes run in: bf16 autocast, or nothing for fp32."""
     if precision == "fp32":
         return contextlib.nullcontext()
     check_precision(precision, device)
-    return torch.autocast(torch.device(device).type, dtype=torch.bfloat16)
+    return torch.autocast(
+        torch.device(device).type, dtype=torch.bfloat16, cache_enabled=cache_enabled
+    )

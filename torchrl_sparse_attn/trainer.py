@@ -110,6 +110,8 @@ class MAACTrainer:
         precision (str): the updates' precision, ``"fp32"`` or ``"bf16"`` (see
             :class:`MAACUpdater`); collection and evaluation stay float32. Defaults to
             ``"fp32"``.
+        cuda_graph (bool): capture the update as a CUDA graph (see :class:`MAACUpdater`).
+            Defaults to ``False``.
     """
 
     def __init__(
@@ -141,6 +143,7 @@ class MAACTrainer:
         set_env_rng_state: Callable[[EnvBase, Any], None] | None = None,
         progress: bool = False,
         precision: str = "fp32",
+        cuda_graph: bool = False,
     ) -> None:
         self.env = env
         self.eval_env = eval_env
@@ -182,7 +185,9 @@ class MAACTrainer:
             buffer_size, standardize_rewards
         )
         self.replay_buffer.set_rng(torch.Generator().manual_seed(seed))
-        self.updater = MAACUpdater(loss, optim=optim, device=self.device, precision=precision)
+        self.updater = MAACUpdater(
+            loss, optim=optim, device=self.device, precision=precision, cuda_graph=cuda_graph
+        )
 
         self.counters: dict[str, Any] = {
             "env_steps": 0,

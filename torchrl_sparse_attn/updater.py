@@ -160,6 +160,12 @@ class MAACUpdater:
             autocast (:func:`torchrl_sparse_attn.hardware.autocast`), with float32 master
             weights, gradients, optimizer state, Q-values, logits, targets and losses. Refused
             where bf16 matmul is not native. Defaults to ``"fp32"``.
+        cuda_graph (bool): on a CUDA device, capture the whole update (both steps, both
+            optimizers, the target update) as one CUDA graph on the first call and replay it
+            afterwards; the batch shape must then stay fixed (MAAC's is). The warm-up the
+            capture needs runs on a copy of the state that is put back, so the updates are
+            those of the uncaptured updater. Not yet run on a GPU by this project's tests (no
+            GPU there); CPU devices refuse it. Defaults to ``False``.
     """
 
     def __init__(
@@ -169,6 +175,7 @@ class MAACUpdater:
         optim: MAACOptimConfig | None = None,
         device: Any = None,
         precision: str = "fp32",
+        cuda_graph: bool = False,
     ) -> None:
         self.loss = loss
         self.optim_cfg = optim or MAACOptimConfig()
@@ -180,9 +187,17 @@ class MAACUpdater:
         self.device = torch.device(device) if device is not None else critic_params[0].device
         check_precision(precision, self.device)
         self.precision = precision
+        if cuda_graph and self.device.type != "cuda":
+            raise ValueError(
+                f"cuda_graph=True needs a CUDA device, got {self.device}: use cuda_graph=False"
+            )
+        self.cuda_graph = bool(cuda_graph)
+        self._graph = None
         o = self.optim_cfg
         # fused Adam: one kernel for all tensors instead of a dozen small ops per parameter
         fused = {"fused": True} if self.device.type in ("cpu", "cuda") else {}
+        if self.cuda_graph:
+            fused["capturable"] = True  # step counters on the device: no host sync in a graph
         self.critic_optim = torch.optim.Adam(
             critic_params, lr=o.critic_lr, weight_decay=o.critic_weight_decay, **fused
         )
@@ -211,7 +226,7 @@ class MAACUpdater:
             ``(loss, metadata, grad_norm)``, the norm taken before clipping.
         """
         self.critic_optim.zero_grad(set_to_none=True)
-        with autocast(self.precision, self.device):
+        with self._autocast():
             loss_q, meta_q = self.loss.qvalue_loss(batch)
         loss_q.backward()
         if self.optim_cfg.scale_shared_grads:
@@ -227,7 +242,7 @@ class MAACUpdater:
     def policy_step(self, batch: TensorDictBase) -> tuple[torch.Tensor, Any]:
         """Policy loss, backward, each policy's gradient clipped separately, Adam step."""
         self.actor_optim.zero_grad(set_to_none=True)
-        with autocast(self.precision, self.device):
+        with self._autocast():
             loss_pi, meta_pi = self.loss.actor_loss(batch)
         loss_pi.backward()
         clip = self.optim_cfg.policy_grad_clip
@@ -243,22 +258,60 @@ class MAACUpdater:
         """Polyak averaging of the target networks."""
         self.target_updater.step()
 
+    def _autocast(self):
+        # autocast's weight cache must stay off inside a CUDA graph capture
+        return autocast(self.precision, self.device, cache_enabled=not self.cuda_graph)
+
+    def _step(self, batch: TensorDictBase) -> dict[str, torch.Tensor]:
+        """Critic step, policy step, target update; the logged scalars as tensors."""
+        loss_q, meta_q, critic_norm = self.critic_step(batch)
+        loss_pi, meta_pi = self.policy_step(batch)
+        self.target_step()
+        out = {
+            "loss_qvalue": loss_q.detach(),
+            "loss_actor": loss_pi.detach(),
+            "critic_grad_norm": critic_norm.detach(),
+        }
+        for meta in (meta_q, meta_pi):
+            out.update(scalar_tensors(meta))
+        return out
+
     def update(self, batch: TensorDictBase) -> dict[str, float]:
         """One MAAC update: critic step, policy step, target update; returns the scalars logged."""
         self.actor.train()
         self.critic.train()
         batch = batch.to(self.device)
-        loss_q, meta_q, critic_norm = self.critic_step(batch)
-        loss_pi, meta_pi = self.policy_step(batch)
-        self.target_step()
-        out = {
-            "loss_qvalue": float(loss_q.detach()),
-            "loss_actor": float(loss_pi.detach()),
-            "critic_grad_norm": float(critic_norm),
-        }
-        for meta in (meta_q, meta_pi):
-            out.update(flat_scalars(meta))
-        return out
+        out = self._graphed_step(batch) if self.cuda_graph else self._step(batch)
+        return {k: float(v) for k, v in out.items()}
+
+    def _graphed_step(self, batch: TensorDictBase) -> dict[str, torch.Tensor]:
+        if self._graph is None:
+            self._capture(batch)
+        else:
+            self._static_batch.update_(batch)
+        self._graph.replay()
+        return self._static_out
+
+    def _capture(self, batch: TensorDictBase) -> None:
+        import copy
+
+        self._static_batch = batch.clone()
+        # The capture needs a few eager warm-up steps (allocations, optimizer state); they run
+        # and are then undone: networks, targets, optimizers and the random stream restored.
+        saved = copy.deepcopy((self.loss.state_dict(), self.state_dict()))
+        rng = torch.cuda.get_rng_state(self.device)
+        side = torch.cuda.Stream(self.device)
+        side.wait_stream(torch.cuda.current_stream(self.device))
+        with torch.cuda.stream(side):
+            for _ in range(3):
+                self._step(self._static_batch)
+        torch.cuda.current_stream(self.device).wait_stream(side)
+        self.loss.load_state_dict(saved[0])
+        self.load_state_dict(saved[1])
+        torch.cuda.set_rng_state(rng, self.device)
+        self._graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(self._graph):
+            self._static_out = self._step(self._static_batch)
 
     __call__ = update
 
@@ -276,10 +329,10 @@ class MAACUpdater:
         self.target_updater.load_state_dict(state["target_updater"])
 
 
-def flat_scalars(meta: Any) -> dict[str, float]:
-    """The one-element entries of a loss's metadata (tensordict or mapping) as floats.
+def scalar_tensors(meta: Any) -> dict[str, torch.Tensor]:
+    """The one-element entries of a loss's metadata (tensordict or mapping), as 0-d tensors.
 
-    Nested tensordict keys are joined with ``/``.
+    Nested tensordict keys are joined with ``/``. Read on the device, without a host sync.
     """
     if meta is None:
         return {}
@@ -293,7 +346,7 @@ def flat_scalars(meta: Any) -> dict[str, float]:
     out = {}
     for k, v in items:
         if isinstance(v, torch.Tensor) and v.numel() == 1:
-            out[str(k)] = float(v.detach())
+            out[str(k)] = v.detach().reshape(())
         elif isinstance(v, (int, float)):
-            out[str(k)] = float(v)
+            out[str(k)] = torch.tensor(float(v))
     return out
