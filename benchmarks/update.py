@@ -428,6 +428,30 @@ def markdown(results: list[dict], meta: dict) -> str:
             f"{speed} |"
         )
     lines += _goals(results)
+    if meta.get("breakdown"):
+        lines += [
+            "",
+            "## Where the time goes (CPU ms, fastest of 10 each, 1 thread)",
+            "",
+            "Each piece timed alone in CPU time; bound = the piece's matmul FLOPs at the "
+            "measured float32 matmul rate. A missed speed goal is the gap between these two "
+            "columns: the networks' non-matmul work (layout copies of the heads, "
+            "concatenations, activations and their backward, batch-norm passes) and the "
+            "loss bookkeeping (rest).",
+            "",
+            "| config | precision | update | critic fwd (no grad) | critic fwd+bwd | actor fwd | "
+            "actor fwd+bwd | normalizer fwd+bwd | rest of update | bound: update / critic "
+            "fwd / actor fwd |",
+            "|---|---|---|---|---|---|---|---|---|---|",
+        ]
+        for (name, precision), b in meta["breakdown"].items():
+            lines.append(
+                f"| {name} | {precision} | {b['update']:.1f} | {b['critic_forward_nograd']:.1f} "
+                f"| {b['critic_forward_backward']:.1f} | {b['actor_forward_nograd']:.1f} | "
+                f"{b['actor_forward_backward']:.1f} | {b['normalizer_forward_backward']:.1f} | "
+                f"{b['rest_of_update']:.1f} | {b['bound_update']:.1f} / "
+                f"{b['bound_critic_forward']:.1f} / {b['bound_actor_forward']:.1f} |"
+            )
     return "\n".join(lines) + "\n"
 
 
@@ -449,6 +473,12 @@ def main(argv=None) -> None:
         help="default: fp32, and bf16 where bf16 matmul is native on the device",
     )
     parser.add_argument("--device", default="cpu", help="cpu or cuda")
+    parser.add_argument(
+        "--no-explain",
+        dest="explain",
+        action="store_false",
+        help="skip the per-piece breakdown that the results file explains the goals with",
+    )
     parser.add_argument("--batch", type=int, default=1024)
     parser.add_argument("--repeats", type=int, default=10)
     parser.add_argument("--warmup", type=int, default=3)
@@ -540,6 +570,14 @@ def main(argv=None) -> None:
                     )
     if results:
         print("\n".join(_goals(results)))
+    pieces = {}
+    if args.explain:
+        # the breakdown behind a missed goal, for the configs with a MAAC reference
+        for name in [c for c in args.configs if c in MAAC_REFERENCE_MS]:
+            for precision in args.precision:
+                pieces[f"{name}|{precision}"] = breakdown(
+                    name, args.normalizers[-1], 1, args.batch, precision
+                )
 
     import torchrl
 
@@ -560,11 +598,15 @@ def main(argv=None) -> None:
         "warmup": args.warmup,
         "load_average": [round(x, 2) for x in load] if load else None,
         "note": args.note or "",
+        "breakdown": {tuple(k.split("|")): v for k, v in pieces.items()},
     }
     if args.out:
         out = Path(args.out)
         out.parent.mkdir(parents=True, exist_ok=True)
-        payload = {"meta": meta, "results": results}
+        payload = {
+            "meta": {**meta, "breakdown": pieces},
+            "results": results,
+        }
         out.with_suffix(".json").write_text(json.dumps(payload, indent=1))
         out.with_suffix(".md").write_text(markdown(results, meta))
         print(f"wrote {out.with_suffix('.json')} and {out.with_suffix('.md')}")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import math
 import os
 import re
@@ -44,3 +45,13 @@ def test_own_loop_snippet_is_short_and_runs(tmp_path):
     # one line per collected batch once the buffer holds a batch: 300..1000 frames
     assert [int(l.split()[0]) for l in lines] == list(range(300, 1001, 100))
     assert all(math.isfinite(float(l.split()[1])) for l in lines)  # no NaN, no inf
+
+
+def test_benchmark_tables_in_the_readme_are_the_measured_ones():
+    spec = importlib.util.spec_from_file_location(
+        "readme_tables", os.path.join(ROOT, "benchmarks", "readme_tables.py")
+    )
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    assert "<!-- results:update -->" in README
+    assert module.render(README) == README, "run python benchmarks/readme_tables.py"
