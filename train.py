@@ -144,7 +144,8 @@ def run(cfg: DictConfig, out_dir: str):
         {
             "actor": actor.state_dict(),
             "critic": critic.state_dict(),
-            "config": OmegaConf.to_container(cfg, resolve=True),
+            # plain data only (enums as their names): loadable with weights_only=True
+            "config": OmegaConf.to_container(cfg, resolve=True, enum_to_str=True),
         },
         final,
     )

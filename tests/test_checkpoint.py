@@ -65,3 +65,61 @@ def test_an_interrupted_save_leaves_the_last_checkpoint_usable(tmp_path):
     assert load_checkpoint(path)["step"] == 0
     save_checkpoint(path, {"step": 1}, fingerprint="cfg")
     assert load_checkpoint(path)["step"] == 1
+
+
+class _Booby:
+    """Unpickling this calls ``open(marker, "w")``: it would create the marker file."""
+
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return (open, (self.marker, "w"))
+
+
+def test_a_checkpoint_whose_pickle_runs_code_is_refused_and_runs_nothing(tmp_path):
+    marker = tmp_path / "ran"
+    path = str(tmp_path / "checkpoint.pt")
+    save_checkpoint(path, {"weights": torch.ones(2), "x": _Booby(marker)}, fingerprint="a")
+    with pytest.raises(CheckpointError, match="objects other than tensors and plain data"):
+        load_checkpoint(path, fingerprint="a")
+    assert not marker.exists()
+
+
+def test_an_old_checkpoint_with_numpy_state_is_refused_with_the_reason(tmp_path):
+    import numpy as np
+
+    path = str(tmp_path / "checkpoint.pt")
+    save_checkpoint(path, {"rng": np.random.get_state()}, fingerprint="a")
+    with pytest.raises(CheckpointError, match="numpy"):
+        load_checkpoint(path, fingerprint="a")
+
+
+def test_plain_data_round_trips_numpy_states():
+    import numpy as np
+
+    from torchrl_sparse_attn.checkpoint import from_plain, to_plain
+
+    state = np.random.RandomState(3).get_state()
+    nested = {"numpy": state, "worlds": [{"buffer": np.arange(6.0).reshape(2, 3)}]}
+    back = from_plain(to_plain(nested))
+    assert back["numpy"][0] == "MT19937" and isinstance(back["numpy"], tuple)
+    assert np.array_equal(back["numpy"][1], state[1]) and back["numpy"][1].dtype == np.uint32
+    assert np.array_equal(back["worlds"][0]["buffer"], nested["worlds"][0]["buffer"])
+
+
+def test_run_files_whose_pickle_runs_code_are_refused_by_the_analysis_loaders(tmp_path):
+    from torchrl_sparse_attn.analysis import load_attention_snapshots, load_trained_modules
+
+    marker = tmp_path / "ran"
+    (tmp_path / "attention").mkdir()
+    torch.save(
+        {"_meta": {"episodes": 1, "groups": ["a"], "x": _Booby(marker)}, "a": torch.zeros(1)},
+        tmp_path / "attention" / "episode_0000001.pt",
+    )
+    with pytest.raises(CheckpointError, match="attention snapshot"):
+        load_attention_snapshots(str(tmp_path))
+    torch.save({"actor": {}, "critic": {}, "config": _Booby(marker)}, tmp_path / "final_model.pt")
+    with pytest.raises(CheckpointError, match="model"):
+        load_trained_modules(str(tmp_path), env=None)
+    assert not marker.exists()

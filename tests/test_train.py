@@ -226,7 +226,7 @@ RESUME_ARGS = [
 
 
 def _final_params(run_dir):
-    return torch.load(os.path.join(run_dir, "final_model.pt"), weights_only=False)
+    return torch.load(os.path.join(run_dir, "final_model.pt"), weights_only=True)
 
 
 @pytest.mark.parametrize(

@@ -27,6 +27,7 @@ from typing import Any, Mapping
 import torch
 from tensordict import TensorDictBase
 
+from .checkpoint import safe_load
 from .metrics import attention_statistics
 
 __all__ = [
@@ -95,7 +96,7 @@ def load_attention_snapshots(run_dir: str) -> list[dict[str, Any]]:
     paths = sorted(glob.glob(os.path.join(run_dir, "attention", "episode_*.pt")))
     out = []
     for path in paths:
-        raw = torch.load(path, map_location="cpu", weights_only=False)
+        raw = safe_load(path, what=f"attention snapshot {path!r}")
         meta = raw["_meta"]
         entry = {
             "path": path,
@@ -157,7 +158,7 @@ def load_trained_modules(run_dir: str, env):
     path = os.path.join(run_dir, "final_model.pt")
     if not os.path.isfile(path):
         raise FileNotFoundError(f"no final_model.pt in {run_dir!r}: has the run finished?")
-    saved = torch.load(path, map_location="cpu", weights_only=False)
+    saved = safe_load(path, what=f"model {path!r}")
     cfg = saved["config"]
     actor, critic, _ = build_modules(cfg, env, device="cpu")
     actor.load_state_dict(saved["actor"])

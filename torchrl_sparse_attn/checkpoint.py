@@ -23,6 +23,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import pickle
 from collections import OrderedDict
 from collections.abc import Mapping
 from typing import Any
@@ -34,7 +35,10 @@ __all__ = [
     "config_fingerprint",
     "load_checkpoint",
     "pad_buffer_state",
+    "from_plain",
+    "safe_load",
     "save_checkpoint",
+    "to_plain",
     "trim_buffer_state",
 ]
 
@@ -147,6 +151,37 @@ def save_checkpoint(
                 pass
 
 
+def safe_load(path: str, *, map_location: Any = "cpu", what: str | None = None) -> Any:
+    """``torch.load`` with ``weights_only=True``: tensors and plain data only, no code run.
+
+    Every file of a run directory (checkpoints, ``final_model.pt``, attention snapshots) is
+    read through here, so opening someone else's run cannot execute what its pickle hides.
+
+    Raises:
+        CheckpointError: the file holds anything else (an object of some class: it may come
+            from an older version of this project, or not from it at all), or is damaged.
+    """
+    what = what or repr(path)
+    try:
+        return torch.load(path, map_location=map_location, weights_only=True)
+    except pickle.UnpicklingError as err:
+        names = _unsafe_globals(path)
+        raise CheckpointError(
+            f"{what} holds objects other than tensors and plain data ({', '.join(names) or err})"
+            ": refused, since loading it could run code. Files written by this version hold "
+            "none; one from an older version must be rewritten by that version"
+        ) from None
+    except Exception as err:  # torch raises several types for a damaged zip
+        raise CheckpointError(f"{what} is truncated or corrupt and cannot be read ({err})") from err
+
+
+def _unsafe_globals(path: str) -> list[str]:
+    try:
+        return list(torch.serialization.get_unsafe_globals_in_checkpoint(path))
+    except Exception:  # a damaged archive: the caller's message stands alone
+        return []
+
+
 def load_checkpoint(
     path: str, *, fingerprint: str | None = None, map_location: Any = "cpu"
 ) -> dict:
@@ -182,12 +217,7 @@ def load_checkpoint(
             f"{manifest['fingerprint']}, this run {fingerprint}); resume with the same config or "
             "start a new run"
         )
-    try:
-        return torch.load(data, map_location=map_location, weights_only=False)
-    except Exception as err:  # torch raises several types for a damaged zip
-        raise CheckpointError(
-            f"checkpoint {path!r} is truncated or corrupt and cannot be read ({err})"
-        ) from err
+    return safe_load(data, map_location=map_location, what=f"checkpoint {path!r}")
 
 
 def _map_storage_tensors(storage_state: dict, fn) -> dict:
@@ -245,3 +275,37 @@ def pad_buffer_state(state: dict) -> dict:
     padded = {k: v for k, v in storage.items() if k != "_capacity"}
     padded["_storage"] = _map_storage_tensors(storage["_storage"], pad)
     return {**state, "_storage": padded}
+
+
+_NDARRAY = "__numpy_ndarray__"
+
+
+def to_plain(obj: Any) -> Any:
+    """``obj`` with every numpy array or scalar replaced by a tagged tensor (safe to load).
+
+    Random-stream states (numpy's, the environments') hold numpy arrays, which
+    ``weights_only`` loading refuses; :func:`from_plain` turns the tags back into arrays.
+    """
+    import numpy as np
+
+    if isinstance(obj, (np.ndarray, np.generic)):
+        arr = np.asarray(obj)
+        return {_NDARRAY: torch.from_numpy(arr.copy()), "shape": list(arr.shape)}
+    if isinstance(obj, Mapping):
+        return {k: to_plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        out = [to_plain(v) for v in obj]
+        return tuple(out) if isinstance(obj, tuple) else out
+    return obj
+
+
+def from_plain(obj: Any) -> Any:
+    """Undo :func:`to_plain`."""
+    if isinstance(obj, Mapping):
+        if _NDARRAY in obj:
+            return obj[_NDARRAY].numpy().reshape(obj["shape"])
+        return {k: from_plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        out = [from_plain(v) for v in obj]
+        return tuple(out) if isinstance(obj, tuple) else out
+    return obj

@@ -53,9 +53,11 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from .analysis import snapshot_statistics
 from .checkpoint import (
     atomic_write_bytes,
+    from_plain,
     load_checkpoint,
     pad_buffer_state,
     save_checkpoint,
+    to_plain,
     trim_buffer_state,
 )
 from .replay import make_standardized_replay_buffer
@@ -353,7 +355,7 @@ class MAACTrainer:
             "last_losses": dict(self._last_losses),
             "rng": {
                 "torch": torch.get_rng_state(),
-                "numpy": np.random.get_state(),
+                "numpy": to_plain(np.random.get_state()),
                 "python": random.getstate(),
             },
             "schedule": asdict(self.schedule),
@@ -362,7 +364,7 @@ class MAACTrainer:
         if self.checkpoint_buffer:
             state["replay_buffer"] = trim_buffer_state(self.replay_buffer.state_dict())
         if self._env_rng_state is not None:
-            state["env_rng"] = self._env_rng_state(self.env)
+            state["env_rng"] = to_plain(self._env_rng_state(self.env))
         return state
 
     def load_state_dict(self, state: Mapping) -> None:
@@ -378,7 +380,7 @@ class MAACTrainer:
         if "replay_buffer" in state:
             self.replay_buffer.load_state_dict(pad_buffer_state(state["replay_buffer"]))
         self._resume_rng = state["rng"]
-        self._resume_env_rng = state.get("env_rng")
+        self._resume_env_rng = from_plain(state.get("env_rng"))
 
     def save(self) -> None:
         """Write a checkpoint atomically (the previous one is kept as ``checkpoint.pt.prev``)."""
@@ -432,7 +434,7 @@ class MAACTrainer:
         collector = self._make_collector()
         if self._resume_rng is not None:
             torch.set_rng_state(self._resume_rng["torch"])
-            np.random.set_state(self._resume_rng["numpy"])
+            np.random.set_state(from_plain(self._resume_rng["numpy"]))
             random.setstate(self._resume_rng["python"])
             self._resume_rng = None
         self._running_return = self._zero_returns()
