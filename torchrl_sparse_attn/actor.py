@@ -15,6 +15,7 @@ from torch import nn
 from torch.distributions import Categorical
 from torch.nn import functional as F
 from torchrl.data import OneHot
+from torchrl.envs import EnvBase
 from torchrl.modules import OneHotCategorical, ProbabilisticActor
 
 from torchrl_sparse_attn.layers import (
@@ -334,7 +335,7 @@ def make_maac_actor(
     common = {"hidden_dim": hidden_dim, "share_params": share_params, "input_norm": input_norm}
     if isinstance(env_or_group_specs, Mapping):
         return MAACActor(env_or_group_specs, **common, **kwargs)
-    if hasattr(env_or_group_specs, "group_map"):
+    if isinstance(env_or_group_specs, EnvBase):
         return MAACActor.from_env(env_or_group_specs, **common, **kwargs)
     raise TypeError(
         "make_maac_actor expects a TorchRL multi-agent env or a mapping of group specs, "

@@ -77,6 +77,18 @@ GammaLike = Union[float, torch.Tensor]
 # shared helpers
 
 
+# Row lengths (K) from which the long-row algorithms take over, on any device: below them
+# the elementwise formulations that the short rows of the critic (K = N - 1 = 7) are tuned
+# for win; above them the per-row work of those formulations grows with K.  Measured on CPU
+# with benchmarks/normalizers.py and its --sweep-k option.
+_SPARSEMAX_LONG_ROWS = 16
+_ENTMAX_LONG_ROWS = 8
+_SOFTMAX_LONG_ROWS = 16
+# Entries per chunk of the long-row paths (see _row_chunks).
+_CHUNK = 1 << 17
+_KEEP_AUX = True
+
+
 def _compute_dtype(dtype: torch.dtype) -> torch.dtype:
     # Half types lose the support decision and the prefix sums; float32 is enough and float64
     # inputs keep their precision.
@@ -157,7 +169,11 @@ def _row_max(z: torch.Tensor, dim: int, name: str) -> torch.Tensor:
     NaN propagates through ``amax`` and +inf becomes the maximum, so checking the row maxima
     (``K`` times smaller than ``z``) detects every bad unmasked entry.
     """
-    m = z.amax(dim, keepdim=True)
+    return _checked_max(z.amax(dim, keepdim=True), name)
+
+
+def _checked_max(m: torch.Tensor, name: str) -> torch.Tensor:
+    """Validate row maxima (see :func:`_row_max`) and map all -inf rows to the lowest float."""
     lowest = torch.finfo(m.dtype).min
     m = m.clamp_min_(lowest)  # NaN survives clamp; an all -inf row now subtracts to -inf
     total = float(m.sum())
@@ -165,6 +181,34 @@ def _row_max(z: torch.Tensor, dim: int, name: str) -> torch.Tensor:
         # Either a bad entry, or a harmless overflow of the sum of huge finite maxima.
         _raise_bad_scores(m, name)
     return m
+
+
+def _fold_max(x: torch.Tensor, out: Optional[torch.Tensor] = None) -> torch.Tensor:
+    """Row maxima (keepdim) of a ``(rows, K)`` matrix, NaN propagating.
+
+    On CPU ``amax`` over a last dimension that is not a multiple of 32 floats runs a slow
+    per-row loop (``(131072, 31)`` costs ~2x ``torch.softmax``); folding the rows onto
+    themselves with ``torch.maximum`` of two overlapping halves (the maximum does not mind an
+    entry counted twice) is an elementwise pass on half the data each time.
+    """
+    k = x.shape[1]
+    while k > 8 and k % 32:
+        h = (k + 1) // 2
+        x = torch.maximum(x[:, :h], x[:, k - h :])
+        k = h
+    return torch.amax(x, -1, keepdim=True, out=out) if out is not None else x.amax(-1, True)
+
+
+def _long_row_max(x: torch.Tensor, name: str) -> torch.Tensor:
+    """:func:`_row_max` of the rows of a ``(rows, K)`` matrix with long rows (see
+    :func:`_fold_max`)."""
+    return _checked_max(_fold_max(x), name)
+
+
+def _count(indicator: torch.Tensor, ones: torch.Tensor) -> torch.Tensor:
+    """Row sums of a 0/1 matrix as a column: exact integers, so the matrix-vector product's
+    batch-dependent rounding (see :func:`_rowsum`) cannot show and the result is row-local."""
+    return torch.mv(indicator, ones).unsqueeze(1)
 
 
 def _check_gamma_float(gamma: float, name: str) -> float:
@@ -246,6 +290,9 @@ def _scaled(gamma: Optional[GammaLike]) -> bool:
 # the autograd.Function scaffolding shared by every normalizer
 
 
+_AUX = "_simplex_fn_aux"  # attribute carrying forward's by-products to setup_context
+
+
 class _SimplexFn(torch.autograd.Function):
     """A normalizer along one dimension as an ``autograd.Function``; one subclass per normalizer.
 
@@ -259,7 +306,9 @@ class _SimplexFn(torch.autograd.Function):
 
     A subclass supplies its math, everything in the compute dtype (``pc`` is the saved output):
 
-    * ``_forward(z, gamma, dim, name) -> p``.
+    * ``_forward(z, gamma, dim, name) -> p``, or ``(p, aux)`` with ``aux`` a tuple of tensors
+      that the forward computed anyway and the backward can use instead of recomputing them
+      from ``p`` (a support indicator, ``sqrt(p)``); they are saved with ``p``.
     * ``_jvp(pc, v, gamma, dim) -> J v``, out of place.  The Jacobians are symmetric, so by
       default it is the backward ``J^T g`` too.
     * Optionally ``_vjp(pc, g, gamma, dim)``: the backward inside functorch transforms (a
@@ -267,12 +316,19 @@ class _SimplexFn(torch.autograd.Function):
       in-place op fails when its target is less batched than its operand.  Default ``_jvp``.
     * Optionally ``_vjp_inplace(pc, g, gamma, dim)``: the backward everywhere else, free to
       work in place on its own temporaries (never on ``pc`` or ``g``).  Default ``_vjp``.
+    * With an ``aux``: ``_vjp_aux(pc, g, gamma, dim, aux)``, the backward outside functorch
+      transforms when the forward left an ``aux`` (free to work in place like
+      ``_vjp_inplace``).  Inside transforms only the plain tensors of the outermost level
+      see it, so the hooks above must not need it.
     * With a tensor ``gamma``: ``_gamma_vjp(pc, g, gamma, dim)``, ``dL/dgamma`` per row, and
       ``_gamma_jvp(out, pc, gamma, gamma_t, dim)``, ``out`` plus gamma's tangent.
 
     ``forward``, ``backward``, ``jvp`` and ``vmap`` are classmethods (as in the ``entmax``
     package's bisection Functions) so that they reach the subclass's hooks; torch calls them
-    through the class, exactly like the usual staticmethods.
+    through the class, exactly like the usual staticmethods.  ``aux`` travels from
+    ``forward`` to ``setup_context`` as an attribute of the output, which torch hands from
+    one to the other unchanged (setup_context runs right after forward, with or without
+    grad mode) and which ``setup_context`` removes again.
     """
 
     @staticmethod
@@ -292,6 +348,10 @@ class _SimplexFn(torch.autograd.Function):
         return cls._vjp(pc, g, gamma, dim)
 
     @staticmethod
+    def _vjp_aux(pc, g, gamma, dim, aux):
+        raise NotImplementedError
+
+    @staticmethod
     def _gamma_vjp(pc, g, gamma, dim):
         raise NotImplementedError
 
@@ -305,43 +365,56 @@ class _SimplexFn(torch.autograd.Function):
         if isinstance(gamma, torch.Tensor):
             _check_gamma_tensor(gamma, z, dim, name)
             gamma = gamma.to(cdt)
-        return cls._forward(z.to(cdt), gamma, dim, name).to(z.dtype)
+        out = cls._forward(z.to(cdt), gamma, dim, name)
+        aux = None
+        if isinstance(out, tuple):
+            out, aux = out
+        p = out.to(z.dtype)
+        if aux is not None:
+            setattr(p, _AUX, aux)
+        return p
 
     @staticmethod
     def setup_context(ctx, inputs, output):
         _, gamma, dim, _ = inputs
+        aux = output.__dict__.pop(_AUX, None) or ()
         ctx.dim = dim
         ctx.gamma_is_tensor = isinstance(gamma, torch.Tensor)
         if ctx.gamma_is_tensor:
             ctx.gamma_shape = gamma.shape
             ctx.gamma_dtype = gamma.dtype
-            ctx.save_for_backward(output, gamma)
+            ctx.save_for_backward(output, gamma, *aux)
             ctx.save_for_forward(output, gamma)
         else:
             ctx.gamma = gamma
-            ctx.save_for_backward(output)
+            ctx.save_for_backward(output, *aux)
             ctx.save_for_forward(output)
 
     @staticmethod
     def _saved(ctx):
-        """``(p, gamma)`` in the compute dtype, and ``p``'s own dtype."""
-        if ctx.gamma_is_tensor:
-            p, gamma = ctx.saved_tensors
-        else:
-            (p,), gamma = ctx.saved_tensors, ctx.gamma
+        """``(p, gamma)`` in the compute dtype, ``p``'s own dtype, and the saved ``aux``."""
+        saved = ctx.saved_tensors
+        n = 1 + ctx.gamma_is_tensor
+        p, gamma = saved[0], saved[1] if ctx.gamma_is_tensor else ctx.gamma
+        aux = tuple(saved[n:]) or None
         cdt = _compute_dtype(p.dtype)
         if isinstance(gamma, torch.Tensor):
             gamma = gamma.to(cdt)
-        return p.to(cdt), gamma, p.dtype
+        return p.to(cdt), gamma, p.dtype, aux
 
     @classmethod
     def backward(cls, ctx, grad):
-        pc, gamma, dtype = cls._saved(ctx)
+        pc, gamma, dtype, aux = cls._saved(ctx)
         g = grad.to(pc.dtype)
         dz = dgamma = None
         if ctx.needs_input_grad[0]:
-            vjp = cls._vjp if _transforms_active() else cls._vjp_inplace
-            dz = vjp(pc, g, gamma, ctx.dim).to(dtype)
+            if _transforms_active():
+                dz = cls._vjp(pc, g, gamma, ctx.dim)
+            elif aux is not None:
+                dz = cls._vjp_aux(pc, g, gamma, ctx.dim, aux)
+            else:
+                dz = cls._vjp_inplace(pc, g, gamma, ctx.dim)
+            dz = dz.to(dtype)
         if ctx.needs_input_grad[1]:
             per_row = cls._gamma_vjp(pc, g, gamma, ctx.dim)
             dgamma = per_row.sum_to_size(ctx.gamma_shape).to(ctx.gamma_dtype)
@@ -349,7 +422,7 @@ class _SimplexFn(torch.autograd.Function):
 
     @classmethod
     def jvp(cls, ctx, z_t, gamma_t, _dim_t, _name_t):
-        pc, gamma, dtype = cls._saved(ctx)
+        pc, gamma, dtype, _ = cls._saved(ctx)  # saved for forward: p (and gamma), no aux
         if z_t is None:
             out = torch.zeros_like(pc)
         else:
@@ -419,19 +492,128 @@ def _michelot(u: torch.Tensor) -> torch.Tensor:
     return out
 
 
-def _sparsemax_forward(z: torch.Tensor, gamma: GammaLike, dim: int, name: str) -> torch.Tensor:
+def _michelot_finish(r: torch.Tensor, s: Optional[torch.Tensor], cnt: torch.Tensor) -> None:
+    """Finish Michelot's iteration in place on the rows of a ``(rows, K)`` matrix.
+
+    On entry ``r = max(u - tau0, 0)`` for a lower bound ``tau0`` of each row's threshold (``u``
+    the scores in units where the row must sum to 1; tau only grows from here) and ``cnt`` the
+    sizes of its support, ``s`` its support indicator or ``None`` (the caller needs none back).
+    Each step moves tau up by ``(sum(r) - 1) / cnt`` (the closed form on the current support,
+    still a lower bound) as ``r <- max(r - step, 0)``; a row is done when its support stops
+    shrinking, and a row whose support had at most two entries is exact after one step (the
+    smaller entry of a pair above a lower bound always stays above the pair's closed form), so
+    it needs no confirming step.  On exit ``r`` is sparsemax and ``s`` (if given) and ``cnt``
+    describe its support.
+
+    A row's steps depend on that row only (row sums over the last dimension, counts that are
+    exact integers); rows still moving are gathered into a smaller matrix once they are at most
+    half of it, and finished rows of a matrix still worked on in place take steps of exactly 0.
+    """
+    rows = None  # indices into r of the rows of (rr, ss, cc) once gathered
+    rr, ss, cc = r, s, cnt
+    ones = torch.ones(r.shape[1], dtype=r.dtype, device=r.device)
+    moving = cnt >= 2  # a single entry (the top, at exactly 1) is already the answer
+    step = None
+    for _ in range(r.shape[1] + 1):
+        n_moving = int(moving.sum())
+        if n_moving == 0:
+            break
+        if 2 * n_moving <= rr.shape[0]:
+            if rows is not None:
+                _put_rows(rows, (r, rr), (s, ss), (cnt, cc))
+            keep = moving.view(-1).nonzero().view(-1)
+            rows = keep if rows is None else rows.index_select(0, keep)
+            rr, cc = rr.index_select(0, keep), cc.index_select(0, keep)
+            ss = None if s is None else ss.index_select(0, keep)
+            step = None if step is None else step.index_select(0, keep)
+            moving = None
+        if step is None:  # the first step, computed once the rows that need it are known
+            step = rr.sum(-1, keepdim=True).sub_(1.0).div_(cc.clamp_min(1.0)).clamp_min_(0.0)
+        if moving is not None:
+            step.mul_(moving)  # finished rows keep their values bit for bit
+        if ss is None:
+            ss = torch.empty_like(rr)
+        rr.sub_(step).clamp_min_(0.0)
+        new_cnt = _count(torch.sign(rr, out=ss), ones)
+        moving = (new_cnt != cc) & (cc > 2)
+        cc.copy_(new_cnt)
+        step = rr.sum(-1, keepdim=True).sub_(1.0).div_(cc.clamp_min(1.0)).clamp_min_(0.0)
+    if rows is not None:
+        _put_rows(rows, (r, rr), (s, ss), (cnt, cc))
+
+
+def _put_rows(rows: torch.Tensor, *pairs) -> None:
+    """``full[rows] = part`` for each ``(full, part)`` pair whose ``full`` is not ``None``."""
+    for full, part in pairs:
+        if full is not None:
+            full.index_copy_(0, rows, part)
+
+
+def _row_chunks(n_rows: int, k: int):
+    """Row ranges of about ``_CHUNK`` entries each.
+
+    The first pass of a long-row path (maximum, shift, support, counts) streams through the
+    rows once per operation; on a chunk that stays in the CPU's cache, where a whole critic
+    batch (``131072 x 31`` floats, 16 MB per buffer) would stream from memory every time, and
+    its temporaries stay small enough to be reused from the heap instead of faulting in fresh
+    pages on every call.
+    """
+    step = max(1, _CHUNK // max(k, 1))
+    for start in range(0, n_rows, step):
+        yield start, min(start + step, n_rows)
+
+
+def _sparsemax_long(z2: torch.Tensor, gamma: GammaLike, name: str, keep_support: bool):
+    """Sparsemax of the rows of ``z2 / gamma`` (``gamma`` a float or a ``(rows, 1)`` tensor),
+    for long rows: ``p``, or ``(p, s, cnt)`` (support indicator and sizes) with
+    ``keep_support``.
+
+    ``u = (z - max) / gamma`` has its top entry at exactly 0, so the threshold lies in
+    ``[-1, 0)`` and ``tau0 = -1`` is a lower bound: one pass gives ``r = max(u + 1, 0)``, its
+    support and the first closed form.  Most rows then need one or two more passes of
+    :func:`_michelot_finish` (rows with one entry none), and the count pass of each step is all
+    the bookkeeping there is.
+    """
+    n_rows, k = z2.shape
+    p = torch.empty_like(z2)
+    chunk = max(1, _CHUNK // k)
+    supp = torch.empty_like(z2) if keep_support else torch.empty_like(z2[:chunk])
+    cnt = z2.new_empty(n_rows, 1)
+    top = z2.new_empty(n_rows, 1)
+    ones = torch.ones(k, dtype=z2.dtype, device=z2.device)
+    scaled = isinstance(gamma, torch.Tensor) or gamma != 1.0
+    for a, b in _row_chunks(n_rows, k):
+        r, s = p[a:b], supp[a:b] if keep_support else supp[: b - a]
+        m = _fold_max(z2[a:b], out=top[a:b]).clamp_min_(torch.finfo(z2.dtype).min)
+        torch.sub(z2[a:b], m, out=r)
+        if scaled:
+            r.div_(gamma[a:b] if isinstance(gamma, torch.Tensor) else gamma)
+        r.add_(1.0).clamp_min_(0.0)
+        torch.mv(torch.sign(r, out=s), ones, out=cnt[a:b].view(-1))
+    _checked_max(top, name)  # raises for NaN or +inf scores (the work above is discarded)
+    _michelot_finish(p, supp if keep_support else None, cnt)
+    return (p, supp, cnt) if keep_support else p
+
+
+def _sparsemax_forward(z: torch.Tensor, gamma: GammaLike, dim: int, name: str):
     # The iteration works on a (rows, K) matrix: row sums are matrix-vector products and the
     # still-moving rows are gathered by index.
     moved = z.movedim(dim, -1)
     k = moved.shape[-1]
     z2 = moved.reshape(-1, k)
-    m = _row_max(z2, -1, name)
-    u = z2 - m
     if isinstance(gamma, torch.Tensor):
         row_shape = list(z.shape)
         row_shape[dim] = 1
-        u.div_(torch.broadcast_to(gamma, row_shape).movedim(dim, -1).reshape(-1, 1))
-    elif gamma != 1.0:
+        gamma = torch.broadcast_to(gamma, row_shape).movedim(dim, -1).reshape(-1, 1)
+    if k >= _SPARSEMAX_LONG_ROWS:
+        if dim == -1 and z.requires_grad and _KEEP_AUX:
+            p, supp, cnt = _sparsemax_long(z2, gamma, name, True)
+            return p.view(z.shape), (supp.view(z.shape), cnt.view(*z.shape[:-1], 1))
+        p = _sparsemax_long(z2, gamma, name, False).view(moved.shape).movedim(-1, dim)
+        return p if dim == -1 else p.contiguous()
+    m = _row_max(z2, -1, name)
+    u = z2 - m
+    if isinstance(gamma, torch.Tensor) or gamma != 1.0:
         u.div_(gamma)
     p = _michelot(u).view(moved.shape).movedim(-1, dim)
     return p if dim == -1 else p.contiguous()
@@ -471,6 +653,28 @@ class _GammaSparsemaxFn(_SimplexFn):
         s, gs, gbar = _support_mean(pc, g, dim)
         dz = torch.sub(g, gbar, out=gs).mul_(s)
         return dz.div_(gamma) if _scaled(gamma) else dz
+
+    @staticmethod
+    def _vjp_aux(pc, g, gamma, dim, aux):
+        # The long-row forward's support indicator and sizes: (g - gbar) s = g s - gbar s,
+        # chunk by chunk (see _row_chunks).
+        s, cnt = aux
+        k = s.shape[-1]
+        s2, cnt2 = s.view(-1, k), cnt.view(-1, 1)
+        g2 = g.reshape(-1, k)
+        dz = torch.empty_like(s2)
+        if isinstance(gamma, torch.Tensor):
+            gamma = torch.broadcast_to(gamma, cnt.shape).reshape(-1, 1)
+        for a, b in _row_chunks(s2.shape[0], k):
+            d, sc = dz[a:b], s2[a:b]
+            torch.mul(g2[a:b], sc, out=d)
+            gbar = d.sum(-1, keepdim=True).div_(cnt2[a:b].clamp_min(1.0))
+            d.addcmul_(sc, gbar, value=-1.0)
+            if isinstance(gamma, torch.Tensor):
+                d.div_(gamma[a:b])
+            elif gamma != 1.0:
+                d.div_(gamma)
+        return dz.view(s.shape)
 
     @staticmethod
     def _gamma_vjp(pc, g, gamma, dim):

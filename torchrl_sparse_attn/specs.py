@@ -9,14 +9,19 @@ they read and write; keys left to ``None`` default to ``(group, leaf)``.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import ClassVar
 
 import torch
 from tensordict.utils import NestedKey
-from torchrl.data import Categorical, OneHot
+from torchrl.data import Categorical, Composite, OneHot
 
-__all__ = ["AttentionCriticGroupSpec", "MAACActorGroupSpec", "group_specs_from_env"]
+__all__ = [
+    "AttentionCriticGroupSpec",
+    "MAACActorGroupSpec",
+    "env_group_map",
+    "group_specs_from_env",
+]
 
 
 @dataclasses.dataclass
@@ -156,6 +161,44 @@ def _n_actions_from_spec(spec, group: str) -> int:
     )
 
 
+def env_group_map(env) -> dict[str, list[str]]:
+    """Group name -> agent names of a TorchRL multi-agent env, batched ones included.
+
+    Read from ``env.group_map`` where the env has one. A ``SerialEnv``/``ParallelEnv`` of
+    PettingZoo wrappers has none of its own (before ``start()`` asking raises inside TorchRL,
+    after it the workers' maps come back as a list): then the workers' map, or, failing
+    that, the groups of the action spec (each a composite with one agent dimension).
+
+    Examples:
+        >>> from torchrl.envs import SerialEnv
+        >>> from torchrl_sparse_attn.testing import make_random_teams_env
+        >>> env_group_map(SerialEnv(2, make_random_teams_env))
+        {'scout': ['scout_0', 'scout_1'], 'base': ['base_0']}
+    """
+    try:
+        group_map = env.group_map
+    except (AttributeError, RecursionError, RuntimeError):  # a batched env not started
+        group_map = None
+    if isinstance(group_map, Sequence) and group_map and isinstance(group_map[0], Mapping):
+        group_map = group_map[0]  # the workers' maps of a started batched env, all alike
+    if isinstance(group_map, Mapping) and group_map:
+        return {g: list(agents) for g, agents in group_map.items()}
+    try:
+        actions = env.full_action_spec_unbatched
+    except AttributeError:
+        actions = None
+    out = {}
+    for key, spec in actions.items() if actions is not None else ():
+        if isinstance(spec, Composite) and len(spec.shape) == 1:
+            out[key] = [f"{key}_{i}" for i in range(spec.shape[0])]
+    if not out:
+        raise ValueError(
+            f"{type(env).__name__} has no agent groups: expected a TorchRL multi-agent env "
+            "(a group_map, or per-group composite action specs with an agent dimension)"
+        )
+    return out
+
+
 def group_specs_from_env(
     env,
     *,
@@ -186,9 +229,7 @@ def group_specs_from_env(
         >>> {g: (s.n_agents, s.obs_dim, s.n_actions) for g, s in specs.items()}
         {'scout': (2, 6, 4), 'base': (1, 3, 2)}
     """
-    group_map = getattr(env, "group_map", None)
-    if not group_map:
-        raise ValueError("The env has no group_map: is it a TorchRL multi-agent env?")
+    group_map = env_group_map(env)
     if groups is None:
         groups = list(group_map)
     unknown = [g for g in groups if g not in group_map]

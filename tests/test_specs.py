@@ -1,0 +1,77 @@
+"""Group specs from any TorchRL multi-agent env, batched foreign PettingZoo envs included."""
+
+from __future__ import annotations
+
+import warnings
+
+import pytest
+import torch
+from torchrl.collectors import Collector
+from torchrl.envs import ParallelEnv, SerialEnv
+
+from torchrl_sparse_attn import (
+    MAACLoss,
+    MAACUpdater,
+    SparseAttentionCritic,
+    make_maac_actor,
+    make_standardized_replay_buffer,
+)
+from torchrl_sparse_attn.specs import env_group_map, group_specs_from_env
+from torchrl_sparse_attn.testing import make_random_teams_env
+
+TEAMS = {"scout": ["scout_0", "scout_1"], "base": ["base_0"]}
+
+
+def _make():
+    return make_random_teams_env(max_cycles=5)
+
+
+@pytest.mark.parametrize("started", [False, True])
+def test_group_map_of_a_serial_env_of_a_foreign_pettingzoo_env(started):
+    env = SerialEnv(3, _make)
+    if started:
+        env.start()
+    assert env_group_map(env) == TEAMS
+    specs = group_specs_from_env(env)
+    assert {g: (s.n_agents, s.obs_dim, s.n_actions) for g, s in specs.items()} == {
+        "scout": (2, 6, 4),
+        "base": (1, 3, 2),
+    }
+
+
+def test_group_map_of_an_unstarted_parallel_env():
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        env = ParallelEnv(2, _make)
+    assert env_group_map(env) == TEAMS
+
+
+def test_an_env_without_agent_groups_is_refused_clearly():
+    from torchrl.testing.mocking_classes import ContinuousActionVecMockEnv  # single-agent
+
+    with pytest.raises(ValueError, match="no agent groups"):
+        env_group_map(ContinuousActionVecMockEnv())
+
+
+@pytest.mark.parametrize("started", [False, True])
+def test_actor_critic_and_loss_from_a_batched_foreign_env_train_with_a_collector(started):
+    torch.manual_seed(0)
+    env = SerialEnv(3, _make)
+    if started:
+        env.start()
+    actor = make_maac_actor(env, hidden_dim=16)
+    critic = SparseAttentionCritic.from_env(env, hidden_dim=16, n_heads=2, return_attention=True)
+    loss = MAACLoss(actor, critic)
+    loss.make_value_estimator(gamma=0.99)
+    updater = MAACUpdater(loss)
+    buffer = make_standardized_replay_buffer(300, groups=critic.group_names, batch_size=16)
+    collector = Collector(env, actor.eval(), frames_per_batch=15, total_frames=60)
+    updates = 0
+    for data in collector:
+        buffer.extend(data.reshape(-1))
+        out = updater.update(buffer.sample())
+        actor.eval()
+        updates += 1
+        assert all(torch.isfinite(torch.tensor(v)) for v in out.values())
+    collector.shutdown()
+    assert updates == 4
