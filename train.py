@@ -3,7 +3,9 @@
     python train.py env=rover_tower attn=sparsemax attn.gamma=0.01
     python train.py -m seed=0,1,2 attn.gamma=1,0.1,0.01 attn=sparsemax
     python train.py experiment=quick
-    python train.py ... resume=<run dir>
+    python train.py resume=<run dir>          # the run's own config, from its config.yaml
+
+A configuration error is one line, ``error: ...`` (exit code 2), before anything is written.
 
 This script only composes library pieces: the environments (``envs``), the modules, loss,
 optimizer settings and schedule built from the config (:mod:`torchrl_sparse_attn.build`), and
@@ -23,7 +25,14 @@ import warnings
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
-from torchrl_sparse_attn.config import import_plugins, register_configs, validate_config
+from torchrl_sparse_attn.config import (
+    ConfigError,
+    import_plugins,
+    register_configs,
+    resume_config,
+    run_identity,
+    validate_config,
+)
 
 register_configs()
 warnings.filterwarnings("ignore", message="PettingZoo in TorchRL is tested")
@@ -96,17 +105,12 @@ def run(cfg: DictConfig, out_dir: str):
     from torchrl_sparse_attn.trainer import MAACTrainer
 
     torch.set_num_threads(_threads(cfg))
-    if str(cfg.device).startswith("cuda") and not torch.cuda.is_available():
-        raise ValueError(f"device={cfg.device!r} but CUDA is not available on this machine")
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
 
     env, eval_env = make_envs(cfg)
     actor, critic, loss = build_modules(cfg, env)
-    # Everything but where to resume from and how to display progress defines the run.
-    identity = OmegaConf.masked_copy(
-        cfg, [k for k in cfg.keys() if k not in ("resume", "progress", "loggers")]
-    )
+    identity = run_identity(cfg)
     x = cfg.experiment
     trainer = MAACTrainer(
         env,
@@ -132,13 +136,25 @@ def run(cfg: DictConfig, out_dir: str):
         fingerprint=config_fingerprint(OmegaConf.to_yaml(identity)),
         env_rng_state=env_rng_state,
         set_env_rng_state=set_env_rng_state,
-        progress=cfg.progress and sys.stderr.isatty(),
+        progress=cfg.progress,
         precision=cfg.precision,
         cuda_graph=cfg.cuda_graph,
     )
+    _warn_about_the_budget(cfg, trainer.schedule)
     if cfg.resume:
         trainer.resume(cfg.resume)
-    row = trainer.train()
+    try:
+        row = trainer.train()
+    except KeyboardInterrupt:
+        last = trainer.last_checkpoint
+        where = (
+            f"last checkpoint {trainer.checkpoint_path} (episode {last}); resume with: "
+            f"python train.py resume={out_dir}"
+            if last is not None
+            else "no checkpoint was written yet: nothing to resume"
+        )
+        print(f"interrupted at episode {trainer.counters['episodes']}: {where}", file=sys.stderr)
+        raise SystemExit(130) from None
     final = io.BytesIO()
     torch.save(
         {
@@ -164,17 +180,113 @@ def run(cfg: DictConfig, out_dir: str):
     return trainer
 
 
+def _warn_about_the_budget(cfg: DictConfig, schedule) -> None:
+    """One line each when the budget rounds up or gives no update at all."""
+    counts = schedule.counts()
+    if counts["episodes"] != cfg.experiment.episodes:
+        print(
+            f"warning: experiment.episodes={cfg.experiment.episodes} rounds up to "
+            f"{counts['episodes']} (synchronous rounds of env.num_envs={cfg.env.num_envs} worlds)",
+            file=sys.stderr,
+        )
+    if counts["updates"] == 0:
+        print(
+            f"warning: experiment.episodes={cfg.experiment.episodes} gives no update: "
+            f"{counts['transitions']} transitions in all, and updates start once the buffer "
+            f"holds algo.batch_size={cfg.algo.batch_size}",
+            file=sys.stderr,
+        )
+
+
+def _compose(overrides: list[str]) -> DictConfig:
+    from hydra import compose, initialize_config_dir
+
+    conf = os.path.join(os.path.dirname(os.path.abspath(__file__)), "conf")
+    with initialize_config_dir(conf, version_base="1.3"):
+        return compose("config", overrides=overrides)
+
+
+def _touched_keys(overrides: list[str]) -> list[str]:
+    """The dotted keys the overrides set: their own, and the leaves a preset they pick sets."""
+    from torchrl_sparse_attn.config import leaf_values
+
+    keys = [o.split("=", 1)[0].lstrip("+~") for o in overrides]
+    base, now = leaf_values(_compose([])), leaf_values(_compose(overrides))
+    changed = [k for k in set(base) | set(now) if base.get(k) != now.get(k)]
+    leaves = [leaf for k in keys for leaf in now if leaf == k or leaf.startswith(k + ".")]
+    return sorted(set(keys) | set(changed) | set(leaves))
+
+
+def _resume(resume_dir: str, overrides: list[str]) -> None:
+    """``resume=<dir>``: the run's own config, checked against the overrides typed now."""
+    saved_path = os.path.join(resume_dir, "config.yaml")
+    if not os.path.isfile(saved_path):
+        raise ConfigError(f"resume={resume_dir}: not a run directory (it has no config.yaml)")
+    others = [o for o in overrides if not o.startswith("resume=")]
+    current = _compose(others + [f"resume={resume_dir}"])
+    cfg = resume_config(OmegaConf.load(saved_path), current, _touched_keys(others))
+    check_config(cfg)
+    run(cfg, resume_dir)
+
+
+def _one_line(err: Exception) -> str:
+    """Hydra's composition error as one line: what failed, why, and the valid choices."""
+    lines = str(err).splitlines()
+    text = lines[0].rstrip(".")
+    if err.__cause__ is not None:
+        text += ": " + str(err.__cause__).splitlines()[0]
+    options = []
+    for line in lines[1:]:
+        if line.startswith("Config search path"):
+            break
+        if line.startswith("\t") and not line.strip().endswith("_schema"):
+            options.append(line.strip())
+    if options:
+        text += f"; available: {', '.join(options)}"
+    return text
+
+
+def cli(argv: list[str]) -> int:
+    """train.py's entry point: checks first (one line per error, nothing written), then runs.
+
+    ``resume=<dir>`` runs in place, with the run's own config (no new output directory);
+    anything else goes to Hydra (run or multirun directories, sweeps, launchers).
+    """
+    overrides = [a for a in argv if not a.startswith("-")]
+    flags = [a for a in argv if a.startswith("-")]
+    resume = next((o.split("=", 1)[1] for o in overrides if o.startswith("resume=")), None)
+    try:
+        if resume and not flags:
+            _resume(resume, overrides)
+            return 0
+        if not flags:  # a single run: its config is composed and checked before Hydra writes
+            check_config(_compose([o for o in overrides if not o.startswith("hydra")]))
+    except ConfigError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    except Exception as err:  # what Hydra's composition rejects: unknown key, wrong type
+        if type(err).__module__.split(".")[0] not in ("hydra", "omegaconf"):
+            raise
+        print(f"error: {_one_line(err)}", file=sys.stderr)
+        return 2
+    main()
+    return 0
+
+
 @hydra.main(version_base="1.3", config_path="conf", config_name="config")
 def main(cfg: DictConfig) -> float:
     from hydra.core.hydra_config import HydraConfig
 
-    out_dir = cfg.resume if cfg.resume else HydraConfig.get().runtime.output_dir
-    if cfg.resume and not os.path.isdir(cfg.resume):
-        raise ValueError(f"resume={cfg.resume!r} is not a run directory")
+    from torchrl_sparse_attn.checkpoint import atomic_write_bytes
+
+    out_dir = HydraConfig.get().runtime.output_dir
+    if cfg.resume:  # under a multirun: each job continues its own directory
+        out_dir = cfg.resume
+        cfg = resume_config(
+            OmegaConf.load(os.path.join(out_dir, "config.yaml")), cfg, _touched_keys([])
+        )
     check_config(cfg)
     if not cfg.resume:
-        from torchrl_sparse_attn.checkpoint import atomic_write_bytes
-
         atomic_write_bytes(
             os.path.join(out_dir, "config.yaml"), OmegaConf.to_yaml(cfg, resolve=True).encode()
         )
@@ -186,4 +298,4 @@ def main(cfg: DictConfig) -> float:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(cli(sys.argv[1:]))

@@ -198,21 +198,81 @@ def test_multirun_two_seeds(tmp_path):
     [
         ("algo.batch_szie=3", "batch_szie"),
         ("algo.batch_size=abc", "batch_size"),
-        ("attn.normalizer=gauss", "normalizer"),
+        ("attn.normalizer=gauss", "attn.normalizer='gauss'"),
         ("env=nonexistent", "nonexistent"),
         ("attn.gamma=0", "attn.gamma"),
         ("attn.gamma=-0.5", "attn.gamma"),
         ("algo.batch_size=2000000", "algo.batch_size"),
         ("loggers=[csv,nosuch]", "nosuch"),
+        ("seed=-1", "seed=-1"),
+        ("device=cuda", "device='cuda'"),
+        ("resume=/nonexistent", "resume=/nonexistent"),
     ],
 )
-def test_bad_overrides_fail_naming_the_key(tmp_path, override, needle):
+def test_bad_overrides_fail_in_one_line_naming_the_key_and_write_nothing(
+    tmp_path, override, needle
+):
+    if override == "device=cuda" and torch.cuda.is_available():
+        pytest.skip("this machine has CUDA")
     proc = _run_cli(
-        ["experiment=smoke", override, f"hydra.run.dir={tmp_path / 'run'}"], timeout=120
+        ["experiment=smoke", override, f"hydra.run.dir={tmp_path / 'run'}"],
+        timeout=120,
+        cwd=tmp_path,
     )
-    assert proc.returncode != 0
-    assert needle in proc.stderr + proc.stdout
-    assert not (tmp_path / "run" / "checkpoint.pt").exists()
+    assert proc.returncode == 2
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error: ") and needle in lines[0], lines
+    assert not (tmp_path / "run").exists() and not (tmp_path / "outputs").exists()
+
+
+def test_budget_warnings_say_the_numbers(train_module, tmp_path, capsys):
+    cfg = _compose(["experiment=smoke", "env.backend=vectorized", "experiment.episodes=5"])
+    from torchrl_sparse_attn.build import schedule_from_config
+
+    train_module._warn_about_the_budget(cfg, schedule_from_config(cfg))
+    err = capsys.readouterr().err
+    assert "experiment.episodes=5 rounds up to 8" in err
+    cfg = _compose(["experiment=quick", "experiment.episodes=24"])
+    train_module._warn_about_the_budget(cfg, schedule_from_config(cfg))
+    assert "experiment.episodes=24 gives no update" in capsys.readouterr().err
+
+
+def test_ctrl_c_ends_in_one_line_naming_the_checkpoint_and_the_resume_command(tmp_path):
+    run = tmp_path / "run"
+    p = subprocess.Popen(
+        [sys.executable, TRAIN, *RESUME_ARGS, "experiment.episodes=4000", f"hydra.run.dir={run}"],
+        cwd=ROOT,
+        env=ENV,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    deadline = time.time() + 120
+    while time.time() < deadline and not (run / "checkpoint.pt").exists():
+        time.sleep(0.05)
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=60)
+    assert p.returncode == 130
+    lines = [line for line in err.splitlines() if line.strip() and "[torchrl]" not in line]
+    assert len(lines) == 1, lines
+    assert lines[0].startswith("interrupted at episode ")
+    assert f"last checkpoint {run}/checkpoint.pt" in lines[0]
+    assert f"python train.py resume={run}" in lines[0]
+
+
+def test_progress_lines_without_a_terminal(tmp_path):
+    proc = _run_cli(
+        [
+            "experiment=smoke",
+            "env.backend=vectorized",
+            "progress=true",
+            f"hydra.run.dir={tmp_path / 'run'}",
+        ]
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    lines = [line for line in proc.stderr.splitlines() if line.startswith("progress: ")]
+    assert lines and lines[-1].startswith("progress: episode 16/16 (100%)")
+    assert "frames/s" in lines[-1] and "ETA" in lines[-1]
 
 
 RESUME_ARGS = [
@@ -268,8 +328,10 @@ def test_kill_and_resume_is_exact(tmp_path, precision):
     p.wait()
     assert not (killed / "final_model.pt").exists()
 
-    proc = _run_cli([*args, f"resume={killed}", f"hydra.run.dir={tmp_path / 'resume_hydra'}"])
+    # the run directory alone: its config comes from its config.yaml
+    proc = _run_cli([f"resume={killed}"], cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr[-3000:]
+    assert not (tmp_path / "outputs").exists()
     a, b = _final_params(full), _final_params(killed)
     for part in ("actor", "critic"):
         for key, value in a[part].items():
@@ -279,36 +341,37 @@ def test_kill_and_resume_is_exact(tmp_path, precision):
     assert full_rows[-1]["loss_qvalue"] == resumed_rows[-1]["loss_qvalue"]
 
 
-def test_resume_refuses_corrupt_or_foreign_checkpoint(tmp_path):
+def test_resume_refuses_changes_foreign_or_damaged_checkpoints_and_falls_back(tmp_path):
     run = tmp_path / "run"
     proc = _run_cli([*RESUME_ARGS, "experiment.episodes=16", f"hydra.run.dir={run}"])
     assert proc.returncode == 0, proc.stderr[-3000:]
-    # a different config is refused
-    proc = _run_cli(
-        [
-            *RESUME_ARGS,
-            "experiment.episodes=16",
-            "seed=6",
-            f"resume={run}",
-            f"hydra.run.dir={tmp_path / 'h1'}",
-        ]
-    )
+    # an override that changes the run is refused, naming the key and both values
+    proc = _run_cli([f"resume={run}", "seed=6", "algo.tau=0.01"], cwd=tmp_path)
+    assert proc.returncode == 2
+    assert "algo.tau: 0.001 (run) vs 0.01 (now)" in proc.stderr
+    assert "seed: 5 (run) vs 6 (now)" in proc.stderr
+    # a config.yaml edited by hand no longer matches its checkpoints' fingerprint
+    saved = (run / "config.yaml").read_text()
+    (run / "config.yaml").write_text(saved.replace("seed: 5", "seed: 6"))
+    proc = _run_cli([f"resume={run}"], cwd=tmp_path)
     assert proc.returncode != 0 and "different configuration" in proc.stderr
-    # a truncated file is refused, the previous good checkpoint is kept
+    (run / "config.yaml").write_text(saved)
+    # a truncated latest checkpoint: the previous one is used, with a warning that says so
     data = (run / "checkpoint.pt").read_bytes()
     (run / "checkpoint.pt").write_bytes(data[: len(data) // 2])
-    proc = _run_cli(
-        [
-            *RESUME_ARGS,
-            "experiment.episodes=16",
-            f"resume={run}",
-            f"hydra.run.dir={tmp_path / 'h2'}",
-        ]
-    )
-    assert proc.returncode != 0 and "truncated or corrupt" in proc.stderr
-    assert load_checkpoint(str(run / "checkpoint.pt.prev"))["counters"]["updates"] > 0
+    proc = _run_cli([f"resume={run}", "progress=false"], cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "resuming from the previous checkpoint" in proc.stderr
+    rows = _rows(run / "metrics.csv")
+    assert int(rows[-1]["episodes"]) == 16
+    # both damaged: refused, saying so
+    for name in ("checkpoint.pt", "checkpoint.pt.prev"):
+        (run / name).write_bytes(b"{not json")
+    proc = _run_cli([f"resume={run}"], cwd=tmp_path)
+    assert proc.returncode != 0 and "the previous one too" in proc.stderr
     with pytest.raises(CheckpointError, match="truncated or corrupt"):
         load_checkpoint(str(run / "checkpoint.pt"))
+    assert not (tmp_path / "outputs").exists()  # resuming makes no new run directory
 
 
 def test_joblib_launcher_runs_seeds_in_parallel(tmp_path):

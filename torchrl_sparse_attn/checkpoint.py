@@ -32,6 +32,7 @@ import torch
 
 __all__ = [
     "CheckpointError",
+    "ForeignCheckpointError",
     "config_fingerprint",
     "load_checkpoint",
     "pad_buffer_state",
@@ -47,6 +48,10 @@ _MAGIC = "torchrl_sparse_attn.checkpoint.v2"
 
 class CheckpointError(RuntimeError):
     """A checkpoint that cannot be used: missing, truncated, corrupt, or from another config."""
+
+
+class ForeignCheckpointError(CheckpointError):
+    """An intact checkpoint written by a different configuration."""
 
 
 def config_fingerprint(config: Any) -> str:
@@ -212,7 +217,7 @@ def load_checkpoint(
             f"checkpoint {path!r} is corrupt: its payload does not match its SHA-256 digest"
         )
     if fingerprint is not None and manifest["fingerprint"] != fingerprint:
-        raise CheckpointError(
+        raise ForeignCheckpointError(
             f"checkpoint {path!r} was written by a different configuration (fingerprint "
             f"{manifest['fingerprint']}, this run {fingerprint}); resume with the same config or "
             "start a new run"

@@ -21,7 +21,7 @@ Example:
 from __future__ import annotations
 
 import enum
-from collections.abc import Collection
+from collections.abc import Collection, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Dict, List, Optional
 
@@ -39,7 +39,11 @@ __all__ = [
     "EnvConfig",
     "ExperimentConfig",
     "TrainConfig",
+    "RUN_INDEPENDENT_KEYS",
     "import_plugins",
+    "leaf_values",
+    "resume_config",
+    "run_identity",
     "normalizer_kwargs",
     "register_configs",
     "validate_config",
@@ -178,7 +182,7 @@ class TrainConfig:
     resume: Optional[str] = None
     # Loggers besides the always-written metrics.csv: any of csv, tensorboard, wandb.
     loggers: List[str] = field(default_factory=lambda: ["csv"])
-    # Show a progress bar.
+    # Report progress on stderr: a bar on a terminal, a line every 30 s otherwise (a log file).
     progress: bool = True
     # Precision of the updates: fp32, or bf16 (autocast, float32 master weights and losses;
     # only where bf16 matmul is native: AMX / AVX512-BF16 CPUs, bf16 GPUs).
@@ -192,6 +196,71 @@ class TrainConfig:
 
 class ConfigError(ValueError):
     """A configuration value that its type admits but the training does not."""
+
+
+#: Keys that do not change what a run computes: they may differ when a run is resumed and stay
+#: out of its fingerprint. (Thread counts may change the last bits of float sums, so a resumed
+#: run is bit-exact only with the thread count it was started with.)
+RUN_INDEPENDENT_KEYS = ("resume", "progress", "loggers", "num_threads")
+
+
+def run_identity(cfg: DictConfig) -> DictConfig:
+    """The part of ``cfg`` that defines the run (what its checkpoints' fingerprint covers)."""
+    return OmegaConf.masked_copy(cfg, [k for k in cfg.keys() if k not in RUN_INDEPENDENT_KEYS])
+
+
+def leaf_values(cfg: DictConfig, prefix: str = "") -> dict[str, Any]:
+    """Dotted key -> value of every leaf of ``cfg`` (resolved)."""
+    out: dict[str, Any] = {}
+    node = OmegaConf.select(cfg, prefix) if prefix else cfg
+    if not OmegaConf.is_config(node):
+        return {prefix: node}
+    container = OmegaConf.to_container(node, resolve=True, enum_to_str=True)
+
+    def walk(value, key):
+        if isinstance(value, dict) and value:
+            for k, v in value.items():
+                walk(v, f"{key}.{k}" if key else str(k))
+        else:
+            out[key] = value
+
+    walk(container, prefix)
+    return out
+
+
+def resume_config(saved: DictConfig, current: DictConfig, touched: Sequence[str]) -> DictConfig:
+    """The config a resumed run continues with: its own, checked against what was typed now.
+
+    Args:
+        saved: the run's ``config.yaml``.
+        current: the config composed from the command line of the resume.
+        touched: the dotted keys the command line set (directly or through a preset).
+
+    Returns:
+        ``saved`` typed by the schema, with the :data:`RUN_INDEPENDENT_KEYS` taken from
+        ``current``.
+
+    Raises:
+        ConfigError: naming every touched key whose value differs from the run's, with both.
+    """
+    base = OmegaConf.merge(OmegaConf.structured(TrainConfig), saved)
+    old, new = leaf_values(base), leaf_values(current)
+    differ = []
+    for key in sorted(set(touched)):
+        if key.split(".")[0] in RUN_INDEPENDENT_KEYS or key.startswith("hydra"):
+            continue
+        if old.get(key, "<absent>") != new.get(key, "<absent>"):
+            differ.append(
+                f"{key}: {old.get(key, '<absent>')!r} (run) vs {new.get(key, '<absent>')!r} (now)"
+            )
+    if differ:
+        raise ConfigError(
+            "resume: the overrides change the run (" + "; ".join(differ) + "); resume with "
+            "the run's own settings (resume=<dir> alone) or start a new run"
+        )
+    for key in RUN_INDEPENDENT_KEYS:
+        base[key] = current[key]
+    return base
 
 
 _SCHEMAS = {
@@ -329,6 +398,17 @@ def validate_config(cfg: DictConfig, *, env_names: Collection[str] | None = None
         raise ConfigError(
             f"device={device!r} is invalid: expected 'cpu', 'cuda', 'cuda:N' or 'mps'"
         )
+    if device.startswith("cuda"):
+        import torch
+
+        if not torch.cuda.is_available():
+            raise ConfigError(f"device={device!r}: CUDA is not available on this machine")
+    # World k is seeded seed + 1000 k and the evaluation seed + 100_003 + 1000 k; numpy
+    # takes seeds in [0, 2**32).
+    worlds = max(int(cfg.env.num_envs), int(cfg.experiment.eval_episodes))
+    top_seed = 2**32 - 1 - 100_003 - 1000 * worlds
+    if isinstance(cfg.seed, bool) or not 0 <= cfg.seed <= top_seed:
+        raise ConfigError(f"seed={cfg.seed!r} is invalid: expected an integer in [0, {top_seed}]")
     if cfg.cuda_graph and not device.startswith("cuda"):
         raise ConfigError(f"cuda_graph=true needs device=cuda, got device={device!r}")
     # A CUDA device's bf16 support is checked where the device is opened (the updater).

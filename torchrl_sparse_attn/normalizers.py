@@ -87,6 +87,8 @@ _SOFTMAX_LONG_ROWS = 16
 # Entries per chunk of the long-row paths (see _row_chunks).
 _CHUNK = 1 << 17
 _KEEP_AUX = True
+# Evaluations after which an open 1.5-entmax row falls back to sorting.
+_ENTMAX_MAX_EVALS = 24
 
 
 def _compute_dtype(dtype: torch.dtype) -> torch.dtype:
@@ -565,8 +567,8 @@ def _row_chunks(n_rows: int, k: int):
 
 def _sparsemax_long(z2: torch.Tensor, gamma: GammaLike, name: str, keep_support: bool):
     """Sparsemax of the rows of ``z2 / gamma`` (``gamma`` a float or a ``(rows, 1)`` tensor),
-    for long rows: ``p``, or ``(p, s, cnt)`` (support indicator and sizes) with
-    ``keep_support``.
+    for long rows: ``p``, or with ``keep_support`` ``(p, q, cnt)``: the uniform distribution
+    ``q = s / |s|`` on each row's support ``s`` and the support sizes, for the backward.
 
     ``u = (z - max) / gamma`` has its top entry at exactly 0, so the threshold lies in
     ``[-1, 0)`` and ``tau0 = -1`` is a lower bound: one pass gives ``r = max(u + 1, 0)``, its
@@ -589,10 +591,20 @@ def _sparsemax_long(z2: torch.Tensor, gamma: GammaLike, name: str, keep_support:
         if scaled:
             r.div_(gamma[a:b] if isinstance(gamma, torch.Tensor) else gamma)
         r.add_(1.0).clamp_min_(0.0)
-        torch.mv(torch.sign(r, out=s), ones, out=cnt[a:b].view(-1))
+        c = torch.mv(torch.sign(r, out=s), ones, out=cnt[a:b].view(-1)).unsqueeze(1)
+        if keep_support:
+            s.div_(c.clamp_min(1.0))  # final for the rows whose support is the first one
     _checked_max(top, name)  # raises for NaN or +inf scores (the work above is discarded)
-    _michelot_finish(p, supp if keep_support else None, cnt)
-    return (p, supp, cnt) if keep_support else p
+    redo = (cnt >= 2).view(-1).nonzero().view(-1) if keep_support else None
+    _michelot_finish(p, None, cnt)
+    if not keep_support:
+        return p
+    if 2 * redo.numel() > n_rows:
+        torch.sign(p, out=supp).div_(cnt.clamp_min(1.0))
+    elif redo.numel():
+        q = p.index_select(0, redo).sign_().div_(cnt.index_select(0, redo).clamp_min(1.0))
+        supp.index_copy_(0, redo, q)
+    return p, supp, cnt
 
 
 def _sparsemax_forward(z: torch.Tensor, gamma: GammaLike, dim: int, name: str):
@@ -656,25 +668,13 @@ class _GammaSparsemaxFn(_SimplexFn):
 
     @staticmethod
     def _vjp_aux(pc, g, gamma, dim, aux):
-        # The long-row forward's support indicator and sizes: (g - gbar) s = g s - gbar s,
-        # chunk by chunk (see _row_chunks).
-        s, cnt = aux
-        k = s.shape[-1]
-        s2, cnt2 = s.view(-1, k), cnt.view(-1, 1)
-        g2 = g.reshape(-1, k)
-        dz = torch.empty_like(s2)
-        if isinstance(gamma, torch.Tensor):
-            gamma = torch.broadcast_to(gamma, cnt.shape).reshape(-1, 1)
-        for a, b in _row_chunks(s2.shape[0], k):
-            d, sc = dz[a:b], s2[a:b]
-            torch.mul(g2[a:b], sc, out=d)
-            gbar = d.sum(-1, keepdim=True).div_(cnt2[a:b].clamp_min(1.0))
-            d.addcmul_(sc, gbar, value=-1.0)
-            if isinstance(gamma, torch.Tensor):
-                d.div_(gamma[a:b])
-            elif gamma != 1.0:
-                d.div_(gamma)
-        return dz.view(s.shape)
+        # The long-row forward's q = s / |s| (uniform on the support) and |s|:
+        # (g - mean_s(g)) s = |s| q (g - sum(q g)), the softmax backward at q (one fused
+        # kernel instead of four passes), times |s| / gamma.
+        q, cnt = aux
+        dz = torch._softmax_backward_data(g, q, -1, q.dtype)
+        scale = cnt.div(gamma) if _scaled(gamma) else cnt
+        return dz.mul_(scale)
 
     @staticmethod
     def _gamma_vjp(pc, g, gamma, dim):
@@ -768,12 +768,9 @@ def sparsemax(z: torch.Tensor, dim: int = -1, mask: Optional[torch.Tensor] = Non
 # 1.5-entmax
 
 
-def _entmax15_forward(z: torch.Tensor, dim: int, name: str) -> torch.Tensor:
-    m = _row_max(z, dim, name)
-    # x = z/2 - max(z/2).  tau >= -1 always (the top entry alone already has mass 0 - tau <= 1),
-    # so entries below -1 never enter the support; clamping them to -2 changes nothing but
-    # turns -inf into a finite number and keeps the prefix variances free of cancellation.
-    x = (z - m).mul_(0.5).clamp_min_(-2.0)
+def _entmax15_sorted(x: torch.Tensor, dim: int) -> torch.Tensor:
+    """The exact sort-based 1.5-entmax threshold of Peters et al. on ``x = (z - max) / 2``
+    (entries below -1 already clamped), as ``r = max(x - tau, 0)`` (so ``p = r ** 2``)."""
     xs, _ = torch.sort(x, dim=dim, descending=True)
     k = xs.shape[dim]
     shape = [1] * xs.dim()
@@ -787,13 +784,161 @@ def _entmax15_forward(z: torch.Tensor, dim: int, name: str) -> torch.Tensor:
     tau_k = mean - delta.clamp_min_(0.0).sqrt_()
     support = (tau_k <= xs).sum(dim, keepdim=True)
     tau = tau_k.gather(dim, support - 1)
-    p = (x - tau).clamp_min_(0.0)
-    p = p * p
+    return (x - tau).clamp_min_(0.0)
+
+
+def _entmax15_forward(z: torch.Tensor, dim: int, name: str):
+    k = z.shape[dim]
+    if k >= _ENTMAX_LONG_ROWS:
+        moved = z.movedim(dim, -1)
+        z2 = moved.reshape(-1, k)
+        keep = dim == -1 and z.requires_grad
+        r, q, rsum = _entmax15_long(z2, name, keep)
+        p = r.mul_(r).view(moved.shape)
+        if keep:
+            return p, (q.view(z.shape), rsum.view(*z.shape[:-1], 1))
+        p = p.movedim(-1, dim)
+        return p if dim == -1 else p.contiguous()
+    m = _row_max(z, dim, name)
+    # x = z/2 - max(z/2).  tau >= -1 always (the top entry alone already has mass 0 - tau <= 1),
+    # so entries below -1 never enter the support; clamping them to -2 changes nothing but
+    # turns -inf into a finite number and keeps the prefix variances free of cancellation.
+    r = _entmax15_sorted((z - m).mul_(0.5).clamp_min_(-2.0), dim)
     # An all-masked row was clamped to a constant and would come out uniform.
     dead = m <= torch.finfo(m.dtype).min
     if bool(dead.any()):
-        p = p.masked_fill(dead, 0.0)
-    return p
+        r.masked_fill_(dead, 0.0)
+    p = r * r
+    # sqrt(p) = r exactly (sqrt of a rounded square), and torch.sqrt is slow on CPU when many
+    # entries are 0: the backward takes r from here.
+    return (p, (r,)) if z.requires_grad else p
+
+
+def _entmax_stats(r: torch.Tensor, s: torch.Tensor, ones: torch.Tensor):
+    """Support size, sum and sum of squares of the rows of ``r >= 0`` (``s``: scratch)."""
+    c = torch.mv(torch.sign(r, out=s), ones).unsqueeze(1)
+    s2 = torch.linalg.vector_norm(r, dim=-1, keepdim=True).square_()
+    return c, r.sum(-1, keepdim=True), s2
+
+
+def _entmax_next(d, c, s1, s2):
+    """The next point of each row's search, as an offset ``d`` from ``tau0 = -1``.
+
+    At the current point (support size ``c``, sums ``s1`` and ``s2`` of ``r`` and ``r ** 2``
+    relative to it) the closed form on the current support solves ``c t^2 - 2 s1 t + s2 - 1 =
+    0`` for its smaller root ``t`` (written without cancellation).  That point is exact when
+    the support is the final one, which the next evaluation confirms by an unchanged support
+    size.  A point below the threshold has a superset of the final support and its closed
+    form lands above it (or has no root, when Newton's step on ``||r|| - 1``, which stays
+    below, is taken instead); a point above has a subset, whose closed form lands below or
+    exactly on it.  So the search alternates around the threshold, each closed form on a
+    support nearer the final one.  Returns the next ``d``, whether it is a closed form, and
+    whether the current point lies below the threshold.
+    """
+    q = s2 - 1.0
+    disc = s1 * s1 - c * q
+    closed = disc >= 0
+    t = q / (disc.clamp_min(0.0).sqrt_().add_(s1))
+    newton = (s2 - s2.sqrt()) / s1
+    return d + torch.where(closed, t, newton), closed, q >= 0
+
+
+def _entmax15_long(z2: torch.Tensor, name: str, keep: bool):
+    """1.5-entmax of the rows of ``z2`` for long rows, without sorting, exact.
+
+    Returns ``r`` (``p = r ** 2``), and with ``keep`` also ``q = r / sum(r)`` and ``sum(r)`` for
+    the backward (see ``_Entmax15Fn._vjp_aux``), else ``None``s.
+
+    ``x = (z - max) / 2`` has its top entry at exactly 0, so the threshold lies in ``[-1, 0)``
+    and ``r0 = max(x + 1, 0)`` is the row relative to ``tau0 = -1``; every later point ``tau0 +
+    d`` is evaluated as ``max(r0 - d, 0)``.  The search (see :func:`_entmax_next`) starts from
+    the closed form on ``r0``'s support and certifies a row when a closed form's support has the
+    size it was computed from; then ``tau`` is exactly the closed form on the final support.
+    Rows with one entry in ``r0``'s support are done at once, rows with two after one step (their
+    closed form is exact, as for sparsemax).  Each chunk of rows is searched in place while
+    more than half of it is open; the open rows then continue gathered (again and again), and a
+    row still open after ``_ENTMAX_MAX_EVALS`` evaluations (none in the tests; ties at the
+    threshold could in principle keep a row alternating) is finished by the sort-based
+    algorithm.  A row's path depends only on its own values, so results are row-local.
+    """
+    n_rows, k = z2.shape
+    out = torch.empty_like(z2)
+    top = z2.new_empty(n_rows, 1)
+    chunk = max(1, _CHUNK // k)
+    r0_buf, s_buf = torch.empty_like(z2[:chunk]), torch.empty_like(z2[:chunk])
+    ones = torch.ones(k, dtype=z2.dtype, device=z2.device)
+    lowest = torch.finfo(z2.dtype).min
+    pending = []  # (rows of z2, their r0, search state) of rows still open
+    for a, b in _row_chunks(n_rows, k):
+        r0, r, s = r0_buf[: b - a], out[a:b], s_buf[: b - a]
+        m = _fold_max(z2[a:b], out=top[a:b]).clamp_min_(lowest)
+        torch.sub(z2[a:b], m, out=r0).mul_(0.5).add_(1.0).clamp_min_(0.0)
+        left = _entmax_search(r0, r, s, ones, None)
+        if left is not None:
+            idx, state = left
+            pending.append((idx + a, r0.index_select(0, idx), state))
+    _checked_max(top, name)  # raises for NaN or +inf scores (the work above is discarded)
+    while pending:
+        rows = torch.cat([item[0] for item in pending])
+        r0 = torch.cat([item[1] for item in pending])
+        state = tuple(torch.cat(col) for col in zip(*(item[2] for item in pending)))
+        r = torch.empty_like(r0)
+        left = _entmax_search(r0, r, torch.empty_like(r0), ones, state)
+        pending = []
+        if left is not None:
+            idx, state = left
+            if bool((state[-1] >= _ENTMAX_MAX_EVALS).all()):  # sorting finishes these
+                x = r0.index_select(0, idx).sub_(1.0)
+                r.index_copy_(0, idx, _entmax15_sorted(x, -1))
+            else:
+                pending.append((rows.index_select(0, idx), r0.index_select(0, idx), state))
+        out.index_copy_(0, rows, r)
+    if not keep:
+        return out, None, None
+    q, rsum = torch.empty_like(z2), z2.new_empty(n_rows, 1)
+    for a, b in _row_chunks(n_rows, k):
+        r = out[a:b]
+        c = torch.sum(r, -1, keepdim=True, out=rsum[a:b])
+        torch.div(r, c.clamp_min(1.0), out=q[a:b])
+    return out, q, rsum
+
+
+def _entmax_search(r0, r, s, ones, state):
+    """Search the rows of ``r0`` (see :func:`_entmax15_long`) in place, with ``r`` holding each
+    row at its current point: from the start (``state=None``), or from ``state`` (all rows
+    open).  Stops once at most half the rows are open, or the open ones have used their
+    evaluations; returns ``None`` when every row is done, else the open rows' indices and
+    search state ``(d, c, s1, s2, evals)``."""
+    n = r0.shape[0]
+    if state is None:
+        d = r0.new_zeros(n, 1)
+        r.copy_(r0)
+        c, s1, s2 = _entmax_stats(r, s, ones)
+        evals = r0.new_ones(n, 1)
+        done = c <= 1  # the top entry alone: r0 is the answer
+    else:
+        d, c, s1, s2, evals = state
+        torch.sub(r0, d, out=r).clamp_min_(0.0)
+        done = torch.zeros_like(c, dtype=torch.bool)
+    n_open = n
+    while True:
+        active = ~done & (evals < _ENTMAX_MAX_EVALS)
+        n_active = int(active.sum())
+        if n_active == 0 or (2 * n_active <= n and n_active < n_open):
+            break
+        n_open = n_active
+        nxt, closed, lower = _entmax_next(d, c, s1, s2)
+        d = torch.where(active, nxt, d)  # finished rows stay where they are, bit for bit
+        torch.sub(r0, d, out=r).clamp_min_(0.0)
+        c_new, s1, s2 = _entmax_stats(r, s, ones)
+        done = done | (active & closed & ((c_new == c) | ((c <= 2) & lower)))
+        c = c_new
+        evals = evals + active.to(evals.dtype)
+    open_ = ~done
+    if not bool(open_.any()):
+        return None
+    idx = open_.view(-1).nonzero().view(-1)
+    return idx, tuple(t.index_select(0, idx) for t in (d, c, s1, s2, evals))
 
 
 class _Entmax15Fn(_SimplexFn):
@@ -805,12 +950,24 @@ class _Entmax15Fn(_SimplexFn):
 
     @staticmethod
     def _jvp(pc, v, gamma, dim):
-        r = pc.sqrt()
-        rv = r * v
-        # rsum >= 1 on any non-empty row (sum r >= sqrt(sum r^2) = 1); the clamp only keeps
-        # all-masked rows at 0 / 1.
-        rsum = _rowsum(r, dim).clamp_min_(1.0)
-        return rv - r * (_rowsum(rv, dim) / rsum)
+        return _entmax_jvp(pc.sqrt(), v, dim)
+
+    @staticmethod
+    def _vjp_aux(pc, g, gamma, dim, aux):
+        if len(aux) == 1:  # short rows: r = sqrt(p) from the forward
+            return _entmax_jvp(aux[0], g, dim)
+        # Long rows: q = r / sum(r) and sum(r), and J g = sum(r) * q (g - sum(q g)), the
+        # softmax backward at q (one fused kernel) times sum(r).
+        q, rsum = aux
+        return torch._softmax_backward_data(g, q, -1, q.dtype).mul_(rsum)
+
+
+def _entmax_jvp(r: torch.Tensor, v: torch.Tensor, dim: int) -> torch.Tensor:
+    rv = r * v
+    # rsum >= 1 on any non-empty row (sum r >= sqrt(sum r^2) = 1); the clamp only keeps
+    # all-masked rows at 0 / 1.
+    rsum = _rowsum(r, dim).clamp_min_(1.0)
+    return rv - r * (_rowsum(rv, dim) / rsum)
 
 
 def entmax15(z: torch.Tensor, dim: int = -1, mask: Optional[torch.Tensor] = None) -> torch.Tensor:
@@ -849,6 +1006,8 @@ def entmax15(z: torch.Tensor, dim: int = -1, mask: Optional[torch.Tensor] = None
 
 
 def _softmax_forward(z: torch.Tensor, dim: int, name: str) -> torch.Tensor:
+    if z.shape[dim] >= _SOFTMAX_LONG_ROWS:
+        return _softmax_long(z, dim, name)
     # torch.softmax over a short last dimension (the critic's K = N - 1 or N) runs a per-row
     # kernel that is several times slower on CPU than these elementwise passes plus a row
     # sum.  _row_max also validates the scores and maps an all -inf row's maximum to a finite
@@ -861,6 +1020,21 @@ def _softmax_forward(z: torch.Tensor, dim: int, name: str) -> torch.Tensor:
     # Every live row holds exp(0) = 1 at its maximum, so its sum is >= 1 and the clamp only
     # turns the 0 / 0 of an all-masked row into 0 / 1.
     return e.div_(e.sum(dim, keepdim=True).clamp_min_(1.0))
+
+
+def _softmax_long(z: torch.Tensor, dim: int, name: str) -> torch.Tensor:
+    """Softmax for long rows: ``torch.softmax`` itself, whose fused per-row kernel wins there.
+
+    It is row-local, gives exact zeros for ``-inf`` scores, and a whole row of NaN exactly
+    when the row holds a NaN or ``+inf`` or nothing attendable (its maximum then makes every
+    ``z - max`` NaN), so one sum over the output finds all three; only then are the row
+    maxima computed, to raise for bad scores or to zero the all-masked rows.
+    """
+    p = torch.softmax(z, dim)
+    if not math.isfinite(float(p.sum())):
+        m = _row_max(z, dim, name)  # raises for NaN or +inf
+        p.masked_fill_(m <= torch.finfo(m.dtype).min, 0.0)  # the rows of -inf
+    return p
 
 
 class _SoftmaxFn(_SimplexFn):
@@ -878,7 +1052,10 @@ class _SoftmaxFn(_SimplexFn):
     @staticmethod
     def _vjp_inplace(pc, g, gamma, dim):
         # p * (g - sum(p g)): masked and all-masked entries have p = 0, so their gradient is 0.
-        # torch._softmax_backward_data has the same short-row slowness as the forward.
+        # torch._softmax_backward_data has the same short-row slowness as the forward, and is
+        # the fused kernel that wins on long rows.
+        if pc.shape[dim] >= _SOFTMAX_LONG_ROWS:
+            return torch._softmax_backward_data(g, pc, dim, pc.dtype)
         dot = _rowsum(pc * g, dim)
         return torch.sub(g, dot).mul_(pc)
 

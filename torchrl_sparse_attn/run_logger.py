@@ -29,7 +29,15 @@ from typing import Any
 
 from .checkpoint import atomic_write_bytes
 
-__all__ = ["LOGGERS", "LoggerSpec", "RunLogger", "logger_names", "make_loggers", "register_logger"]
+__all__ = [
+    "LOGGERS",
+    "LoggerSpec",
+    "ProgressReporter",
+    "RunLogger",
+    "logger_names",
+    "make_loggers",
+    "register_logger",
+]
 
 
 @dataclass(frozen=True)
@@ -207,3 +215,89 @@ class RunLogger:
         for r in rows:
             writer.writerow(r)
         atomic_write_bytes(path, buf.getvalue().encode())
+
+
+def _duration(seconds: float) -> str:
+    seconds = int(max(seconds, 0))
+    h, rest = divmod(seconds, 3600)
+    m, s = divmod(rest, 60)
+    return f"{h}h{m:02d}m" if h else f"{m}m{s:02d}s"
+
+
+class ProgressReporter:
+    """Progress of a run: a tqdm bar on a terminal, else a line every ``every_s`` seconds.
+
+    Without a terminal (``nohup``, a cluster job, a redirected log) a bar would print nothing
+    readable, so each line says episodes, frames/s, updates/s, the ETA and the latest return.
+
+    Args:
+        total (int): episodes of the whole run.
+        initial (int): episodes done already (a resumed run).
+
+    Keyword Args:
+        tty (bool, optional): draw the bar; defaults to whether ``stream`` is a terminal.
+        every_s (float): seconds between two lines without a terminal. Defaults to ``30``.
+        stream: where to write. Defaults to ``sys.stderr``.
+
+    Examples:
+        >>> import io
+        >>> out = io.StringIO()
+        >>> p = ProgressReporter(100, 0, tty=False, every_s=0, stream=out)
+        >>> p.update({"episodes": 25, "transitions": 625, "updates": 20, "wall_time": 10.0},
+        ...          {"train_return": -3.5})
+        >>> print(out.getvalue().strip())
+        progress: episode 25/100 (25%), 62 frames/s, 2.0 updates/s, ETA 0m30s, return -3.50
+    """
+
+    def __init__(
+        self,
+        total: int,
+        initial: int = 0,
+        *,
+        tty: bool | None = None,
+        every_s: float = 30.0,
+        stream=None,
+    ) -> None:
+        import sys
+        import time
+
+        self.stream = stream if stream is not None else sys.stderr
+        self.total = total
+        self.every_s = every_s
+        self._clock = time.monotonic
+        self._last_line = -float("inf")
+        self.tty = self.stream.isatty() if tty is None else tty
+        self.bar = None
+        if self.tty:
+            from tqdm.auto import tqdm
+
+            self.bar = tqdm(total=total, initial=initial, unit="ep", dynamic_ncols=True)
+        self._episodes = initial
+
+    def update(self, counters: Mapping[str, Any], row: Mapping[str, Any] | None = None) -> None:
+        """At an episode boundary: the counters so far and the latest log row, if any."""
+        episodes = int(counters["episodes"])
+        wall = max(float(counters["wall_time"]), 1e-9)
+        ret = (row or {}).get("train_return")
+        if self.bar is not None:
+            self.bar.update(episodes - self._episodes)
+            if row:
+                self.bar.set_postfix(
+                    ret=f"{row['train_return']:.2f}", fps=f"{counters['transitions'] / wall:.0f}"
+                )
+        elif self._clock() - self._last_line >= self.every_s or episodes >= self.total:
+            self._last_line = self._clock()
+            eta = (self.total - episodes) * wall / max(episodes, 1)
+            line = (
+                f"progress: episode {episodes}/{self.total} ({100 * episodes / self.total:.0f}%), "
+                f"{counters['transitions'] / wall:.0f} frames/s, "
+                f"{counters['updates'] / wall:.1f} updates/s, ETA {_duration(eta)}"
+            )
+            if ret is not None and math.isfinite(ret):
+                line += f", return {ret:.2f}"
+            print(line, file=self.stream, flush=True)
+        self._episodes = episodes
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()

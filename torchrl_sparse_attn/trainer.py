@@ -52,6 +52,8 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from .analysis import snapshot_statistics
 from .checkpoint import (
+    CheckpointError,
+    ForeignCheckpointError,
     atomic_write_bytes,
     from_plain,
     load_checkpoint,
@@ -61,7 +63,7 @@ from .checkpoint import (
     trim_buffer_state,
 )
 from .replay import make_standardized_replay_buffer
-from .run_logger import RunLogger
+from .run_logger import ProgressReporter, RunLogger
 from .schedule import Every, MAACSchedule
 from .updater import MAACOptimConfig, MAACUpdater, clip_grad_norm_per_agent
 
@@ -108,7 +110,10 @@ class MAACTrainer:
         env_rng_state (callable, optional): ``(env) -> state`` of the env's random streams as they
             were before the latest reset; with ``set_env_rng_state`` it makes resuming exact.
         set_env_rng_state (callable, optional): ``(env, state) -> None``, restores it.
-        progress (bool): show a tqdm progress bar. Defaults to ``False``.
+        progress (bool): report progress on stderr: a tqdm bar on a terminal, else a line
+            every ``progress_every_s`` seconds. Defaults to ``False``.
+        progress_every_s (float): seconds between two progress lines without a terminal.
+            Defaults to ``30``.
         precision (str): the updates' precision, ``"fp32"`` or ``"bf16"`` (see
             :class:`MAACUpdater`); collection and evaluation stay float32. Defaults to
             ``"fp32"``.
@@ -144,6 +149,7 @@ class MAACTrainer:
         env_rng_state: Callable[[EnvBase], Any] | None = None,
         set_env_rng_state: Callable[[EnvBase, Any], None] | None = None,
         progress: bool = False,
+        progress_every_s: float = 30.0,
         precision: str = "fp32",
         cuda_graph: bool = False,
     ) -> None:
@@ -176,6 +182,7 @@ class MAACTrainer:
         self._env_rng_state = env_rng_state
         self._set_env_rng_state = set_env_rng_state
         self.progress = progress
+        self.progress_every_s = progress_every_s
 
         # What the loss reads is what a transition must keep; rewards under the loss's keys.
         self._stored_keys = [unravel_key(k) for k in loss.in_keys]
@@ -214,6 +221,8 @@ class MAACTrainer:
         self._resume_rng = None
         self._resume_env_rng = None
         self.last_row: dict[str, float] = {}
+        #: the episode count of the latest checkpoint written (or resumed from)
+        self.last_checkpoint: int | None = None
 
     # ------------------------------------------------------------------ pieces
     @property
@@ -387,16 +396,35 @@ class MAACTrainer:
         if self.checkpoint_path is None:
             return
         save_checkpoint(self.checkpoint_path, self.state_dict(), fingerprint=self.fingerprint)
+        self.last_checkpoint = self.counters["episodes"]
 
     def resume(self, run_dir: str) -> None:
-        """Load the checkpoint of ``run_dir`` and truncate its log to the checkpointed rows."""
+        """Load the checkpoint of ``run_dir`` and truncate its log to the checkpointed rows.
+
+        A damaged latest checkpoint falls back, with a warning, to the previous one
+        (``checkpoint.pt.prev``); one from another configuration is refused.
+        """
         path = os.path.join(run_dir, "checkpoint.pt")
-        state = load_checkpoint(path, fingerprint=self.fingerprint, map_location=self.device)
+        load = {"fingerprint": self.fingerprint, "map_location": self.device}
+        try:
+            state = load_checkpoint(path, **load)
+        except ForeignCheckpointError:
+            raise
+        except CheckpointError as latest:
+            try:
+                state = load_checkpoint(path + ".prev", **load)
+            except CheckpointError as previous:
+                raise CheckpointError(f"{latest}; the previous one too: {previous}") from None
+            warnings.warn(
+                f"{latest}: resuming from the previous checkpoint {path}.prev instead "
+                f"(episode {state['counters']['episodes']})"
+            )
         if "replay_buffer" not in state:
             warnings.warn(
                 "the checkpoint holds no replay buffer: the resumed run restarts from an empty one"
             )
         self.load_state_dict(state)
+        self.last_checkpoint = self.counters["episodes"]
         self.run_logger.truncate(self.counters["log_rows"])
 
     # ------------------------------------------------------------------ the loop
@@ -440,10 +468,8 @@ class MAACTrainer:
         self._running_return = self._zero_returns()
         bar = None
         if self.progress:
-            from tqdm.auto import tqdm
-
-            bar = tqdm(
-                total=s.rounds * s.num_envs, initial=c["episodes"], unit="ep", dynamic_ncols=True
+            bar = ProgressReporter(
+                s.rounds * s.num_envs, c["episodes"], every_s=self.progress_every_s
             )
         start = time.perf_counter() - c["wall_time"]
         last_row: dict[str, float] = {}
@@ -482,8 +508,6 @@ class MAACTrainer:
                     continue
                 # ---- an episode boundary: every world just finished an episode
                 c["episodes"] += s.num_envs
-                if bar is not None:
-                    bar.update(s.num_envs)
                 final = c["env_steps"] >= s.env_steps
                 extra: dict[str, float] = {}
                 if self._eval_every.due(c["episodes"]) or final:
@@ -498,11 +522,8 @@ class MAACTrainer:
                     c["wall_time"] = time.perf_counter() - start
                     last_row = self._log_row(extra)
                     self._log_every.advance(c["episodes"])
-                    if bar is not None:
-                        bar.set_postfix(
-                            ret=f"{last_row['train_return']:.2f}",
-                            fps=f"{last_row['frames_per_s']:.0f}",
-                        )
+                if bar is not None:
+                    bar.update(c, last_row)
                 if self._checkpoint_every.due(c["updates"]) or final:
                     self._checkpoint_every.advance(c["updates"])
                     c["wall_time"] = time.perf_counter() - start
