@@ -19,6 +19,7 @@ from __future__ import annotations
 import gc
 import io
 import os
+import signal
 import sys
 import warnings
 
@@ -143,6 +144,14 @@ def run(cfg: DictConfig, out_dir: str):
     _warn_about_the_budget(cfg, trainer.schedule)
     if cfg.resume:
         trainer.resume(cfg.resume)
+
+    def stop_at_the_next_step(signum, frame):
+        # The first Ctrl-C stops between two steps (never inside a checkpoint write); a
+        # second one acts at once.
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        trainer.request_stop()
+
+    previous_handler = signal.signal(signal.SIGINT, stop_at_the_next_step)
     try:
         row = trainer.train()
     except KeyboardInterrupt:
@@ -155,6 +164,8 @@ def run(cfg: DictConfig, out_dir: str):
         )
         print(f"interrupted at episode {trainer.counters['episodes']}: {where}", file=sys.stderr)
         raise SystemExit(130) from None
+    finally:
+        signal.signal(signal.SIGINT, previous_handler)
     final = io.BytesIO()
     torch.save(
         {

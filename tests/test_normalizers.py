@@ -1039,3 +1039,288 @@ def test_register_normalizer_validates_its_arguments(registry):
     # a **kwargs function takes any declared parameter
     spec = register_normalizer("kw", lambda z, dim=-1, mask=None, **kw: z, params={"a": 1})
     assert dict(spec.params) == {"a": 1}
+
+
+# --------------------------------------------------------------------------------------------
+# long rows (the critic at N = 32: K = 31 or 32): the sort-free long-row algorithms
+
+
+def ref_sorted_sparsemax(z, gamma=1.0):
+    """Sort-based float64 sparsemax of the rows of z / gamma (Martins & Astudillo, 2016)."""
+    x = z.to(F64) / torch.as_tensor(gamma, dtype=F64)
+    xs = x.sort(-1, descending=True).values
+    ks = torch.arange(1, x.shape[-1] + 1, dtype=F64)
+    csum = xs.cumsum(-1) - 1.0
+    support = (ks * xs > csum).sum(-1, keepdim=True)
+    tau = csum.gather(-1, support - 1) / support
+    return (x - tau).clamp_min(0.0)
+
+
+def ref_sorted_entmax15(z):
+    """Sort-based float64 1.5-entmax (Peters et al., 2019, Algorithm 2) of the rows of z."""
+    x = z.to(F64) / 2
+    xs = x.sort(-1, descending=True).values
+    ks = torch.arange(1, x.shape[-1] + 1, dtype=F64)
+    mean = xs.cumsum(-1) / ks
+    mean_sq = (xs * xs).cumsum(-1) / ks
+    tau_k = mean - ((1 - ks * (mean_sq - mean * mean)) / ks).clamp_min(0).sqrt()
+    support = (tau_k <= xs).sum(-1, keepdim=True)
+    tau = tau_k.gather(-1, support - 1)
+    return (x - tau).clamp_min(0.0) ** 2
+
+
+LONG_K = [16, 31, 32, 63, 64, 100]
+
+
+@pytest.mark.parametrize("k", LONG_K)
+@pytest.mark.parametrize("scale", [0.1, 1.0, 4.0, 30.0])
+def test_long_rows_match_sort_based_references(k, scale):
+    z = _scores(300, k, seed=200 + k, scale=scale)
+    for gamma in (1.0, 0.1, 0.01, 3.0):
+        torch.testing.assert_close(
+            gamma_sparsemax(z, gamma), ref_sorted_sparsemax(z, gamma), atol=1e-12, rtol=0
+        )
+        p32 = gamma_sparsemax(z.float(), gamma)
+        ref32 = ref_sorted_sparsemax(z.float(), gamma)
+        torch.testing.assert_close(p32.double(), ref32, atol=2e-6, rtol=0)
+    torch.testing.assert_close(entmax15(z), ref_sorted_entmax15(z), atol=1e-12, rtol=0)
+    torch.testing.assert_close(
+        entmax15(z.float()).double(), ref_sorted_entmax15(z.float()), atol=2e-6, rtol=0
+    )
+    torch.testing.assert_close(masked_softmax(z), torch.softmax(z, -1), atol=1e-15, rtol=0)
+
+
+@pytest.mark.parametrize("fn,ref,name", ALL, ids=_ids(ALL))
+@pytest.mark.parametrize("k", [31, 64])
+def test_long_rows_masked_match_reference(fn, ref, name, k):
+    z = _scores(200, k, seed=210 + k, scale=2.0)
+    mask = _random_mask(200, k, seed=211 + k, dead_rows=4)
+    mask[10:20] = False
+    mask[10:20, 3] = True  # rows with a single attendable entry
+    p = fn(z, mask=mask)
+    torch.testing.assert_close(p, ref(z, mask=mask), atol=1e-9, rtol=0)
+    assert (p[~mask] == 0).all() and (p[:4] == 0).all()
+    assert (p[10:20, 3] == 1).all()
+    torch.testing.assert_close(fn(z.float(), mask=mask).double(), ref(z, mask=mask), atol=2e-5, rtol=0)
+
+
+def test_long_rows_one_hot_exactly():
+    # one entry far above the rest: exactly (1, 0, ..., 0), as on short rows
+    z = _scores(100, 31, seed=220)
+    z[:, 5] += 50.0
+    for fn in (sparsemax, entmax15, _with_gamma(0.1)):
+        p = fn(z)
+        assert (p[:, 5] == 1.0).all() and (p.sum(-1) == 1.0).all()
+        assert (fn(z.float())[:, 5] == 1.0).all()
+    # exactly at the gap, with values where every step is exact in binary
+    z = torch.full((1, 40), -3.0, dtype=F64)
+    z[0, :2] = torch.tensor([1.0, 0.5], dtype=F64)
+    assert gamma_sparsemax(z, 0.5)[0, :2].tolist() == [1.0, 0.0]
+    assert gamma_sparsemax(z, 0.5 + 1e-9)[0, 1] > 0
+
+
+@pytest.mark.parametrize("fn,ref,name", ALL, ids=_ids(ALL))
+def test_long_rows_are_row_local(fn, ref, name):
+    """A row's output (and gradient) must not depend on the other rows of the batch: vmap
+    equals a loop and every slice of a batch equals the batch's rows, bit for bit, however
+    the rows fall into the long-row paths' chunks."""
+    z = torch.randn(1031, 31, generator=_gen(230)) * 2.0
+    mask = torch.rand(1031, 31, generator=_gen(231)) < 0.85
+    mask[:3] = False
+    full = fn(z, mask=mask)
+    for a, b in ((0, 1), (0, 3), (5, 12), (100, 357), (1, 1030), (7, 1031)):
+        assert torch.equal(fn(z[a:b], mask=mask[a:b]), full[a:b]), (a, b)
+    zb = z.view(1, 1031, 31).expand(3, 1031, 31)
+    assert torch.equal(vmap(lambda t: fn(t, mask=mask))(zb)[1], full)
+    loop = torch.stack([fn(z[i : i + 1], mask=mask[i : i + 1])[0] for i in range(0, 1031, 97)])
+    assert torch.equal(loop, full[::97])
+    w = torch.randn(1031, 31, generator=_gen(232))
+
+    def grad_of(t, m, ww):
+        t = t.clone().requires_grad_(True)
+        (g,) = torch.autograd.grad((fn(t, mask=m) * ww).sum(), t)
+        return g
+
+    g_full = grad_of(z, mask, w)
+    torch.testing.assert_close(grad_of(z[5:12], mask[5:12], w[5:12]), g_full[5:12])
+
+
+@pytest.mark.parametrize("fn,ref,name", ALL, ids=_ids(ALL))
+def test_long_rows_small_chunks(fn, ref, name, monkeypatch):
+    """Many chunks, rows left open across them and the sort fallback of 1.5-entmax give the
+    same results as the defaults, bit for bit."""
+    z = _scores(500, 31, seed=240, scale=1.5)
+    mask = _random_mask(500, 31, seed=241, dead_rows=3)
+    expected = fn(z, mask=mask)
+    monkeypatch.setattr(nz, "_CHUNK", 31 * 7)
+    assert torch.equal(fn(z, mask=mask), expected)
+    torch.testing.assert_close(expected, ref(z, mask=mask), atol=1e-9, rtol=0)
+    monkeypatch.setattr(nz, "_ENTMAX_MAX_EVALS", 2)  # most rows finish by sorting
+    torch.testing.assert_close(fn(z, mask=mask), expected, atol=1e-12, rtol=0)
+
+
+@pytest.mark.parametrize("k", [31, 64])
+def test_long_rows_slowly_converging(k):
+    z = torch.cat([_staircases(k), -_staircases(k).flip(-1), torch.zeros(1, k, dtype=F64)])
+    for gamma in (0.03, 1.0, 30.0):
+        torch.testing.assert_close(
+            gamma_sparsemax(z, gamma), ref_sorted_sparsemax(z, gamma), atol=1e-12, rtol=0
+        )
+    torch.testing.assert_close(entmax15(z), ref_sorted_entmax15(z), atol=1e-12, rtol=0)
+    torch.testing.assert_close(
+        entmax15(z * 10), ref_sorted_entmax15(z * 10), atol=1e-12, rtol=0
+    )
+
+
+def _long_kink_free(k, seed, margin_fn, rows=2):
+    out = []
+    while len(out) < rows:
+        seed += 1
+        z = _scores(1, k, seed, scale=1.5)
+        if margin_fn(z) > 1e-4:
+            out.append(z)
+    return torch.cat(out)
+
+
+def test_long_rows_gradcheck():
+    k = 31
+    z = _long_kink_free(k, 3000, lambda r: _tau_margin(r, 0.7)).requires_grad_(True)
+    torch.autograd.gradcheck(lambda t: gamma_sparsemax(t, 0.7), (z,), check_forward_ad=True)
+    g = torch.tensor([[0.7], [0.7]], dtype=F64, requires_grad=True)
+    torch.autograd.gradcheck(lambda t, gg: gamma_sparsemax(t, gg), (z, g), check_forward_ad=True)
+    z = _long_kink_free(k, 4000, _entmax_margin).requires_grad_(True)
+    torch.autograd.gradcheck(entmax15, (z,), check_forward_ad=True)
+    z = _scores(2, k, seed=5000).requires_grad_(True)
+    mask = _random_mask(2, k, seed=5001, dead_rows=1)
+    torch.autograd.gradcheck(lambda t: masked_softmax(t, mask=mask), (z,), check_forward_ad=True)
+
+
+@pytest.mark.parametrize("k", [16, 31, 64])
+@pytest.mark.parametrize("dtype", [F64, torch.float32])
+def test_long_rows_backward_closed_form(k, dtype):
+    """The long-row backward (fused kernels fed from the forward) against the Jacobians
+    written out, with masked entries and all-masked rows."""
+    z = _scores(64, k, seed=250 + k, scale=2.0).to(dtype)
+    mask = _random_mask(64, k, seed=251 + k, dead_rows=2)
+    w = _scores(64, k, seed=252 + k).to(dtype)
+    gam = torch.rand(64, 1, generator=_gen(253), dtype=F64).to(dtype) + 0.05
+    tol = 1e-12 if dtype == F64 else 2e-5
+    for fn, jac, scale in (
+        (sparsemax, "sparse", 1.0),
+        (_with_gamma(0.1), "sparse", 0.1),
+        (_with_gamma(gam), "sparse", gam),
+        (entmax15, "entmax", None),
+        (masked_softmax, "softmax", None),
+    ):
+        zz = z.clone().requires_grad_(True)
+        p = fn(zz, mask=mask)
+        (dz,) = torch.autograd.grad(p, zz, w)
+        p = p.detach()
+        if jac == "sparse":
+            s = (p > 0).to(dtype)
+            ws = w * s
+            mean = ws.sum(-1, keepdim=True) / s.sum(-1, keepdim=True).clamp_min(1)
+            expected = (ws - s * mean) / scale
+        elif jac == "entmax":
+            r = p.sqrt()
+            rw = r * w
+            expected = rw - r * rw.sum(-1, keepdim=True) / r.sum(-1, keepdim=True).clamp_min(1)
+        else:
+            pw = p * w
+            expected = pw - p * pw.sum(-1, keepdim=True)
+        torch.testing.assert_close(dz, expected, atol=tol, rtol=tol)
+        assert (dz[~mask] == 0).all() and (dz[:2] == 0).all()
+
+
+@pytest.mark.parametrize("fn,ref,name", ALL, ids=_ids(ALL))
+def test_long_rows_neg_inf_grad_and_errors(fn, ref, name):
+    z = _scores(30, 31, seed=260, scale=2.0)
+    mask = _random_mask(30, 31, seed=261)
+    zinf = z.masked_fill(~mask, NEG_INF).requires_grad_(True)
+    zm = z.clone().requires_grad_(True)
+    w = _scores(30, 31, seed=262)
+    p1, p2 = fn(zinf), fn(zm, mask=mask)
+    assert torch.equal(p1, p2)
+    (g1,) = torch.autograd.grad((p1 * w).sum(), zinf)
+    (g2,) = torch.autograd.grad((p2 * w).sum(), zm)
+    assert torch.equal(g1, g2) and (g1[~mask] == 0).all()
+    # vmap of grad takes the generic backward
+    batched = vmap(grad(lambda t: (fn(t) * w[0]).sum()))(z)
+    loop = torch.stack([_grad_row(fn, z[i], w[0]) for i in range(30)])
+    torch.testing.assert_close(batched, loop, atol=1e-12, rtol=0)
+    for col in (0, 15, 30):
+        for bad, what in ((float("nan"), "NaN"), (float("inf"), r"\+inf")):
+            zb = z.clone()
+            zb[7, col] = bad
+            with pytest.raises(ValueError, match=f"{what} in an unmasked entry"):
+                fn(zb)
+            with pytest.raises(ValueError, match=f"{what} in an unmasked entry"):
+                vmap(fn)(zb.view(2, 15, 31))
+            keep = torch.ones(30, 31, dtype=torch.bool)
+            keep[7, col] = False
+            assert torch.isfinite(fn(zb, mask=keep)).all()
+
+
+def _grad_row(fn, row, w):
+    t = row.clone().requires_grad_(True)
+    (g,) = torch.autograd.grad((fn(t) * w).sum(), t)
+    return g
+
+
+@pytest.mark.parametrize("fn,ref,name", ALL, ids=_ids(ALL))
+def test_long_rows_other_dims_and_dtypes(fn, ref, name):
+    z = torch.randn(3, 31, 5, generator=_gen(270), dtype=F64) * 2
+    mask = torch.rand(3, 31, 5, generator=_gen(271)) < 0.8
+    torch.testing.assert_close(fn(z, dim=1, mask=mask), ref(z, dim=1, mask=mask), atol=1e-9, rtol=0)
+    for dtype, tol in ((torch.bfloat16, 2e-2), (torch.float16, 2e-3)):
+        zl = z.to(dtype).requires_grad_(True)
+        p = fn(zl, dim=1)
+        assert p.dtype == dtype
+        assert torch.equal(p, fn(z.to(dtype).float(), dim=1).to(dtype))
+        torch.testing.assert_close(p.double(), ref(z.to(dtype), dim=1), atol=tol, rtol=0)
+        (g,) = torch.autograd.grad(p.float().sum() + (p.float() ** 2).sum(), zl)
+        assert g.dtype == dtype and torch.isfinite(g).all()
+
+
+def test_long_rows_gamma_gradient():
+    z = _scores(40, 31, seed=280, scale=2.0)
+    w = _scores(40, 31, seed=281)
+    gammas = torch.rand(40, 1, generator=_gen(282), dtype=F64) + 0.2
+    mask = _random_mask(40, 31, seed=283)
+
+    def loss(g):
+        return (gamma_sparsemax(z, g, mask=mask) * w).sum()
+
+    g = gammas.clone().requires_grad_(True)
+    (auto,) = torch.autograd.grad(loss(g), g)
+    fd = torch.zeros_like(gammas)
+    for i in range(40):
+        e = torch.zeros_like(gammas)
+        e[i] = 1e-7
+        fd[i] = (loss(gammas + e) - loss(gammas - e)) / 2e-7
+    torch.testing.assert_close(auto, fd, atol=1e-6, rtol=1e-5)
+    assert (auto[:2] == 0).all()
+
+
+# the `entmax` package (Peters et al.) as a second, independent implementation
+
+
+@pytest.mark.parametrize("k", [7, 31, 32, 64])
+@pytest.mark.parametrize("dtype", [F64, torch.float32])
+def test_agrees_with_entmax_package(k, dtype):
+    entmax_pkg = pytest.importorskip("entmax")
+    z = _scores(500, k, seed=290 + k, scale=2.0).to(dtype)
+    mask = _random_mask(500, k, seed=291 + k, dead_rows=0)
+    mask[:, 0] = True  # the package has no answer for a row with nothing attendable
+    zi = z.masked_fill(~mask, NEG_INF)
+    tol = 1e-12 if dtype == F64 else 1e-6
+    torch.testing.assert_close(
+        sparsemax(z, mask=mask), entmax_pkg.sparsemax(zi, dim=-1), atol=tol, rtol=0
+    )
+    if dtype == F64:  # in float32 the package, dividing by gamma before its shift, is ~1e-6 off
+        torch.testing.assert_close(
+            gamma_sparsemax(z, 0.1, mask=mask), entmax_pkg.sparsemax(zi / 0.1, dim=-1), atol=tol, rtol=0
+        )
+    torch.testing.assert_close(
+        entmax15(z, mask=mask), entmax_pkg.entmax15(zi, dim=-1), atol=tol, rtol=0
+    )

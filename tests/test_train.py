@@ -252,7 +252,7 @@ def test_ctrl_c_ends_in_one_line_naming_the_checkpoint_and_the_resume_command(tm
         time.sleep(0.05)
     p.send_signal(signal.SIGINT)
     _, err = p.communicate(timeout=60)
-    assert p.returncode == 130
+    assert p.returncode == 130, err[-3000:]
     lines = [line for line in err.splitlines() if line.strip() and "[torchrl]" not in line]
     assert len(lines) == 1, lines
     assert lines[0].startswith("interrupted at episode ")

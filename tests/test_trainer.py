@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import pytest
 import torch
 
@@ -36,27 +38,68 @@ def test_an_env_whose_episodes_do_not_match_the_schedule_is_refused():
         trainer.train()
 
 
-def test_checkpoints_hold_only_the_filled_part_of_the_buffer_and_restore_it(tmp_path):
+def test_checkpoints_hold_only_the_rows_written_since_the_previous_one(tmp_path):
     from torchrl_sparse_attn.checkpoint import load_checkpoint
 
     env = make_torchrl_env("rover_tower", num_envs=2, backend="vectorized", seed=0)
     trainer, _, _ = _trainer(env, out_dir=str(tmp_path))
-    data = env.rollout(25, break_when_any_done=False).reshape(-1)
+    data = env.rollout(25, break_when_any_done=False).reshape(-1)  # 50 transitions
     trainer.replay_buffer.extend(data.select(*trainer._stored_keys))
+    trainer.counters["transitions"] = 50
     trainer.save()
-    saved = load_checkpoint(str(tmp_path / "checkpoint.pt"))["replay_buffer"]["_storage"]
-    assert saved["_capacity"] == 1000
-    assert saved["_storage"]["rover.observation"].shape[0] == 50
+    trainer.replay_buffer.extend(data[:10].select(*trainer._stored_keys))
+    trainer.counters["transitions"] = 60
+    trainer.save()
+    saved = load_checkpoint(str(tmp_path / "checkpoint.pt"))["replay_buffer"]
+    assert saved["capacity"] == 1000 and saved["length"] == 60
+    assert [c["count"] for c in saved["chunks"]] == [50, 10]  # not the 1000-row storage
+    chunk_files = sorted(os.listdir(tmp_path / "buffer"))
+    assert len(chunk_files) == 2
     fresh, _, _ = _trainer(
-        make_torchrl_env("rover_tower", num_envs=2, backend="vectorized", seed=0)
+        make_torchrl_env("rover_tower", num_envs=2, backend="vectorized", seed=0),
+        out_dir=str(tmp_path),
     )
     fresh.resume(str(tmp_path))
-    assert len(fresh.replay_buffer) == 50
-    stored = fresh.replay_buffer.storage[:50]
-    assert torch.equal(stored["rover", "observation"], data["rover", "observation"])
+    assert len(fresh.replay_buffer) == 60
+    stored = fresh.replay_buffer.storage[:60]
+    assert torch.equal(stored["rover", "observation"][:50], data["rover", "observation"])
+    assert torch.equal(stored["rover", "observation"][50:], data["rover", "observation"][:10])
+    # the same reward statistics and sampler state: the same next batch
+    torch.manual_seed(0)
+    a = trainer.replay_buffer.sample()
+    torch.manual_seed(0)
+    b = fresh.replay_buffer.sample()
+    assert torch.equal(a["next", "rover", "reward"], b["next", "rover", "reward"])
     # the restored storage has its full capacity again: it can keep filling up
     fresh.replay_buffer.extend(data.select(*trainer._stored_keys))
-    assert len(fresh.replay_buffer) == 100
+    assert len(fresh.replay_buffer) == 110
+
+
+def test_replay_chunks_wrap_around_and_obsolete_ones_are_deleted(tmp_path):
+    from tensordict import TensorDict
+    from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+
+    from torchrl_sparse_attn.buffer_checkpoint import ReplayCheckpointer
+
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(10), batch_size=2)
+    saver = ReplayCheckpointer(str(tmp_path))
+    states, written = [], 0
+    for _ in range(6):  # 6 checkpoints of 4 new rows each: 24 rows into a 10-row ring
+        rb.extend(TensorDict({"x": torch.arange(written, written + 4.0)}, batch_size=[4]))
+        written += 4
+        states.append(saver.save(rb, written=written))
+        saver.collect_garbage(states[-2:])
+    # rows of the last 10 transitions only; chunks entirely overwritten are gone from disk
+    assert all(c["stop"] > written - 10 for c in states[-1]["chunks"])
+    names = {c["file"].split("/")[-1] for s in states[-2:] for c in s["chunks"]}
+    assert set(os.listdir(tmp_path / "buffer")) == names
+    fresh = TensorDictReplayBuffer(storage=LazyTensorStorage(10), batch_size=2)
+    ReplayCheckpointer(str(tmp_path)).load(fresh, states[-1])
+    assert torch.equal(fresh.storage[:10]["x"], rb.storage[:10]["x"])
+    # the previous checkpoint's state still loads (its chunks were kept)
+    older = TensorDictReplayBuffer(storage=LazyTensorStorage(10), batch_size=2)
+    ReplayCheckpointer(str(tmp_path)).load(older, states[-2])
+    assert sorted(older.storage[:10]["x"].tolist()) == list(range(10, 20))
 
 
 def _renamed_teams_env():

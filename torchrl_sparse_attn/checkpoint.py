@@ -24,7 +24,6 @@ import hashlib
 import json
 import os
 import pickle
-from collections import OrderedDict
 from collections.abc import Mapping
 from typing import Any
 
@@ -35,12 +34,11 @@ __all__ = [
     "ForeignCheckpointError",
     "config_fingerprint",
     "load_checkpoint",
-    "pad_buffer_state",
+    "read_manifest",
     "from_plain",
     "safe_load",
     "save_checkpoint",
     "to_plain",
-    "trim_buffer_state",
 ]
 
 _MAGIC = "torchrl_sparse_attn.checkpoint.v2"
@@ -93,6 +91,11 @@ def _file_sha256(path: str) -> str:
     return digest.hexdigest()
 
 
+def read_manifest(path: str) -> dict:
+    """The manifest of a checkpoint (small JSON): fingerprint, digest, payload name, extra."""
+    return _read_manifest(path)
+
+
 def _read_manifest(path: str) -> dict:
     try:
         with open(path, "rb") as f:
@@ -107,7 +110,12 @@ def _read_manifest(path: str) -> dict:
 
 
 def save_checkpoint(
-    path: str, payload: dict, *, fingerprint: str, keep_previous: bool = True
+    path: str,
+    payload: dict,
+    *,
+    fingerprint: str,
+    keep_previous: bool = True,
+    extra: dict | None = None,
 ) -> None:
     """Save ``payload`` atomically with its digest and the config fingerprint.
 
@@ -119,6 +127,8 @@ def save_checkpoint(
         fingerprint (str): identifies the configuration; :func:`load_checkpoint` checks it.
         keep_previous (bool): keep the checkpoint being replaced as ``<path>.prev``. Defaults
             to ``True``.
+        extra (dict, optional): plain data stored in the manifest itself, readable without
+            the payload (:func:`read_manifest`), e.g. the files the checkpoint depends on.
     """
     directory = os.path.dirname(os.path.abspath(path))
     base = os.path.basename(path)
@@ -133,6 +143,8 @@ def save_checkpoint(
     os.replace(tmp, os.path.join(directory, data_name))
     _fsync_dir(directory)
     manifest = {"magic": _MAGIC, "fingerprint": fingerprint, "sha256": sha, "data": data_name}
+    if extra:
+        manifest["extra"] = extra
     prev = f"{path}.prev"
     if keep_previous and os.path.exists(path):
         try:
@@ -223,63 +235,6 @@ def load_checkpoint(
             "start a new run"
         )
     return safe_load(data, map_location=map_location, what=f"checkpoint {path!r}")
-
-
-def _map_storage_tensors(storage_state: dict, fn) -> dict:
-    out = OrderedDict()
-    for k, v in storage_state.items():
-        out[k] = (
-            _map_storage_tensors(v, fn)
-            if isinstance(v, Mapping)
-            else fn(v)
-            if isinstance(v, torch.Tensor)
-            else v
-        )
-    # A TensorDict state dict keeps the batch sizes in `_metadata`, as nn.Module state dicts do.
-    if hasattr(storage_state, "_metadata"):
-        out._metadata = storage_state._metadata
-    return out
-
-
-def trim_buffer_state(state: dict) -> dict:
-    """A replay buffer's ``state_dict`` with only the filled rows of its storage.
-
-    TorchRL's lazy tensor storage is preallocated to its capacity; a checkpoint needs only
-    the rows written so far. :func:`pad_buffer_state` restores the full-capacity layout.
-    """
-    storage = state.get("_storage", {})
-    inner = storage.get("_storage") if isinstance(storage, Mapping) else None
-    if not isinstance(inner, Mapping) or not storage.get("initialized"):
-        return state
-    filled = int(storage["_len"])
-    capacity = None
-
-    def trim(t: torch.Tensor) -> torch.Tensor:
-        nonlocal capacity
-        capacity = t.shape[0]
-        return t[:filled].clone()
-
-    trimmed = _map_storage_tensors(inner, trim)
-    if capacity is None or filled >= capacity:
-        return state
-    return {**state, "_storage": {**storage, "_storage": trimmed, "_capacity": capacity}}
-
-
-def pad_buffer_state(state: dict) -> dict:
-    """Undo :func:`trim_buffer_state`: rows past the filled ones come back as zeros."""
-    storage = state.get("_storage", {})
-    if not isinstance(storage, Mapping) or "_capacity" not in storage:
-        return state
-    capacity = storage["_capacity"]
-
-    def pad(t: torch.Tensor) -> torch.Tensor:
-        full = torch.zeros((capacity, *t.shape[1:]), dtype=t.dtype, device=t.device)
-        full[: t.shape[0]] = t
-        return full
-
-    padded = {k: v for k, v in storage.items() if k != "_capacity"}
-    padded["_storage"] = _map_storage_tensors(storage["_storage"], pad)
-    return {**state, "_storage": padded}
 
 
 _NDARRAY = "__numpy_ndarray__"

@@ -82,7 +82,7 @@ GammaLike = Union[float, torch.Tensor]
 # for win; above them the per-row work of those formulations grows with K.  Measured on CPU
 # with benchmarks/normalizers.py and its --sweep-k option.
 _SPARSEMAX_LONG_ROWS = 16
-_ENTMAX_LONG_ROWS = 8
+_ENTMAX_LONG_ROWS = 6
 _SOFTMAX_LONG_ROWS = 16
 # Entries per chunk of the long-row paths (see _row_chunks).
 _CHUNK = 1 << 17
@@ -536,7 +536,7 @@ def _michelot_finish(r: torch.Tensor, s: Optional[torch.Tensor], cnt: torch.Tens
         if ss is None:
             ss = torch.empty_like(rr)
         rr.sub_(step).clamp_min_(0.0)
-        new_cnt = _count(torch.sign(rr, out=ss), ones)
+        new_cnt = _count(torch.ceil(rr, out=ss), ones)  # 0 <= rr <= 1
         moving = (new_cnt != cc) & (cc > 2)
         cc.copy_(new_cnt)
         step = rr.sum(-1, keepdim=True).sub_(1.0).div_(cc.clamp_min(1.0)).clamp_min_(0.0)
@@ -591,7 +591,8 @@ def _sparsemax_long(z2: torch.Tensor, gamma: GammaLike, name: str, keep_support:
         if scaled:
             r.div_(gamma[a:b] if isinstance(gamma, torch.Tensor) else gamma)
         r.add_(1.0).clamp_min_(0.0)
-        c = torch.mv(torch.sign(r, out=s), ones, out=cnt[a:b].view(-1)).unsqueeze(1)
+        # ceil(r) is the support indicator (0 <= r <= 1), and faster than sign on CPU.
+        c = torch.mv(torch.ceil(r, out=s), ones, out=cnt[a:b].view(-1)).unsqueeze(1)
         if keep_support:
             s.div_(c.clamp_min(1.0))  # final for the rows whose support is the first one
     _checked_max(top, name)  # raises for NaN or +inf scores (the work above is discarded)
@@ -791,13 +792,13 @@ def _entmax15_forward(z: torch.Tensor, dim: int, name: str):
     k = z.shape[dim]
     if k >= _ENTMAX_LONG_ROWS:
         moved = z.movedim(dim, -1)
-        z2 = moved.reshape(-1, k)
-        keep = dim == -1 and z.requires_grad
-        r, q, rsum = _entmax15_long(z2, name, keep)
-        p = r.mul_(r).view(moved.shape)
-        if keep:
-            return p, (q.view(z.shape), rsum.view(*z.shape[:-1], 1))
-        p = p.movedim(-1, dim)
+        r = _entmax15_long(moved.reshape(-1, k), name)
+        if dim == -1 and z.requires_grad:
+            # The backward's r = sqrt(p), as the softmax backward's q = r / sum(r) and sum(r)
+            # where its fused kernel is fast (long rows), else r itself.
+            aux = _entmax_q(r) if k >= _SOFTMAX_LONG_ROWS else (r.clone(),)
+            return r.mul_(r).view(z.shape), tuple(a.view(*z.shape[:-1], -1) for a in aux)
+        p = r.mul_(r).view(moved.shape).movedim(-1, dim)
         return p if dim == -1 else p.contiguous()
     m = _row_max(z, dim, name)
     # x = z/2 - max(z/2).  tau >= -1 always (the top entry alone already has mass 0 - tau <= 1),
@@ -816,7 +817,7 @@ def _entmax15_forward(z: torch.Tensor, dim: int, name: str):
 
 def _entmax_stats(r: torch.Tensor, s: torch.Tensor, ones: torch.Tensor):
     """Support size, sum and sum of squares of the rows of ``r >= 0`` (``s``: scratch)."""
-    c = torch.mv(torch.sign(r, out=s), ones).unsqueeze(1)
+    c = torch.mv(torch.ceil(r, out=s), ones).unsqueeze(1)  # ceil = sign on [0, 1], and faster
     s2 = torch.linalg.vector_norm(r, dim=-1, keepdim=True).square_()
     return c, r.sum(-1, keepdim=True), s2
 
@@ -843,11 +844,10 @@ def _entmax_next(d, c, s1, s2):
     return d + torch.where(closed, t, newton), closed, q >= 0
 
 
-def _entmax15_long(z2: torch.Tensor, name: str, keep: bool):
+def _entmax15_long(z2: torch.Tensor, name: str) -> torch.Tensor:
     """1.5-entmax of the rows of ``z2`` for long rows, without sorting, exact.
 
-    Returns ``r`` (``p = r ** 2``), and with ``keep`` also ``q = r / sum(r)`` and ``sum(r)`` for
-    the backward (see ``_Entmax15Fn._vjp_aux``), else ``None``s.
+    Returns ``r``, with ``p = r ** 2``.
 
     ``x = (z - max) / 2`` has its top entry at exactly 0, so the threshold lies in ``[-1, 0)``
     and ``r0 = max(x + 1, 0)`` is the row relative to ``tau0 = -1``; every later point ``tau0 +
@@ -893,14 +893,16 @@ def _entmax15_long(z2: torch.Tensor, name: str, keep: bool):
             else:
                 pending.append((rows.index_select(0, idx), r0.index_select(0, idx), state))
         out.index_copy_(0, rows, r)
-    if not keep:
-        return out, None, None
-    q, rsum = torch.empty_like(z2), z2.new_empty(n_rows, 1)
-    for a, b in _row_chunks(n_rows, k):
-        r = out[a:b]
-        c = torch.sum(r, -1, keepdim=True, out=rsum[a:b])
-        torch.div(r, c.clamp_min(1.0), out=q[a:b])
-    return out, q, rsum
+    return out
+
+
+def _entmax_q(r: torch.Tensor):
+    """``(r / sum(r), sum(r))`` by rows (sum(r) >= 1 on live rows, 0 on all-masked ones)."""
+    q, rsum = torch.empty_like(r), r.new_empty(r.shape[0], 1)
+    for a, b in _row_chunks(*r.shape):
+        c = torch.sum(r[a:b], -1, keepdim=True, out=rsum[a:b])
+        torch.div(r[a:b], c.clamp_min(1.0), out=q[a:b])
+    return q, rsum
 
 
 def _entmax_search(r0, r, s, ones, state):

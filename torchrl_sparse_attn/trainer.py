@@ -51,16 +51,16 @@ from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from .analysis import snapshot_statistics
+from .buffer_checkpoint import ReplayCheckpointer
 from .checkpoint import (
     CheckpointError,
     ForeignCheckpointError,
     atomic_write_bytes,
     from_plain,
     load_checkpoint,
-    pad_buffer_state,
+    read_manifest,
     save_checkpoint,
     to_plain,
-    trim_buffer_state,
 )
 from .replay import make_standardized_replay_buffer
 from .run_logger import ProgressReporter, RunLogger
@@ -194,6 +194,8 @@ class MAACTrainer:
             buffer_size, standardize_rewards
         )
         self.replay_buffer.set_rng(torch.Generator().manual_seed(seed))
+        # checkpoints hold only the rows written since the previous one (see ReplayCheckpointer)
+        self._replay_checkpointer = ReplayCheckpointer(out_dir) if out_dir is not None else None
         self.updater = MAACUpdater(
             loss, optim=optim, device=self.device, precision=precision, cuda_graph=cuda_graph
         )
@@ -223,6 +225,15 @@ class MAACTrainer:
         self.last_row: dict[str, float] = {}
         #: the episode count of the latest checkpoint written (or resumed from)
         self.last_checkpoint: int | None = None
+        self._stop_requested = False
+
+    def request_stop(self) -> None:
+        """Ends :meth:`train` with ``KeyboardInterrupt`` at the next step boundary.
+
+        Safe from a signal handler: the run stops between two steps, never inside a
+        checkpoint write or an update.
+        """
+        self._stop_requested = True
 
     # ------------------------------------------------------------------ pieces
     @property
@@ -370,8 +381,10 @@ class MAACTrainer:
             "schedule": asdict(self.schedule),
             "recent": list(self._recent),
         }
-        if self.checkpoint_buffer:
-            state["replay_buffer"] = trim_buffer_state(self.replay_buffer.state_dict())
+        if self.checkpoint_buffer and self._replay_checkpointer is not None:
+            state["replay_buffer"] = self._replay_checkpointer.save(
+                self.replay_buffer, written=self.counters["transitions"]
+            )
         if self._env_rng_state is not None:
             state["env_rng"] = to_plain(self._env_rng_state(self.env))
         return state
@@ -387,7 +400,9 @@ class MAACTrainer:
         self._recent.clear()
         self._recent.extend(state.get("recent", []))
         if "replay_buffer" in state:
-            self.replay_buffer.load_state_dict(pad_buffer_state(state["replay_buffer"]))
+            if self._replay_checkpointer is None:
+                raise ValueError("restoring a replay buffer needs the trainer's out_dir")
+            self._replay_checkpointer.load(self.replay_buffer, state["replay_buffer"])
         self._resume_rng = state["rng"]
         self._resume_env_rng = from_plain(state.get("env_rng"))
 
@@ -395,7 +410,23 @@ class MAACTrainer:
         """Write a checkpoint atomically (the previous one is kept as ``checkpoint.pt.prev``)."""
         if self.checkpoint_path is None:
             return
-        save_checkpoint(self.checkpoint_path, self.state_dict(), fingerprint=self.fingerprint)
+        state = self.state_dict()
+        chunks = state.get("replay_buffer", {}).get("chunks", [])
+        save_checkpoint(
+            self.checkpoint_path,
+            state,
+            fingerprint=self.fingerprint,
+            extra={"replay_chunks": chunks},
+        )
+        # replay chunks named by neither this checkpoint nor the previous one are garbage
+        keep = [{"chunks": chunks}]
+        try:
+            prev = read_manifest(self.checkpoint_path + ".prev")
+            keep.append({"chunks": prev.get("extra", {}).get("replay_chunks", [])})
+        except CheckpointError:
+            pass
+        if self._replay_checkpointer is not None:
+            self._replay_checkpointer.collect_garbage(keep)
         self.last_checkpoint = self.counters["episodes"]
 
     def resume(self, run_dir: str) -> None:
@@ -419,6 +450,8 @@ class MAACTrainer:
                 f"{latest}: resuming from the previous checkpoint {path}.prev instead "
                 f"(episode {state['counters']['episodes']})"
             )
+            # the previous checkpoint becomes the latest, so the next save keeps it as .prev
+            atomic_write_bytes(path, open(path + ".prev", "rb").read())
         if "replay_buffer" not in state:
             warnings.warn(
                 "the checkpoint holds no replay buffer: the resumed run restarts from an empty one"
@@ -476,6 +509,8 @@ class MAACTrainer:
         iterator = iter(collector)
         try:
             while c["env_steps"] < s.env_steps:
+                if self._stop_requested:
+                    raise KeyboardInterrupt
                 t0 = time.perf_counter()
                 self.actor.eval()
                 data = next(iterator).reshape(-1)

@@ -1,0 +1,186 @@
+"""Replay storage in checkpoints: only the rows written since the previous checkpoint.
+
+A replay buffer at MAAC's 10⁶ transitions is GBs (CTC: 5.2 GiB), and a checkpoint every few
+thousand updates adds a small fraction of it. :class:`ReplayCheckpointer` writes, at each
+checkpoint, one *chunk* file with the rows written since the previous checkpoint (the rows of
+transitions ``[t_prev, t_now)``, wrapping around the ring) and returns a small description of
+the buffer: its chunks, in order, plus the sampler's, writer's and transforms' states. Loading
+replays the chunks into one preallocated storage, later rows over earlier ones, so memory peaks
+at the buffer plus one chunk, and a checkpoint costs time and disk in proportion to the
+checkpoint interval, not to the capacity. Chunks no checkpoint needs any more (all their rows
+overwritten, and not named by the previous checkpoint either) are deleted.
+
+Chunk files are written and synced before the checkpoint that names them, carry their SHA-256
+in that checkpoint, and are read with ``weights_only=True``.
+
+Example:
+    >>> import tempfile, torch
+    >>> from tensordict import TensorDict
+    >>> from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+    >>> d = tempfile.mkdtemp()
+    >>> rb = TensorDictReplayBuffer(storage=LazyTensorStorage(6), batch_size=2)
+    >>> saver = ReplayCheckpointer(d)
+    >>> _ = rb.extend(TensorDict({"x": torch.arange(4.0)}, batch_size=[4]))
+    >>> first = saver.save(rb, written=4)
+    >>> _ = rb.extend(TensorDict({"x": torch.arange(4.0, 8.0)}, batch_size=[4]))
+    >>> state = saver.save(rb, written=8)
+    >>> [c["count"] for c in state["chunks"]]  # 4 rows, then the 4 new ones
+    [4, 4]
+    >>> fresh = TensorDictReplayBuffer(storage=LazyTensorStorage(6), batch_size=2)
+    >>> ReplayCheckpointer(d).load(fresh, state)
+    >>> fresh.storage[:6]["x"].tolist()
+    [6.0, 7.0, 2.0, 3.0, 4.0, 5.0]
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterable, Mapping
+from typing import Any
+
+import torch
+from tensordict import TensorDict
+
+from .checkpoint import CheckpointError, _file_sha256, _fsync_dir, safe_load
+
+__all__ = ["ReplayCheckpointer"]
+
+CHUNK_DIR = "buffer"
+
+
+class ReplayCheckpointer:
+    """Saves and restores a TorchRL replay buffer's storage as chunks of new rows.
+
+    Args:
+        run_dir (str): the run directory; chunks go to ``<run_dir>/buffer/``.
+    """
+
+    def __init__(self, run_dir: str) -> None:
+        self.run_dir = run_dir
+        self.chunk_dir = os.path.join(run_dir, CHUNK_DIR)
+        self.chunks: list[dict] = []  # the chunks the latest save or load describes, in order
+        self.written = 0  # transitions written to the buffer at that save or load
+
+    # ------------------------------------------------------------------ save
+    def save(self, buffer, written: int) -> dict:
+        """Writes the rows of transitions ``[self.written, written)``; returns the description.
+
+        Args:
+            buffer: a TorchRL replay buffer with a tensor storage.
+            written (int): transitions written to ``buffer`` so far (all time).
+        """
+        state = buffer.state_dict()
+        storage = state["_storage"]
+        capacity = int(buffer.storage.max_size)
+        if written < self.written:
+            raise ValueError(f"written={written} is behind the last checkpoint's {self.written}")
+        if storage.get("initialized") and written > self.written:
+            first = max(self.written, written - capacity)  # older rows are overwritten anyway
+            self.chunks.append(self._write_chunk(buffer, first, written, capacity))
+        # A chunk whose every row has been overwritten since is needed by no later state.
+        self.chunks = [c for c in self.chunks if c["stop"] > written - capacity]
+        self.written = written
+        rest = {k: v for k, v in state.items() if k != "_storage"}
+        return {
+            "capacity": capacity,
+            "written": written,
+            "length": int(storage.get("_len", 0)),
+            "initialized": bool(storage.get("initialized")),
+            "chunks": [dict(c) for c in self.chunks],
+            "rest": rest,
+        }
+
+    def _write_chunk(self, buffer, start: int, stop: int, capacity: int) -> dict:
+        rows = torch.arange(start, stop) % capacity
+        data = buffer.storage._storage[rows]  # a gather: a copy of the new rows only
+        name = f"rows_{start:012d}_{stop:012d}.pt"
+        os.makedirs(self.chunk_dir, exist_ok=True)
+        path = os.path.join(self.chunk_dir, name)
+        tmp = f"{path}.tmp.{os.getpid()}"
+        with open(tmp, "wb") as f:
+            torch.save(data.to_dict(), f)
+            f.flush()
+            os.fsync(f.fileno())
+        sha = _file_sha256(tmp)
+        os.replace(tmp, path)
+        _fsync_dir(self.chunk_dir)
+        return {
+            "file": f"{CHUNK_DIR}/{name}",
+            "start": start,
+            "stop": stop,
+            "count": stop - start,
+            "sha256": sha,
+        }
+
+    def collect_garbage(self, keep: Iterable[Mapping]) -> None:
+        """Deletes the chunk files none of the given descriptions names."""
+        names = {os.path.basename(c["file"]) for state in keep for c in state.get("chunks", [])}
+        if not os.path.isdir(self.chunk_dir):
+            return
+        for name in os.listdir(self.chunk_dir):
+            if name.endswith(".pt") and name not in names:
+                try:
+                    os.remove(os.path.join(self.chunk_dir, name))
+                except OSError:
+                    pass
+
+    # ------------------------------------------------------------------ load
+    def load(self, buffer, state: Mapping) -> None:
+        """Restores ``buffer`` (fresh, same capacity) to the state :meth:`save` described."""
+        capacity = int(buffer.storage.max_size)
+        if capacity != state["capacity"]:
+            raise CheckpointError(
+                f"the checkpoint's replay buffer holds {state['capacity']} transitions, this "
+                f"run's {capacity}"
+            )
+        storage_state: dict[str, Any] = {"initialized": state["initialized"], "_len": 0}
+        if state["initialized"]:
+            full = None
+            for chunk in state["chunks"]:
+                rows = self._read_chunk(chunk)
+                if full is None:  # one preallocated storage, filled chunk by chunk
+                    full = {
+                        k: torch.zeros((capacity, *v.shape[1:]), dtype=v.dtype)
+                        for k, v in _flat(rows).items()
+                    }
+                index = torch.arange(chunk["start"], chunk["stop"]) % capacity
+                for k, v in _flat(rows).items():
+                    full[k][index] = v
+                del rows
+            if full is None:
+                raise CheckpointError("the checkpoint names a filled replay buffer but no rows")
+            storage_state["_storage"] = TensorDict(
+                _unflatten(full), batch_size=[capacity]
+            ).state_dict()
+            storage_state["_len"] = state["length"]
+        buffer.load_state_dict({**state["rest"], "_storage": storage_state})
+        self.chunks = [dict(c) for c in state["chunks"]]
+        self.written = int(state["written"])
+
+    def _read_chunk(self, chunk: Mapping) -> dict:
+        path = os.path.join(self.run_dir, chunk["file"])
+        if not os.path.isfile(path):
+            raise CheckpointError(f"replay chunk {path!r} that the checkpoint names is missing")
+        if _file_sha256(path) != chunk["sha256"]:
+            raise CheckpointError(f"replay chunk {path!r} does not match its SHA-256 digest")
+        return safe_load(path, what=f"replay chunk {path!r}")
+
+
+def _flat(d: Mapping, prefix: tuple = ()) -> dict[tuple, torch.Tensor]:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, Mapping):
+            out.update(_flat(v, prefix + (k,)))
+        else:
+            out[prefix + (k,)] = v
+    return out
+
+
+def _unflatten(flat: Mapping[tuple, torch.Tensor]) -> dict:
+    out: dict = {}
+    for key, v in flat.items():
+        node = out
+        for part in key[:-1]:
+            node = node.setdefault(part, {})
+        node[key[-1]] = v
+    return out
