@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import os
 from collections.abc import Iterable, Mapping
-from typing import Any
 
 import torch
 from tensordict import TensorDict
@@ -46,6 +45,8 @@ from .checkpoint import CheckpointError, _file_sha256, _fsync_dir, safe_load
 __all__ = ["ReplayCheckpointer"]
 
 CHUNK_DIR = "buffer"
+# Rows go to files of at most this many bytes, so that loading peaks at the buffer plus one.
+MAX_CHUNK_BYTES = 256 * 1024**2
 
 
 class ReplayCheckpointer:
@@ -76,7 +77,13 @@ class ReplayCheckpointer:
             raise ValueError(f"written={written} is behind the last checkpoint's {self.written}")
         if storage.get("initialized") and written > self.written:
             first = max(self.written, written - capacity)  # older rows are overwritten anyway
-            self.chunks.append(self._write_chunk(buffer, first, written, capacity))
+            row_bytes = sum(
+                t[0].numel() * t.element_size() for t in buffer.storage._storage.values(True, True)
+            )
+            step = max(1, MAX_CHUNK_BYTES // max(row_bytes, 1))
+            for start in range(first, written, step):
+                stop = min(start + step, written)
+                self.chunks.append(self._write_chunk(buffer, start, stop, capacity))
         # A chunk whose every row has been overwritten since is needed by no later state.
         self.chunks = [c for c in self.chunks if c["stop"] > written - capacity]
         self.written = written
@@ -133,25 +140,19 @@ class ReplayCheckpointer:
                 f"the checkpoint's replay buffer holds {state['capacity']} transitions, this "
                 f"run's {capacity}"
             )
-        storage_state: dict[str, Any] = {"initialized": state["initialized"], "_len": 0}
         if state["initialized"]:
-            full = None
-            for chunk in state["chunks"]:
-                rows = self._read_chunk(chunk)
-                if full is None:  # one preallocated storage, filled chunk by chunk
-                    full = {
-                        k: torch.zeros((capacity, *v.shape[1:]), dtype=v.dtype)
-                        for k, v in _flat(rows).items()
-                    }
-                index = torch.arange(chunk["start"], chunk["stop"]) % capacity
-                for k, v in _flat(rows).items():
-                    full[k][index] = v
-                del rows
-            if full is None:
+            if not state["chunks"]:
                 raise CheckpointError("the checkpoint names a filled replay buffer but no rows")
-            storage_state["_storage"] = TensorDict(
-                _unflatten(full), batch_size=[capacity]
-            ).state_dict()
+            for chunk in state["chunks"]:
+                # straight into the storage (allocated once, at full capacity, by the first
+                # write), later rows over earlier ones: memory peaks at the buffer plus a chunk
+                rows = TensorDict(self._read_chunk(chunk), batch_size=[chunk["count"]])
+                buffer.storage.set(torch.arange(chunk["start"], chunk["stop"]) % capacity, rows)
+                del rows
+        # the storage's tensors are in place already: an empty storage state only sets
+        # its flags, then the sampler, writer and transforms load as usual
+        storage_state = {"_storage": {}, "initialized": state["initialized"], "_len": 0}
+        if state["initialized"]:
             storage_state["_len"] = state["length"]
         buffer.load_state_dict({**state["rest"], "_storage": storage_state})
         self.chunks = [dict(c) for c in state["chunks"]]
@@ -164,23 +165,3 @@ class ReplayCheckpointer:
         if _file_sha256(path) != chunk["sha256"]:
             raise CheckpointError(f"replay chunk {path!r} does not match its SHA-256 digest")
         return safe_load(path, what=f"replay chunk {path!r}")
-
-
-def _flat(d: Mapping, prefix: tuple = ()) -> dict[tuple, torch.Tensor]:
-    out = {}
-    for k, v in d.items():
-        if isinstance(v, Mapping):
-            out.update(_flat(v, prefix + (k,)))
-        else:
-            out[prefix + (k,)] = v
-    return out
-
-
-def _unflatten(flat: Mapping[tuple, torch.Tensor]) -> dict:
-    out: dict = {}
-    for key, v in flat.items():
-        node = out
-        for part in key[:-1]:
-            node = node.setdefault(part, {})
-        node[key[-1]] = v
-    return out

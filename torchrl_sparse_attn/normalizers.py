@@ -494,54 +494,57 @@ def _michelot(u: torch.Tensor) -> torch.Tensor:
     return out
 
 
-def _michelot_finish(r: torch.Tensor, s: Optional[torch.Tensor], cnt: torch.Tensor) -> None:
-    """Finish Michelot's iteration in place on the rows of a ``(rows, K)`` matrix.
+def _michelot_step(r: torch.Tensor, s: torch.Tensor, cnt: torch.Tensor, step: torch.Tensor):
+    """One step of Michelot's iteration in place on ``(rows, K)`` matrices.
 
-    On entry ``r = max(u - tau0, 0)`` for a lower bound ``tau0`` of each row's threshold (``u``
-    the scores in units where the row must sum to 1; tau only grows from here) and ``cnt`` the
-    sizes of its support, ``s`` its support indicator or ``None`` (the caller needs none back).
-    Each step moves tau up by ``(sum(r) - 1) / cnt`` (the closed form on the current support,
-    still a lower bound) as ``r <- max(r - step, 0)``; a row is done when its support stops
-    shrinking, and a row whose support had at most two entries is exact after one step (the
-    smaller entry of a pair above a lower bound always stays above the pair's closed form), so
-    it needs no confirming step.  On exit ``r`` is sparsemax and ``s`` (if given) and ``cnt``
-    describe its support.
-
-    A row's steps depend on that row only (row sums over the last dimension, counts that are
-    exact integers); rows still moving are gathered into a smaller matrix once they are at most
-    half of it, and finished rows of a matrix still worked on in place take steps of exactly 0.
+    ``r = max(u - tau, 0)`` for a lower bound ``tau`` of each row's threshold (``u`` the scores
+    in units where the row must sum to 1), ``cnt`` the sizes of its support, ``step >= 0`` the
+    closed form on that support minus ``tau`` (zero for rows that are done, which then keep
+    their values bit for bit).  The step moves tau up by ``step`` (still a lower bound) as ``r <-
+    max(r - step, 0)``, refreshes ``s`` (the support indicator) and ``cnt``, and returns the rows
+    still moving and their next step.  A row is done when its support stopped shrinking, or
+    after a step from a support of at most two entries (the smaller entry of a pair above a
+    lower bound always stays above the pair's closed form, so that step is exact).  Everything
+    is row-local: sums over the last dimension and counts, which are exact integers.
     """
-    rows = None  # indices into r of the rows of (rr, ss, cc) once gathered
-    rr, ss, cc = r, s, cnt
+    r.sub_(step).clamp_min_(0.0)
     ones = torch.ones(r.shape[1], dtype=r.dtype, device=r.device)
-    moving = cnt >= 2  # a single entry (the top, at exactly 1) is already the answer
-    step = None
+    new_cnt = _count(torch.ceil(r, out=s), ones)  # ceil is the indicator on [0, 1]
+    moving = (new_cnt != cnt) & (cnt > 2)
+    cnt.copy_(new_cnt)
+    return moving, _michelot_next(r, cnt)
+
+
+def _michelot_next(r: torch.Tensor, cnt: torch.Tensor) -> torch.Tensor:
+    """The closed form on each row's current support, relative to the current ``tau``."""
+    return r.sum(-1, keepdim=True).sub_(1.0).div_(cnt.clamp_min(1.0)).clamp_min_(0.0)
+
+
+def _michelot_gathered(r: torch.Tensor, cnt: torch.Tensor, step: torch.Tensor) -> None:
+    """Finish Michelot's iteration (see :func:`_michelot_step`) in place on rows that all still
+    move, gathering the rows still moving into a smaller matrix whenever they are at most half
+    of it; it ends within ``K`` steps, as each step that does not end a row shrinks its
+    support."""
+    rows = None  # indices into r of the rows of (rr, cc) once gathered
+    rr, cc, ss = r, cnt, torch.empty_like(r)
+    moving = None
     for _ in range(r.shape[1] + 1):
-        n_moving = int(moving.sum())
-        if n_moving == 0:
-            break
-        if 2 * n_moving <= rr.shape[0]:
-            if rows is not None:
-                _put_rows(rows, (r, rr), (s, ss), (cnt, cc))
-            keep = moving.view(-1).nonzero().view(-1)
-            rows = keep if rows is None else rows.index_select(0, keep)
-            rr, cc = rr.index_select(0, keep), cc.index_select(0, keep)
-            ss = None if s is None else ss.index_select(0, keep)
-            step = None if step is None else step.index_select(0, keep)
-            moving = None
-        if step is None:  # the first step, computed once the rows that need it are known
-            step = rr.sum(-1, keepdim=True).sub_(1.0).div_(cc.clamp_min(1.0)).clamp_min_(0.0)
         if moving is not None:
-            step.mul_(moving)  # finished rows keep their values bit for bit
-        if ss is None:
-            ss = torch.empty_like(rr)
-        rr.sub_(step).clamp_min_(0.0)
-        new_cnt = _count(torch.ceil(rr, out=ss), ones)  # 0 <= rr <= 1
-        moving = (new_cnt != cc) & (cc > 2)
-        cc.copy_(new_cnt)
-        step = rr.sum(-1, keepdim=True).sub_(1.0).div_(cc.clamp_min(1.0)).clamp_min_(0.0)
+            n_moving = int(moving.sum())
+            if n_moving == 0:
+                break
+            if 2 * n_moving <= rr.shape[0]:
+                if rows is not None:
+                    _put_rows(rows, (r, rr), (cnt, cc))
+                keep = moving.view(-1).nonzero().view(-1)
+                rows = keep if rows is None else rows.index_select(0, keep)
+                rr, cc, step = rr.index_select(0, keep), cc.index_select(0, keep), step[keep]
+                ss = ss[: keep.numel()]
+            else:
+                step.mul_(moving)
+        moving, step = _michelot_step(rr, ss, cc, step)
     if rows is not None:
-        _put_rows(rows, (r, rr), (s, ss), (cnt, cc))
+        _put_rows(rows, (r, rr), (cnt, cc))
 
 
 def _put_rows(rows: torch.Tensor, *pairs) -> None:
@@ -567,45 +570,59 @@ def _row_chunks(n_rows: int, k: int):
 
 def _sparsemax_long(z2: torch.Tensor, gamma: GammaLike, name: str, keep_support: bool):
     """Sparsemax of the rows of ``z2 / gamma`` (``gamma`` a float or a ``(rows, 1)`` tensor),
-    for long rows: ``p``, or with ``keep_support`` ``(p, q, cnt)``: the uniform distribution
-    ``q = s / |s|`` on each row's support ``s`` and the support sizes, for the backward.
+    for long rows, without sorting, exact: ``p``, or with ``keep_support`` ``(p, q, cnt)``: the
+    uniform distribution ``q = s / |s|`` on each row's support ``s`` and the support sizes, for
+    the backward.
 
     ``u = (z - max) / gamma`` has its top entry at exactly 0, so the threshold lies in
     ``[-1, 0)`` and ``tau0 = -1`` is a lower bound: one pass gives ``r = max(u + 1, 0)``, its
-    support and the first closed form.  Most rows then need one or two more passes of
-    :func:`_michelot_finish` (rows with one entry none), and the count pass of each step is all
-    the bookkeeping there is.
+    support and the first closed form, and rows with a single entry there (one-hot rows, the
+    common case for small gamma) are done.  The others take Michelot's steps
+    (:func:`_michelot_step`): in place on their chunk while more than half of it moves, then
+    gathered.
     """
     n_rows, k = z2.shape
     p = torch.empty_like(z2)
     chunk = max(1, _CHUNK // k)
-    supp = torch.empty_like(z2) if keep_support else torch.empty_like(z2[:chunk])
+    supp = torch.empty_like(z2) if keep_support else None
+    s_buf = torch.empty_like(z2[:chunk])
     cnt = z2.new_empty(n_rows, 1)
     top = z2.new_empty(n_rows, 1)
     ones = torch.ones(k, dtype=z2.dtype, device=z2.device)
-    scaled = isinstance(gamma, torch.Tensor) or gamma != 1.0
+    # (z - max) / gamma as a product with 1 / gamma (a division costs twice as much on CPU);
+    # the top entry is 0 either way, so the one-hot rows stay exactly one-hot.
+    inv = 1.0 / gamma if isinstance(gamma, torch.Tensor) or gamma != 1.0 else None
+    open_rows = []
     for a, b in _row_chunks(n_rows, k):
-        r, s = p[a:b], supp[a:b] if keep_support else supp[: b - a]
+        r, s, c = p[a:b], s_buf[: b - a], cnt[a:b]
         m = _fold_max(z2[a:b], out=top[a:b]).clamp_min_(torch.finfo(z2.dtype).min)
         torch.sub(z2[a:b], m, out=r)
-        if scaled:
-            r.div_(gamma[a:b] if isinstance(gamma, torch.Tensor) else gamma)
+        if inv is not None:
+            r.mul_(inv[a:b] if isinstance(inv, torch.Tensor) else inv)
         r.add_(1.0).clamp_min_(0.0)
         # ceil(r) is the support indicator (0 <= r <= 1), and faster than sign on CPU.
-        c = torch.mv(torch.ceil(r, out=s), ones, out=cnt[a:b].view(-1)).unsqueeze(1)
+        torch.mv(torch.ceil(r, out=s), ones, out=c.view(-1))
+        moving, step = c >= 2, None  # a single entry (the top, at exactly 1) is the answer
+        while True:
+            n_moving = int(moving.sum())
+            if 2 * n_moving <= b - a:
+                break
+            step = _michelot_next(r, c) if step is None else step
+            moving, step = _michelot_step(r, s, c, step.mul_(moving))
         if keep_support:
-            s.div_(c.clamp_min(1.0))  # final for the rows whose support is the first one
+            torch.div(s, c.clamp_min(1.0), out=supp[a:b])
+        if n_moving:
+            open_rows.append(moving.view(-1).nonzero().view(-1) + a)
     _checked_max(top, name)  # raises for NaN or +inf scores (the work above is discarded)
-    redo = (cnt >= 2).view(-1).nonzero().view(-1) if keep_support else None
-    _michelot_finish(p, None, cnt)
-    if not keep_support:
-        return p
-    if 2 * redo.numel() > n_rows:
-        torch.sign(p, out=supp).div_(cnt.clamp_min(1.0))
-    elif redo.numel():
-        q = p.index_select(0, redo).sign_().div_(cnt.index_select(0, redo).clamp_min(1.0))
-        supp.index_copy_(0, redo, q)
-    return p, supp, cnt
+    if open_rows:
+        rows = torch.cat(open_rows)
+        rr, cc = p.index_select(0, rows), cnt.index_select(0, rows)
+        _michelot_gathered(rr, cc, _michelot_next(rr, cc))
+        p.index_copy_(0, rows, rr)
+        cnt.index_copy_(0, rows, cc)
+        if keep_support:
+            supp.index_copy_(0, rows, rr.ceil_().div_(cc.clamp_min(1.0)))
+    return (p, supp, cnt) if keep_support else p
 
 
 def _sparsemax_forward(z: torch.Tensor, gamma: GammaLike, dim: int, name: str):
@@ -882,17 +899,23 @@ def _entmax15_long(z2: torch.Tensor, name: str) -> torch.Tensor:
         rows = torch.cat([item[0] for item in pending])
         r0 = torch.cat([item[1] for item in pending])
         state = tuple(torch.cat(col) for col in zip(*(item[2] for item in pending)))
+        pending = []
+        spent = (state[-1] >= _ENTMAX_MAX_EVALS).view(-1)
+        if bool(spent.any()):  # the sort-based algorithm finishes these
+            idx = spent.nonzero().view(-1)
+            x = r0.index_select(0, idx).sub_(1.0)
+            out.index_copy_(0, rows.index_select(0, idx), _entmax15_sorted(x, -1))
+            idx = (~spent).nonzero().view(-1)
+            rows, r0 = rows.index_select(0, idx), r0.index_select(0, idx)
+            state = tuple(t.index_select(0, idx) for t in state)
+            if rows.numel() == 0:
+                break
         r = torch.empty_like(r0)
         left = _entmax_search(r0, r, torch.empty_like(r0), ones, state)
-        pending = []
+        out.index_copy_(0, rows, r)  # the open rows' entries are replaced in a later round
         if left is not None:
             idx, state = left
-            if bool((state[-1] >= _ENTMAX_MAX_EVALS).all()):  # sorting finishes these
-                x = r0.index_select(0, idx).sub_(1.0)
-                r.index_copy_(0, idx, _entmax15_sorted(x, -1))
-            else:
-                pending.append((rows.index_select(0, idx), r0.index_select(0, idx), state))
-        out.index_copy_(0, rows, r)
+            pending.append((rows.index_select(0, idx), r0.index_select(0, idx), state))
     return out
 
 
@@ -922,13 +945,13 @@ def _entmax_search(r0, r, s, ones, state):
         d, c, s1, s2, evals = state
         torch.sub(r0, d, out=r).clamp_min_(0.0)
         done = torch.zeros_like(c, dtype=torch.bool)
-    n_open = n
+    first = state is not None  # resumed rows take at least one step before regathering
     while True:
         active = ~done & (evals < _ENTMAX_MAX_EVALS)
         n_active = int(active.sum())
-        if n_active == 0 or (2 * n_active <= n and n_active < n_open):
+        if n_active == 0 or (2 * n_active <= n and not first):
             break
-        n_open = n_active
+        first = False
         nxt, closed, lower = _entmax_next(d, c, s1, s2)
         d = torch.where(active, nxt, d)  # finished rows stay where they are, bit for bit
         torch.sub(r0, d, out=r).clamp_min_(0.0)
