@@ -123,3 +123,60 @@ def test_run_files_whose_pickle_runs_code_are_refused_by_the_analysis_loaders(tm
     with pytest.raises(CheckpointError, match="model"):
         load_trained_modules(str(tmp_path), env=None)
     assert not marker.exists()
+
+
+_MEMORY_SCRIPT = r"""
+import json, resource, sys, torch
+from tensordict import TensorDict
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+import torchrl_sparse_attn.buffer_checkpoint as bc
+from torchrl_sparse_attn.checkpoint import load_checkpoint, save_checkpoint
+
+def rss():
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+
+bc.MAX_CHUNK_BYTES = 16 * 1024**2
+mode, run_dir = sys.argv[1], sys.argv[2]
+rows, width = 60_000, 1000  # 240 MB of float32 rows
+rb = TensorDictReplayBuffer(storage=LazyTensorStorage(rows), batch_size=8)
+base = rss()
+if mode == "save":
+    for start in range(0, rows, 10_000):
+        rb.extend(TensorDict({"obs": torch.rand(10_000, width)}, batch_size=[10_000]))
+    saver = bc.ReplayCheckpointer(run_dir)
+    filled = rss()
+    state = saver.save(rb, written=rows)
+    save_checkpoint(run_dir + "/checkpoint.pt", {"rb": state}, fingerprint="m")
+    print(json.dumps({"base": base, "filled": filled, "peak": rss()}))
+else:
+    state = load_checkpoint(run_dir + "/checkpoint.pt", fingerprint="m")["rb"]
+    bc.ReplayCheckpointer(run_dir).load(rb, state)
+    assert len(rb) == rows
+    print(json.dumps({"base": base, "peak": rss()}))
+"""
+
+
+def test_checkpoint_and_resume_memory_stay_near_the_buffer_size(tmp_path):
+    import json
+    import subprocess
+    import sys
+
+    buffer_bytes = 60_000 * 1000 * 4
+
+    def phase(mode):
+        out = subprocess.run(
+            [sys.executable, "-c", _MEMORY_SCRIPT, mode, str(tmp_path)],
+            capture_output=True,
+            text=True,
+            env={**os.environ, "OMP_NUM_THREADS": "1"},
+            timeout=300,
+        )
+        assert out.returncode == 0, out.stderr[-3000:]
+        return json.loads(out.stdout.strip().splitlines()[-1])
+
+    saved = phase("save")
+    # writing every row as chunks adds about one chunk, not a copy of the buffer
+    assert saved["peak"] - saved["filled"] < 0.25 * buffer_bytes
+    resumed = phase("resume")
+    # the storage once, plus a chunk at a time: well under twice the buffer
+    assert resumed["peak"] - resumed["base"] < 1.25 * buffer_bytes
