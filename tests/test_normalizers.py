@@ -1101,7 +1101,9 @@ def test_long_rows_masked_match_reference(fn, ref, name, k):
     torch.testing.assert_close(p, ref(z, mask=mask), atol=1e-9, rtol=0)
     assert (p[~mask] == 0).all() and (p[:4] == 0).all()
     assert (p[10:20, 3] == 1).all()
-    torch.testing.assert_close(fn(z.float(), mask=mask).double(), ref(z, mask=mask), atol=2e-5, rtol=0)
+    torch.testing.assert_close(
+        fn(z.float(), mask=mask).double(), ref(z, mask=mask), atol=2e-5, rtol=0
+    )
 
 
 def test_long_rows_one_hot_exactly():
@@ -1167,9 +1169,7 @@ def test_long_rows_slowly_converging(k):
             gamma_sparsemax(z, gamma), ref_sorted_sparsemax(z, gamma), atol=1e-12, rtol=0
         )
     torch.testing.assert_close(entmax15(z), ref_sorted_entmax15(z), atol=1e-12, rtol=0)
-    torch.testing.assert_close(
-        entmax15(z * 10), ref_sorted_entmax15(z * 10), atol=1e-12, rtol=0
-    )
+    torch.testing.assert_close(entmax15(z * 10), ref_sorted_entmax15(z * 10), atol=1e-12, rtol=0)
 
 
 def _long_kink_free(k, seed, margin_fn, rows=2):
@@ -1319,7 +1319,10 @@ def test_agrees_with_entmax_package(k, dtype):
     )
     if dtype == F64:  # in float32 the package, dividing by gamma before its shift, is ~1e-6 off
         torch.testing.assert_close(
-            gamma_sparsemax(z, 0.1, mask=mask), entmax_pkg.sparsemax(zi / 0.1, dim=-1), atol=tol, rtol=0
+            gamma_sparsemax(z, 0.1, mask=mask),
+            entmax_pkg.sparsemax(zi / 0.1, dim=-1),
+            atol=tol,
+            rtol=0,
         )
     torch.testing.assert_close(
         entmax15(z, mask=mask), entmax_pkg.entmax15(zi, dim=-1), atol=tol, rtol=0

@@ -156,3 +156,37 @@ def test_the_trainer_stores_and_reads_the_keys_of_the_loss_and_specs(tmp_path):
     assert snaps and snaps[-1]["observation"]["scout"].shape[-2:] == (2, 6)
     # 2 scouts + 1 base, all present: each row attends the 2 others
     assert row["attn_support/scout"] == pytest.approx(2.0)
+
+
+def test_reward_statistics_resume_exactly_past_evictions(tmp_path):
+    from tensordict import TensorDict
+    from torchrl.data import LazyTensorStorage
+
+    from torchrl_sparse_attn.buffer_checkpoint import ReplayCheckpointer
+    from torchrl_sparse_attn.replay import make_standardized_replay_buffer
+
+    def make():
+        return make_standardized_replay_buffer(
+            10, groups=["a"], batch_size=4, storage=LazyTensorStorage(10)
+        )
+
+    def batch(k):
+        gen = torch.Generator().manual_seed(k)
+        return TensorDict(
+            {("next", "a", "reward"): torch.randn(4, 2, 1, generator=gen) * (k + 1)},
+            batch_size=[4],
+        )
+
+    rb, saver = make(), ReplayCheckpointer(str(tmp_path))
+    for k in range(4):  # 16 rows through a 10-row ring: evictions happened
+        rb.extend(batch(k))
+    state = saver.save(rb, written=16)
+    assert not any("_ring_" in k for k in state["rest"]["_transforms"])  # rebuilt, not saved
+    resumed = make()
+    ReplayCheckpointer(str(tmp_path)).load(resumed, state)
+    for k in range(4, 7):  # more evictions on both
+        rb.extend(batch(k))
+        resumed.extend(batch(k))
+    a, b = rb.transform[0], resumed.transform[0]
+    assert torch.equal(a._mean_0, b._mean_0) and torch.equal(a._m2_0, b._m2_0)
+    assert torch.equal(a._ring_0, b._ring_0)

@@ -88,6 +88,10 @@ class ReplayCheckpointer:
         self.chunks = [c for c in self.chunks if c["stop"] > written - capacity]
         self.written = written
         rest = {k: v for k, v in state.items() if k != "_storage"}
+        # transforms' copies of what the storage holds (the reward rings) are rebuilt on load
+        derived = [f"transforms.{j}.{name}" for j, name in _derived_entries(buffer)]
+        if derived and isinstance(rest.get("_transforms"), Mapping):
+            rest["_transforms"] = {k: v for k, v in rest["_transforms"].items() if k not in derived}
         return {
             "capacity": capacity,
             "written": written,
@@ -154,7 +158,22 @@ class ReplayCheckpointer:
         storage_state = {"_storage": {}, "initialized": state["initialized"], "_len": 0}
         if state["initialized"]:
             storage_state["_len"] = state["length"]
-        buffer.load_state_dict({**state["rest"], "_storage": storage_state})
+        rest = dict(state["rest"])
+        if state["initialized"] and isinstance(rest.get("_transforms"), Mapping):
+            rest["_transforms"] = dict(rest["_transforms"])
+            for j, transform in enumerate(_transforms(buffer)):
+                if hasattr(transform, "derived_state_from_storage"):
+                    # its counters first (they say which rows are filled), then the rings
+                    prefix = f"transforms.{j}."
+                    own = {
+                        k[len(prefix) :]: v
+                        for k, v in rest["_transforms"].items()
+                        if k.startswith(prefix)
+                    }
+                    transform._filled.copy_(own["_filled"])
+                    for name, value in transform.derived_state_from_storage(buffer.storage).items():
+                        rest["_transforms"][prefix + name] = value
+        buffer.load_state_dict({**rest, "_storage": storage_state})
         self.chunks = [dict(c) for c in state["chunks"]]
         self.written = int(state["written"])
 
@@ -165,3 +184,18 @@ class ReplayCheckpointer:
         if _file_sha256(path) != chunk["sha256"]:
             raise CheckpointError(f"replay chunk {path!r} does not match its SHA-256 digest")
         return safe_load(path, what=f"replay chunk {path!r}")
+
+
+def _transforms(buffer) -> list:
+    transform = getattr(buffer, "_transform", None)
+    if transform is None:
+        return []
+    return list(getattr(transform, "transforms", [transform]))
+
+
+def _derived_entries(buffer) -> list[tuple[int, str]]:
+    out = []
+    for j, transform in enumerate(_transforms(buffer)):
+        for name in getattr(transform, "storage_derived_state", lambda: [])():
+            out.append((j, name))
+    return out

@@ -85,8 +85,10 @@ _SPARSEMAX_LONG_ROWS = 16
 _ENTMAX_LONG_ROWS = 6
 _SOFTMAX_LONG_ROWS = 16
 # Entries per chunk of the long-row paths (see _row_chunks).
-_CHUNK = 1 << 17
-_KEEP_AUX = True
+_CHUNK = 1 << 18
+# A chunk's rows take their steps in place while more than 1 / _IN_PLACE of them still move
+# (measured: gathering a smaller share costs less than a step of all rows), then gathered.
+_IN_PLACE = 2
 # Evaluations after which an open 1.5-entmax row falls back to sorting.
 _ENTMAX_MAX_EVALS = 24
 
@@ -578,8 +580,8 @@ def _sparsemax_long(z2: torch.Tensor, gamma: GammaLike, name: str, keep_support:
     ``[-1, 0)`` and ``tau0 = -1`` is a lower bound: one pass gives ``r = max(u + 1, 0)``, its
     support and the first closed form, and rows with a single entry there (one-hot rows, the
     common case for small gamma) are done.  The others take Michelot's steps
-    (:func:`_michelot_step`): in place on their chunk while more than half of it moves, then
-    gathered.
+    (:func:`_michelot_step`): in place on their chunk while more than half of it moves,
+    then gathered.
     """
     n_rows, k = z2.shape
     p = torch.empty_like(z2)
@@ -605,7 +607,7 @@ def _sparsemax_long(z2: torch.Tensor, gamma: GammaLike, name: str, keep_support:
         moving, step = c >= 2, None  # a single entry (the top, at exactly 1) is the answer
         while True:
             n_moving = int(moving.sum())
-            if 2 * n_moving <= b - a:
+            if _IN_PLACE * n_moving <= b - a:
                 break
             step = _michelot_next(r, c) if step is None else step
             moving, step = _michelot_step(r, s, c, step.mul_(moving))
@@ -636,7 +638,7 @@ def _sparsemax_forward(z: torch.Tensor, gamma: GammaLike, dim: int, name: str):
         row_shape[dim] = 1
         gamma = torch.broadcast_to(gamma, row_shape).movedim(dim, -1).reshape(-1, 1)
     if k >= _SPARSEMAX_LONG_ROWS:
-        if dim == -1 and z.requires_grad and _KEEP_AUX:
+        if dim == -1 and z.requires_grad:
             p, supp, cnt = _sparsemax_long(z2, gamma, name, True)
             return p.view(z.shape), (supp.view(z.shape), cnt.view(*z.shape[:-1], 1))
         p = _sparsemax_long(z2, gamma, name, False).view(moved.shape).movedim(-1, dim)

@@ -223,6 +223,25 @@ class RewardStandardization(Transform):
             for name in self._lazy_names(i):
                 setattr(self, name, None)
 
+    # Checkpoints ---------------------------------------------------------------------
+
+    def storage_derived_state(self) -> list[str]:
+        """The state entries a checkpoint may leave out: each reward ring copies the rewards
+        the buffer's storage holds (row ``k`` of the ring is row ``k`` of the storage, both
+        written round-robin from 0), so :meth:`derived_state_from_storage` rebuilds it."""
+        return [self._lazy_names(i)[0] for i in range(len(self.reward_keys))]
+
+    def derived_state_from_storage(self, storage) -> dict[str, torch.Tensor]:
+        """The reward rings rebuilt from a restored storage (rows past the filled ones zero)."""
+        filled = int(self._filled)
+        out = {}
+        for i, key in enumerate(self.reward_keys):
+            stored = storage._storage.get(key)
+            ring = stored.to(torch.float64)
+            ring[filled:] = 0.0
+            out[self._lazy_names(i)[0]] = ring
+        return out
+
     # Writing -------------------------------------------------------------------------
 
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
