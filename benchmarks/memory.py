@@ -8,7 +8,7 @@ the loss's ``in_keys``) goes through what a run does: fill, a first checkpoint (
 checkpoint interval of new transitions (MAAC's paper schedule: 2,000 updates ≈ 50,000
 transitions) and its checkpoint, then a resume in a fresh process. Each phase runs in its own
 process so that its peak RSS (``ru_maxrss``) is its own. Results go to
-``benchmarks/results/memory.{md,json}``.
+``benchmarks/results/memory_<env>.{md,json}``.
 """
 
 from __future__ import annotations
@@ -150,7 +150,7 @@ def main(argv=None) -> int:
     parser.add_argument("--capacity", type=int, default=1_000_000)
     parser.add_argument("--interval", type=int, default=50_000, help="transitions per interval")
     parser.add_argument("--phase", nargs="+", help=argparse.SUPPRESS)
-    parser.add_argument("--out", default=str(OUT))
+    parser.add_argument("--out", default=None, help="default: benchmarks/results/memory_<env>")
     args = parser.parse_args(argv)
     import torch
 
@@ -164,6 +164,8 @@ def main(argv=None) -> int:
         print(json.dumps(result))
         return 0
     from torchrl_sparse_attn.hardware import machine_line
+
+    args.out = args.out or f"{OUT}_{args.env}"
 
     with tempfile.TemporaryDirectory(
         dir=str(ROOT / "runs") if (ROOT / "runs").is_dir() else None
