@@ -75,3 +75,29 @@ def test_actor_critic_and_loss_from_a_batched_foreign_env_train_with_a_collector
         assert all(torch.isfinite(torch.tensor(v)) for v in out.values())
     collector.shutdown()
     assert updates == 4
+
+
+def test_actor_critic_and_loss_from_a_vmas_env():
+    pytest.importorskip("vmas", reason="VMAS is not installed (the `vmas` extra)")
+    from torchrl.envs.libs.vmas import VmasEnv
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        env = VmasEnv("navigation", num_envs=8, continuous_actions=False, n_agents=3, max_steps=5)
+    assert env_group_map(env) == {"agents": ["agent_0", "agent_1", "agent_2"]}
+    actor = make_maac_actor(env, hidden_dim=16)
+    critic = SparseAttentionCritic.from_env(env, hidden_dim=16, n_heads=2, return_attention=True)
+    spec = critic.group_specs["agents"]
+    assert (spec.n_agents, spec.obs_dim, spec.n_actions) == (3, 18, 9)  # 9 discrete actions
+    loss = MAACLoss(actor, critic)
+    loss.set_keys(terminated="terminated")  # VMAS flags termination per world, not per agent
+    loss.make_value_estimator(gamma=0.99)
+    updater = MAACUpdater(loss)
+    buffer = make_standardized_replay_buffer(200, groups=["agents"], batch_size=16)
+    collector = Collector(env, actor.eval(), frames_per_batch=40, total_frames=80)
+    for data in collector:
+        buffer.extend(data.reshape(-1))
+        out = updater.update(buffer.sample())
+        actor.eval()
+        assert all(torch.isfinite(torch.tensor(v)) for v in out.values())
+    collector.shutdown()
