@@ -1327,3 +1327,49 @@ def test_agrees_with_entmax_package(k, dtype):
     torch.testing.assert_close(
         entmax15(z, mask=mask), entmax_pkg.entmax15(zi, dim=-1), atol=tol, rtol=0
     )
+
+
+@pytest.mark.parametrize("fn,ref,name", ALL, ids=_ids(ALL))
+def test_long_rows_double_backward_and_no_leftovers(fn, ref, name):
+    """The backward kept from a long-row forward carries no graph, so a double backward takes
+    the path through p (Hessian-vector products by finite differences of the gradient), and
+    nothing the forward hands to the backward stays on the output."""
+    margin = (
+        _entmax_margin
+        if name == "entmax15"
+        else lambda r: _tau_margin(r, 0.3 if "0.3" in name else 1.0)
+    )
+    z = _long_kink_free(31, 6000, margin)
+    w = _scores(2, 31, seed=6100)
+    v = _scores(2, 31, seed=6101)
+
+    def gradient(t, create_graph=False):
+        t = t.clone().requires_grad_(True)
+        (g,) = torch.autograd.grad((fn(t) * w).sum(), t, create_graph=create_graph)
+        return t, g
+
+    t, g = gradient(z, create_graph=True)
+    (hv,) = torch.autograd.grad((g * v).sum(), t)
+    h = 1e-6
+    fd = (gradient(z + h * v)[1] - gradient(z - h * v)[1]) / (2 * h)
+    torch.testing.assert_close(hv, fd, atol=1e-6, rtol=1e-6)
+    p = fn(z.clone().requires_grad_(True))
+    assert not any(key.startswith("_simplex") for key in p.__dict__)
+    with torch.no_grad():
+        assert not any(key.startswith("_simplex") for key in fn(z.requires_grad_(True)).__dict__)
+
+
+@pytest.mark.parametrize("k", [7, 31])
+def test_masked_softmax_without_host_checks_gives_the_same_weights(monkeypatch, k):
+    """Inside a CUDA graph capture the value checks are skipped; the result must not change."""
+    gen = torch.Generator().manual_seed(k)
+    z = torch.randn(64, k, generator=gen, dtype=torch.float64)
+    mask = torch.rand(64, k, generator=gen) > 0.3
+    mask[3] = False  # an all-masked row: zeros, with or without the checks
+    expected = nz.masked_softmax(z, mask=mask)
+    monkeypatch.setattr(nz, "_capturing", lambda: True)
+    got = nz.masked_softmax(z, mask=mask)
+    assert torch.equal(got, expected)
+    assert torch.equal(got[3], torch.zeros(k, dtype=torch.float64))
+    assert nz.normalizer_spec("softmax").capturable
+    assert not nz.normalizer_spec("sparsemax").capturable

@@ -246,3 +246,18 @@ def test_cuda_graph_is_refused_on_the_cpu():
     loss = _setup()[0].loss
     with pytest.raises(ValueError, match="cuda_graph=True needs a CUDA device"):
         MAACUpdater(loss, cuda_graph=True)
+
+
+def test_cuda_graph_needs_a_capturable_normalizer():
+    from torchrl_sparse_attn.updater import _check_capturable
+
+    updater = _setup()[0]
+    _check_capturable(updater.critic)  # softmax: fine
+    sparse = SparseAttentionCritic.from_env(
+        make_torchrl_env("rover_tower", num_envs=2, backend="vectorized"),
+        normalizer="sparsemax",
+        hidden_dim=8,
+        n_heads=2,
+    )
+    with pytest.raises(ValueError, match="'sparsemax' normalizer"):
+        _check_capturable(sparse)

@@ -411,6 +411,11 @@ def validate_config(cfg: DictConfig, *, env_names: Collection[str] | None = None
         raise ConfigError(f"seed={cfg.seed!r} is invalid: expected an integer in [0, {top_seed}]")
     if cfg.cuda_graph and not device.startswith("cuda"):
         raise ConfigError(f"cuda_graph=true needs device=cuda, got device={device!r}")
+    if cfg.cuda_graph and not normalizer_spec(cfg.attn.normalizer).capturable:
+        raise ConfigError(
+            f"cuda_graph=true with attn.normalizer={cfg.attn.normalizer}: only a capturable "
+            "normalizer (softmax) runs inside a CUDA graph"
+        )
     # A CUDA device's bf16 support is checked where the device is opened (the updater).
     try:
         check_precision(cfg.precision, "cpu" if device.startswith("cuda") else device)

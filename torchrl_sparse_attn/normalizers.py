@@ -28,16 +28,24 @@ Conventions shared by all of them:
   indicator) and ``diag(r) - r r^T / sum(r)`` with ``r = sqrt(p)`` for 1.5-entmax.  Forward-mode
   (``torch.func.jvp``/``jacfwd``) is implemented too.
 
-γ-sparsemax does not sort.  ``tau`` is found by Michelot's support-shrinking iteration (Newton's
-method on the piecewise-linear ``f(tau) = sum(max(u - tau, 0)) - 1`` started below the root),
-which reaches the exact root in at most ``K`` steps per row and usually in one or two.  A row
-stops when its support did not change in the last step: the ``tau`` just computed is then the
-exact closed form ``(sum_{support} u - 1) / |support|``, and it is never touched again, so a
-row's result does not depend on the other rows of the batch.  Rows still moving are gathered
-into a smaller matrix, so late steps cost little.  For the critic's short rows (``K = N - 1``)
-this is a handful of elementwise passes; ``torch.sort`` on CPU is several times slower than
-``torch.softmax`` at these shapes.  1.5-entmax uses the exact sort-based algorithm of Peters
-et al., as specified.
+None of them sorts on the paths the critic takes.  γ-sparsemax finds ``tau`` by Michelot's
+support-shrinking iteration (Newton's method on the piecewise-linear ``f(tau) = sum(max(u -
+tau, 0)) - 1`` started below the root), which reaches the exact root in at most ``K`` steps
+per row and usually in one or two.  A row stops when its support did not change in the last
+step: the ``tau`` just computed is then the exact closed form ``(sum_{support} u - 1) /
+|support|``, and it is never touched again, so a row's result does not depend on the other
+rows of the batch.  Rows still moving are gathered into a smaller matrix, so late steps cost
+little.  1.5-entmax searches ``tau`` the same way for ``f(tau) = sum(max(x - tau, 0) ** 2) - 1``
+(Newton's steps from below, then closed forms on the current support, alternating around the
+root) and stops when a closed form's support has the size it was computed from: ``tau`` is
+then the exact closed form on the final support, as in Peters et al.'s sort-based algorithm
+(kept for rows of fewer than 6 entries and as a fallback).  For the critic's short rows (``K =
+N - 1``) these are a handful of elementwise passes; ``torch.sort`` on CPU is several times
+slower than ``torch.softmax`` at these shapes.  Long rows (``K >= 16``: ``N = 32`` agents) are
+processed in cache-sized chunks, with row maxima from folded halves (``amax`` over a row of 31
+floats is slow on CPU), and their backward runs on the fused softmax-backward kernel
+(``J g = c q (g - sum(q g))`` for a distribution ``q`` kept from the forward); softmax itself
+is ``torch.softmax`` there, with one sum over its output to detect bad and all-masked rows.
 
 Config names map to normalizers through one registry: :func:`register_normalizer` declares a
 name, its function and the keyword arguments it takes (with defaults and a validator);
@@ -48,6 +56,7 @@ name, its function and the keyword arguments it takes (with defaults and a valid
 
 from __future__ import annotations
 
+import contextvars
 import inspect
 import math
 import numbers
@@ -77,10 +86,11 @@ GammaLike = Union[float, torch.Tensor]
 # shared helpers
 
 
-# Row lengths (K) from which the long-row algorithms take over, on any device: below them
-# the elementwise formulations that the short rows of the critic (K = N - 1 = 7) are tuned
-# for win; above them the per-row work of those formulations grows with K.  Measured on CPU
-# with benchmarks/normalizers.py and its --sweep-k option.
+# Row lengths (K) from which the long-row paths take over.  Measured on CPU (1 thread,
+# 2^22 float32 entries, forward + backward): torch.softmax and its backward kernel are ~10x
+# slower per entry for K < 16 than from K = 16 on, so below 16 softmax and sparsemax keep
+# their elementwise formulations (tuned for the critic's K = 7) and above it use the fused
+# kernels; the sort-free 1.5-entmax beats sorting from K = 6 (K = 7: 139 vs 197 ms).
 _SPARSEMAX_LONG_ROWS = 16
 _ENTMAX_LONG_ROWS = 6
 _SOFTMAX_LONG_ROWS = 16
@@ -91,6 +101,8 @@ _CHUNK = 1 << 18
 _IN_PLACE = 2
 # Evaluations after which an open 1.5-entmax row falls back to sorting.
 _ENTMAX_MAX_EVALS = 24
+# Newton steps that start each 1.5-entmax search (see _entmax_search).
+_ENTMAX_NEWTON = 2
 
 
 def _compute_dtype(dtype: torch.dtype) -> torch.dtype:
@@ -176,10 +188,17 @@ def _row_max(z: torch.Tensor, dim: int, name: str) -> torch.Tensor:
     return _checked_max(z.amax(dim, keepdim=True), name)
 
 
+def _capturing() -> bool:
+    """Inside a CUDA graph capture: no host sync allowed, so no value checks."""
+    return torch.cuda.is_available() and torch.cuda.is_current_stream_capturing()
+
+
 def _checked_max(m: torch.Tensor, name: str) -> torch.Tensor:
     """Validate row maxima (see :func:`_row_max`) and map all -inf rows to the lowest float."""
     lowest = torch.finfo(m.dtype).min
     m = m.clamp_min_(lowest)  # NaN survives clamp; an all -inf row now subtracts to -inf
+    if _capturing():  # a CUDA graph cannot read values back: the checks are skipped there
+        return m
     total = float(m.sum())
     if not math.isfinite(total):
         # Either a bad entry, or a harmless overflow of the sum of huge finite maxima.
@@ -201,12 +220,6 @@ def _fold_max(x: torch.Tensor, out: Optional[torch.Tensor] = None) -> torch.Tens
         x = torch.maximum(x[:, :h], x[:, k - h :])
         k = h
     return torch.amax(x, -1, keepdim=True, out=out) if out is not None else x.amax(-1, True)
-
-
-def _long_row_max(x: torch.Tensor, name: str) -> torch.Tensor:
-    """:func:`_row_max` of the rows of a ``(rows, K)`` matrix with long rows (see
-    :func:`_fold_max`)."""
-    return _checked_max(_fold_max(x), name)
 
 
 def _count(indicator: torch.Tensor, ones: torch.Tensor) -> torch.Tensor:
@@ -283,7 +296,22 @@ def _prepare_and_apply(
     z = _apply_mask(z, mask, name)
     if z.numel() == 0:
         return torch.zeros_like(z)
-    return fn_cls.apply(z, gamma, dim, name)
+    # Only a call that records a graph needs the forward's by-products for the backward.
+    token = _GRAPH.set(torch.is_grad_enabled() or _transforms_active())
+    try:
+        return fn_cls.apply(z, gamma, dim, name)
+    finally:
+        _GRAPH.reset(token)
+
+
+# Whether the current call may need a backward (see _keep_aux); forward itself always runs
+# with grad mode off.
+_GRAPH: contextvars.ContextVar[bool] = contextvars.ContextVar("_GRAPH", default=True)
+
+
+def _keep_aux(z: torch.Tensor) -> bool:
+    """Whether a forward should keep its by-products for the backward (see _SimplexFn)."""
+    return z.requires_grad and _GRAPH.get()
 
 
 def _scaled(gamma: Optional[GammaLike]) -> bool:
@@ -317,7 +345,8 @@ class _SimplexFn(torch.autograd.Function):
       default it is the backward ``J^T g`` too.
     * Optionally ``_vjp(pc, g, gamma, dim)``: the backward inside functorch transforms (a
       vmapped backward: jacrev, vmap of grad), where ``out=`` has no batching rule and an
-      in-place op fails when its target is less batched than its operand.  Default ``_jvp``.
+      in-place op fails when its target is less batched than its operand, and in a double
+      backward (``create_graph=True``).  Default ``_jvp``.
     * Optionally ``_vjp_inplace(pc, g, gamma, dim)``: the backward everywhere else, free to
       work in place on its own temporaries (never on ``pc`` or ``g``).  Default ``_vjp``.
     * With an ``aux``: ``_vjp_aux(pc, g, gamma, dim, aux)``, the backward outside functorch
@@ -381,7 +410,9 @@ class _SimplexFn(torch.autograd.Function):
     @staticmethod
     def setup_context(ctx, inputs, output):
         _, gamma, dim, _ = inputs
-        aux = output.__dict__.pop(_AUX, None) or ()
+        aux = getattr(output, _AUX, None) or ()
+        if aux:
+            delattr(output, _AUX)
         ctx.dim = dim
         ctx.gamma_is_tensor = isinstance(gamma, torch.Tensor)
         if ctx.gamma_is_tensor:
@@ -412,7 +443,9 @@ class _SimplexFn(torch.autograd.Function):
         g = grad.to(pc.dtype)
         dz = dgamma = None
         if ctx.needs_input_grad[0]:
-            if _transforms_active():
+            if _transforms_active() or torch.is_grad_enabled():
+                # A vmapped backward, or a double backward (create_graph=True): out of place,
+                # and through p (aux carries no graph).
                 dz = cls._vjp(pc, g, gamma, ctx.dim)
             elif aux is not None:
                 dz = cls._vjp_aux(pc, g, gamma, ctx.dim, aux)
@@ -638,7 +671,7 @@ def _sparsemax_forward(z: torch.Tensor, gamma: GammaLike, dim: int, name: str):
         row_shape[dim] = 1
         gamma = torch.broadcast_to(gamma, row_shape).movedim(dim, -1).reshape(-1, 1)
     if k >= _SPARSEMAX_LONG_ROWS:
-        if dim == -1 and z.requires_grad:
+        if dim == -1 and _keep_aux(z):
             p, supp, cnt = _sparsemax_long(z2, gamma, name, True)
             return p.view(z.shape), (supp.view(z.shape), cnt.view(*z.shape[:-1], 1))
         p = _sparsemax_long(z2, gamma, name, False).view(moved.shape).movedim(-1, dim)
@@ -811,13 +844,14 @@ def _entmax15_forward(z: torch.Tensor, dim: int, name: str):
     k = z.shape[dim]
     if k >= _ENTMAX_LONG_ROWS:
         moved = z.movedim(dim, -1)
-        r = _entmax15_long(moved.reshape(-1, k), name)
-        if dim == -1 and z.requires_grad:
-            # The backward's r = sqrt(p), as the softmax backward's q = r / sum(r) and sum(r)
+        if dim == -1 and _keep_aux(z):
+            # The backward's r = sqrt(p): as the softmax backward's q = r / sum(r) and sum(r)
             # where its fused kernel is fast (long rows), else r itself.
-            aux = _entmax_q(r) if k >= _SOFTMAX_LONG_ROWS else (r.clone(),)
-            return r.mul_(r).view(z.shape), tuple(a.view(*z.shape[:-1], -1) for a in aux)
-        p = r.mul_(r).view(moved.shape).movedim(-1, dim)
+            kind = "q" if k >= _SOFTMAX_LONG_ROWS else "r"
+            p, aux = _entmax15_long(moved.reshape(-1, k), name, kind)
+            return p.view(z.shape), tuple(t.view(*z.shape[:-1], -1) for t in aux)
+        p, _ = _entmax15_long(moved.reshape(-1, k), name, None)
+        p = p.view(moved.shape).movedim(-1, dim)
         return p if dim == -1 else p.contiguous()
     m = _row_max(z, dim, name)
     # x = z/2 - max(z/2).  tau >= -1 always (the top entry alone already has mass 0 - tau <= 1),
@@ -831,7 +865,7 @@ def _entmax15_forward(z: torch.Tensor, dim: int, name: str):
     p = r * r
     # sqrt(p) = r exactly (sqrt of a rounded square), and torch.sqrt is slow on CPU when many
     # entries are 0: the backward takes r from here.
-    return (p, (r,)) if z.requires_grad else p
+    return (p, (r,)) if _keep_aux(z) else p
 
 
 def _entmax_stats(r: torch.Tensor, s: torch.Tensor, ones: torch.Tensor):
@@ -863,10 +897,10 @@ def _entmax_next(d, c, s1, s2):
     return d + torch.where(closed, t, newton), closed, q >= 0
 
 
-def _entmax15_long(z2: torch.Tensor, name: str) -> torch.Tensor:
-    """1.5-entmax of the rows of ``z2`` for long rows, without sorting, exact.
-
-    Returns ``r``, with ``p = r ** 2``.
+def _entmax15_long(z2: torch.Tensor, name: str, aux: Optional[str]):
+    """1.5-entmax ``p`` of the rows of ``z2`` for long rows, without sorting, exact, and the
+    backward's tensors: ``(q, sum(r))`` with ``q = r / sum(r)`` for ``aux="q"``, ``(r,)`` for
+    ``"r"``, ``()`` for ``None`` (``r = sqrt(p)``).
 
     ``x = (z - max) / 2`` has its top entry at exactly 0, so the threshold lies in ``[-1, 0)``
     and ``r0 = max(x + 1, 0)`` is the row relative to ``tau0 = -1``; every later point ``tau0 +
@@ -875,24 +909,48 @@ def _entmax15_long(z2: torch.Tensor, name: str) -> torch.Tensor:
     size it was computed from; then ``tau`` is exactly the closed form on the final support.
     Rows with one entry in ``r0``'s support are done at once, rows with two after one step (their
     closed form is exact, as for sparsemax).  Each chunk of rows is searched in place while
-    more than half of it is open; the open rows then continue gathered (again and again), and a
-    row still open after ``_ENTMAX_MAX_EVALS`` evaluations (none in the tests; ties at the
-    threshold could in principle keep a row alternating) is finished by the sort-based
-    algorithm.  A row's path depends only on its own values, so results are row-local.
+    more than half of it is open; the open rows then continue gathered (again and again, each
+    round taking at least one step), and a row still open after ``_ENTMAX_MAX_EVALS``
+    evaluations (none in the tests; ties at the threshold could in principle keep a row
+    alternating) is finished by the sort-based algorithm.  A row's path depends only on its
+    own values, so results are row-local.
     """
     n_rows, k = z2.shape
     out = torch.empty_like(z2)
+    if aux == "q":
+        extra = (torch.empty_like(z2), z2.new_empty(n_rows, 1))
+    else:
+        extra = (torch.empty_like(z2),) if aux == "r" else ()
     top = z2.new_empty(n_rows, 1)
     chunk = max(1, _CHUNK // k)
     r0_buf, s_buf = torch.empty_like(z2[:chunk]), torch.empty_like(z2[:chunk])
     ones = torch.ones(k, dtype=z2.dtype, device=z2.device)
     lowest = torch.finfo(z2.dtype).min
+
+    def finish(r, parts):
+        """Write the backward's tensors for the rows of ``r`` into ``parts`` and square ``r``
+        in place: ``p``."""
+        if aux == "q":
+            rsum = torch.sum(r, -1, keepdim=True, out=parts[1])
+            torch.div(r, rsum.clamp_min(1.0), out=parts[0])  # sum(r) >= 1 on live rows
+        elif aux == "r":
+            parts[0].copy_(r)
+        return r.mul_(r)
+
+    def put(rows, r):
+        """``finish`` gathered rows and scatter them to ``rows``."""
+        parts = tuple(torch.empty_like(t[: r.shape[0]]) for t in extra)
+        out.index_copy_(0, rows, finish(r, parts))
+        for t, part in zip(extra, parts):
+            t.index_copy_(0, rows, part)
+
     pending = []  # (rows of z2, their r0, search state) of rows still open
     for a, b in _row_chunks(n_rows, k):
         r0, r, s = r0_buf[: b - a], out[a:b], s_buf[: b - a]
         m = _fold_max(z2[a:b], out=top[a:b]).clamp_min_(lowest)
         torch.sub(z2[a:b], m, out=r0).mul_(0.5).add_(1.0).clamp_min_(0.0)
         left = _entmax_search(r0, r, s, ones, None)
+        finish(r, tuple(t[a:b] for t in extra))  # the open rows are replaced below
         if left is not None:
             idx, state = left
             pending.append((idx + a, r0.index_select(0, idx), state))
@@ -905,8 +963,7 @@ def _entmax15_long(z2: torch.Tensor, name: str) -> torch.Tensor:
         spent = (state[-1] >= _ENTMAX_MAX_EVALS).view(-1)
         if bool(spent.any()):  # the sort-based algorithm finishes these
             idx = spent.nonzero().view(-1)
-            x = r0.index_select(0, idx).sub_(1.0)
-            out.index_copy_(0, rows.index_select(0, idx), _entmax15_sorted(x, -1))
+            put(rows.index_select(0, idx), _entmax15_sorted(r0.index_select(0, idx).sub_(1.0), -1))
             idx = (~spent).nonzero().view(-1)
             rows, r0 = rows.index_select(0, idx), r0.index_select(0, idx)
             state = tuple(t.index_select(0, idx) for t in state)
@@ -914,20 +971,11 @@ def _entmax15_long(z2: torch.Tensor, name: str) -> torch.Tensor:
                 break
         r = torch.empty_like(r0)
         left = _entmax_search(r0, r, torch.empty_like(r0), ones, state)
-        out.index_copy_(0, rows, r)  # the open rows' entries are replaced in a later round
         if left is not None:
             idx, state = left
             pending.append((rows.index_select(0, idx), r0.index_select(0, idx), state))
-    return out
-
-
-def _entmax_q(r: torch.Tensor):
-    """``(r / sum(r), sum(r))`` by rows (sum(r) >= 1 on live rows, 0 on all-masked ones)."""
-    q, rsum = torch.empty_like(r), r.new_empty(r.shape[0], 1)
-    for a, b in _row_chunks(*r.shape):
-        c = torch.sum(r[a:b], -1, keepdim=True, out=rsum[a:b])
-        torch.div(r[a:b], c.clamp_min(1.0), out=q[a:b])
-    return q, rsum
+        put(rows, r)  # the open rows are replaced in a later round
+    return out, extra
 
 
 def _entmax_search(r0, r, s, ones, state):
@@ -943,6 +991,20 @@ def _entmax_search(r0, r, s, ones, state):
         c, s1, s2 = _entmax_stats(r, s, ones)
         evals = r0.new_ones(n, 1)
         done = c <= 1  # the top entry alone: r0 is the answer
+        # Newton's steps on ||r|| - 1 (convex and decreasing in tau) from tau0 stay below the
+        # threshold and converge fast, and need no support sizes but after the last one: after
+        # two, ~97% of unit-normal rows of 31 already sit on their final support (short rows
+        # have small supports, mostly done by the first closed form, and take none).
+        n_newton = _ENTMAX_NEWTON if r0.shape[1] >= _SOFTMAX_LONG_ROWS else 0
+        for i in range(n_newton):
+            d = torch.where(done, d, d + (s2 - s2.sqrt()) / s1)
+            torch.sub(r0, d, out=r).clamp_min_(0.0)
+            if i + 1 < n_newton:
+                s1 = r.sum(-1, keepdim=True)
+                s2 = torch.linalg.vector_norm(r, dim=-1, keepdim=True).square_()
+            else:
+                c, s1, s2 = _entmax_stats(r, s, ones)
+            evals += ~done
     else:
         d, c, s1, s2, evals = state
         torch.sub(r0, d, out=r).clamp_min_(0.0)
@@ -977,7 +1039,10 @@ class _Entmax15Fn(_SimplexFn):
 
     @staticmethod
     def _jvp(pc, v, gamma, dim):
-        return _entmax_jvp(pc.sqrt(), v, dim)
+        # sqrt(p) with a zero derivative where p = 0 (sqrt's own is infinite there, and a
+        # double backward would multiply it by 0).
+        live = pc > 0
+        return _entmax_jvp(torch.where(live, pc, 1.0).sqrt() * live, v, dim)
 
     @staticmethod
     def _vjp_aux(pc, g, gamma, dim, aux):
@@ -998,7 +1063,7 @@ def _entmax_jvp(r: torch.Tensor, v: torch.Tensor, dim: int) -> torch.Tensor:
 
 
 def entmax15(z: torch.Tensor, dim: int = -1, mask: Optional[torch.Tensor] = None) -> torch.Tensor:
-    """1.5-entmax (Peters, Niculae & Martins, 2019), exact, sort-based.
+    """1.5-entmax (Peters, Niculae & Martins, 2019), exact (sort-free on rows of 6 or more).
 
     ``p_i = [(alpha - 1) z_i - tau]_+ ** (1 / (alpha - 1))`` with ``alpha = 1.5``, i.e.
     ``p_i = max(z_i / 2 - tau, 0) ** 2`` with ``tau`` such that ``sum(p) = 1``.  Between softmax
@@ -1058,8 +1123,8 @@ def _softmax_long(z: torch.Tensor, dim: int, name: str) -> torch.Tensor:
     maxima computed, to raise for bad scores or to zero the all-masked rows.
     """
     p = torch.softmax(z, dim)
-    if not math.isfinite(float(p.sum())):
-        m = _row_max(z, dim, name)  # raises for NaN or +inf
+    if _capturing() or not math.isfinite(float(p.sum())):
+        m = _row_max(z, dim, name)  # raises for NaN or +inf (outside a CUDA graph capture)
         p.masked_fill_(m <= torch.finfo(m.dtype).min, 0.0)  # the rows of -inf
     return p
 
@@ -1133,6 +1198,8 @@ class NormalizerSpec:
             and returns it validated and normalized; it raises :class:`ValueError` naming the
             bad parameter, its value and what was expected.
         description: One line for listings.
+        capturable: It runs inside a CUDA graph capture (no host syncs, a fixed amount of work
+            per call), so the update can be captured (``cuda_graph=True``).
 
     Example:
         >>> spec = normalizer_spec("sparsemax")
@@ -1149,6 +1216,7 @@ class NormalizerSpec:
     params: Mapping[str, Any] = field(default_factory=dict)
     check: Optional[Callable[[dict], dict]] = None
     description: str = ""
+    capturable: bool = False
 
     def __post_init__(self):
         object.__setattr__(self, "params", MappingProxyType(dict(self.params)))
@@ -1192,6 +1260,7 @@ def register_normalizer(
     check: Optional[Callable[[dict], dict]] = None,
     description: str = "",
     overwrite: bool = False,
+    capturable: bool = False,
 ) -> NormalizerSpec:
     """Register ``fn`` under a config name, for :func:`make_normalizer` and the configs.
 
@@ -1212,6 +1281,7 @@ def register_normalizer(
         description: One line for listings.
         overwrite: Replace an existing registration of ``name`` (keeping its place in
             :func:`normalizer_names`) instead of raising.
+        capturable: See :class:`NormalizerSpec`; defaults to ``False``.
 
     Returns:
         The stored :class:`NormalizerSpec`.
@@ -1266,7 +1336,7 @@ def register_normalizer(
         raise ValueError(
             f"normalizer {key!r} is already registered (pass overwrite=True to replace it)"
         )
-    spec = NormalizerSpec(key, fn, params, check, description)
+    spec = NormalizerSpec(key, fn, params, check, description, bool(capturable))
     _run_check(spec, params)  # the defaults must be valid
     _REGISTRY[key] = spec
     return spec
@@ -1414,7 +1484,9 @@ def _check_sparsemax_params(params: dict) -> dict:
     return {**params, "gamma": gamma}
 
 
-register_normalizer("softmax", masked_softmax, description="MAAC: dense softmax attention")
+register_normalizer(
+    "softmax", masked_softmax, description="MAAC: dense softmax attention", capturable=True
+)
 register_normalizer(
     "sparsemax",
     gamma_sparsemax,

@@ -191,6 +191,8 @@ class MAACUpdater:
             raise ValueError(
                 f"cuda_graph=True needs a CUDA device, got {self.device}: use cuda_graph=False"
             )
+        if cuda_graph:
+            _check_capturable(self.critic)
         self.cuda_graph = bool(cuda_graph)
         self._graph = None
         o = self.optim_cfg
@@ -327,6 +329,19 @@ class MAACUpdater:
         self.critic_optim.load_state_dict(state["critic_optim"])
         self.actor_optim.load_state_dict(state["actor_optim"])
         self.target_updater.load_state_dict(state["target_updater"])
+
+
+def _check_capturable(critic) -> None:
+    """A CUDA graph runs a fixed sequence of kernels: the normalizer must not sync the host."""
+    from .normalizers import normalizer_spec
+
+    name = getattr(getattr(getattr(critic, "module", None), "normalizer", None), "name", None)
+    if name is not None and not normalizer_spec(name).capturable:
+        raise ValueError(
+            f"cuda_graph=True with the {name!r} normalizer: its exact threshold search takes "
+            "a data-dependent number of steps (host syncs), which a CUDA graph cannot hold; "
+            "use cuda_graph=False, or a capturable normalizer (softmax)"
+        )
 
 
 def scalar_tensors(meta: Any) -> dict[str, torch.Tensor]:
