@@ -1,0 +1,247 @@
+"""Any PettingZoo parallel env as a batched TorchRL env, seeded as the paper's envs are.
+
+:func:`make_pettingzoo_env` loads a factory by import path (``"mypkg.envs:make_env"`` or a
+dotted path), checks what it returns (a PettingZoo ``ParallelEnv`` with discrete action spaces)
+and runs ``num_envs`` worlds in a ``SerialEnv`` of :class:`envs.torchrl.MAACPettingZooWrapper`,
+world ``k`` seeded ``seed + 1000 k``. Agents are grouped by their name before a trailing
+``_<int>`` (``scout_0``, ``scout_1`` → ``scout``) unless a ``group_map`` is given.
+
+Each world's env is wrapped in :class:`EpisodeSeeded`: every episode after the first starts
+with ``reset(seed=base + 1_000_003 · episode)``, so the worlds' random streams are a counter
+that :func:`envs.torchrl.env_rng_state` saves and restores, and a resumed run repeats the
+uninterrupted one exactly for any env whose ``reset(seed=...)`` fixes its randomness.
+
+Example:
+    >>> env = make_pettingzoo_env("mpe2.simple_spread_v3:parallel_env", kwargs={"N": 3},
+    ...                           num_envs=2, seed=0)
+    >>> env.group_map
+    {'agent': ['agent_0', 'agent_1', 'agent_2']}
+    >>> env.rollout(3)["agent", "observation"].shape
+    torch.Size([2, 3, 3, 18])
+"""
+
+from __future__ import annotations
+
+import importlib
+import re
+from collections.abc import Mapping, Sequence
+from typing import Any, Callable, Optional
+
+from gymnasium.spaces import Discrete
+from pettingzoo import ParallelEnv
+
+__all__ = [
+    "EpisodeSeeded",
+    "check_parallel_env",
+    "group_by_name",
+    "load_factory",
+    "make_pettingzoo_env",
+]
+
+EPISODE_SEED_STRIDE = 1_000_003
+_TRAILING_INDEX = re.compile(r"^(.*)_(\d+)$")
+
+
+def load_factory(path: str) -> Callable[..., Any]:
+    """The callable named ``"module:attribute"`` (or ``"module.attribute"``).
+
+    Raises:
+        ValueError: the path is malformed, its module cannot be imported, or it names no
+            callable.
+
+    Examples:
+        >>> callable(load_factory("mpe2.simple_spread_v3:parallel_env"))
+        True
+        >>> load_factory("mpe2.no_such_module:make")  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        ValueError: env.factory='mpe2.no_such_module:make': cannot import module ...
+    """
+    if not isinstance(path, str) or not path.strip():
+        raise ValueError(f"env.factory={path!r}: expected 'module:callable' or 'module.callable'")
+    module_name, sep, attr = path.partition(":")
+    if not sep:
+        module_name, _, attr = path.rpartition(".")
+    if not module_name or not attr:
+        raise ValueError(f"env.factory={path!r}: expected 'module:callable' or 'module.callable'")
+    try:
+        module = importlib.import_module(module_name)
+    except Exception as err:  # the factory's own import errors are the user's to see
+        raise ValueError(
+            f"env.factory={path!r}: cannot import module {module_name!r} ({err})"
+        ) from None
+    factory = module
+    for part in attr.split("."):
+        factory = getattr(factory, part, None)
+        if factory is None:
+            raise ValueError(f"env.factory={path!r}: module {module_name!r} has no {attr!r}")
+    if not callable(factory):
+        raise ValueError(f"env.factory={path!r}: {attr!r} is not callable")
+    return factory
+
+
+def group_by_name(agents: Sequence[str]) -> dict[str, list[str]]:
+    """Agents grouped by their name before a trailing ``_<int>``, in first-seen order.
+
+    Examples:
+        >>> group_by_name(["scout_0", "scout_1", "base_0", "referee"])
+        {'scout': ['scout_0', 'scout_1'], 'base': ['base_0'], 'referee': ['referee']}
+    """
+    groups: dict[str, list[str]] = {}
+    for agent in agents:
+        match = _TRAILING_INDEX.match(agent)
+        groups.setdefault(match.group(1) if match else agent, []).append(agent)
+    return groups
+
+
+def check_parallel_env(env: Any, factory: str = "the factory") -> ParallelEnv:
+    """``env`` if it is a PettingZoo ``ParallelEnv`` whose agents all act discretely.
+
+    Raises:
+        TypeError: not a ``ParallelEnv``.
+        ValueError: an agent with a non-discrete action space (MAAC's policies are categorical).
+    """
+    if not isinstance(env, ParallelEnv):
+        raise TypeError(
+            f"env.factory={factory!r} returned a {type(env).__name__}: expected a PettingZoo "
+            "ParallelEnv (for an AEC env, pettingzoo.utils.conversions.aec_to_parallel)"
+        )
+    bad = {
+        agent: type(env.action_space(agent)).__name__
+        for agent in env.possible_agents
+        if not isinstance(env.action_space(agent), Discrete)
+    }
+    if bad:
+        raise ValueError(
+            f"env.factory={factory!r}: MAAC needs discrete actions, but {bad} are not "
+            "gymnasium Discrete spaces (for MPE envs: continuous_actions=False)"
+        )
+    return env
+
+
+class _EpisodeCounter:
+    """The random-stream state of an :class:`EpisodeSeeded` env (what checkpoints save)."""
+
+    def __init__(self) -> None:
+        self.base: Optional[int] = None
+        self.episode = 0
+
+    def state_dict(self) -> dict:
+        return {"base": self.base, "episode": self.episode}
+
+    def load_state_dict(self, state: Mapping) -> None:
+        self.base, self.episode = state["base"], int(state["episode"])
+
+
+class EpisodeSeeded(ParallelEnv):
+    """A PettingZoo env whose every reset is seeded: ``base + 1_000_003 · episode``.
+
+    ``reset(seed=s)`` sets the base and starts counting; a reset without a seed uses the next
+    episode's seed. Its ``_streams`` (the counter) is what :func:`envs.torchrl.env_rng_state`
+    records, as it records the paper envs' random streams.
+    """
+
+    def __init__(self, env: ParallelEnv) -> None:
+        self.env = env
+        self._streams = _EpisodeCounter()
+        self.metadata = getattr(env, "metadata", {})
+        self.possible_agents = list(env.possible_agents)
+        self.render_mode = getattr(env, "render_mode", None)
+
+    @property
+    def agents(self) -> list[str]:
+        return self.env.agents
+
+    def observation_space(self, agent):
+        return self.env.observation_space(agent)
+
+    def action_space(self, agent):
+        return self.env.action_space(agent)
+
+    def reset(self, seed=None, options=None):
+        counter = self._streams
+        if seed is not None:
+            counter.base, counter.episode = int(seed), 0
+        elif counter.base is not None:
+            seed = (counter.base + EPISODE_SEED_STRIDE * counter.episode) % 2**31
+        counter.episode += 1
+        return self.env.reset(seed=seed, options=options)
+
+    def step(self, actions):
+        return self.env.step(actions)
+
+    def render(self):
+        return self.env.render()
+
+    def close(self):
+        return self.env.close()
+
+    def __getattr__(self, name):  # anything else the wrapped env offers
+        if name == "env":
+            raise AttributeError(name)
+        return getattr(self.env, name)
+
+
+def _make_world(factory: str, kwargs: dict, seed, group_map, device: str):
+    from envs.torchrl import MAACPettingZooWrapper
+
+    env = check_parallel_env(load_factory(factory)(**kwargs), factory)
+    return MAACPettingZooWrapper(EpisodeSeeded(env), seed=seed, group_map=group_map, device=device)
+
+
+def make_pettingzoo_env(
+    factory: str,
+    *,
+    kwargs: Optional[Mapping[str, Any]] = None,
+    num_envs: int = 1,
+    seed: Optional[int] = 0,
+    group_map: Optional[Mapping[str, Sequence[str]]] = None,
+    device: str = "cpu",
+):
+    """``num_envs`` worlds of the PettingZoo env ``factory(**kwargs)`` as one TorchRL env.
+
+    Args:
+        factory (str): import path of a callable returning a PettingZoo ``ParallelEnv``.
+
+    Keyword Args:
+        kwargs (Mapping, optional): the factory's keyword arguments.
+        num_envs (int): worlds (the batch size). Defaults to ``1``.
+        seed (int, optional): world ``k`` gets ``seed + 1000 k``. Defaults to ``0``.
+        group_map (Mapping, optional): group name -> agent names; defaults to
+            :func:`group_by_name` of the env's agents.
+        device (str): device of the returned tensors. Defaults to ``"cpu"``.
+
+    Raises:
+        ValueError / TypeError: see :func:`load_factory` and :func:`check_parallel_env`; a
+            ``group_map`` that does not cover every agent exactly once.
+    """
+    from torchrl.envs import SerialEnv
+
+    from envs.torchrl import _check_num_envs, _check_seed, world_seeds
+
+    kwargs = dict(kwargs or {})
+    num_envs = _check_num_envs(num_envs)
+    seed = _check_seed(seed)
+    probe = check_parallel_env(load_factory(factory)(**kwargs), factory)
+    agents = list(probe.possible_agents)
+    probe.close()
+    if group_map is None:
+        group_map = group_by_name(agents)
+    else:
+        group_map = {g: list(names) for g, names in group_map.items()}
+        listed = [a for names in group_map.values() for a in names]
+        if sorted(listed) != sorted(agents):
+            raise ValueError(
+                f"env.group_map={group_map} must name each of the env's agents {agents} once"
+            )
+    env = SerialEnv(
+        num_envs,
+        _make_world,
+        create_env_kwargs=[
+            dict(factory=factory, kwargs=kwargs, seed=s, group_map=group_map, device=device)
+            for s in world_seeds(seed, num_envs)
+        ],
+        device=device,
+    )
+    env.group_map = dict(group_map)
+    return env
