@@ -71,6 +71,24 @@ def make_envs(cfg: DictConfig):
     """The collection env (``env.num_envs`` worlds) and the evaluation env of a run."""
     from envs.torchrl import make_torchrl_env
 
+    if cfg.env.name == "pettingzoo":  # any PettingZoo env, by import path
+        from envs.external import make_pettingzoo_env
+
+        e = cfg.env
+        group_map = (
+            None if e.group_map is None else OmegaConf.to_container(e.group_map, resolve=True)
+        )
+        common = dict(kwargs=OmegaConf.to_container(e.kwargs, resolve=True), group_map=group_map)
+        env = make_pettingzoo_env(e.factory, num_envs=e.num_envs, seed=cfg.seed, **common)
+        eval_env = make_pettingzoo_env(
+            e.factory,
+            num_envs=cfg.experiment.eval_episodes,
+            seed=cfg.seed + 100_003,
+            device=cfg.device,
+            **common,
+        )
+        return env, eval_env
+
     options = dict(cfg.env.options)
     options["max_cycles"] = cfg.env.episode_length
     env = make_torchrl_env(

@@ -315,5 +315,6 @@ def test_conf_env_yaml_agrees_with_the_scenario(name):
     assert set(cfg.options) <= set(scenario_options(name))
 
 
-def test_every_conf_env_yaml_is_a_builtin_scenario():
-    assert sorted(p.stem for p in CONF_ENV.glob("*.yaml")) == sorted(_builtin_names())
+def test_every_conf_env_yaml_is_a_builtin_scenario_or_a_pettingzoo_preset():
+    scenarios = [p.stem for p in CONF_ENV.glob("*.yaml") if OmegaConf.load(p).name != "pettingzoo"]
+    assert sorted(scenarios) == sorted(_builtin_names())

@@ -260,6 +260,27 @@ def test_ctrl_c_ends_in_one_line_naming_the_checkpoint_and_the_resume_command(tm
     assert f"python train.py resume={run}" in lines[0]
 
 
+@pytest.mark.parametrize("preset", ["simple_spread", "simple_speaker_listener", "simple_reference"])
+def test_mpe2_presets_train(train_module, tmp_path, preset):
+    cfg = _compose(["experiment=smoke", f"env={preset}", "progress=false"])
+    trainer = train_module.run(cfg, str(tmp_path))
+    rows = _rows(tmp_path / "metrics.csv")
+    assert int(rows[-1]["episodes"]) == 16 and int(rows[-1]["updates"]) > 0
+    assert trainer.report_group == trainer.groups[0]  # report_group: null = the first group
+
+
+@pytest.mark.parametrize(
+    "override,needle",
+    [
+        ("env=pettingzoo", "needs env.factory"),
+        ("env.factory=mpe2.simple_spread_v3:parallel_env", "is for env.name=pettingzoo"),
+    ],
+)
+def test_foreign_env_config_errors(tmp_path, override, needle):
+    proc = _run_cli(["experiment=smoke", override, "env.episode_length=10"], cwd=tmp_path)
+    assert proc.returncode == 2 and needle in proc.stderr, proc.stderr[-2000:]
+
+
 def test_progress_lines_without_a_terminal(tmp_path):
     proc = _run_cli(
         [
@@ -289,20 +310,31 @@ def _final_params(run_dir):
     return torch.load(os.path.join(run_dir, "final_model.pt"), weights_only=True)
 
 
+FOREIGN_ENV = [
+    "env=pettingzoo",
+    "env.factory=torchrl_sparse_attn.testing.envs:RandomTeamsEnv",
+    "+env.kwargs.max_cycles=10",
+    "env.episode_length=10",
+]
+
+
 @pytest.mark.parametrize(
-    "precision",
+    "precision,env_args",
     [
-        "fp32",
+        ("fp32", []),
         pytest.param(
             "bf16",
+            [],
             marks=pytest.mark.skipif(
                 not bf16_matmul_native("cpu"), reason="bf16 matmul is not native on this CPU"
             ),
         ),
+        ("fp32", FOREIGN_ENV),  # a foreign PettingZoo env through env.factory
     ],
+    ids=["fp32", "bf16", "foreign-pettingzoo"],
 )
-def test_kill_and_resume_is_exact(tmp_path, precision):
-    args = [*RESUME_ARGS, f"precision={precision}"]
+def test_kill_and_resume_is_exact(tmp_path, precision, env_args):
+    args = [*RESUME_ARGS, *env_args, f"precision={precision}"]
     full = tmp_path / "full"
     proc = _run_cli([*args, f"hydra.run.dir={full}"])
     assert proc.returncode == 0, proc.stderr[-3000:]

@@ -61,7 +61,8 @@ class Backend(enum.Enum):
 class EnvConfig:
     """Schema of ``conf/env/*.yaml``."""
 
-    # Environment name, a scenario of the envs registry (envs.SCENARIOS).
+    # Environment name: a scenario of the envs registry (envs.SCENARIOS), or "pettingzoo" for
+    # any PettingZoo ParallelEnv built by env.factory.
     name: str = MISSING
     # pettingzoo: each world is the ParallelEnv through TorchRL's PettingZooWrapper;
     # vectorized: the native batched env.
@@ -70,10 +71,17 @@ class EnvConfig:
     num_envs: int = 12
     # Steps per episode; every episode is truncated here (Rover-Tower 25, CTC and GCTC 100).
     episode_length: int = 25
-    # Group whose mean return is "the" return (the paper averages over rovers / collectors).
-    report_group: str = MISSING
+    # Group whose mean return is "the" return (the paper averages over rovers / collectors);
+    # null = the first group.
+    report_group: Optional[str] = None
     # Extra scenario options forwarded to the environment constructor (e.g. n_collectors for CTC).
     options: Dict[str, Any] = field(default_factory=dict)
+    # env.name=pettingzoo: import path of a callable returning a PettingZoo ParallelEnv
+    # ("mypkg.envs:make_env"), its keyword arguments, and optionally group name -> agent names
+    # (default: agents grouped by their name before a trailing _<int>).
+    factory: Optional[str] = None
+    kwargs: Dict[str, Any] = field(default_factory=dict)
+    group_map: Optional[Dict[str, List[str]]] = None
 
 
 @dataclass
@@ -192,6 +200,10 @@ class TrainConfig:
     # Modules imported before anything is built, e.g. one that registers a normalizer or a
     # logger: plugins=[mypkg.my_normalizer].
     plugins: List[str] = field(default_factory=list)
+
+
+#: ``env.name`` of a PettingZoo env built by ``env.factory`` (not one of the registry's).
+FOREIGN_PETTINGZOO = "pettingzoo"
 
 
 class ConfigError(ValueError):
@@ -388,10 +400,21 @@ def validate_config(cfg: DictConfig, *, env_names: Collection[str] | None = None
             f"{list(known)}"
         )
     _check_normalizer(cfg)
-    if env_names is not None and cfg.env.name not in env_names:
+    if cfg.env.name == FOREIGN_PETTINGZOO:
+        if not cfg.env.factory:
+            raise ConfigError(
+                "env.name=pettingzoo needs env.factory: the import path of a callable that "
+                "returns a PettingZoo ParallelEnv, e.g. env.factory=mypkg.envs:make_env"
+            )
+    elif env_names is not None and cfg.env.name not in env_names:
         raise ConfigError(
             f"env.name={cfg.env.name!r} is not a known environment: expected one of "
-            f"{sorted(env_names)}"
+            f"{sorted(env_names) + [FOREIGN_PETTINGZOO]}"
+        )
+    elif cfg.env.factory:
+        raise ConfigError(
+            f"env.factory={cfg.env.factory!r} is for env.name=pettingzoo, "
+            f"not env.name={cfg.env.name!r}"
         )
     device = str(cfg.device)
     if not (device == "cpu" or device.startswith("cuda") or device.startswith("mps")):
