@@ -75,9 +75,7 @@ def make_envs(cfg: DictConfig):
         from envs.external import make_pettingzoo_env
 
         e = cfg.env
-        group_map = (
-            None if e.group_map is None else OmegaConf.to_container(e.group_map, resolve=True)
-        )
+        group_map = OmegaConf.to_container(e.group_map, resolve=True) or None
         common = dict(kwargs=OmegaConf.to_container(e.kwargs, resolve=True), group_map=group_map)
         env = make_pettingzoo_env(e.factory, num_envs=e.num_envs, seed=cfg.seed, **common)
         eval_env = make_pettingzoo_env(

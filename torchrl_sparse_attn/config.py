@@ -78,10 +78,11 @@ class EnvConfig:
     options: Dict[str, Any] = field(default_factory=dict)
     # env.name=pettingzoo: import path of a callable returning a PettingZoo ParallelEnv
     # ("mypkg.envs:make_env"), its keyword arguments, and optionally group name -> agent names
-    # (default: agents grouped by their name before a trailing _<int>).
+    # (empty: agents grouped by their name before a trailing _<int>); add entries with
+    # +env.kwargs.n=4 and +env.group_map.team=[a_0,b_0].
     factory: Optional[str] = None
     kwargs: Dict[str, Any] = field(default_factory=dict)
-    group_map: Optional[Dict[str, List[str]]] = None
+    group_map: Dict[str, List[str]] = field(default_factory=dict)
 
 
 @dataclass

@@ -246,7 +246,8 @@ def group_specs_from_env(
         if len(obs_spec.shape) != 2 or obs_spec.shape[0] != n_agents:
             raise ValueError(
                 f"Group {g!r}: expected a flat observation spec [n_agents={n_agents}, obs_dim], "
-                f"got {tuple(obs_spec.shape)}"
+                f"got {tuple(obs_spec.shape)} (the agents of one group must share their "
+                "observation size: group them by role)"
             )
         if (g, action_key) not in action_specs.keys(include_nested=True):
             raise ValueError(f"Group {g!r}: the env has no action entry {(g, action_key)}")
