@@ -309,9 +309,8 @@ def main(cfg: DictConfig) -> float:
     out_dir = HydraConfig.get().runtime.output_dir
     if cfg.resume:  # under a multirun: each job continues its own directory
         out_dir = cfg.resume
-        cfg = resume_config(
-            OmegaConf.load(os.path.join(out_dir, "config.yaml")), cfg, _touched_keys([])
-        )
+        # (Hydra's own composition is running: the typed overrides are not re-read here)
+        cfg = resume_config(OmegaConf.load(os.path.join(out_dir, "config.yaml")), cfg, [])
     check_config(cfg)
     if not cfg.resume:
         atomic_write_bytes(
