@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import gc
 import io
+import json
 import os
 import signal
 import sys
@@ -150,7 +151,7 @@ def run(cfg: DictConfig, out_dir: str):
         report_group=cfg.env.report_group,
         seed=cfg.seed,
         device=cfg.device,
-        fingerprint=config_fingerprint(OmegaConf.to_yaml(identity)),
+        fingerprint=config_fingerprint(json.dumps(identity, sort_keys=True, default=str)),
         env_rng_state=env_rng_state,
         set_env_rng_state=set_env_rng_state,
         progress=cfg.progress,

@@ -281,3 +281,14 @@ def test_bf16_is_refused_by_the_config_where_it_is_not_native(monkeypatch):
     monkeypatch.setattr(hardware, "cpu_flags", lambda: frozenset({"avx2"}))
     with pytest.raises(ConfigError, match="bf16 matmul is not native"):
         validate_config(_compose(["precision=bf16"]))
+
+
+def test_the_run_identity_holds_what_differs_from_the_defaults():
+    from torchrl_sparse_attn.config import run_identity
+
+    base = run_identity(_compose([]))
+    assert "seed" not in base and "algo.tau" not in base  # at their defaults: left out
+    changed = run_identity(_compose(["seed=3", "algo.tau=0.01", "progress=false"]))
+    assert changed["seed"] == 3 and changed["algo.tau"] == 0.01
+    assert not any(k.startswith(("progress", "loggers", "num_threads")) for k in changed)
+    assert {k: v for k, v in changed.items() if k not in ("seed", "algo.tau")} == base

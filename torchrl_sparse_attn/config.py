@@ -217,9 +217,30 @@ class ConfigError(ValueError):
 RUN_INDEPENDENT_KEYS = ("resume", "progress", "loggers", "num_threads")
 
 
-def run_identity(cfg: DictConfig) -> DictConfig:
-    """The part of ``cfg`` that defines the run (what its checkpoints' fingerprint covers)."""
-    return OmegaConf.masked_copy(cfg, [k for k in cfg.keys() if k not in RUN_INDEPENDENT_KEYS])
+def run_identity(cfg: DictConfig) -> dict[str, Any]:
+    """What defines the run, for its checkpoints' fingerprint: every setting that differs
+    from the schema's default (dotted key -> value), the run-independent keys left out.
+
+    Settings at their defaults are left out so that a key added to the schema later (at a
+    default that keeps the old behaviour) does not make older runs unresumable.
+    """
+    defaults = leaf_values(_schema_defaults())
+    return {
+        k: v
+        for k, v in sorted(leaf_values(cfg).items())
+        if k.split(".")[0] not in RUN_INDEPENDENT_KEYS and defaults.get(k, _ABSENT) != v
+    }
+
+
+_ABSENT = object()
+
+
+def _schema_defaults() -> DictConfig:
+    """The schemas' defaults, groups included (``???`` where a field has none)."""
+    return OmegaConf.merge(
+        OmegaConf.structured(TrainConfig),
+        {group: OmegaConf.structured(schema) for group, schema in _SCHEMAS.items()},
+    )
 
 
 def leaf_values(cfg: DictConfig, prefix: str = "") -> dict[str, Any]:
