@@ -123,6 +123,10 @@ def run(cfg: DictConfig, out_dir: str):
     from torchrl_sparse_attn.trainer import MAACTrainer
 
     torch.set_num_threads(_threads(cfg))
+    # Subnormal floats (softmax attention weights that sharpen as training goes on) slow CPU
+    # matmuls several-fold: a Rover-Tower softmax run slowed 4x after 2,500 episodes. Flushing
+    # them to zero changes only values below 1.2e-38.
+    torch.set_flush_denormal(True)
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
 
