@@ -3,7 +3,7 @@
 Times the critic's forward pass (under ``torch.no_grad``, as for target values) and its
 forward + backward pass (``sum(Q) + sum(attention_reg)``, as in an update) in train mode (batch
 statistics, as during MAAC's updates), for each number of agents and batch size. The loop is
-``_ReferenceLoopAttentionCritic``: one ``nn.Linear`` per agent and per head and a Python loop
+``ReferenceLoopAttentionCritic``: one ``nn.Linear`` per agent and per head and a Python loop
 over both, the way MAAC's reference code is written, holding the batched critic's weights.
 Implementations are interleaved within every repeat, so that a noisy neighbour slows all of
 them alike, and the median over repeats is reported.
@@ -35,11 +35,8 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import torch  # noqa: E402
 import torchrl  # noqa: E402
 
-from torchrl_sparse_attn.critic import (  # noqa: E402
-    AttentionCriticGroupSpec,
-    SparseAttentionCritic,
-    _ReferenceLoopAttentionCritic,
-)
+from torchrl_sparse_attn.critic import AttentionCriticGroupSpec, SparseAttentionCritic  # noqa: E402
+from torchrl_sparse_attn.testing import ReferenceLoopAttentionCritic  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
 IMPLS = ("softmax", "sparsemax", "loop")
@@ -66,7 +63,7 @@ def build(n: int, obs_dim: int, n_actions: int, gamma: float, seed: int):
         specs, normalizer="sparsemax", gamma=gamma, return_attention=True
     )
     sparse.load_state_dict(soft.state_dict())
-    loop = _ReferenceLoopAttentionCritic.from_net(soft.module)
+    loop = ReferenceLoopAttentionCritic.from_net(soft.module)
     return {"softmax": soft.module, "sparsemax": sparse.module, "loop": loop}
 
 
@@ -148,14 +145,9 @@ def ratio(rows, n, batch, mode, num, den):
 
 
 def machine_info(args) -> dict:
-    cpu = platform.processor() or "unknown"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    from torchrl_sparse_attn.hardware import cpu_model
+
+    cpu = cpu_model()
     try:
         commit = subprocess.run(
             ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=True
@@ -310,7 +302,7 @@ statistics), {args.threads} thread(s). Median of {args.repeats} repeats after {a
 warm-up rounds, the three implementations interleaved within each repeat; the ratios are the
 median over rounds of the per-round ratio. "forward" runs under
 `torch.no_grad()`; "forward+backward" is `sum(Q) + sum(attention_reg)` and its backward.
-"loop" is `_ReferenceLoopAttentionCritic` (a Python loop over agents and heads with one
+"loop" is `ReferenceLoopAttentionCritic` (a Python loop over agents and heads with one
 `nn.Linear` each, MAAC-style, the implementation the tests check the batched one against) on
 the same weights, with softmax. GFLOP/s counts the critic's matmul work, which is the same
 for all three (×3 for forward+backward).

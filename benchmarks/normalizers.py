@@ -349,29 +349,11 @@ def _profile(methods, names):
     return out
 
 
-def _cpu_flags() -> set:
-    try:
-        with open("/proc/cpuinfo") as fh:
-            for line in fh:
-                if line.startswith("flags"):
-                    return set(line.split(":", 1)[1].split())
-    except OSError:
-        pass
-    return set()
-
-
 def _machine() -> dict:
-    cpu = platform.processor() or "unknown"
-    try:
-        with open("/proc/cpuinfo") as fh:
-            for line in fh:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    flags = _cpu_flags()
-    bf16 = sorted(flags & {"amx_bf16", "avx512_bf16"})
+    from torchrl_sparse_attn.hardware import cpu_flags, cpu_model
+
+    cpu = cpu_model()
+    bf16 = sorted(cpu_flags() & {"amx_bf16", "avx512_bf16"})
     return {
         "cpu": cpu,
         "bf16_matmul_native": bool(bf16),
