@@ -28,6 +28,7 @@ import hydra
 from omegaconf import DictConfig, OmegaConf
 
 from torchrl_sparse_attn.config import (
+    FOREIGN_VMAS,
     ConfigError,
     import_plugins,
     register_configs,
@@ -65,7 +66,15 @@ def check_config(cfg: DictConfig) -> None:
     from envs import ENV_NAMES
 
     import_plugins(cfg)
-    validate_config(cfg, env_names=ENV_NAMES)
+    scenarios = None
+    if cfg.env.name == FOREIGN_VMAS:
+        from envs.vmas import vmas_scenarios
+
+        try:
+            scenarios = vmas_scenarios()
+        except ImportError as err:
+            raise ConfigError(str(err)) from err
+    validate_config(cfg, env_names=ENV_NAMES, vmas_scenarios=scenarios)
 
 
 def make_envs(cfg: DictConfig):
@@ -84,6 +93,24 @@ def make_envs(cfg: DictConfig):
             num_envs=cfg.experiment.eval_episodes,
             seed=cfg.seed + 100_003,
             device=cfg.device,
+            **common,
+        )
+        return env, eval_env
+
+    if cfg.env.name == FOREIGN_VMAS:  # VMAS scenarios: all worlds stepped as one batch
+        from envs.vmas import make_vmas_env
+
+        e = cfg.env
+        common = dict(
+            episode_length=e.episode_length,
+            device=e.device,
+            kwargs=OmegaConf.to_container(e.kwargs, resolve=True),
+        )
+        env = make_vmas_env(e.scenario, num_envs=e.num_envs, seed=cfg.seed, **common)
+        eval_env = make_vmas_env(
+            e.scenario,
+            num_envs=cfg.experiment.eval_episodes,
+            seed=cfg.seed + 100_003,
             **common,
         )
         return env, eval_env

@@ -577,7 +577,8 @@ def make_torchrl_env(
 def _worlds(env: EnvBase) -> list:
     """The per-world envs (or the one vectorized env) under ``env``, through transforms."""
     base = env.base_env if isinstance(env, TransformedEnv) else env
-    if isinstance(base, VectorizedParticleEnv):
+    # the vectorized env, and batched envs that record their own pre-reset random state (VMAS)
+    if isinstance(base, VectorizedParticleEnv) or hasattr(type(base), "repeat_reset"):
         return [base]
     if isinstance(base, SerialEnv):
         if base.is_closed:
@@ -586,9 +587,9 @@ def _worlds(env: EnvBase) -> list:
         if worlds and all(isinstance(w, MAACPettingZooWrapper) for w in worlds):
             return list(worlds)
     raise ValueError(
-        f"random-stream state is available for VectorizedParticleEnv and for SerialEnv of "
-        f"MAACPettingZooWrapper, not for {type(base).__name__} (a ParallelEnv keeps its worlds in "
-        f"worker processes)"
+        f"random-stream state is available for VectorizedParticleEnv, VMAS (envs.vmas) and for "
+        f"SerialEnv of MAACPettingZooWrapper, not for {type(base).__name__} (a ParallelEnv "
+        "keeps its worlds in worker processes)"
     )
 
 
@@ -634,7 +635,9 @@ def set_env_rng_state(env: EnvBase, state: list) -> None:
     if len(state) != len(worlds):
         raise ValueError(f"state holds {len(state)} worlds, the env has {len(worlds)}")
     for world, snap in zip(worlds, state):
-        if isinstance(world, VectorizedParticleEnv):
+        if hasattr(type(world), "repeat_reset"):
+            world.repeat_reset(snap)
+        elif isinstance(world, VectorizedParticleEnv):
             world._streams.load_state_dict(snap["streams"])
             world._pending = None if snap["pending"] is None else list(snap["pending"])
         else:

@@ -310,6 +310,7 @@ def _final_params(run_dir):
     return torch.load(os.path.join(run_dir, "final_model.pt"), weights_only=True)
 
 
+VMAS_ENV = ["env=vmas", "env.scenario=navigation", "+env.kwargs.n_agents=2"]
 FOREIGN_ENV = [
     "env=pettingzoo",
     "env.factory=torchrl_sparse_attn.testing.envs:RandomTeamsEnv",
@@ -330,8 +331,15 @@ FOREIGN_ENV = [
             ),
         ),
         ("fp32", FOREIGN_ENV),  # a foreign PettingZoo env through env.factory
+        pytest.param(
+            "fp32",
+            VMAS_ENV,
+            marks=pytest.mark.skipif(
+                importlib.util.find_spec("vmas") is None, reason="VMAS is not installed"
+            ),
+        ),
     ],
-    ids=["fp32", "bf16", "foreign-pettingzoo"],
+    ids=["fp32", "bf16", "foreign-pettingzoo", "vmas"],
 )
 def test_kill_and_resume_is_exact(tmp_path, precision, env_args):
     args = [*RESUME_ARGS, *env_args, f"precision={precision}"]

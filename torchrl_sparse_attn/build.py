@@ -29,6 +29,7 @@ from .config import normalizer_kwargs
 from .critic import SparseAttentionCritic
 from .loss import MAACLoss
 from .schedule import MAACSchedule
+from .specs import termination_key
 from .updater import MAACOptimConfig
 
 __all__ = ["build_modules", "optim_config", "schedule_from_config"]
@@ -90,6 +91,9 @@ def build_modules(
         attention_reg=a.attention_reg,
         policy_logit_reg=a.policy_logit_reg,
     )
+    terminated = termination_key(env, critic.group_names)
+    if terminated != ("{group}", "terminated"):  # not the loss's default: VMAS, root-level done
+        loss.set_keys(terminated=terminated)
     loss.make_value_estimator(gamma=a.discount)
     return actor, critic, loss
 

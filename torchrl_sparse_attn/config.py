@@ -83,6 +83,11 @@ class EnvConfig:
     factory: Optional[str] = None
     kwargs: Dict[str, Any] = field(default_factory=dict)
     group_map: Dict[str, List[str]] = field(default_factory=dict)
+    # env.name=vmas: the VMAS scenario (balance, navigation, sampling, transport, ...); its
+    # options go in env.kwargs (+env.kwargs.n_agents=4).
+    scenario: Optional[str] = None
+    # Where the env steps: cpu, or cuda for env.name=vmas (the other envs run on the CPU).
+    device: str = "cpu"
 
 
 @dataclass
@@ -205,6 +210,8 @@ class TrainConfig:
 
 #: ``env.name`` of a PettingZoo env built by ``env.factory`` (not one of the registry's).
 FOREIGN_PETTINGZOO = "pettingzoo"
+#: ``env.name`` of a VMAS scenario named by ``env.scenario``.
+FOREIGN_VMAS = "vmas"
 
 
 class ConfigError(ValueError):
@@ -350,7 +357,62 @@ def import_plugins(cfg: DictConfig) -> None:
             ) from err
 
 
-def validate_config(cfg: DictConfig, *, env_names: Collection[str] | None = None) -> None:
+def _check_env_source(
+    cfg: DictConfig, env_names: Collection[str] | None, vmas_scenarios: Collection[str] | None
+) -> None:
+    """env.name is a registered scenario, a PettingZoo factory or a VMAS scenario, fully given."""
+    e = cfg.env
+    if e.name != FOREIGN_PETTINGZOO and e.factory:
+        raise ConfigError(
+            f"env.factory={e.factory!r} is for env.name=pettingzoo, not env.name={e.name!r}"
+        )
+    if e.name != FOREIGN_VMAS and e.scenario:
+        raise ConfigError(
+            f"env.scenario={e.scenario!r} is for env.name=vmas, not env.name={e.name!r}"
+        )
+    env_device = str(e.device)
+    if e.name != FOREIGN_VMAS and env_device != "cpu":
+        raise ConfigError(
+            f"env.device={env_device!r}: only env.name=vmas steps on another device than the CPU"
+        )
+    if e.name == FOREIGN_PETTINGZOO:
+        if not e.factory:
+            raise ConfigError(
+                "env.name=pettingzoo needs env.factory: the import path of a callable that "
+                "returns a PettingZoo ParallelEnv, e.g. env.factory=mypkg.envs:make_env"
+            )
+    elif e.name == FOREIGN_VMAS:
+        known = sorted(vmas_scenarios) if vmas_scenarios is not None else None
+        if not e.scenario:
+            raise ConfigError(
+                f"env.name=vmas needs env.scenario: one of {known} (e.g. env.scenario=balance)"
+            )
+        if known is not None and e.scenario not in known:
+            raise ConfigError(
+                f"env.scenario={e.scenario!r} is not a VMAS scenario: expected one of {known}"
+            )
+        if not (env_device == "cpu" or env_device.startswith("cuda")):
+            raise ConfigError(
+                f"env.device={env_device!r} is invalid: expected 'cpu', 'cuda' or 'cuda:N'"
+            )
+        if env_device.startswith("cuda"):
+            import torch
+
+            if not torch.cuda.is_available():
+                raise ConfigError(f"env.device={env_device!r}: CUDA is not available here")
+    elif env_names is not None and e.name not in env_names:
+        raise ConfigError(
+            f"env.name={e.name!r} is not a known environment: expected one of "
+            f"{sorted(env_names) + [FOREIGN_PETTINGZOO, FOREIGN_VMAS]}"
+        )
+
+
+def validate_config(
+    cfg: DictConfig,
+    *,
+    env_names: Collection[str] | None = None,
+    vmas_scenarios: Collection[str] | None = None,
+) -> None:
     """Check the constraints the schema types cannot express.
 
     The registries (normalizers, loggers) are read as they are, so plugins must be imported
@@ -362,6 +424,8 @@ def validate_config(cfg: DictConfig, *, env_names: Collection[str] | None = None
     Keyword Args:
         env_names (Collection[str], optional): the valid ``env.name`` values (the training
             script passes the envs registry's); ``None`` skips that check.
+        vmas_scenarios (Collection[str], optional): the valid ``env.scenario`` values of
+            ``env.name=vmas`` (``envs.vmas.vmas_scenarios()``); ``None`` skips that check.
 
     Raises:
         ConfigError: naming the first invalid key, its value and what was expected.
@@ -422,22 +486,7 @@ def validate_config(cfg: DictConfig, *, env_names: Collection[str] | None = None
             f"{list(known)}"
         )
     _check_normalizer(cfg)
-    if cfg.env.name == FOREIGN_PETTINGZOO:
-        if not cfg.env.factory:
-            raise ConfigError(
-                "env.name=pettingzoo needs env.factory: the import path of a callable that "
-                "returns a PettingZoo ParallelEnv, e.g. env.factory=mypkg.envs:make_env"
-            )
-    elif env_names is not None and cfg.env.name not in env_names:
-        raise ConfigError(
-            f"env.name={cfg.env.name!r} is not a known environment: expected one of "
-            f"{sorted(env_names) + [FOREIGN_PETTINGZOO]}"
-        )
-    elif cfg.env.factory:
-        raise ConfigError(
-            f"env.factory={cfg.env.factory!r} is for env.name=pettingzoo, "
-            f"not env.name={cfg.env.name!r}"
-        )
+    _check_env_source(cfg, env_names, vmas_scenarios)
     device = str(cfg.device)
     if not (device == "cpu" or device.startswith("cuda") or device.startswith("mps")):
         raise ConfigError(

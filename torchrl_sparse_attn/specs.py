@@ -21,6 +21,7 @@ __all__ = [
     "MAACActorGroupSpec",
     "env_group_map",
     "group_specs_from_env",
+    "termination_key",
 ]
 
 
@@ -262,3 +263,36 @@ def group_specs_from_env(
             mask_key=(g, mask_key) if has_mask else None,
         ).resolve(g)
     return specs
+
+
+def termination_key(env, groups: Sequence[str] | None = None) -> NestedKey:
+    """The ``terminated`` key of :class:`~torchrl_sparse_attn.loss.MAACLoss` for ``env``.
+
+    In order of preference: the ``"episode_terminated"`` flag of
+    :class:`~torchrl_sparse_attn.transforms.SynchronousEpisodes` (envs whose worlds terminate
+    early, VMAS), each group's own ``(group, "terminated")`` (PettingZoo, the paper's envs; the
+    loss's default, returned as its ``"{group}"`` template), the root ``"terminated"`` shared
+    by all agents of a world.
+
+    Raises:
+        ValueError: the env has none of them.
+
+    Examples:
+        >>> from torchrl_sparse_attn.testing import make_random_teams_env
+        >>> termination_key(make_random_teams_env())
+        ('{group}', 'terminated')
+    """
+    from .transforms import EPISODE_TERMINATED
+
+    if EPISODE_TERMINATED in env.full_observation_spec.keys():
+        return EPISODE_TERMINATED
+    done_keys = set(env.full_done_spec.keys(True, True))
+    groups = list(env_group_map(env)) if groups is None else list(groups)
+    if all((g, "terminated") in done_keys for g in groups):
+        return ("{group}", "terminated")
+    if "terminated" in done_keys:
+        return "terminated"
+    raise ValueError(
+        f"the env has no termination entry for groups {groups}: expected (group, 'terminated') "
+        f"or a root 'terminated' in its done spec, which holds {sorted(map(str, done_keys))}"
+    )

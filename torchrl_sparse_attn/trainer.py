@@ -65,6 +65,7 @@ from .checkpoint import (
 from .replay import make_standardized_replay_buffer
 from .run_logger import ProgressReporter, RunLogger
 from .schedule import Every, MAACSchedule
+from .transforms import EPISODE_TERMINATED
 from .updater import MAACOptimConfig, MAACUpdater, clip_grad_norm_per_agent
 
 __all__ = ["MAACOptimConfig", "MAACSchedule", "MAACTrainer", "clip_grad_norm_per_agent"]
@@ -190,6 +191,11 @@ class MAACTrainer:
             k for k in self._stored_keys if not (isinstance(k, tuple) and k[0] == "next")
         ]
         self._reward_keys = {g: _next(loss.group_key("reward", g)) for g in self.groups}
+        # Envs whose worlds terminate early (SynchronousEpisodes): a world's steps after its
+        # episode ended belong to no episode and are not stored.
+        self._ended_key = (
+            EPISODE_TERMINATED if EPISODE_TERMINATED in env.full_observation_spec.keys() else None
+        )
         self.replay_buffer = replay_buffer or self._make_replay_buffer(
             buffer_size, standardize_rewards
         )
@@ -468,7 +474,7 @@ class MAACTrainer:
             frames_per_batch=self.schedule.num_envs,
             total_frames=-1,
             exploration_type=ExplorationType.RANDOM,
-            env_device="cpu",
+            env_device=self.env.device or "cpu",
             policy_device=self.device,
             storing_device="cpu",
             auto_register_policy_transforms=False,
@@ -514,8 +520,10 @@ class MAACTrainer:
                 t0 = time.perf_counter()
                 self.actor.eval()
                 data = next(iterator).reshape(-1)
-                self.replay_buffer.extend(data.select(*self._stored_keys, strict=True))
-                self._recent.append(data.select(*self._state_keys))
+                live = data if self._ended_key is None else data[~data[self._ended_key].view(-1)]
+                if live.numel():
+                    self.replay_buffer.extend(live.select(*self._stored_keys, strict=True))
+                    self._recent.append(live.select(*self._state_keys))
                 c["env_steps"] += 1
                 c["transitions"] += s.num_envs
                 t1 = time.perf_counter()

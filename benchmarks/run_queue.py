@@ -1,0 +1,336 @@
+"""The reproduction's run queue: start, resume or skip each planned run; export its evidence.
+
+    python benchmarks/run_queue.py plan                     # the runs, in order, and their state
+    python benchmarks/run_queue.py run --workers 2          # resume what is unfinished, then go on
+    python benchmarks/run_queue.py run --only rover_tower/softmax/seed1
+    python benchmarks/run_queue.py export                   # evidence of every run -> results/runs
+
+A run lives in ``runs/repro/<env>/<arm>/seed<k>`` (ignored by git). Its state is read from that
+directory alone: ``final_model.pt`` means finished, ``checkpoint.pt`` (or ``.prev``) means
+resumable (``train.py resume=<dir>``), anything else starts it afresh (a run whose checkpoint
+was lost with its machine starts over, and ``plan`` says so). The queue can be killed at any
+moment: the next ``run`` begins by resuming the unfinished runs.
+
+``export`` copies the evidence that git keeps into ``results/runs/<env>/<arm>/seed<k>/``: the
+resolved ``config.yaml``, ``metrics.csv``, ``attention_stats.json`` (the statistics of every
+attention snapshot, see :func:`snapshot_record`), the last attention snapshot and, once
+finished, ``final_model.pt``. A run exported before it finished is marked ``partial`` in
+``evidence.json``. The replay buffer and checkpoints stay in ``runs/``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+
+RUNS_ROOT = os.path.join(ROOT, "runs", "repro")
+EVIDENCE_ROOT = os.path.join(ROOT, "results", "runs")
+
+#: bins of the attention-weight histograms kept per snapshot (exact zeros are counted apart)
+WEIGHT_BINS = 20
+
+
+@dataclasses.dataclass(frozen=True)
+class PlannedRun:
+    """One training run of the plan: its place and its ``train.py`` overrides."""
+
+    env: str
+    arm: str
+    seed: int
+    episodes: int
+    eval_every: int
+    overrides: tuple[str, ...] = ()
+
+    @property
+    def name(self) -> str:
+        return f"{self.env}/{self.arm}/seed{self.seed}"
+
+    @property
+    def run_dir(self) -> str:
+        return os.path.join(RUNS_ROOT, self.env, self.arm, f"seed{self.seed}")
+
+    @property
+    def evidence_dir(self) -> str:
+        return os.path.join(EVIDENCE_ROOT, self.env, self.arm, f"seed{self.seed}")
+
+    def train_args(self) -> list[str]:
+        return [
+            f"env={self.env}",
+            "env.backend=vectorized",
+            *ARMS[self.arm],
+            f"seed={self.seed}",
+            f"experiment.episodes={self.episodes}",
+            f"experiment.eval_every_episodes={self.eval_every}",
+            "experiment.eval_episodes=48",
+            f"experiment.attention_every_episodes={self.eval_every}",
+            "num_threads=1",
+            "precision=fp32",
+            "experiment.checkpoint_every_updates=1000",
+            *self.overrides,
+            f"hydra.run.dir={self.run_dir}",
+        ]
+
+
+#: normalizer settings by arm name (the directory name under results/runs/<env>/)
+ARMS = {
+    "softmax": ("attn=softmax",),
+    "sparsemax-g1": ("attn=sparsemax", "attn.gamma=1"),
+    "sparsemax-g0.1": ("attn=sparsemax", "attn.gamma=0.1"),
+    "sparsemax-g0.01": ("attn=sparsemax", "attn.gamma=0.01"),
+}
+
+
+def reproduction_plan() -> list[PlannedRun]:
+    """The reproduction issue's budget, ordered so that every comparison fills in seed by seed.
+
+    Episode counts are the issue's rounded up to a multiple of the 12 worlds (episodes end
+    together in all worlds).
+    """
+    plan = [
+        # MAAC's own task first: never run before, and a pair finishes within one working stretch
+        PlannedRun("treasure_collection", arm, 0, 1_008, 100)
+        for arm in ("softmax", "sparsemax-g0.1")
+    ]
+    rt_arms = ("softmax", "sparsemax-g0.1", "sparsemax-g1", "sparsemax-g0.01")
+    for seed in (0, 1, 2):
+        plan += [PlannedRun("rover_tower", arm, seed, 10_008, 500) for arm in rt_arms]
+        if seed == 1:
+            plan += [
+                PlannedRun("treasure_collection", arm, 1, 1_008, 100)
+                for arm in ("softmax", "sparsemax-g0.1")
+            ]
+    for seed in (0, 1):
+        plan += [
+            PlannedRun("grouped_treasure_collection", arm, seed, 2_004, 100)
+            for arm in ("softmax", "sparsemax-g1", "sparsemax-g0.1")
+        ]
+    return plan
+
+
+# --------------------------------------------------------------------------- state
+def run_state(run: PlannedRun) -> str:
+    """``finished``, ``resumable``, ``started`` (no checkpoint yet: restarts) or ``new``."""
+    d = run.run_dir
+    if os.path.exists(os.path.join(d, "final_model.pt")):
+        return "finished"
+    # finished on an earlier machine: its evidence is committed, its run directory gone
+    if not os.path.isdir(d) and os.path.exists(os.path.join(run.evidence_dir, "final_model.pt")):
+        return "finished"
+    if any(os.path.exists(os.path.join(d, f)) for f in ("checkpoint.pt", "checkpoint.pt.prev")):
+        return "resumable"
+    if os.path.exists(os.path.join(d, "config.yaml")):
+        return "started"
+    return "new"
+
+
+def last_logged_episode(run_dir: str) -> int | None:
+    path = os.path.join(run_dir, "metrics.csv")
+    if not os.path.exists(path):
+        return None
+    with open(path) as f:
+        lines = [ln for ln in f.read().splitlines() if ln.strip()]
+    if len(lines) < 2:
+        return None
+    return int(float(lines[-1].split(",", 1)[0]))
+
+
+def command(run: PlannedRun) -> list[str]:
+    train = [sys.executable, os.path.join(ROOT, "train.py")]
+    if run_state(run) == "resumable":
+        return [*train, f"resume={run.run_dir}"]
+    return [*train, *run.train_args()]
+
+
+def _restart_fresh(run: PlannedRun) -> None:
+    """A run without a checkpoint restarts from scratch: its partial outputs would mix in."""
+    if run_state(run) == "started":
+        stale = run.run_dir + f".lost-{int(time.time())}"
+        os.rename(run.run_dir, stale)
+        print(f"{run.name}: no checkpoint left, restarting (old outputs in {stale})", flush=True)
+
+
+# --------------------------------------------------------------------------- running
+def run_queue(runs: list[PlannedRun], workers: int, export_each: bool = True) -> int:
+    """Run ``runs`` ``workers`` at a time (one torch thread each), unfinished ones first.
+
+    Returns the number of runs that failed. Each run's evidence is exported when it ends.
+    """
+    order = sorted(
+        (r for r in runs if run_state(r) != "finished"),
+        key=lambda r: run_state(r) != "resumable",
+    )
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    running: list[tuple[PlannedRun, subprocess.Popen]] = []
+    failures = 0
+    while order or running:
+        while order and len(running) < workers:
+            run = order.pop(0)
+            _restart_fresh(run)
+            os.makedirs(run.run_dir, exist_ok=True)
+            cmd = command(run)
+            log = open(os.path.join(run.run_dir, "queue.log"), "a")
+            log.write(f"\n# {time.strftime('%Y-%m-%d %H:%M:%S')} {' '.join(cmd)}\n")
+            log.flush()
+            print(f"{time.strftime('%H:%M:%S')} start {run.name}: {' '.join(cmd[2:])}", flush=True)
+            proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
+            running.append((run, proc))
+        for item in list(running):
+            run, proc = item
+            if proc.poll() is None:
+                continue
+            running.remove(item)
+            ok = proc.returncode == 0 and run_state(run) == "finished"
+            failures += not ok
+            status = "finished" if ok else f"FAILED (exit {proc.returncode}, see queue.log)"
+            print(f"{time.strftime('%H:%M:%S')} {run.name}: {status}", flush=True)
+            if export_each:
+                export_run(run)
+        if running:
+            try:
+                running[0][1].wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                pass
+    return failures
+
+
+# --------------------------------------------------------------------------- evidence
+def _weight_histogram(w) -> dict:
+    """Exact-zero count and a histogram over (0, 1] of attention weights (a flat tensor)."""
+    import torch
+
+    counts = torch.histc(w[w > 0].float(), bins=WEIGHT_BINS, min=0.0, max=1.0)
+    return {
+        "n": int(w.numel()),
+        "zeros": int((w == 0).sum()),
+        "bins": [int(c) for c in counts],
+    }
+
+
+def snapshot_record(env: str, snap: dict, env_options: dict | None = None) -> dict:
+    """The statistics of one attention snapshot that the analysis reads back.
+
+    Per group and head: entropy, support, exact-zero share and largest weight over the other
+    agents, and the attention mass on the ground-truth agents where the environment defines
+    them; the histogram of the report group's agent 0's weights over the other agents (the
+    paper's Fig. 2).
+    """
+    import numpy as np
+    import torch
+
+    from envs.ground_truth import attention_ground_truth
+    from envs.registry import SCENARIOS
+    from torchrl_sparse_attn.analysis import snapshot_statistics
+
+    relevance = None
+    if snap["observation"] and env in SCENARIOS:
+        gt = attention_ground_truth(
+            env,
+            {g: snap["observation"][g].numpy() for g in snap["groups"]},
+            **(env_options or {}),
+        )
+        relevance = None if gt is None else torch.from_numpy(np.ascontiguousarray(gt))
+    stats = snapshot_statistics(snap, relevance)
+    g0 = snap["groups"][0]
+    w = snap["attention"][g0][:, 0]  # [S, heads, N]; its own slot is 0 at column 0
+    others = torch.cat([w[..., :0], w[..., 1:]], -1)
+    return {
+        "episodes": snap["episodes"],
+        "updates": snap["updates"],
+        "groups": {g: {k: [float(x) for x in v] for k, v in st.items()} for g, st in stats.items()},
+        "agent0_weights": {"group": g0, **_weight_histogram(others.reshape(-1))},
+    }
+
+
+def export_run(run: PlannedRun) -> str | None:
+    """Copy ``run``'s evidence into ``results/runs``; returns the directory, or None if none."""
+    from omegaconf import OmegaConf
+
+    from torchrl_sparse_attn.analysis import load_attention_snapshots
+
+    src = run.run_dir
+    if not os.path.exists(os.path.join(src, "metrics.csv")):
+        return None
+    dst = run.evidence_dir
+    os.makedirs(dst, exist_ok=True)
+    for name in ("config.yaml", "metrics.csv", "final_model.pt"):
+        if os.path.exists(os.path.join(src, name)):
+            shutil.copy2(os.path.join(src, name), os.path.join(dst, name))
+    cfg = OmegaConf.to_container(OmegaConf.load(os.path.join(src, "config.yaml")), resolve=True)
+    snaps = load_attention_snapshots(src)
+    records = [snapshot_record(run.env, s, cfg["env"].get("options") or {}) for s in snaps]
+    with open(os.path.join(dst, "attention_stats.json"), "w") as f:
+        json.dump(records, f, indent=1)
+    att = os.path.join(dst, "attention")
+    if snaps:
+        if os.path.isdir(att):
+            shutil.rmtree(att)
+        os.makedirs(att)
+        shutil.copy2(snaps[-1]["path"], os.path.join(att, os.path.basename(snaps[-1]["path"])))
+    state = run_state(run)
+    with open(os.path.join(dst, "evidence.json"), "w") as f:
+        json.dump(
+            {
+                "run": run.name,
+                "state": "finished" if state == "finished" else "partial",
+                "last_logged_episode": last_logged_episode(src),
+                "planned_episodes": run.episodes,
+                "snapshots": len(snaps),
+            },
+            f,
+            indent=1,
+        )
+    return dst
+
+
+# --------------------------------------------------------------------------- cli
+def _select(plan: list[PlannedRun], only: list[str] | None) -> list[PlannedRun]:
+    if not only:
+        return plan
+    names = {r.name: r for r in plan}
+    bad = [o for o in only if not any(n.startswith(o) for n in names)]
+    if bad:
+        raise SystemExit(f"error: --only {bad} matches no planned run; planned: {sorted(names)}")
+    return [r for r in plan if any(r.name.startswith(o) for o in only)]
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    sub = parser.add_subparsers(dest="cmd", required=True)
+    sub.add_parser("plan", help="the planned runs in order and the state of each")
+    run = sub.add_parser("run", help="resume the unfinished runs, then start the others")
+    run.add_argument("--workers", type=int, default=2, help="runs at once (one thread each)")
+    run.add_argument("--only", nargs="*", help="run-name prefixes, e.g. rover_tower/softmax")
+    ex = sub.add_parser("export", help="copy every run's evidence into results/runs")
+    ex.add_argument("--only", nargs="*")
+    args = parser.parse_args(argv)
+    plan = reproduction_plan()
+    if args.cmd == "plan":
+        for r in plan:
+            last = last_logged_episode(r.run_dir)
+            done = "" if last is None else f" (logged to episode {last})"
+            print(f"{r.name:45s} {r.episodes:6d} episodes  {run_state(r)}{done}")
+        return
+    runs = _select(plan, args.only)
+    if args.cmd == "run":
+        if args.workers < 1:
+            raise SystemExit(f"error: --workers must be >= 1, got {args.workers}")
+        sys.exit(1 if run_queue(runs, args.workers) else 0)
+    for r in runs:
+        out = export_run(r)
+        if out:
+            print(f"{r.name}: {run_state(r)} -> {os.path.relpath(out, ROOT)}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,166 @@
+"""VMAS scenarios as MAAC envs: TorchRL's ``VmasEnv`` with discrete actions, rounds kept together.
+
+:func:`make_vmas_env` builds ``VmasEnv(scenario, num_envs=..., continuous_actions=False)`` (all
+worlds stepped as one batch on ``device``; 2-D agents have 9 discrete actions, diagonals
+included) without VMAS's own step limit, and wraps it in
+:class:`~torchrl_sparse_attn.transforms.SynchronousEpisodes`, which ends every world's episode
+at ``episode_length`` and turns a world's early termination (VMAS ``balance`` when the package
+falls, ``navigation`` when all agents reach their goals) into the ``"episode_terminated"`` flag
+the loss reads. VMAS is the optional extra ``vmas`` (``pip install -e '.[vmas]'``).
+
+VMAS draws its resets from a random state of its own (seeded by ``seed``). :class:`MAACVmasEnv`
+records it before each reset, so :func:`envs.torchrl.env_rng_state` / ``set_env_rng_state``
+make a resumed run's first reset repeat the one the checkpoint followed, and the resumed run
+continues the uninterrupted one exactly.
+
+Example:
+    >>> env = make_vmas_env("navigation", num_envs=4, episode_length=10, seed=0,
+    ...                     kwargs={"n_agents": 3})  # doctest: +SKIP
+    >>> env.rollout(10, break_when_any_done=False)["agents", "observation"].shape  # doctest: +SKIP
+    torch.Size([4, 10, 3, 18])
+"""
+
+from __future__ import annotations
+
+import copy
+import warnings
+from collections.abc import Mapping
+from typing import Any, Optional
+
+from torchrl.envs.libs.vmas import VmasEnv
+
+__all__ = [
+    "MAACVmasEnv",
+    "VMAS_INSTALL_HINT",
+    "make_vmas_env",
+    "vmas_available",
+    "vmas_scenarios",
+]
+
+VMAS_INSTALL_HINT = "pip install -e '.[vmas]' (vmas, gym, pyglet<=1.5.27)"
+
+
+class MAACVmasEnv(VmasEnv):
+    """TorchRL's ``VmasEnv`` whose resets can be repeated exactly after a resume.
+
+    VMAS keeps its own random state (torch, numpy and python generators, shared by all VMAS
+    envs of the process) and swaps it in around every call. This env records that state before
+    each reset; :func:`envs.torchrl.env_rng_state` saves it with the state of the moment, and
+    after :meth:`repeat_reset` the next reset draws what the recorded one drew and leaves VMAS
+    in the saved state of the moment.
+    """
+
+    @staticmethod
+    def _vmas_state() -> list:
+        from vmas.simulator.environment.environment import Environment
+
+        torch_state, np_state, py_state = Environment.vmas_random_state
+        return [torch_state.clone(), copy.deepcopy(np_state), copy.deepcopy(py_state)]
+
+    @staticmethod
+    def _set_vmas_state(state: list) -> None:
+        from vmas.simulator.environment.environment import Environment
+
+        Environment.vmas_random_state[:] = [
+            state[0].clone(),
+            copy.deepcopy(state[1]),
+            copy.deepcopy(state[2]),
+        ]
+
+    @property
+    def _pre_reset_rng(self) -> dict | None:
+        recorded = self.__dict__.get("_recorded_reset_rng")
+        if recorded is None:
+            return None
+        return {"pre_reset": recorded, "now": self._vmas_state()}
+
+    def _reset(self, tensordict=None, **kwargs):
+        pending = self.__dict__.pop("_pending_rng", None)
+        if pending is not None:
+            self._set_vmas_state(pending["pre_reset"])
+        self.__dict__["_recorded_reset_rng"] = self._vmas_state()
+        try:
+            return super()._reset(tensordict, **kwargs)
+        finally:
+            if pending is not None:
+                self._set_vmas_state(pending["now"])
+
+    def repeat_reset(self, state: Mapping) -> None:
+        """Make the next reset repeat the one recorded in ``state`` (from ``env_rng_state``)."""
+        self.__dict__["_pending_rng"] = dict(state)
+
+
+def vmas_available() -> bool:
+    """Whether the ``vmas`` package imports."""
+    try:
+        import vmas  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def vmas_scenarios() -> list[str]:
+    """The names of VMAS's scenarios (``vmas.scenarios``), sorted.
+
+    Raises:
+        ImportError: VMAS is not installed (the message says how to install it).
+    """
+    try:
+        import vmas
+    except ImportError as err:
+        raise ImportError(f"env.name=vmas needs VMAS: {VMAS_INSTALL_HINT}") from err
+    return sorted(set(vmas.scenarios) | set(vmas.mpe_scenarios) | set(vmas.debug_scenarios))
+
+
+def make_vmas_env(
+    scenario: str,
+    *,
+    num_envs: int,
+    episode_length: int,
+    seed: int,
+    device: Any = "cpu",
+    kwargs: Optional[Mapping[str, Any]] = None,
+):
+    """``num_envs`` worlds of VMAS's ``scenario`` in one batch, with synchronous rounds.
+
+    Args:
+        scenario: a VMAS scenario name (:func:`vmas_scenarios`).
+
+    Keyword Args:
+        num_envs: worlds stepped as one batch.
+        episode_length: steps per round; every world's episode ends there.
+        seed: seeds VMAS's random state.
+        device: where VMAS steps (``"cpu"`` or ``"cuda"``).
+        kwargs: the scenario's own options (``n_agents``, ``shared_rew``, ...).
+
+    Raises:
+        ImportError: VMAS is not installed.
+        ValueError: an unknown scenario (listing the known ones) or a bad option.
+    """
+    known = vmas_scenarios()
+    if scenario not in known:
+        raise ValueError(
+            f"env.scenario={scenario!r} is not a VMAS scenario: expected one of {known}"
+        )
+    from torchrl.envs import TransformedEnv
+
+    from torchrl_sparse_attn.transforms import SynchronousEpisodes
+
+    with warnings.catch_warnings():
+        # VMAS warns about gym's deprecation on import
+        warnings.simplefilter("ignore")
+        try:
+            base = MAACVmasEnv(
+                scenario,
+                num_envs=num_envs,
+                continuous_actions=False,
+                max_steps=None,
+                seed=seed,
+                device=device,
+                **dict(kwargs or {}),
+            )
+        except TypeError as err:
+            raise ValueError(
+                f"env.kwargs={dict(kwargs or {})} for VMAS {scenario!r}: {err}"
+            ) from err
+    return TransformedEnv(base, SynchronousEpisodes(episode_length))
