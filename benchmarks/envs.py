@@ -65,6 +65,11 @@ def bench_torchrl(
 ) -> tuple[float, float]:
     """World-steps/s of ``make_torchrl_env`` via ``step_and_maybe_reset``, as :func:`bench_raw`."""
     env = make_torchrl_env(name, num_envs=num_envs, backend=backend, seed=seed)
+    return time_batched(env, num_envs, steps, seed)
+
+
+def time_batched(env, num_envs: int, steps: int, seed: int = 0) -> tuple[float, float]:
+    """World-steps/s (wall, CPU time) of a batched TorchRL env, random actions, auto-resets."""
     spec = env.full_action_spec
     torch.manual_seed(seed)
     actions = [spec.rand() for _ in range(min(steps, 64))]
@@ -79,6 +84,93 @@ def bench_torchrl(
     elapsed, cpu = time.perf_counter() - start, time.process_time() - cpu
     env.close()
     return steps * num_envs / elapsed, steps * num_envs / cpu
+
+
+#: the env issue's collection goal: VMAS batches against PettingZoo worlds of MPE2's simple_spread
+FOREIGN_KINDS = {
+    "mpe2 simple_spread (N=3) pettingzoo x12": ("pettingzoo", "simple_spread", 12, 40),
+    "vmas simple_spread (N=3) x12": ("vmas", "simple_spread", 12, 200),
+    "vmas simple_spread (N=3) x1024": ("vmas", "simple_spread", 1024, 40),
+    "vmas navigation (3 agents) x1024": ("vmas", "navigation", 1024, 40),
+}
+
+
+def bench_foreign(kind: str, scale: float, seed: int) -> tuple[float, float]:
+    """World-steps/s of one :data:`FOREIGN_KINDS` entry, built as train.py builds it."""
+    source, scenario, num_envs, steps = FOREIGN_KINDS[kind]
+    steps = max(5, int(steps * scale))
+    if source == "pettingzoo":
+        from envs.external import make_pettingzoo_env
+
+        env = make_pettingzoo_env(
+            "mpe2.simple_spread_v3:parallel_env",
+            kwargs={"N": 3, "max_cycles": 25},
+            num_envs=num_envs,
+            seed=seed,
+        )
+    else:
+        from envs.vmas import make_vmas_env
+
+        env = make_vmas_env(
+            scenario, num_envs=num_envs, episode_length=25, seed=seed, kwargs={"n_agents": 3}
+        )
+    return time_batched(env, num_envs, steps, seed)
+
+
+def run_foreign(repeats: int, scale: float) -> dict:
+    rows = []
+    for kind in FOREIGN_KINDS:
+        samples = [bench_foreign(kind, scale, seed=r) for r in range(repeats)]
+        rows.append(
+            dict(
+                kind=kind,
+                samples=[round(w, 1) for w, _ in samples],
+                median=round(statistics.median(w for w, _ in samples), 1),
+                cpu_median=round(statistics.median(c for _, c in samples), 1),
+            )
+        )
+        print(f"{kind:<42} {rows[-1]['median']:>12,.0f} steps/s", flush=True)
+    by = {r["kind"]: r for r in rows}
+    base = by["mpe2 simple_spread (N=3) pettingzoo x12"]
+    goal = {}
+    for kind in ("vmas simple_spread (N=3) x1024", "vmas navigation (3 agents) x1024"):
+        ratio = by[kind]["median"] / base["median"]
+        goal[f"{kind} >= 5x mpe2 simple_spread pettingzoo x12"] = {
+            "ratio": round(ratio, 1),
+            "cpu_ratio": round(by[kind]["cpu_median"] / base["cpu_median"], 1),
+            "met": ratio >= 5,
+        }
+    return {"rows": rows, "goals": goal}
+
+
+def markdown_foreign(result: dict) -> str:
+    m = result["machine"]
+    lines = [
+        "# Collection throughput: VMAS batches vs PettingZoo worlds",
+        "",
+        "World-steps per second (a batched step of B worlds counts B), random actions, "
+        f"auto-reset every 25 steps, median of {result['repeats']} runs; both built as train.py "
+        "builds them (`envs.external.make_pettingzoo_env`, `envs.vmas.make_vmas_env`).",
+        "",
+        f"- Machine: {m['cpu']}, {m['logical_cpus']} logical CPUs; torch {m['torch']}, "
+        f"{m['torch_threads']} thread.",
+        f"- Command: `{result['command']}`",
+        f"- Load average before / after: {result['load_before']} / {result['load_after']}.",
+        "",
+        "| env | steps/s (wall) | steps/s (CPU time) | runs |",
+        "|---|---:|---:|---|",
+    ]
+    for r in result["rows"]:
+        lines.append(
+            f"| {r['kind']} | {r['median']:,.0f} | {r['cpu_median']:,.0f} | {r['samples']} |"
+        )
+    lines += ["", "| goal | ratio (wall) | ratio (CPU time) | met |", "|---|---:|---:|:---:|"]
+    for goal, g in result["goals"].items():
+        lines.append(
+            f"| {goal} | {g['ratio']}x | {g['cpu_ratio']}x | {'yes' if g['met'] else 'no'} |"
+        )
+    lines += ["", result["note"], ""]
+    return "\n".join(lines)
 
 
 def configurations(scale: float) -> list[dict]:
@@ -304,6 +396,12 @@ def main(argv=None) -> int:
         "(see the load average); rerun on an idle machine for final numbers.",
     )
     parser.add_argument("--no-write", action="store_true")
+    parser.add_argument(
+        "--suite",
+        choices=("paper", "foreign"),
+        default="paper",
+        help="paper: the paper's envs (envs.md); foreign: VMAS vs PettingZoo (envs_foreign.md)",
+    )
     args = parser.parse_args(argv)
     if args.repeats < 1 or args.scale <= 0:
         parser.error("--repeats must be >= 1 and --scale > 0")
@@ -312,7 +410,10 @@ def main(argv=None) -> int:
         sys.argv[1:] if argv is None else argv
     )
     load_before = load_average()
-    result = run(args.repeats, args.scale, tuple(args.envs))
+    if args.suite == "foreign":
+        result = run_foreign(args.repeats, args.scale)
+    else:
+        result = run(args.repeats, args.scale, tuple(args.envs))
     result.update(
         machine=machine(),
         repeats=args.repeats,
@@ -329,9 +430,11 @@ def main(argv=None) -> int:
     if not args.no_write:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
-        (out / "envs.json").write_text(json.dumps(result, indent=2) + "\n")
-        (out / "envs.md").write_text(markdown(result))
-        print(f"wrote {out / 'envs.json'} and {out / 'envs.md'}")
+        stem = "envs_foreign" if args.suite == "foreign" else "envs"
+        write = markdown_foreign if args.suite == "foreign" else markdown
+        (out / f"{stem}.json").write_text(json.dumps(result, indent=2) + "\n")
+        (out / f"{stem}.md").write_text(write(result))
+        print(f"wrote {out / (stem + '.json')} and {out / (stem + '.md')}")
     return 0
 
 

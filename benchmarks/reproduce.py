@@ -120,6 +120,34 @@ def run_label(cfg: dict) -> str:
     return {"softmax": "softmax (MAAC)", "entmax15": "1.5-entmax"}.get(normalizer, normalizer)
 
 
+def env_label(cfg: dict) -> str:
+    """The environment a run trained on: a registry name, ``vmas_<scenario>`` or the factory's."""
+    env = cfg["env"]
+    if env["name"] == "vmas":
+        return f"vmas_{env['scenario']}"
+    if env["name"] == "pettingzoo":
+        factory = env["factory"].replace(":", ".").split(".")
+        return factory[-2] if len(factory) > 1 else factory[-1]
+    return env["name"]
+
+
+def ground_truth(cfg: dict, observation: dict, groups: list[str]):
+    """``[S, N, N]`` relevance of a snapshot, or None where the env defines none (foreign envs)."""
+    import numpy as np
+    import torch
+
+    from envs.ground_truth import attention_ground_truth
+    from envs.registry import SCENARIOS
+
+    name = cfg["env"]["name"]
+    if not observation or name not in SCENARIOS:
+        return None
+    gt = attention_ground_truth(
+        name, {g: observation[g].numpy() for g in groups}, **(cfg["env"].get("options") or {})
+    )
+    return None if gt is None else torch.from_numpy(np.ascontiguousarray(gt))
+
+
 def _read_config(run_dir: str) -> dict:
     from omegaconf import OmegaConf
 
@@ -151,10 +179,6 @@ def _mean_std(xs):
 
 def collect(runs: list[str]) -> dict:
     """Per (env, label): per-seed curves and attention statistics over training."""
-    import numpy as np
-    import torch
-
-    from envs.ground_truth import attention_ground_truth
     from torchrl_sparse_attn.analysis import (
         load_attention_snapshots,
         load_metrics,
@@ -164,7 +188,7 @@ def collect(runs: list[str]) -> dict:
     data: dict = defaultdict(lambda: defaultdict(list))
     for run_dir in runs:
         cfg = _read_config(run_dir)
-        env = cfg["env"]["name"]
+        env = env_label(cfg)
         label = run_label(cfg)
         metrics = load_metrics(run_dir)
         key = "eval_greedy_return" if "eval_greedy_return" in metrics else "train_return"
@@ -173,12 +197,7 @@ def collect(runs: list[str]) -> dict:
         snaps = load_attention_snapshots(run_dir)
         stats = []
         for snap in snaps:
-            rel = None
-            if snap["observation"]:
-                gt = attention_ground_truth(
-                    env, {g: snap["observation"][g].numpy() for g in snap["groups"]}
-                )
-                rel = None if gt is None else torch.from_numpy(np.ascontiguousarray(gt))
+            rel = ground_truth(cfg, snap["observation"], snap["groups"])
             stats.append({"episodes": snap["episodes"], "stats": snapshot_statistics(snap, rel)})
         data[env][label].append(
             {
@@ -189,6 +208,7 @@ def collect(runs: list[str]) -> dict:
                 "snapshots": snaps,
                 "stats": stats,
                 "report_group": cfg["env"]["report_group"],
+                "config": cfg,
                 "episodes": cfg["experiment"]["episodes"],
             }
         )
@@ -316,8 +336,6 @@ def make_figures(data: dict, out: str) -> list[str]:
     import numpy as np
     import torch
 
-    from envs.ground_truth import attention_ground_truth
-
     written = []
     for env, by_label in sorted(data.items()):
         labels = sorted(by_label, key=_label_order)
@@ -416,11 +434,7 @@ def make_figures(data: dict, out: str) -> list[str]:
             )
             for row, (lab, snap) in zip(axes, last.items()):
                 full = torch.cat([snap["attention"][g] for g in snap["groups"]], 1)  # [S, N, H, N]
-                gt = None
-                if snap["observation"]:
-                    gt = attention_ground_truth(
-                        env, {g: snap["observation"][g].numpy() for g in snap["groups"]}
-                    )
+                gt = ground_truth(by_label[lab][0]["config"], snap["observation"], snap["groups"])
                 # Rover-Tower pairings change per episode: one sample keeps the pairing defined.
                 sample = 0
                 for h in range(heads):
@@ -429,7 +443,7 @@ def make_figures(data: dict, out: str) -> list[str]:
                     row[h].set_xticks([])
                     row[h].set_yticks([])
                 if gt is not None:
-                    row[heads].imshow(gt[sample].astype(float), vmin=0, vmax=1, cmap="Greys")
+                    row[heads].imshow(gt[sample].float().numpy(), vmin=0, vmax=1, cmap="Greys")
                 row[heads].set_title("ground truth", fontsize=8)
                 row[heads].set_xticks([])
                 row[heads].set_yticks([])

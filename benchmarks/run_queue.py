@@ -49,6 +49,8 @@ class PlannedRun:
     episodes: int
     eval_every: int
     overrides: tuple[str, ...] = ()
+    #: how the env is chosen; default: the preset named ``env`` on the vectorized backend
+    env_overrides: tuple[str, ...] = ()
 
     @property
     def name(self) -> str:
@@ -63,9 +65,9 @@ class PlannedRun:
         return os.path.join(EVIDENCE_ROOT, self.env, self.arm, f"seed{self.seed}")
 
     def train_args(self) -> list[str]:
+        env = self.env_overrides or (f"env={self.env}", "env.backend=vectorized")
         return [
-            f"env={self.env}",
-            "env.backend=vectorized",
+            *env,
             *ARMS[self.arm],
             f"seed={self.seed}",
             f"experiment.episodes={self.episodes}",
@@ -114,6 +116,33 @@ def reproduction_plan() -> list[PlannedRun]:
             for arm in ("softmax", "sparsemax-g1", "sparsemax-g0.1")
         ]
     return plan
+
+
+def environments_plan() -> list[PlannedRun]:
+    """The env issue's learning checks: MPE2 simple_spread (N = 3) and VMAS navigation (3
+    agents), softmax and γ-sparsemax γ = 0.1, 3 seeds, budgets under 10 minutes a run."""
+    envs = {
+        "simple_spread": (1_008, 252, ("env=simple_spread",)),
+        "vmas_navigation": (
+            384,
+            96,
+            (
+                "env=vmas",
+                "env.scenario=navigation",
+                "+env.kwargs.n_agents=3",
+                "env.episode_length=50",
+            ),
+        ),
+    }
+    return [
+        PlannedRun(env, arm, seed, episodes, every, env_overrides=overrides)
+        for seed in (0, 1, 2)
+        for env, (episodes, every, overrides) in envs.items()
+        for arm in ("softmax", "sparsemax-g0.1")
+    ]
+
+
+PLANS = {"reproduction": reproduction_plan, "environments": environments_plan}
 
 
 # --------------------------------------------------------------------------- state
@@ -306,6 +335,7 @@ def main(argv=None) -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
+    parser.add_argument("--plan", choices=sorted(PLANS), default="reproduction")
     sub = parser.add_subparsers(dest="cmd", required=True)
     sub.add_parser("plan", help="the planned runs in order and the state of each")
     run = sub.add_parser("run", help="resume the unfinished runs, then start the others")
@@ -314,7 +344,7 @@ def main(argv=None) -> None:
     ex = sub.add_parser("export", help="copy every run's evidence into results/runs")
     ex.add_argument("--only", nargs="*")
     args = parser.parse_args(argv)
-    plan = reproduction_plan()
+    plan = PLANS[args.plan]()
     if args.cmd == "plan":
         for r in plan:
             last = last_logged_episode(r.run_dir)

@@ -176,3 +176,30 @@ def test_snapshot_statistics_agree_with_the_logged_ones(smoke_runs):
 def test_analyse_refuses_an_empty_directory(tmp_path):
     with pytest.raises(SystemExit, match="no train.py runs"):
         _reproduce().analyse([str(tmp_path)], str(tmp_path / "out"))
+
+
+def test_analysis_of_a_foreign_env_run_says_n_a_for_the_ground_truth(tmp_path):
+    # an MPE2 preset (a PettingZoo factory): no ground truth, labelled by its factory module
+    run = tmp_path / "runs" / "spread"
+    proc = subprocess.run(
+        [
+            sys.executable,
+            os.path.join(ROOT, "train.py"),
+            "env=simple_spread",
+            "experiment=smoke",
+            "progress=false",
+            f"hydra.run.dir={run}",
+        ],
+        cwd=ROOT,
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    table, figures = _reproduce().analyse([str(tmp_path / "runs")], str(tmp_path / "out"))
+    rows = json.load(open(tmp_path / "out" / "results.json"))
+    assert [r["env"] for r in rows] == ["simple_spread_v3"]
+    assert math.isnan(rows[0]["mass_on_ground_truth"]) and "| n/a |" in table
+    assert math.isfinite(rows[0]["final_return_mean"])
+    assert not any("attention_on_ground_truth" in f for f in figures)
