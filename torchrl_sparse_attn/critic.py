@@ -21,6 +21,7 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 from torch.nn import functional as F
 
+from torchrl_sparse_attn.gamma import LearnedGamma
 from torchrl_sparse_attn.layers import (
     StackedLinear,
     action_one_hot,
@@ -151,6 +152,7 @@ class _AttentionCriticNet(nn.Module):
         negative_slope: float,
         norm_kwargs: dict,
         device: torch.device | str | None,
+        learned_gamma: LearnedGamma | None = None,
     ) -> None:
         super().__init__()
         self.group_names = list(group_specs)
@@ -164,6 +166,11 @@ class _AttentionCriticNet(nn.Module):
         self.negative_slope = negative_slope
         self.return_attention = return_attention
         self.normalizer = normalizer
+        # γ of a γ-normalizer over training: learned per head (a parameter of the critic, so
+        # the target critic keeps its own Polyak-averaged copy) or set from a schedule by the
+        # trainer (a plain attribute: online and target critic use the current value).
+        self.learned_gamma = learned_gamma
+        self.scheduled_gamma: float | None = None
         self.groups = nn.ModuleList(
             _GroupCriticNet(
                 spec,
@@ -180,6 +187,14 @@ class _AttentionCriticNet(nn.Module):
         self.query = nn.Linear(hidden_dim, hidden_dim, bias=False, device=device)
         self.key = nn.Linear(hidden_dim, hidden_dim, bias=False, device=device)
         self.value = nn.Linear(hidden_dim, hidden_dim, device=device)
+
+    def _gamma_override(self) -> dict:
+        """γ for this call when it is learned (``[heads, 1, 1]``) or scheduled (a float)."""
+        if self.learned_gamma is not None:
+            return {"gamma": self.learned_gamma()[:, None, None]}
+        if self.scheduled_gamma is not None:
+            return {"gamma": self.scheduled_gamma}
+        return {}
 
     def shared_modules(self) -> list[nn.Module]:
         """The modules MAAC scales by 1/N: attention extractors and state-action encoders."""
@@ -231,7 +246,9 @@ class _AttentionCriticNet(nn.Module):
             return t.reshape(n_total, m, n_heads, head_dim).permute(1, 2, 0, 3)
 
         logits = heads(q) @ heads(k).transpose(-1, -2)  # [M, H, N(query), N(key)], unscaled
-        weights = self.normalizer(logits / math.sqrt(head_dim), dim=-1, mask=allowed)
+        weights = self.normalizer(
+            logits / math.sqrt(head_dim), dim=-1, mask=allowed, **self._gamma_override()
+        )
         x = weights @ heads(v)  # [M, H, N, dh]
         return logits, weights, x.permute(2, 0, 1, 3).reshape(n_total, m, n_heads * head_dim)
 
@@ -373,6 +390,10 @@ class SparseAttentionCritic(TensorDictModule):
         norm_track_running_stats (bool): keep running statistics for eval mode. ``False``
             always normalizes with batch statistics (no buffers, like
             ``torch.func.replace_all_batch_norm_modules_``). Defaults to ``True``.
+        learn_gamma (bool): learn one γ per head (as ``log γ``, starting at ``gamma``) through
+            the critic loss; needs a normalizer with a ``gamma``. Defaults to ``False``.
+        gamma_min (float): the smallest learned γ. Defaults to ``1e-3``.
+        gamma_max (float): the largest learned γ. Defaults to ``10.0``.
         device (torch.device, optional): where the parameters are created. Defaults to ``None``.
 
     Keys:
@@ -453,6 +474,9 @@ class SparseAttentionCritic(TensorDictModule):
         negative_slope: float = 0.01,
         norm_momentum: float = 0.1,
         norm_track_running_stats: bool = True,
+        learn_gamma: bool = False,
+        gamma_min: float = 1e-3,
+        gamma_max: float = 10.0,
         device: torch.device | str | None = None,
     ) -> None:
         if not isinstance(group_specs, Mapping) or not group_specs:
@@ -469,6 +493,15 @@ class SparseAttentionCritic(TensorDictModule):
                 f"hidden_dim ({hidden_dim}) must be a positive multiple of n_heads ({n_heads})"
             )
         norm_fn = _resolve_normalizer(normalizer, gamma, normalizer_kwargs)
+        takes_gamma = "gamma" in getattr(norm_fn, "params", {})
+        learned = None
+        if learn_gamma:
+            if not takes_gamma:
+                raise ValueError(
+                    f"learn_gamma=True needs a normalizer with a gamma (sparsemax), got "
+                    f"{normalizer!r}"
+                )
+            learned = LearnedGamma(n_heads, gamma, gamma_min, gamma_max).to(device)
         shared = per_group_flags(share_params, list(resolved), "share_params")
         net = _AttentionCriticNet(
             resolved,
@@ -484,7 +517,9 @@ class SparseAttentionCritic(TensorDictModule):
                 "track_running_stats": norm_track_running_stats,
             },
             device=device,
+            learned_gamma=learned,
         )
+        self._takes_gamma = takes_gamma
         in_keys = []
         for spec in resolved.values():
             in_keys += [spec.obs_key, spec.action_key]
@@ -499,6 +534,45 @@ class SparseAttentionCritic(TensorDictModule):
         self.normalizer_name = normalizer if isinstance(normalizer, str) else "custom"
         self.gamma = float(gamma)
         self.return_attention = return_attention
+
+    @property
+    def learns_gamma(self) -> bool:
+        """Whether γ is a learned parameter per head (``learn_gamma=True``)."""
+        return self.module.learned_gamma is not None
+
+    def set_gamma(self, gamma: float) -> None:
+        """Use ``gamma`` from now on (a γ schedule's value); online and target critic alike.
+
+        Raises:
+            ValueError: the normalizer takes no gamma, γ is learned, or ``gamma`` is not > 0.
+        """
+        if not self._takes_gamma:
+            raise ValueError(f"the {self.normalizer_name!r} normalizer takes no gamma")
+        if self.learns_gamma:
+            raise ValueError("gamma is learned (learn_gamma=True): it cannot be set")
+        if isinstance(gamma, bool) or not isinstance(gamma, (int, float)) or not gamma > 0:
+            raise ValueError(f"gamma must be a positive number, got {gamma!r}")
+        self.module.scheduled_gamma = float(gamma)
+
+    def current_gamma(self) -> torch.Tensor | None:
+        """``[heads]`` γ in use now (learned, scheduled or fixed), or None without a gamma."""
+        if not self._takes_gamma:
+            return None
+        if self.learns_gamma:
+            return self.module.learned_gamma().detach().clone()
+        value = self.module.scheduled_gamma
+        if value is None:
+            value = float(self.module.normalizer.params["gamma"])
+        return torch.full((self.module.n_heads,), value)
+
+    def gamma_parameters(self) -> list[nn.Parameter]:
+        """The learned ``log γ`` (empty unless ``learn_gamma=True``)."""
+        return [] if not self.learns_gamma else [self.module.learned_gamma.log_gamma]
+
+    def project_gamma_(self) -> None:
+        """Keep a learned γ inside its bounds (after each optimizer step)."""
+        if self.learns_gamma:
+            self.module.learned_gamma.project_()
 
     @property
     def group_specs(self) -> dict[str, AttentionCriticGroupSpec]:

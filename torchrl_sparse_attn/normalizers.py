@@ -1418,8 +1418,18 @@ class _Normalizer:
         return self.params.get("gamma")
 
     def __call__(
-        self, z: torch.Tensor, dim: int = -1, mask: Optional[torch.Tensor] = None
+        self, z: torch.Tensor, dim: int = -1, mask: Optional[torch.Tensor] = None, **params
     ) -> torch.Tensor:
+        """Normalize ``z``; ``params`` override the bound ones for this call (e.g. a ``gamma``
+        that changes over training), and must be parameters the normalizer declares."""
+        if params:
+            unknown = sorted(set(params) - set(self.params))
+            if unknown:
+                raise TypeError(
+                    f"normalizer {self.name!r} takes no parameter(s) {unknown}; "
+                    f"it takes {sorted(self.params)}"
+                )
+            return self._fn(z, dim=dim, mask=mask, **{**self.params, **params})
         return self._fn(z, dim=dim, mask=mask, **self.params)
 
     def __repr__(self) -> str:

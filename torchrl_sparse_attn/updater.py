@@ -64,6 +64,8 @@ class MAACOptimConfig:
         scale_shared_grads (bool): scale the critic's shared gradients by ``1 / n_agents``.
             Defaults to ``True``.
         tau (float): Polyak factor of the targets, in ``(0, 1]``. Defaults to ``1e-3``.
+        gamma_lr (float): Adam learning rate of a learned γ (``log γ`` per head; no weight
+            decay, no clipping). Defaults to ``1e-3``.
 
     Examples:
         >>> MAACOptimConfig(tau=0.01).tau
@@ -81,6 +83,7 @@ class MAACOptimConfig:
     policy_grad_clip: float = 0.5
     scale_shared_grads: bool = True
     tau: float = 1e-3
+    gamma_lr: float = 1e-3
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -183,7 +186,10 @@ class MAACUpdater:
             raise TypeError(f"optim must be a MAACOptimConfig, got {type(self.optim_cfg).__name__}")
         self.actor = loss.actor_network
         self.critic = loss.critic_network
-        critic_params = list(self.critic.parameters())
+        # a learned γ has its own learning rate and stays out of weight decay and clipping
+        gamma_ids = {id(p) for p in getattr(self.critic, "gamma_parameters", list)()}
+        critic_params = [p for p in self.critic.parameters() if id(p) not in gamma_ids]
+        gamma_params = [p for p in self.critic.parameters() if id(p) in gamma_ids]
         self.device = torch.device(device) if device is not None else critic_params[0].device
         check_precision(precision, self.device)
         self.precision = precision
@@ -200,8 +206,11 @@ class MAACUpdater:
         fused = {"fused": True} if self.device.type in ("cpu", "cuda") else {}
         if self.cuda_graph:
             fused["capturable"] = True  # step counters on the device: no host sync in a graph
+        groups = [{"params": critic_params}]
+        if gamma_params:
+            groups.append({"params": gamma_params, "lr": o.gamma_lr, "weight_decay": 0.0})
         self.critic_optim = torch.optim.Adam(
-            critic_params, lr=o.critic_lr, weight_decay=o.critic_weight_decay, **fused
+            groups, lr=o.critic_lr, weight_decay=o.critic_weight_decay, **fused
         )
         self.actor_optim = torch.optim.Adam(self.actor.parameters(), lr=o.policy_lr, **fused)
         self.target_updater = SoftUpdate(loss, tau=o.tau)
@@ -239,6 +248,8 @@ class MAACUpdater:
             self.critic_optim.param_groups[0]["params"], self.critic_max_norm
         )
         self.critic_optim.step()
+        if len(self.critic_optim.param_groups) > 1:  # a learned γ: back inside its bounds
+            self.critic.project_gamma_()
         return loss_q, meta_q, norm
 
     def policy_step(self, batch: TensorDictBase) -> tuple[torch.Tensor, Any]:
