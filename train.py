@@ -144,7 +144,12 @@ def run(cfg: DictConfig, out_dir: str):
     import torch
 
     from envs.torchrl import env_rng_state, set_env_rng_state
-    from torchrl_sparse_attn.build import build_modules, optim_config, schedule_from_config
+    from torchrl_sparse_attn.build import (
+        build_modules,
+        gamma_schedule_from_config,
+        optim_config,
+        schedule_from_config,
+    )
     from torchrl_sparse_attn.checkpoint import atomic_write_bytes, config_fingerprint
     from torchrl_sparse_attn.run_logger import make_loggers
     from torchrl_sparse_attn.trainer import MAACTrainer
@@ -188,6 +193,7 @@ def run(cfg: DictConfig, out_dir: str):
         progress=cfg.progress,
         precision=cfg.precision,
         cuda_graph=cfg.cuda_graph,
+        gamma_schedule=gamma_schedule_from_config(cfg),
     )
     _warn_about_the_budget(cfg, trainer.schedule)
     if cfg.resume:

@@ -310,6 +310,12 @@ def _final_params(run_dir):
     return torch.load(os.path.join(run_dir, "final_model.pt"), weights_only=True)
 
 
+GAMMA_SCHEDULE = [
+    "attn=sparsemax",
+    "attn.gamma_schedule=exponential",
+    "attn.gamma_final=0.01",
+    "attn.gamma_anneal_episodes=40",
+]
 VMAS_ENV = ["env=vmas", "env.scenario=navigation", "+env.kwargs.n_agents=2"]
 FOREIGN_ENV = [
     "env=pettingzoo",
@@ -338,8 +344,11 @@ FOREIGN_ENV = [
                 importlib.util.find_spec("vmas") is None, reason="VMAS is not installed"
             ),
         ),
+        # resumed mid-schedule: γ is a function of the saved episode count
+        ("fp32", GAMMA_SCHEDULE),
+        ("fp32", ["attn=sparsemax", "attn.learn_gamma=true", "attn.gamma_lr=0.01"]),
     ],
-    ids=["fp32", "bf16", "foreign-pettingzoo", "vmas"],
+    ids=["fp32", "bf16", "foreign-pettingzoo", "vmas", "gamma-schedule", "learned-gamma"],
 )
 def test_kill_and_resume_is_exact(tmp_path, precision, env_args):
     args = [*RESUME_ARGS, *env_args, f"precision={precision}"]

@@ -27,6 +27,7 @@ from omegaconf import DictConfig, OmegaConf
 from .actor import MAACActor, make_maac_actor
 from .config import normalizer_kwargs
 from .critic import SparseAttentionCritic
+from .gamma import GammaSchedule
 from .loss import MAACLoss
 from .schedule import MAACSchedule
 from .specs import termination_key
@@ -77,6 +78,9 @@ def build_modules(
         input_norm=a.input_norm,
         share_params=a.share_critic_params,
         return_attention=True,
+        learn_gamma=bool(attn.get("learn_gamma", False)),
+        gamma_min=float(attn.get("gamma_min", 1e-3)),
+        gamma_max=float(attn.get("gamma_max", 10.0)),
     ).to(device)
     actor = make_maac_actor(
         env,
@@ -109,6 +113,21 @@ def optim_config(cfg: DictConfig | Mapping) -> MAACOptimConfig:
         policy_grad_clip=a.policy_grad_clip,
         scale_shared_grads=a.scale_shared_grads,
         tau=a.tau,
+        gamma_lr=float(_as_config(cfg).attn.get("gamma_lr", 1e-3)),
+    )
+
+
+def gamma_schedule_from_config(cfg: DictConfig | Mapping) -> GammaSchedule | None:
+    """The run's :class:`~torchrl_sparse_attn.gamma.GammaSchedule`, or None for a fixed γ."""
+    attn = _as_config(cfg).attn
+    kind = attn.get("gamma_schedule", "constant")
+    if kind == "constant":
+        return None
+    return GammaSchedule(
+        kind,
+        start=float(attn.gamma),
+        final=float(attn.gamma_final),
+        anneal_episodes=int(attn.gamma_anneal_episodes),
     )
 
 

@@ -103,6 +103,17 @@ class AttentionConfig:
     gamma: float = 1.0
     # Further keyword arguments of the normalizer, checked against the ones it declares.
     options: Dict[str, Any] = field(default_factory=dict)
+    # gamma over training (normalizers with a gamma): constant (attn.gamma), or linear /
+    # exponential from attn.gamma to attn.gamma_final over attn.gamma_anneal_episodes episodes.
+    gamma_schedule: str = "constant"
+    gamma_final: Optional[float] = None
+    gamma_anneal_episodes: int = 0
+    # Learn one gamma per attention head (as log gamma, starting at attn.gamma) through the
+    # critic loss, with its own Adam learning rate, kept inside [gamma_min, gamma_max].
+    learn_gamma: bool = False
+    gamma_lr: float = 1e-3
+    gamma_min: float = 1e-3
+    gamma_max: float = 10.0
 
 
 @dataclass
@@ -357,6 +368,60 @@ def import_plugins(cfg: DictConfig) -> None:
             ) from err
 
 
+def _check_gamma_control(cfg: DictConfig) -> None:
+    """attn.gamma_schedule / attn.learn_gamma: a normalizer with a gamma, consistent values."""
+    from .gamma import GAMMA_SCHEDULES, GammaSchedule
+
+    a = cfg.attn
+    takes_gamma = "gamma" in normalizer_spec(a.normalizer).params
+    if a.gamma_schedule not in GAMMA_SCHEDULES:
+        raise ConfigError(
+            f"attn.gamma_schedule={a.gamma_schedule!r} is unknown: expected one of "
+            f"{list(GAMMA_SCHEDULES)}"
+        )
+    if a.gamma_schedule != "constant":
+        if not takes_gamma:
+            raise ConfigError(
+                f"attn.gamma_schedule={a.gamma_schedule} needs a normalizer with a gamma "
+                f"(sparsemax), got attn.normalizer={a.normalizer}"
+            )
+        if a.learn_gamma:
+            raise ConfigError(
+                f"attn.gamma_schedule={a.gamma_schedule} with attn.learn_gamma=true: a gamma "
+                "is either scheduled or learned"
+            )
+        if a.gamma_final is None:
+            raise ConfigError(f"attn.gamma_schedule={a.gamma_schedule} needs attn.gamma_final")
+        if not (isinstance(a.gamma_final, (int, float)) and a.gamma_final > 0):
+            raise ConfigError(f"attn.gamma_final={a.gamma_final!r} is invalid: expected > 0")
+        if a.gamma_anneal_episodes < 1:
+            raise ConfigError(
+                f"attn.gamma_anneal_episodes={a.gamma_anneal_episodes} is invalid: a "
+                f"{a.gamma_schedule} schedule needs a positive number of episodes"
+            )
+        GammaSchedule(
+            a.gamma_schedule,
+            start=a.gamma,
+            final=a.gamma_final,
+            anneal_episodes=int(a.gamma_anneal_episodes),
+        )
+    if a.learn_gamma:
+        if not takes_gamma:
+            raise ConfigError(
+                f"attn.learn_gamma=true needs a normalizer with a gamma (sparsemax), got "
+                f"attn.normalizer={a.normalizer}"
+            )
+        for key in ("gamma_lr", "gamma_min", "gamma_max"):
+            value = a[key]
+            if isinstance(value, bool) or not (isinstance(value, (int, float)) and value > 0):
+                raise ConfigError(f"attn.{key}={value!r} is invalid: expected a number > 0")
+        if not a.gamma_min <= a.gamma <= a.gamma_max:
+            raise ConfigError(
+                f"attn.gamma={a.gamma} is outside [attn.gamma_min, attn.gamma_max] = "
+                f"[{a.gamma_min}, {a.gamma_max}]: the learned gamma starts there"
+            )
+
+
 def _check_env_source(
     cfg: DictConfig, env_names: Collection[str] | None, vmas_scenarios: Collection[str] | None
 ) -> None:
@@ -487,6 +552,7 @@ def validate_config(
         )
     _check_normalizer(cfg)
     _check_env_source(cfg, env_names, vmas_scenarios)
+    _check_gamma_control(cfg)
     device = str(cfg.device)
     if not (device == "cpu" or device.startswith("cuda") or device.startswith("mps")):
         raise ConfigError(

@@ -18,8 +18,8 @@ Example:
     >>> [round(e(x), 4) for x in (0, 50, 100)]
     [1.0, 0.1, 0.01]
     >>> g = LearnedGamma(n_heads=2, init=0.1, gamma_min=0.01, gamma_max=1.0)
-    >>> g().tolist()
-    [0.10000000149011612, 0.10000000149011612]
+    >>> [round(x, 6) for x in g().tolist()]
+    [0.1, 0.1]
 """
 
 from __future__ import annotations

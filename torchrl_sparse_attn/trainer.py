@@ -62,6 +62,7 @@ from .checkpoint import (
     save_checkpoint,
     to_plain,
 )
+from .gamma import GammaSchedule
 from .replay import make_standardized_replay_buffer
 from .run_logger import ProgressReporter, RunLogger
 from .schedule import Every, MAACSchedule
@@ -120,6 +121,9 @@ class MAACTrainer:
             ``"fp32"``.
         cuda_graph (bool): capture the update as a CUDA graph (see :class:`MAACUpdater`).
             Defaults to ``False``.
+        gamma_schedule (GammaSchedule, optional): γ of the critic's normalizer as a function of
+            the training episodes, set at every episode boundary (a resumed run continues it
+            from the saved episode count). Defaults to ``None`` (the critic's own γ).
     """
 
     def __init__(
@@ -153,6 +157,7 @@ class MAACTrainer:
         progress_every_s: float = 30.0,
         precision: str = "fp32",
         cuda_graph: bool = False,
+        gamma_schedule: GammaSchedule | None = None,
     ) -> None:
         self.env = env
         self.eval_env = eval_env
@@ -184,6 +189,9 @@ class MAACTrainer:
         self._set_env_rng_state = set_env_rng_state
         self.progress = progress
         self.progress_every_s = progress_every_s
+        self.gamma_schedule = gamma_schedule
+        if gamma_schedule is not None:
+            critic.set_gamma(gamma_schedule(0))  # refuses a critic without a settable gamma
 
         # What the loss reads is what a transition must keep; rewards under the loss's keys.
         self._stored_keys = [unravel_key(k) for k in loss.in_keys]
@@ -360,6 +368,13 @@ class MAACTrainer:
             rets = self._episode_returns[g]
             row[f"train_return/{g}"] = float(np.mean(rets)) if rets else float("nan")
         row["train_return"] = row[f"train_return/{self.report_group}"]
+        # γ when it changes over training (scheduled or learned); a fixed one is in the config
+        varies = self.gamma_schedule is not None or getattr(self.critic, "learns_gamma", False)
+        gamma = self.critic.current_gamma() if varies else None
+        if gamma is not None:
+            for h, value in enumerate(gamma.tolist()):
+                row[f"attn_gamma/head{h}"] = value
+            row["attn_gamma"] = float(gamma.mean())
         row.update(self._last_losses)
         row.update(extra)
         self.run_logger.log(row, step=c["transitions"])
@@ -505,6 +520,7 @@ class MAACTrainer:
             random.setstate(self._resume_rng["python"])
             self._resume_rng = None
         self._running_return = self._zero_returns()
+        self._apply_gamma_schedule()
         bar = None
         if self.progress:
             bar = ProgressReporter(
@@ -551,6 +567,7 @@ class MAACTrainer:
                     continue
                 # ---- an episode boundary: every world just finished an episode
                 c["episodes"] += s.num_envs
+                self._apply_gamma_schedule()
                 final = c["env_steps"] >= s.env_steps
                 extra: dict[str, float] = {}
                 if self._eval_every.due(c["episodes"]) or final:
@@ -577,6 +594,11 @@ class MAACTrainer:
                 bar.close()
         self.last_row = last_row
         return last_row
+
+    def _apply_gamma_schedule(self) -> None:
+        """The scheduled γ of the episodes done so far (a function of the saved counter)."""
+        if self.gamma_schedule is not None:
+            self.critic.set_gamma(self.gamma_schedule(self.counters["episodes"]))
 
     def _track_returns(self, data: TensorDictBase) -> torch.Tensor:
         """Adds up per-world returns; finished episodes go to the log window. Returns ``done``."""
