@@ -3,6 +3,12 @@
 Four rovers move but see no landmark; four towers see their rover and its goal landmark but
 cannot move; each tower broadcasts one of five symbols to the rover it is paired with. Pairs are
 drawn at reset and rewarded independently.
+
+Scaled up (``n_pairs`` = P rovers and P towers, ``n_landmarks`` = L, default P + 2) the layout
+generalizes as it is: a rover observes the one-hot index of its tower (P), that tower's message
+(5), its position and velocity (4); a tower observes the one-hot index of its rover (P), the
+rover's position (2) and its goal's (2). A reset draws 2P + 4P + 2L uniforms per world, in the
+same order; the default P = 4, L = 6 is the original (bit-identical to its recordings).
 """
 
 from __future__ import annotations
@@ -43,6 +49,8 @@ class RoverTowerScenario(BatchedScenario):
 
     Args:
         episode_length: default steps per episode (MAAC: 25).
+        n_pairs: rover-tower pairs P (2P agents). Defaults to ``4`` (the paper's 8 agents).
+        n_landmarks: goal landmarks. Defaults to ``n_pairs + 2`` (6 in the original).
 
     Example:
         >>> import numpy as np
@@ -60,44 +68,52 @@ class RoverTowerScenario(BatchedScenario):
     report_group = "rover"
     drawing = "envs.render:draw_rover_tower"
 
-    def __init__(self, episode_length: int = 25) -> None:
+    def __init__(
+        self, episode_length: int = 25, n_pairs: int = N_PAIRS, n_landmarks: int | None = None
+    ) -> None:
         self.episode_length = check_count("episode_length", episode_length)
-        rovers = tuple(f"rover_{i}" for i in range(N_PAIRS))
-        towers = tuple(f"tower_{i}" for i in range(N_PAIRS))
+        self.n_pairs = check_count("n_pairs", n_pairs)
+        default_landmarks = self.n_pairs + (N_LANDMARKS - N_PAIRS)
+        self.n_landmarks = check_count(
+            "n_landmarks", default_landmarks if n_landmarks is None else n_landmarks
+        )
+        pairs, n_landmarks = self.n_pairs, self.n_landmarks
+        rovers = tuple(f"rover_{i}" for i in range(pairs))
+        towers = tuple(f"tower_{i}" for i in range(pairs))
         self.agents = rovers + towers
         self.groups = {"rover": rovers, "tower": towers}
-        self.obs_dims = {"rover": N_PAIRS + N_SYMBOLS + 4, "tower": N_PAIRS + 4}
+        self.obs_dims = {"rover": pairs + N_SYMBOLS + 4, "tower": pairs + 4}
         self.n_actions = {"rover": 5, "tower": N_SYMBOLS}
-        n = 2 * N_PAIRS
+        n = 2 * pairs
         self.state_fields = {
             "agent_pos": ((n, 2), np.float64),
             "agent_vel": ((n, 2), np.float64),
             "agent_comm": ((n, N_SYMBOLS), np.float64),
-            "landmark_pos": ((N_LANDMARKS, 2), np.float64),
-            "tower_rover": ((N_PAIRS,), np.int64),
-            "tower_goal": ((N_PAIRS,), np.int64),
+            "landmark_pos": ((n_landmarks, 2), np.float64),
+            "tower_rover": ((pairs,), np.int64),
+            "tower_goal": ((pairs,), np.int64),
         }
         self.physics = ParticlePhysics(
             size=[AGENT_SIZE] * n,
             mass=1.0,
             accel=1.5,
-            max_speed=[1.0] * N_PAIRS + [np.inf] * N_PAIRS,
-            movable=[True] * N_PAIRS + [False] * N_PAIRS,
+            max_speed=[1.0] * pairs + [np.inf] * pairs,
+            movable=[True] * pairs + [False] * pairs,
             collide=False,
         )
-        self._eye_pairs = np.eye(N_PAIRS)
+        self._eye_pairs = np.eye(pairs)
         self._eye_symbols = np.eye(N_SYMBOLS)
 
     def _check_values(self, ws: dict[str, np.ndarray]) -> None:
-        if sorted(ws["tower_rover"].tolist()) != list(range(N_PAIRS)):
+        if sorted(ws["tower_rover"].tolist()) != list(range(self.n_pairs)):
             raise ValueError(
-                f"world_state field 'tower_rover' must be a permutation of 0..{N_PAIRS - 1}, "
+                f"world_state field 'tower_rover' must be a permutation of 0..{self.n_pairs - 1}, "
                 f"got {ws['tower_rover'].tolist()}"
             )
-        if ws["tower_goal"].min() < 0 or ws["tower_goal"].max() >= N_LANDMARKS:
+        if ws["tower_goal"].min() < 0 or ws["tower_goal"].max() >= self.n_landmarks:
             raise ValueError(
-                f"world_state field 'tower_goal' must be landmark indices in 0..{N_LANDMARKS - 1},"
-                f" got {ws['tower_goal'].tolist()}"
+                "world_state field 'tower_goal' must be landmark indices in "
+                f"0..{self.n_landmarks - 1}, got {ws['tower_goal'].tolist()}"
             )
 
     def reset_worlds(
@@ -115,14 +131,15 @@ class RoverTowerScenario(BatchedScenario):
         which = np.ones(n_worlds, bool) if which is None else np.asarray(which, dtype=bool)
         if not which.any():
             return
-        n = 2 * N_PAIRS
-        u = streams.uniform_rows(which, 2 * N_PAIRS + 2 * n + 2 * N_LANDMARKS)[which]
-        perm = np.argsort(u[:, :N_PAIRS], axis=1, kind="stable")
+        n = 2 * self.n_pairs
+        u = streams.uniform_rows(which, 2 * self.n_pairs + 2 * n + 2 * self.n_landmarks)[which]
+        perm = np.argsort(u[:, : self.n_pairs], axis=1, kind="stable")
         goal = np.minimum(
-            (u[:, N_PAIRS : 2 * N_PAIRS] * N_LANDMARKS).astype(np.int64), N_LANDMARKS - 1
+            (u[:, self.n_pairs : 2 * self.n_pairs] * self.n_landmarks).astype(np.int64),
+            self.n_landmarks - 1,
         )
-        pos = u[:, 2 * N_PAIRS : 2 * N_PAIRS + 2 * n].reshape(-1, n, 2) * 2.0 - 1.0
-        lm = u[:, 2 * N_PAIRS + 2 * n :].reshape(-1, N_LANDMARKS, 2) * 2.0 - 1.0
+        pos = u[:, 2 * self.n_pairs : 2 * self.n_pairs + 2 * n].reshape(-1, n, 2) * 2.0 - 1.0
+        lm = u[:, 2 * self.n_pairs + 2 * n :].reshape(-1, self.n_landmarks, 2) * 2.0 - 1.0
         state["agent_pos"][which] = pos
         state["agent_vel"][which] = 0.0
         state["agent_comm"][which] = 0.0
@@ -144,13 +161,13 @@ class RoverTowerScenario(BatchedScenario):
 
     def _observe(self, state, rows, tower_rover, rover_pos, goal_pos):
         rover_tower = np.argsort(tower_rover, axis=1)  # inverse permutation
-        comm = state["agent_comm"][rows, N_PAIRS + rover_tower]
+        comm = state["agent_comm"][rows, self.n_pairs + rover_tower]
         rover_obs = np.concatenate(
             [
                 self._eye_pairs[rover_tower],
                 comm,
-                state["agent_pos"][:, :N_PAIRS],
-                state["agent_vel"][:, :N_PAIRS],
+                state["agent_pos"][:, : self.n_pairs],
+                state["agent_vel"][:, : self.n_pairs],
             ],
             axis=2,
         )
@@ -167,7 +184,7 @@ class RoverTowerScenario(BatchedScenario):
             state["agent_pos"], state["agent_vel"], actions
         )
         comm = np.zeros_like(state["agent_comm"])
-        comm[:, N_PAIRS:] = self._eye_symbols[actions[:, N_PAIRS:]]
+        comm[:, self.n_pairs :] = self._eye_symbols[actions[:, self.n_pairs :]]
         state["agent_comm"] = comm
 
         rows, tower_rover, rover_pos, goal_pos = self._pairs(state)
@@ -175,17 +192,17 @@ class RoverTowerScenario(BatchedScenario):
         diff = rover_pos - goal_pos
         d2 = np.einsum("bpk,bpk->bp", diff, diff)
         pair_reward = -d2 + GOAL_BONUS * (d2 < GOAL_THRESHOLD)
-        rewards = np.empty((d2.shape[0], 2 * N_PAIRS))
-        rewards[:, N_PAIRS:] = pair_reward
+        rewards = np.empty((d2.shape[0], 2 * self.n_pairs))
+        rewards[:, self.n_pairs :] = pair_reward
         rewards[rows, tower_rover] = pair_reward
         return state, obs, rewards
 
     def relevance(self, state: Mapping[str, np.ndarray]) -> np.ndarray:
         """Each rover's relevant agent is its tower and each tower's is its rover."""
         n_worlds = state["tower_rover"].shape[0]
-        out = np.zeros((n_worlds, 2 * N_PAIRS, 2 * N_PAIRS), dtype=bool)
+        out = np.zeros((n_worlds, 2 * self.n_pairs, 2 * self.n_pairs), dtype=bool)
         rows = np.arange(n_worlds)[:, None]
-        towers = N_PAIRS + np.arange(N_PAIRS)[None, :]
+        towers = self.n_pairs + np.arange(self.n_pairs)[None, :]
         out[rows, towers, state["tower_rover"]] = True
         out[rows, state["tower_rover"], towers] = True
         return out

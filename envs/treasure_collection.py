@@ -469,6 +469,8 @@ class GroupedTreasureCollectionScenario(_TreasureScenario):
     agents nearest first (relative position, velocity, encoding) and the treasures nearest
     first (relative position, team one-hot, colour one-hot); an encoding is [team one-hot,
     deposit-colour one-hot (zeros for collectors), held-colour one-hot (zeros if empty)].
+    With T teams (4T agents, 2T treasures) the layout generalizes as it is: an encoding has
+    T + 4 entries, an observation 4T (T + 8) + 2T (T + 4) (104 for T = 2, 416 for T = 4).
 
     Args:
         n_teams: number of teams (the paper: 2).

@@ -315,6 +315,7 @@ def test_conf_env_yaml_agrees_with_the_scenario(name):
     assert set(cfg.options) <= set(scenario_options(name))
 
 
-def test_every_conf_env_yaml_is_a_builtin_scenario_or_a_pettingzoo_preset():
-    scenarios = [p.stem for p in CONF_ENV.glob("*.yaml") if OmegaConf.load(p).name != "pettingzoo"]
+def test_every_conf_env_yaml_is_a_builtin_scenario_or_a_pettingzoo_or_vmas_preset():
+    foreign = ("pettingzoo", "vmas")
+    scenarios = [p.stem for p in CONF_ENV.glob("*.yaml") if OmegaConf.load(p).name not in foreign]
     assert sorted(scenarios) == sorted(_builtin_names())
