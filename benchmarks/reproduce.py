@@ -121,8 +121,12 @@ def run_label(cfg: dict) -> str:
 
 
 def env_label(cfg: dict) -> str:
-    """The environment a run trained on: a registry name, ``vmas_<scenario>`` or the factory's."""
+    """The environment a run trained on: a registry name (with its non-default options, e.g.
+    ``rover_tower_n_pairs8``), ``vmas_<scenario>`` or the factory's module."""
     env = cfg["env"]
+    options = env.get("options") or {}
+    if env["name"] not in ("vmas", "pettingzoo") and options:
+        return "_".join([env["name"], *(f"{k}{v}" for k, v in sorted(options.items()))])
     if env["name"] == "vmas":
         return f"vmas_{env['scenario']}"
     if env["name"] == "pettingzoo":

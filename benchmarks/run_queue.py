@@ -120,9 +120,15 @@ def reproduction_plan() -> list[PlannedRun]:
 
 def environments_plan() -> list[PlannedRun]:
     """The env issue's learning checks: MPE2 simple_spread (N = 3) and VMAS navigation (3
-    agents), softmax and γ-sparsemax γ = 0.1, 3 seeds, budgets under 10 minutes a run."""
+    agents), softmax and γ-sparsemax γ = 0.1, 3 seeds, budgets under 10 minutes a run.
+
+    simple_spread uses batches of 256 and updates every 25 transitions: with MAAC's batch of
+    1024 every 100 transitions (``simple_spread_batch1024``, seed 0, kept as evidence) it did not
+    leave the random policy's return within the budget on this project's CPU.
+    """
+    spread = ("env=simple_spread",)
     envs = {
-        "simple_spread": (1_008, 252, ("env=simple_spread",)),
+        "simple_spread": (1_008, 252, (*spread, "algo.batch_size=256", "algo.steps_per_update=25")),
         "vmas_navigation": (
             384,
             96,
@@ -134,7 +140,11 @@ def environments_plan() -> list[PlannedRun]:
             ),
         ),
     }
-    return [
+    plan = [
+        PlannedRun("simple_spread_batch1024", arm, 0, 1_008, 252, env_overrides=spread)
+        for arm in ("softmax", "sparsemax-g0.1")
+    ]
+    return plan + [
         PlannedRun(env, arm, seed, episodes, every, env_overrides=overrides)
         for seed in (0, 1, 2)
         for env, (episodes, every, overrides) in envs.items()

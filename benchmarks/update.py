@@ -119,6 +119,7 @@ class Update:
         seed: int = 0,
         precision: str = "fp32",
         device: str = "cpu",
+        share_params: bool = False,
     ) -> None:
         torch.manual_seed(seed)
         self.device = device
@@ -132,10 +133,13 @@ class Update:
             hidden_dim=HIDDEN,
             n_heads=HEADS,
             return_attention=True,
+            share_params=share_params,
             device=device,
         )
         self.actor = make_maac_actor(
-            {g: MAACActorGroupSpec(*s) for g, s in groups.items()}, hidden_dim=HIDDEN
+            {g: MAACActorGroupSpec(*s) for g, s in groups.items()},
+            hidden_dim=HIDDEN,
+            share_params=share_params,
         ).to(device)
         self.loss = MAACLoss(self.actor, self.critic)
         self.loss.make_value_estimator(gamma=0.99)

@@ -16,10 +16,17 @@ attn:
   normalizer: softmax
   gamma: 1.0
   options: {}
+  gamma_schedule: constant
+  gamma_final: null
+  gamma_anneal_episodes: 0
+  learn_gamma: false
+  gamma_lr: 0.001
+  gamma_min: 0.001
+  gamma_max: 10.0
 algo:
   buffer_size: 1000000
-  batch_size: 1024
-  steps_per_update: 100
+  batch_size: 256
+  steps_per_update: 25
   num_updates: 4
   discount: 0.99
   tau: 0.001
@@ -44,7 +51,7 @@ experiment:
   eval_every_episodes: 252
   eval_episodes: 48
   log_every_episodes: 120
-  checkpoint_every_updates: 1000
+  checkpoint_every_updates: 2000
   attention_every_episodes: 252
   attention_samples: 256
   checkpoint_buffer: true
