@@ -1,0 +1,109 @@
+"""The reproduction's run queue: run states from the directories alone, resume-or-start
+commands, and the evidence export (what git keeps of a run)."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+import torch
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+@pytest.fixture()
+def queue(tmp_path, monkeypatch):
+    spec = importlib.util.spec_from_file_location(
+        "run_queue", os.path.join(ROOT, "benchmarks", "run_queue.py")
+    )
+    module = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, "run_queue", module)  # dataclasses look their module up
+    spec.loader.exec_module(module)
+    monkeypatch.setattr(module, "RUNS_ROOT", str(tmp_path / "runs"))
+    monkeypatch.setattr(module, "EVIDENCE_ROOT", str(tmp_path / "evidence"))
+    return module
+
+
+def _smoke_run(queue, run):
+    """``run`` trained with experiment=smoke sizes, by the queue's own command."""
+    args = [a for a in queue.command(run)[2:] if not a.startswith("experiment.")]
+    proc = subprocess.run(
+        [
+            sys.executable,
+            os.path.join(ROOT, "train.py"),
+            *args,
+            "experiment=smoke",
+            "experiment.attention_every_episodes=4",
+            "progress=false",
+        ],
+        cwd=ROOT,
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+
+
+def test_plans_are_well_formed(queue):
+    for name, make in queue.PLANS.items():
+        plan = make()
+        names = [r.name for r in plan]
+        assert len(names) == len(set(names)), f"{name}: a run is planned twice"
+        for r in plan:
+            assert r.arm in queue.ARMS and r.episodes > 0 and r.eval_every > 0
+    repro = queue.reproduction_plan()
+    rt = [r for r in repro if r.env == "rover_tower"]
+    assert len(rt) == 12 and {r.arm for r in rt} == set(queue.ARMS)
+    assert all(r.episodes % 12 == 0 and r.episodes >= 10_000 for r in rt)
+
+
+def test_states_commands_and_export(queue):
+    run = queue.PlannedRun("rover_tower", "sparsemax-g0.1", 0, 16, 8)
+    assert queue.run_state(run) == "new"
+    assert queue.command(run)[2:][-1] == f"hydra.run.dir={run.run_dir}"
+    _smoke_run(queue, run)
+    assert queue.run_state(run) == "finished"
+    # without its final model the run is resumable from its checkpoint, by resume=<dir>
+    os.rename(os.path.join(run.run_dir, "final_model.pt"), os.path.join(run.run_dir, "x"))
+    assert queue.run_state(run) == "resumable"
+    assert queue.command(run)[2:] == [f"resume={run.run_dir}"]
+    os.rename(os.path.join(run.run_dir, "x"), os.path.join(run.run_dir, "final_model.pt"))
+
+    out = queue.export_run(run)
+    names = sorted(os.listdir(out))
+    assert names == sorted(
+        [
+            "config.yaml",
+            "metrics.csv",
+            "final_model.pt",
+            "attention",
+            "attention_stats.json",
+            "evidence.json",
+        ]
+    )
+    assert len(os.listdir(os.path.join(out, "attention"))) == 1  # the last snapshot only
+    evidence = json.load(open(os.path.join(out, "evidence.json")))
+    assert evidence["state"] == "finished" and evidence["last_logged_episode"] == 16
+    records = json.load(open(os.path.join(out, "attention_stats.json")))
+    from torchrl_sparse_attn.analysis import load_attention_snapshots
+
+    snaps = load_attention_snapshots(run.run_dir)
+    assert [r["episodes"] for r in records] == [s["episodes"] for s in snaps]
+    # the exported statistics are those of the snapshots: exact zeros counted by hand
+    w = snaps[-1]["attention"]["rover"][:, 0]  # agent 0 of the first group: [S, H, N]
+    others = w[..., 1:]
+    hist = records[-1]["agent0_weights"]
+    assert hist["n"] == others.numel() and hist["zeros"] == int((others == 0).sum())
+    assert hist["zeros"] + sum(hist["bins"]) == hist["n"]
+    assert 0.0 <= records[-1]["groups"]["rover"]["mass_on_relevant"][0] <= 1.0
+    # a run directory gone with its machine: the committed evidence says it finished
+    import shutil
+
+    shutil.rmtree(run.run_dir)
+    assert queue.run_state(run) == "finished"
+    torch.load(os.path.join(out, "final_model.pt"), weights_only=True)
