@@ -135,23 +135,6 @@ def env_label(cfg: dict) -> str:
     return env["name"]
 
 
-def ground_truth(cfg: dict, observation: dict, groups: list[str]):
-    """``[S, N, N]`` relevance of a snapshot, or None where the env defines none (foreign envs)."""
-    import numpy as np
-    import torch
-
-    from envs.ground_truth import attention_ground_truth
-    from envs.registry import SCENARIOS
-
-    name = cfg["env"]["name"]
-    if not observation or name not in SCENARIOS:
-        return None
-    gt = attention_ground_truth(
-        name, {g: observation[g].numpy() for g in groups}, **(cfg["env"].get("options") or {})
-    )
-    return None if gt is None else torch.from_numpy(np.ascontiguousarray(gt))
-
-
 def _read_config(run_dir: str) -> dict:
     from omegaconf import OmegaConf
 
@@ -183,10 +166,11 @@ def _mean_std(xs):
 
 def collect(runs: list[str]) -> dict:
     """Per (env, label): per-seed curves and attention statistics over training."""
+    from envs.ground_truth import run_ground_truth
     from torchrl_sparse_attn.analysis import (
+        load_attention_records,
         load_attention_snapshots,
         load_metrics,
-        snapshot_statistics,
     )
 
     data: dict = defaultdict(lambda: defaultdict(list))
@@ -198,11 +182,13 @@ def collect(runs: list[str]) -> dict:
         key = "eval_greedy_return" if "eval_greedy_return" in metrics else "train_return"
         pairs = [(e, r) for e, r in zip(metrics["episodes"], metrics[key]) if r == r]
         train = [(e, r) for e, r in zip(metrics["episodes"], metrics["train_return"]) if r == r]
-        snaps = load_attention_snapshots(run_dir)
-        stats = []
-        for snap in snaps:
-            rel = ground_truth(cfg, snap["observation"], snap["groups"])
-            stats.append({"episodes": snap["episodes"], "stats": snapshot_statistics(snap, rel)})
+        # every snapshot's statistics (committed evidence: attention_stats.json), and the
+        # last snapshot itself for the heatmaps
+        records = load_attention_records(
+            run_dir,
+            lambda snap, cfg=cfg: run_ground_truth(cfg["env"], snap["observation"], snap["groups"]),
+        )
+        snaps = load_attention_snapshots(run_dir)[-1:]
         data[env][label].append(
             {
                 "run_dir": run_dir,
@@ -210,7 +196,8 @@ def collect(runs: list[str]) -> dict:
                 "curve": pairs,
                 "train_curve": train,
                 "snapshots": snaps,
-                "stats": stats,
+                "records": records,
+                "stats": [{"episodes": r["episodes"], "stats": r["groups"]} for r in records],
                 "report_group": cfg["env"]["report_group"],
                 "config": cfg,
                 "episodes": cfg["experiment"]["episodes"],
@@ -340,6 +327,8 @@ def make_figures(data: dict, out: str) -> list[str]:
     import numpy as np
     import torch
 
+    from envs.ground_truth import run_ground_truth
+
     written = []
     for env, by_label in sorted(data.items()):
         labels = sorted(by_label, key=_label_order)
@@ -361,35 +350,44 @@ def make_figures(data: dict, out: str) -> list[str]:
         fig.suptitle(f"{env}: return vs episodes (mean ± std over seeds)")
         written.append(_save_figure(fig, os.path.join(out, f"fig3_return_{env}.png"), dpi=120))
 
-        # Fig. 2: distribution of agent 0's attention weights over training
+        # Fig. 2: distribution of agent 0's attention weights over training (from the
+        # snapshots' histograms: exact zeros apart, bins over (0, 1])
         fig, axes = plt.subplots(
             1, len(labels), figsize=(4 * len(labels), 3.8), squeeze=False, sharey=True
         )
         for ax, lab in zip(axes[0], labels):
-            snaps = [s for r in by_label[lab] for s in r["snapshots"]]
-            if not snaps:
+            by_ep = defaultdict(lambda: None)
+            for r in by_label[lab]:
+                for rec in r["records"]:
+                    h = rec["agent0_weights"]
+                    acc = by_ep[rec["episodes"]]
+                    bins = np.asarray(h["bins"], dtype=float)
+                    if acc is None:
+                        by_ep[rec["episodes"]] = [h["n"], h["zeros"], bins]
+                    else:
+                        acc[0] += h["n"]
+                        acc[1] += h["zeros"]
+                        acc[2] = acc[2] + bins
+            if not by_ep:
                 continue
-            by_ep = defaultdict(list)
-            for s in snaps:
-                g0 = s["groups"][0]
-                w = s["attention"][g0][:, 0]  # agent 0: [S, H, N]
-                w = torch.cat([w[..., :0], w[..., 1:]], -1)  # drop its own (structural zero) slot
-                by_ep[s["episodes"]].append(w.reshape(-1))
             eps = sorted(by_ep)
             pick = eps if len(eps) <= 6 else [eps[int(i)] for i in np.linspace(0, len(eps) - 1, 6)]
-            vals = [torch.cat(by_ep[e]).numpy() for e in pick]
-            ax.violinplot(vals, showextrema=False)
-            zeros = [float((v == 0).mean()) for v in vals]
-            for i, z in enumerate(zeros):
-                ax.text(i + 1, 1.02, f"{100 * z:.0f}% zero", ha="center", fontsize=7)
+            for i, e in enumerate(pick, start=1):
+                n, zeros, bins = by_ep[e]
+                density = bins / max(n, 1)
+                width = 0.45 * density / max(density.max(), 1e-12)
+                edges = np.linspace(0.0, 1.0, len(bins) + 1)
+                centres = (edges[:-1] + edges[1:]) / 2
+                ax.fill_betweenx(centres, i - width, i + width, alpha=0.6, color=colors[lab])
+                ax.text(i, 1.02, f"{100 * zeros / max(n, 1):.0f}% zero", ha="center", fontsize=7)
             ax.set_xticks(range(1, len(pick) + 1), [str(e) for e in pick], fontsize=7, rotation=45)
             ax.set_title(lab, fontsize=9)
             ax.set_xlabel("episodes")
             ax.set_ylim(-0.02, 1.08)
-        axes[0][0].set_ylabel("agent 0's attention weights")
+        axes[0][0].set_ylabel("agent 0's non-zero attention weights")
         fig.suptitle(
             f"{env}: distribution of agent 0's attention weights over training "
-            "(label: share of exact zeros)",
+            "(width: share of the non-zero weights per bin; label: share of exact zeros)",
             fontsize=9,
         )
         written.append(
@@ -438,7 +436,9 @@ def make_figures(data: dict, out: str) -> list[str]:
             )
             for row, (lab, snap) in zip(axes, last.items()):
                 full = torch.cat([snap["attention"][g] for g in snap["groups"]], 1)  # [S, N, H, N]
-                gt = ground_truth(by_label[lab][0]["config"], snap["observation"], snap["groups"])
+                gt = run_ground_truth(
+                    by_label[lab][0]["config"]["env"], snap["observation"], snap["groups"]
+                )
                 # Rover-Tower pairings change per episode: one sample keeps the pairing defined.
                 sample = 0
                 for h in range(heads):

@@ -13,9 +13,9 @@ moment: the next ``run`` begins by resuming the unfinished runs.
 
 ``export`` copies the evidence that git keeps into ``results/runs/<env>/<arm>/seed<k>/``: the
 resolved ``config.yaml``, ``metrics.csv``, ``attention_stats.json`` (the statistics of every
-attention snapshot, see :func:`snapshot_record`), the last attention snapshot and, once
-finished, ``final_model.pt``. A run exported before it finished is marked ``partial`` in
-``evidence.json``. The replay buffer and checkpoints stay in ``runs/``.
+attention snapshot, :func:`torchrl_sparse_attn.analysis.snapshot_record`), the last attention
+snapshot and, once finished, ``final_model.pt``. A run exported before it finished is marked
+``partial`` in ``evidence.json``. The replay buffer and checkpoints stay in ``runs/``.
 """
 
 from __future__ import annotations
@@ -34,9 +34,6 @@ sys.path.insert(0, ROOT)
 
 RUNS_ROOT = os.path.join(ROOT, "runs", "repro")
 EVIDENCE_ROOT = os.path.join(ROOT, "results", "runs")
-
-#: bins of the attention-weight histograms kept per snapshot (exact zeros are counted apart)
-WEIGHT_BINS = 20
 
 
 @dataclasses.dataclass(frozen=True)
@@ -242,58 +239,16 @@ def run_queue(runs: list[PlannedRun], workers: int, export_each: bool = True) ->
 
 
 # --------------------------------------------------------------------------- evidence
-def _weight_histogram(w) -> dict:
-    """Exact-zero count and a histogram over (0, 1] of attention weights (a flat tensor)."""
-    import torch
-
-    counts = torch.histc(w[w > 0].float(), bins=WEIGHT_BINS, min=0.0, max=1.0)
-    return {
-        "n": int(w.numel()),
-        "zeros": int((w == 0).sum()),
-        "bins": [int(c) for c in counts],
-    }
-
-
-def snapshot_record(env: str, snap: dict, env_options: dict | None = None) -> dict:
-    """The statistics of one attention snapshot that the analysis reads back.
-
-    Per group and head: entropy, support, exact-zero share and largest weight over the other
-    agents, and the attention mass on the ground-truth agents where the environment defines
-    them; the histogram of the report group's agent 0's weights over the other agents (the
-    paper's Fig. 2).
-    """
-    import numpy as np
-    import torch
-
-    from envs.ground_truth import attention_ground_truth
-    from envs.registry import SCENARIOS
-    from torchrl_sparse_attn.analysis import snapshot_statistics
-
-    relevance = None
-    if snap["observation"] and env in SCENARIOS:
-        gt = attention_ground_truth(
-            env,
-            {g: snap["observation"][g].numpy() for g in snap["groups"]},
-            **(env_options or {}),
-        )
-        relevance = None if gt is None else torch.from_numpy(np.ascontiguousarray(gt))
-    stats = snapshot_statistics(snap, relevance)
-    g0 = snap["groups"][0]
-    w = snap["attention"][g0][:, 0]  # [S, heads, N]; its own slot is 0 at column 0
-    others = torch.cat([w[..., :0], w[..., 1:]], -1)
-    return {
-        "episodes": snap["episodes"],
-        "updates": snap["updates"],
-        "groups": {g: {k: [float(x) for x in v] for k, v in st.items()} for g, st in stats.items()},
-        "agent0_weights": {"group": g0, **_weight_histogram(others.reshape(-1))},
-    }
-
-
 def export_run(run: PlannedRun) -> str | None:
     """Copy ``run``'s evidence into ``results/runs``; returns the directory, or None if none."""
     from omegaconf import OmegaConf
 
-    from torchrl_sparse_attn.analysis import load_attention_snapshots
+    from envs.ground_truth import run_ground_truth
+    from torchrl_sparse_attn.analysis import (
+        ATTENTION_RECORDS,
+        load_attention_snapshots,
+        snapshot_record,
+    )
 
     src = run.run_dir
     if not os.path.exists(os.path.join(src, "metrics.csv")):
@@ -305,8 +260,11 @@ def export_run(run: PlannedRun) -> str | None:
             shutil.copy2(os.path.join(src, name), os.path.join(dst, name))
     cfg = OmegaConf.to_container(OmegaConf.load(os.path.join(src, "config.yaml")), resolve=True)
     snaps = load_attention_snapshots(src)
-    records = [snapshot_record(run.env, s, cfg["env"].get("options") or {}) for s in snaps]
-    with open(os.path.join(dst, "attention_stats.json"), "w") as f:
+    records = [
+        snapshot_record(s, run_ground_truth(cfg["env"], s["observation"], s["groups"]))
+        for s in snaps
+    ]
+    with open(os.path.join(dst, ATTENTION_RECORDS), "w") as f:
         json.dump(records, f, indent=1)
     att = os.path.join(dst, "attention")
     if snaps:

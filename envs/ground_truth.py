@@ -26,7 +26,7 @@ import numpy as np
 
 from .registry import scenario_class
 
-__all__ = ["attention_ground_truth"]
+__all__ = ["attention_ground_truth", "run_ground_truth"]
 
 
 def attention_ground_truth(
@@ -53,3 +53,29 @@ def attention_ground_truth(
     cls = scenario_class(name, what="environment")
     obs = {g: np.asarray(v, dtype=np.float64) for g, v in observations.items()}
     return cls(**options).attention_ground_truth(obs)
+
+
+def run_ground_truth(env_cfg: Mapping, observations: Mapping, groups):
+    """The relevance of a run's snapshot: ``[S, N, N]`` bool tensor, or ``None``.
+
+    Args:
+        env_cfg: the run's ``env`` config (``name``, ``options``).
+        observations: group -> ``[S, n_group, obs_dim]`` tensors (a snapshot's).
+        groups: the groups, in attention order.
+
+    ``None`` where the environment defines no ground truth: foreign envs (``pettingzoo``,
+    ``vmas``) and Cooperative Treasure Collection, or a snapshot without observations.
+    """
+    import torch
+
+    from .registry import SCENARIOS
+
+    name = env_cfg["name"]
+    if not observations or name not in SCENARIOS:
+        return None
+    gt = attention_ground_truth(
+        name,
+        {g: np.asarray(observations[g]) for g in groups},
+        **dict(env_cfg.get("options") or {}),
+    )
+    return None if gt is None else torch.from_numpy(np.ascontiguousarray(gt))

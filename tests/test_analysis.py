@@ -3,6 +3,7 @@ analysis (every figure and the table) on tiny smoke runs (two normalizers x two 
 
 from __future__ import annotations
 
+import glob
 import importlib.util
 import json
 import math
@@ -203,3 +204,45 @@ def test_analysis_of_a_foreign_env_run_says_n_a_for_the_ground_truth(tmp_path):
     assert math.isnan(rows[0]["mass_on_ground_truth"]) and "| n/a |" in table
     assert math.isfinite(rows[0]["final_return_mean"])
     assert not any("attention_on_ground_truth" in f for f in figures)
+
+
+EVIDENCE = os.path.join(ROOT, "tests", "data", "evidence")
+
+
+def test_analysis_rebuilds_from_committed_evidence_alone(tmp_path):
+    # tests/data/evidence is what benchmarks/run_queue.py export commits of a run (the last
+    # attention snapshot only, every snapshot's statistics in attention_stats.json)
+    table, figures = _reproduce().analyse([EVIDENCE], str(tmp_path))
+    assert sorted(os.path.basename(f) for f in figures) == sorted(
+        [
+            "fig2_attention_distribution_rover_tower.png",
+            "fig3_return_rover_tower.png",
+            "fig4_heatmaps_rover_tower.png",
+            "attention_on_ground_truth_rover_tower.png",
+        ]
+    )
+    rows = {r["normalizer"]: r for r in json.load(open(tmp_path / "results.json"))}
+    assert set(rows) == {"softmax (MAAC)", "γ-sparsemax γ=0.1"}
+    # the table's attention columns are the last snapshots' statistics, recomputed here from
+    # the committed snapshot files by hand
+    from envs.ground_truth import attention_ground_truth
+
+    for arm, label in (("softmax", "softmax (MAAC)"), ("sparsemax-g0.1", "γ-sparsemax γ=0.1")):
+        zeros, masses = [], []
+        for seed in ("seed0", "seed1"):
+            (path,) = glob.glob(os.path.join(EVIDENCE, "rover_tower", arm, seed, "attention", "*"))
+            raw = torch.load(path, weights_only=True)
+            w = torch.cat([raw["rover"], raw["tower"]], 1).double()  # [S, 8, H, 8]
+            obs = {g: raw["_observation"][g].double().numpy() for g in ("rover", "tower")}
+            rel = torch.from_numpy(attention_ground_truth("rover_tower", obs))  # [S, 8, 8]
+            others = ~torch.eye(8, dtype=torch.bool)
+            per_group = []
+            for rows_ in (slice(0, 4), slice(4, 8)):
+                entries = w[:, rows_].permute(0, 2, 1, 3)[..., others[rows_]]
+                per_group.append(float((entries == 0).double().mean()))
+            zeros.append(sum(per_group) / 2)
+            mass = (w * rel[:, :, None, :]).sum(-1)  # [S, 8, H]
+            masses.append(float((mass[:, :4].mean() + mass[:, 4:].mean()) / 2))
+        assert rows[label]["zero_fraction"] == pytest.approx(sum(zeros) / 2, abs=1e-6)
+        assert rows[label]["mass_on_ground_truth"] == pytest.approx(sum(masses) / 2, abs=1e-5)
+    assert rows["softmax (MAAC)"]["zero_fraction"] == 0.0

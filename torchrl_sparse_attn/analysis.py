@@ -31,9 +31,13 @@ from .checkpoint import safe_load
 from .metrics import attention_statistics
 
 __all__ = [
+    "ATTENTION_RECORDS",
+    "WEIGHT_BINS",
     "attention_mass_on",
+    "load_attention_records",
     "load_attention_snapshots",
     "load_metrics",
+    "snapshot_record",
     "snapshot_statistics",
     "load_trained_modules",
     "rollout_attention",
@@ -139,6 +143,67 @@ def snapshot_statistics(
         out[g] = stats
         offset += n
     return out
+
+
+#: bins over (0, 1] of the weight histograms in :func:`snapshot_record` (zeros counted apart)
+WEIGHT_BINS = 20
+#: the file of a run directory holding every snapshot's :func:`snapshot_record`
+ATTENTION_RECORDS = "attention_stats.json"
+
+
+def snapshot_record(
+    snapshot: Mapping[str, Any], relevance: torch.Tensor | None = None
+) -> dict[str, Any]:
+    """What the analysis keeps of one attention snapshot, as plain JSON-able data.
+
+    ``{"episodes", "updates", "groups": {group: {statistic: [per head]}}, "agent0_weights":
+    {"group", "n", "zeros", "bins"}}``: the :func:`snapshot_statistics` (with the mass on the
+    relevant agents when ``relevance`` is given) and the histogram of the first group's agent
+    0's weights over the other agents (exact zeros apart, :data:`WEIGHT_BINS` bins over (0, 1]),
+    from which the distribution of weights over training is drawn.
+    """
+    stats = snapshot_statistics(snapshot, relevance)
+    g0 = snapshot["groups"][0]
+    w = snapshot["attention"][g0][:, 0]  # [S, heads, N]; agent 0's own slot is column 0
+    others = w[..., 1:].reshape(-1).float()
+    counts = torch.histc(others[others > 0], bins=WEIGHT_BINS, min=0.0, max=1.0)
+    return {
+        "episodes": int(snapshot["episodes"]),
+        "updates": int(snapshot["updates"]),
+        "groups": {g: {k: [float(x) for x in v] for k, v in st.items()} for g, st in stats.items()},
+        "agent0_weights": {
+            "group": g0,
+            "n": int(others.numel()),
+            "zeros": int((others == 0).sum()),
+            "bins": [int(c) for c in counts],
+        },
+    }
+
+
+def load_attention_records(run_dir: str, relevance_of=None) -> list[dict[str, Any]]:
+    """Every snapshot's :func:`snapshot_record`, in training order.
+
+    From the run's ``attention_stats.json`` when it has one (committed evidence keeps only the
+    last snapshot), else computed from its ``attention/`` snapshots, with
+    ``relevance_of(snapshot)`` (``None`` or a ``[S, N, N]`` relevance) for the ground truth.
+    Lists become tensors again.
+    """
+    path = os.path.join(run_dir, ATTENTION_RECORDS)
+    if os.path.exists(path):
+        import json
+
+        with open(path) as f:
+            records = json.load(f)
+    else:
+        records = [
+            snapshot_record(s, None if relevance_of is None else relevance_of(s))
+            for s in load_attention_snapshots(run_dir)
+        ]
+    for r in records:
+        r["groups"] = {
+            g: {k: torch.tensor(v) for k, v in st.items()} for g, st in r["groups"].items()
+        }
+    return records
 
 
 def load_trained_modules(run_dir: str, env):
