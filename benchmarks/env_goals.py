@@ -42,30 +42,9 @@ def _final(run_dir: str) -> tuple[float, float, int] | None:
     )
 
 
-def welch_one_sided(a: list[float], b: list[float]) -> tuple[float, float]:
-    """t and the one-sided p of mean(a) > mean(b) (Welch; Student-t tail by numeric
-    integration, no scipy needed)."""
-    ma, mb = statistics.fmean(a), statistics.fmean(b)
-    va, vb = statistics.variance(a), statistics.variance(b)
-    se2 = va / len(a) + vb / len(b)
-    t = (ma - mb) / math.sqrt(se2)
-    dof = se2**2 / ((va / len(a)) ** 2 / (len(a) - 1) + (vb / len(b)) ** 2 / (len(b) - 1))
-    return t, student_t_sf(t, dof)
-
-
-def student_t_sf(t: float, dof: float, steps: int = 20_000) -> float:
-    """P(T > t) for Student's t with ``dof`` degrees of freedom (Simpson's rule on [0, |t|])."""
-    c = math.exp(math.lgamma((dof + 1) / 2) - math.lgamma(dof / 2)) / math.sqrt(dof * math.pi)
-    pdf = lambda x: c * (1 + x * x / dof) ** (-(dof + 1) / 2)  # noqa: E731
-    a = abs(t)
-    h = a / steps
-    area = pdf(0) + pdf(a) + sum((4 if k % 2 else 2) * pdf(k * h) for k in range(1, steps))
-    half = area * h / 3  # P(0 < T < |t|)
-    return 0.5 - half if t >= 0 else 0.5 + half
-
-
 def main() -> None:
     from torchrl_sparse_attn.hardware import cpu_model
+    from torchrl_sparse_attn.stats import welch_t_test
 
     with open(os.path.join(ROOT, "results", "random_policy.json")) as f:
         random_policy = json.load(f)
@@ -102,7 +81,9 @@ def main() -> None:
             std = statistics.stdev(finals) if len(finals) > 1 else 0.0
             bar = rp["mean"] + 3 * rp["std"]
             clearly = all(x > bar for x in finals)
-            p = welch_one_sided(finals, rp["returns"])[1] if len(finals) > 1 else math.nan
+            p = math.nan
+            if len(finals) > 1:
+                p = welch_t_test(finals, rp["returns"], alternative="greater")[1]
             lines.append(
                 f"| {env} | {arm} | {len(finals)} | {episodes} | "
                 + ", ".join(f"{x:.2f}" for x in finals)
