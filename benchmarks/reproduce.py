@@ -35,6 +35,8 @@ from collections import defaultdict
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
+from torchrl_sparse_attn.stats import area_under_curve, bootstrap_ci, welch_t_test  # noqa: E402
+
 GAMMAS = (1.0, 0.1, 0.01)
 
 
@@ -144,11 +146,12 @@ def _read_config(run_dir: str) -> dict:
 
 
 def _label_order(label: str) -> tuple:
+    partial = "[partial" in label
     if label.startswith("softmax"):
-        return (0, 0.0)
+        return (0, 0.0, partial)
     if label.startswith("γ"):
-        return (1, -float(label.split("=")[1]))
-    return (2, 0.0)
+        return (1, -float(label.split("=")[1].split()[0]), partial)
+    return (2, 0.0, partial)
 
 
 def _finite(xs):
@@ -178,6 +181,13 @@ def collect(runs: list[str]) -> dict:
         cfg = _read_config(run_dir)
         env = env_label(cfg)
         label = run_label(cfg)
+        evidence_path = os.path.join(run_dir, "evidence.json")
+        if os.path.exists(evidence_path):  # committed evidence (benchmarks/run_queue.py)
+            with open(evidence_path) as f:
+                evidence = json.load(f)
+            env = evidence["run"].split("/")[0]  # the plan's name: settings beyond the env's
+            if evidence["state"] != "finished":
+                label += f" [partial: {evidence['last_logged_episode']} episodes]"
         metrics = load_metrics(run_dir)
         key = "eval_greedy_return" if "eval_greedy_return" in metrics else "train_return"
         pairs = [(e, r) for e, r in zip(metrics["episodes"], metrics[key]) if r == r]
@@ -236,10 +246,24 @@ def results_table(data: dict) -> list[dict]:
             train_m, train_s = _mean_std(
                 [_tail_mean(r["train_curve"]) for r in runs if r["train_curve"]]
             )
+            finals_l = _finite(finals[label])
+            soft = "softmax (MAAC)" if "softmax (MAAC)" in by_label else None
+            welch_p = math.nan
+            if soft is not None and label != soft:
+                a, b = finals_l, _finite(finals[soft])
+                if len(a) > 1 and len(b) > 1:
+                    welch_p = welch_t_test(a, b)[1]
+            aucs = [area_under_curve(r["curve"]) for r in runs if len(r["curve"]) > 1]
             rows.append(
                 {
                     "env": env,
                     "normalizer": label,
+                    "final_returns": finals_l,
+                    "final_return_ci95": list(bootstrap_ci(finals_l)),
+                    "welch_p_vs_softmax": welch_p,
+                    "auc_mean": _mean_std(aucs)[0],
+                    "auc_std": _mean_std(aucs)[1],
+                    "episodes_to_80pct_ci95": list(bootstrap_ci(to80)),
                     "seeds": len(runs),
                     "episodes": runs[0]["episodes"],
                     "final_return_mean": m,
@@ -271,9 +295,10 @@ def write_table(rows: list[dict], out: str) -> str:
     lines = [
         f"| env | normalizer | seeds | episodes "
         f"| final greedy return (last {FINAL_EVALS} evaluations, mean ± std over seeds) "
-        f"| final training return (last {FINAL_EVALS} log rows) | episodes to 80% "
+        "| bootstrap 95% CI | Welch p vs softmax | area under the greedy curve "
+        f"| final training return (last {FINAL_EVALS} log rows) | episodes to 80% (95% CI) "
         "| exact-zero weights | attention on ground truth |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         reached = (
@@ -284,8 +309,13 @@ def write_table(rows: list[dict], out: str) -> str:
         lines.append(
             f"| {r['env']} | {r['normalizer']} | {r['seeds']} | {r['episodes']} "
             f"| {_fmt(r['final_return_mean'])} ± {_fmt(r['final_return_std'])} "
+            f"| [{_fmt(r['final_return_ci95'][0])}, {_fmt(r['final_return_ci95'][1])}] "
+            f"| {_fmt(r['welch_p_vs_softmax'], 3)} "
+            f"| {_fmt(r['auc_mean'])} ± {_fmt(r['auc_std'])} "
             f"| {_fmt(r['final_train_return_mean'])} ± {_fmt(r['final_train_return_std'])} "
-            f"| {_fmt(r['episodes_to_80pct'], 0)}{reached} | "
+            f"| {_fmt(r['episodes_to_80pct'], 0)}{reached} "
+            f"[{_fmt(r['episodes_to_80pct_ci95'][0], 0)}, "
+            f"{_fmt(r['episodes_to_80pct_ci95'][1], 0)}] | "
             f"{_fmt(100 * r['zero_fraction'], 1)}% | {_fmt(r['mass_on_ground_truth'], 3)} |"
         )
     text = "\n".join(lines) + "\n"
@@ -461,6 +491,51 @@ def make_figures(data: dict, out: str) -> list[str]:
     return written
 
 
+#: the original MAAC code's Rover-Tower training return on this project's machine kind: mean over
+#: agents of the logged episode reward, in 120-episode windows over the first 1,200 episodes
+ORIGINAL_MAAC_RT_WINDOWS = (-15.7, -7.6, -15.3, -10.0, -6.9, -7.6, -2.4, 2.5, -4.5, 6.9)
+FIDELITY_WINDOW = 120
+
+
+def fidelity(data: dict) -> tuple[list[dict], str]:
+    """Our softmax Rover-Tower training return per 120-episode window beside the original's.
+
+    A run's ``train_return`` logged at episode ``120 k`` is the mean over its last 120
+    episodes (``experiment.log_every_episodes=120``), i.e. window ``k``. Per window: our seeds'
+    values, their range, and whether the original's value lies inside it.
+    """
+    # partial runs count here: the windows are their first 1,200 episodes
+    by_label = data.get("rover_tower", {})
+    runs = [r for lab, rs in by_label.items() if lab.startswith("softmax") for r in rs]
+    rows = []
+    for k, original in enumerate(ORIGINAL_MAAC_RT_WINDOWS, start=1):
+        at = FIDELITY_WINDOW * k
+        ours = [v for r in runs for e, v in r["train_curve"] if e == at]
+        lo, hi = (min(ours), max(ours)) if ours else (math.nan, math.nan)
+        rows.append(
+            {
+                "window": k,
+                "episodes": f"{at - FIDELITY_WINDOW + 1}-{at}",
+                "original": original,
+                "ours": ours,
+                "ours_mean": _mean_std(ours)[0],
+                "inside": bool(ours) and lo <= original <= hi,
+            }
+        )
+    lines = [
+        "| window | episodes | original MAAC | ours (per seed) | ours mean | original inside our "
+        "seeds' range |",
+        "|---:|---|---:|---|---:|:---:|",
+    ]
+    for r in rows:
+        ours = ", ".join(f"{v:.1f}" for v in r["ours"]) or "n/a"
+        lines.append(
+            f"| {r['window']} | {r['episodes']} | {r['original']:.1f} | {ours} | "
+            f"{_fmt(r['ours_mean'], 1)} | {'yes' if r['inside'] else 'no'} |"
+        )
+    return rows, "\n".join(lines) + "\n"
+
+
 def analyse(roots: list[str], out: str) -> tuple[str, list[str]]:
     runs = [r for root in roots for r in find_runs(root)]
     if not runs:
@@ -470,6 +545,12 @@ def analyse(roots: list[str], out: str) -> tuple[str, list[str]]:
     os.makedirs(out, exist_ok=True)
     data = collect(runs)
     table = write_table(results_table(data), out)
+    if "rover_tower" in data:
+        rows, text = fidelity(data)
+        with open(os.path.join(out, "fidelity.md"), "w") as f:
+            f.write(text)
+        with open(os.path.join(out, "fidelity.json"), "w") as f:
+            json.dump(rows, f, indent=1)
     figures = make_figures(data, out)
     return table, figures
 
