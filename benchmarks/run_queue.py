@@ -85,6 +85,15 @@ ARMS = {
     "sparsemax-g1": ("attn=sparsemax", "attn.gamma=1"),
     "sparsemax-g0.1": ("attn=sparsemax", "attn.gamma=0.1"),
     "sparsemax-g0.01": ("attn=sparsemax", "attn.gamma=0.01"),
+    # γ learned per head from γ = 1 (issue #14)
+    "sparsemax-learned": ("attn=sparsemax", "attn.gamma=1", "attn.learn_gamma=true"),
+    # γ annealed exponentially from 1 to 0.01 (the episodes are the run's: see beyond_plan)
+    "sparsemax-annealed": (
+        "attn=sparsemax",
+        "attn.gamma=1",
+        "attn.gamma_schedule=exponential",
+        "attn.gamma_final=0.01",
+    ),
 }
 
 
@@ -149,7 +158,65 @@ def environments_plan() -> list[PlannedRun]:
     ]
 
 
-PLANS = {"reproduction": reproduction_plan, "environments": environments_plan}
+def beyond_plan() -> list[PlannedRun]:
+    """Issue #14's runs: Rover-Tower at 16 and 32 agents (shared parameters), and annealed and
+    learned γ at 8 agents with the reproduction's budget and seeds."""
+    shared = ("algo.share_critic_params=true", "algo.share_policy_params=true")
+    plan = []
+    for seed in (0, 1):
+        for arm in ("softmax", "sparsemax-g0.1", "sparsemax-learned"):
+            plan.append(
+                PlannedRun(
+                    "rover_tower_n_pairs8",
+                    arm,
+                    seed,
+                    3_000,
+                    300,
+                    overrides=shared,
+                    env_overrides=(
+                        "env=rover_tower",
+                        "env.backend=vectorized",
+                        "+env.options.n_pairs=8",
+                    ),
+                )
+            )
+    for seed in (0, 1):
+        for arm in ("softmax", "sparsemax-g0.1"):
+            plan.append(
+                PlannedRun(
+                    "rover_tower_n_pairs16",
+                    arm,
+                    seed,
+                    2_004,
+                    300,
+                    overrides=shared,
+                    env_overrides=(
+                        "env=rover_tower",
+                        "env.backend=vectorized",
+                        "+env.options.n_pairs=16",
+                    ),
+                )
+            )
+    for seed in (0, 1, 2):
+        plan.append(PlannedRun("rover_tower", "sparsemax-learned", seed, 10_008, 500))
+        plan.append(
+            PlannedRun(
+                "rover_tower",
+                "sparsemax-annealed",
+                seed,
+                10_008,
+                500,
+                overrides=("attn.gamma_anneal_episodes=5004",),  # the first half
+            )
+        )
+    return plan
+
+
+PLANS = {
+    "reproduction": reproduction_plan,
+    "environments": environments_plan,
+    "beyond": beyond_plan,
+}
 
 
 # --------------------------------------------------------------------------- state

@@ -56,9 +56,25 @@ def test_plans_are_well_formed(queue):
         assert len(names) == len(set(names)), f"{name}: a run is planned twice"
         for r in plan:
             assert r.arm in queue.ARMS and r.episodes > 0 and r.eval_every > 0
+    # every planned run's overrides compose and validate (one per distinct setting)
+    from hydra import compose, initialize_config_dir
+
+    from torchrl_sparse_attn.config import register_configs, validate_config
+
+    register_configs()
+    settings = {
+        tuple(a for a in r.train_args() if not a.startswith(("hydra.", "seed=")))
+        for make in queue.PLANS.values()
+        for r in make()
+    }
+    with initialize_config_dir(os.path.join(ROOT, "conf"), version_base="1.3"):
+        for args in sorted(settings):
+            validate_config(compose("config", overrides=list(args)))
     repro = queue.reproduction_plan()
     rt = [r for r in repro if r.env == "rover_tower"]
-    assert len(rt) == 12 and {r.arm for r in rt} == set(queue.ARMS)
+    assert len(rt) == 12 and {r.arm for r in rt} == {"softmax"} | {
+        f"sparsemax-g{g}" for g in ("1", "0.1", "0.01")
+    }
     assert all(r.episodes % 12 == 0 and r.episodes >= 10_000 for r in rt)
 
 
