@@ -68,6 +68,19 @@ def fit_exponent(points: list[tuple[float, float]]) -> float:
     return sum((x - mx) * (y - my) for x, y in zip(xs, ys)) / sum((x - mx) ** 2 for x in xs)
 
 
+def flop_ratio(n_agents: int, batch: int, base: int = 8) -> float:
+    """Matmul FLOPs of an update at ``n_agents`` over those at ``base`` (benchmarks/update.py's
+    count, without the agent-id columns shared parameters add): the ratio an implementation
+    at a constant fraction of the matmul rate would show."""
+    sys.path.insert(0, str(HERE))
+    from update import update_flops
+
+    return (
+        update_flops(groups_for(n_agents), batch)["update"]
+        / update_flops(groups_for(base), batch)["update"]
+    )
+
+
 def markdown(result: dict) -> str:
     lines = [
         "# Critic and update cost vs the number of agents",
@@ -77,14 +90,15 @@ def markdown(result: dict) -> str:
         f"- Load average before / after: {result['load_before']} / {result['load_after']}.",
         "",
         "| agents | params | normalizer | update ms | critic step ms | policy step ms "
-        "| peak RSS MiB | update / 8-agent |",
-        "|---:|---|---|---:|---:|---:|---:|---:|",
+        "| peak RSS MiB | update / 8-agent | matmul FLOPs / 8-agent |",
+        "|---:|---|---|---:|---:|---:|---:|---:|---:|",
     ]
     for r in result["rows"]:
         lines.append(
             f"| {r['agents']} | {'shared' if r['shared'] else 'unshared'} | {r['normalizer']} "
             f"| {r['update_ms']:,.1f} | {r['critic_step_ms']:,.1f} | {r['policy_step_ms']:,.1f} "
-            f"| {r['peak_rss_mib']:,.0f} | {r['ratio_to_8']:.2f}x |"
+            f"| {r['peak_rss_mib']:,.0f} | {r['ratio_to_8']:.2f}x "
+            f"| {flop_ratio(r['agents'], r['batch']):.2f}x |"
         )
     lines += ["", "| setting | exponent k (update ms ∝ N^k) | critic step k |", "|---|---:|---:|"]
     for name, f in result["fits"].items():
@@ -105,7 +119,14 @@ def main(argv=None) -> None:
     parser.add_argument("--out", default=str(HERE / "results" / "scaling"))
     parser.add_argument("--note", default="")
     parser.add_argument("--one", nargs=3, metavar=("AGENTS", "SHARED", "NORMALIZER"))
+    parser.add_argument(
+        "--render", action="store_true", help="rewrite the .md from the saved .json, no timing"
+    )
     args = parser.parse_args(argv)
+    if args.render:
+        result = json.loads(Path(args.out + ".json").read_text())
+        Path(args.out + ".md").write_text(markdown(result))
+        return
     if args.one:
         n, shared, norm = int(args.one[0]), args.one[1] == "shared", args.one[2]
         print(json.dumps(measure_one(n, shared, norm, args.batch, args.repeats)))
@@ -158,7 +179,9 @@ def main(argv=None) -> None:
                 goals.append(
                     f"{norm}: a shared-parameter update at 64 agents ≤ 8× the 8-agent one: "
                     f"{top['ratio_to_8']:.2f}× ({top['update_ms']:,.0f} vs "
-                    f"{base['update_ms']:,.0f} ms): {'met' if met else 'missed'}"
+                    f"{base['update_ms']:,.0f} ms): {'met' if met else 'missed'}; the matmul "
+                    f"FLOPs alone grow {flop_ratio(64, args.batch):.2f}× (attention's q·k and "
+                    "weights·values are N² per sample)"
                 )
     result = {
         "machine": machine_line(int(os.environ.get("OMP_NUM_THREADS", "1"))),
