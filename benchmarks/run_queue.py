@@ -262,6 +262,29 @@ def _restart_fresh(run: PlannedRun) -> None:
 
 
 # --------------------------------------------------------------------------- running
+LOCK = "queue.lock"
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def running_elsewhere(run: PlannedRun) -> bool:
+    """Another queue's training process is alive on this run (its ``queue.lock``)."""
+    path = os.path.join(run.run_dir, LOCK)
+    try:
+        pid = int(open(path).read().strip())
+    except (OSError, ValueError):
+        return False
+    return pid != os.getpid() and _pid_alive(pid)
+
+
 def run_queue(runs: list[PlannedRun], workers: int, export_each: bool = True) -> int:
     """Run ``runs`` ``workers`` at a time (one torch thread each), unfinished ones first.
 
@@ -277,6 +300,9 @@ def run_queue(runs: list[PlannedRun], workers: int, export_each: bool = True) ->
     while order or running:
         while order and len(running) < workers:
             run = order.pop(0)
+            if running_elsewhere(run) or run_state(run) == "finished":
+                print(f"{run.name}: running in another queue or finished, skipped", flush=True)
+                continue
             _restart_fresh(run)
             os.makedirs(run.run_dir, exist_ok=True)
             cmd = command(run)
@@ -285,6 +311,8 @@ def run_queue(runs: list[PlannedRun], workers: int, export_each: bool = True) ->
             log.flush()
             print(f"{time.strftime('%H:%M:%S')} start {run.name}: {' '.join(cmd[2:])}", flush=True)
             proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
+            with open(os.path.join(run.run_dir, LOCK), "w") as f:
+                f.write(str(proc.pid))
             running.append((run, proc))
         for item in list(running):
             run, proc = item

@@ -14,6 +14,7 @@ import sys
 import numpy as np
 import pytest
 import torch
+from train_cli import run_train
 
 from envs.ground_truth import attention_ground_truth
 from torchrl_sparse_attn.analysis import (
@@ -182,20 +183,8 @@ def test_analyse_refuses_an_empty_directory(tmp_path):
 def test_analysis_of_a_foreign_env_run_says_n_a_for_the_ground_truth(tmp_path):
     # an MPE2 preset (a PettingZoo factory): no ground truth, labelled by its factory module
     run = tmp_path / "runs" / "spread"
-    proc = subprocess.run(
-        [
-            sys.executable,
-            os.path.join(ROOT, "train.py"),
-            "env=simple_spread",
-            "experiment=smoke",
-            "progress=false",
-            f"hydra.run.dir={run}",
-        ],
-        cwd=ROOT,
-        env={**os.environ, "OMP_NUM_THREADS": "1"},
-        capture_output=True,
-        text=True,
-        timeout=300,
+    proc = run_train(
+        ["env=simple_spread", "experiment=smoke", "progress=false", f"hydra.run.dir={run}"]
     )
     assert proc.returncode == 0, proc.stderr[-2000:]
     table, figures = _reproduce().analyse([str(tmp_path / "runs")], str(tmp_path / "out"))

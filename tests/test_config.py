@@ -60,7 +60,8 @@ def test_library_defaults_equal_the_schema_defaults():
     algo, attn, exp = AlgoConfig(), AttentionConfig(), ExperimentConfig()
     optim = MAACOptimConfig()
     for f in dataclasses.fields(MAACOptimConfig):
-        assert getattr(optim, f.name) == getattr(algo, f.name), f.name
+        owner = attn if f.name == "gamma_lr" else algo  # a learned γ's rate lives with attn
+        assert getattr(optim, f.name) == getattr(owner, f.name), f.name
     sched = _defaults(MAACSchedule)
     for key in ("steps_per_update", "num_updates", "batch_size"):
         assert sched[key] == getattr(algo, key), key
@@ -70,6 +71,8 @@ def test_library_defaults_equal_the_schema_defaults():
     assert critic["input_norm"] == algo.input_norm
     assert critic["share_params"] == algo.share_critic_params
     assert critic["normalizer"] == attn.normalizer and critic["gamma"] == attn.gamma
+    for key in ("learn_gamma", "gamma_min", "gamma_max"):
+        assert critic[key] == getattr(attn, key), key
     actor = _defaults(MAACActor.__init__)
     assert actor["hidden_dim"] == algo.policy_hidden_dim
     assert actor["input_norm"] == algo.input_norm

@@ -3,28 +3,15 @@
 from __future__ import annotations
 
 import csv
-import os
-import subprocess
-import sys
 
 import pytest
+from train_cli import run_train
 
 pytest.importorskip("vmas", reason="VMAS is not installed (the `vmas` extra)")
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-TRAIN = os.path.join(ROOT, "train.py")
-ENV = {**os.environ, "OMP_NUM_THREADS": "1", "HYDRA_FULL_ERROR": "0"}
-
 
 def _run_cli(args, cwd):
-    return subprocess.run(
-        [sys.executable, TRAIN, *args],
-        cwd=cwd,
-        env=ENV,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+    return run_train(args, cwd=cwd)
 
 
 def test_make_vmas_env_has_discrete_actions_and_synchronous_rounds():

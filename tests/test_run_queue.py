@@ -6,11 +6,11 @@ from __future__ import annotations
 import importlib.util
 import json
 import os
-import subprocess
 import sys
 
 import pytest
 import torch
+from train_cli import run_train
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -31,20 +31,8 @@ def queue(tmp_path, monkeypatch):
 def _smoke_run(queue, run):
     """``run`` trained with experiment=smoke sizes, by the queue's own command."""
     args = [a for a in queue.command(run)[2:] if not a.startswith("experiment.")]
-    proc = subprocess.run(
-        [
-            sys.executable,
-            os.path.join(ROOT, "train.py"),
-            *args,
-            "experiment=smoke",
-            "experiment.attention_every_episodes=4",
-            "progress=false",
-        ],
-        cwd=ROOT,
-        env={**os.environ, "OMP_NUM_THREADS": "1"},
-        capture_output=True,
-        text=True,
-        timeout=300,
+    proc = run_train(
+        [*args, "experiment=smoke", "experiment.attention_every_episodes=4", "progress=false"]
     )
     assert proc.returncode == 0, proc.stderr[-2000:]
 
