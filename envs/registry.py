@@ -132,7 +132,7 @@ def scenario_defaults(name: str) -> dict[str, Any]:
     Example:
         >>> d = scenario_defaults("rover_tower")
         >>> d["episode_length"], d["report_group"], d["options"]
-        (25, 'rover', {})
+        (25, 'rover', {'n_pairs': 4, 'n_landmarks': None})
     """
     cls = scenario_class(name)
     return {
