@@ -416,7 +416,7 @@ def make_figures(data: dict, out: str) -> list[str]:
             ax.set_ylim(-0.02, 1.08)
         axes[0][0].set_ylabel("agent 0's non-zero attention weights")
         fig.suptitle(
-            f"{env}: distribution of agent 0's attention weights over training "
+            f"{env}: distribution of agent 0's attention weights over training\n"
             "(width: share of the non-zero weights per bin; label: share of exact zeros)",
             fontsize=9,
         )
@@ -427,7 +427,8 @@ def make_figures(data: dict, out: str) -> list[str]:
         # attention on ground truth vs training
         if any(
             "mass_on_relevant" in st
-            for r in by_label[labels[0]]
+            for lab in labels
+            for r in by_label[lab]
             for s in r["stats"]
             for st in s["stats"].values()
         ):
