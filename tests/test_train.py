@@ -13,6 +13,7 @@ import time
 import pytest
 import torch
 from hydra import compose, initialize_config_dir
+from train_cli import ENV, TRAIN, run_train
 
 from torchrl_sparse_attn.checkpoint import CheckpointError, load_checkpoint
 from torchrl_sparse_attn.config import register_configs
@@ -21,8 +22,6 @@ from torchrl_sparse_attn.trainer import MAACSchedule
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CONF = os.path.join(ROOT, "conf")
-TRAIN = os.path.join(ROOT, "train.py")
-ENV = {**os.environ, "OMP_NUM_THREADS": "1", "HYDRA_FULL_ERROR": "0"}
 
 
 def _load_train_module():
@@ -44,14 +43,7 @@ def _rows(path):
 
 
 def _run_cli(args, timeout=300, cwd=None):
-    return subprocess.run(
-        [sys.executable, TRAIN, *args],
-        cwd=cwd or ROOT,
-        env=ENV,
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-    )
+    return run_train(args, cwd=cwd, timeout=timeout)
 
 
 def maac_reference_counts(
