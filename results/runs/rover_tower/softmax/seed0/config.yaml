@@ -8,10 +8,19 @@ env:
   factory: null
   kwargs: {}
   group_map: {}
+  scenario: null
+  device: cpu
 attn:
   normalizer: softmax
   gamma: 1.0
   options: {}
+  gamma_schedule: constant
+  gamma_final: null
+  gamma_anneal_episodes: 0
+  learn_gamma: false
+  gamma_lr: 0.001
+  gamma_min: 0.001
+  gamma_max: 10.0
 algo:
   buffer_size: 1000000
   batch_size: 1024
@@ -40,7 +49,7 @@ experiment:
   eval_every_episodes: 500
   eval_episodes: 48
   log_every_episodes: 120
-  checkpoint_every_updates: 2000
+  checkpoint_every_updates: 1000
   attention_every_episodes: 500
   attention_samples: 256
   checkpoint_buffer: true
