@@ -116,9 +116,21 @@ def find_runs(root: str) -> list[str]:
 
 
 def run_label(cfg: dict) -> str:
-    normalizer = cfg["attn"]["normalizer"]
+    """The arm of a run: its normalizer, and γ fixed, scheduled or learned.
+
+    ``softmax (MAAC)``, ``γ-sparsemax γ=0.1``, ``γ-sparsemax γ 1→0.01 (exponential)``,
+    ``γ-sparsemax γ learned (from 1)``: a scheduled or learned γ never shares a label (and so a
+    row of the table) with the fixed γ it starts from.
+    """
+    attn = cfg["attn"]
+    normalizer = attn["normalizer"]
+    if attn.get("learn_gamma"):
+        return f"γ-{normalizer} γ learned (from {attn['gamma']:g})"
+    schedule = attn.get("gamma_schedule", "constant")
+    if schedule != "constant":
+        return f"γ-{normalizer} γ {attn['gamma']:g}→{attn['gamma_final']:g} ({schedule})"
     if normalizer == "sparsemax":
-        return f"γ-sparsemax γ={cfg['attn']['gamma']:g}"
+        return f"γ-sparsemax γ={attn['gamma']:g}"
     return {"softmax": "softmax (MAAC)", "entmax15": "1.5-entmax"}.get(normalizer, normalizer)
 
 
@@ -146,12 +158,23 @@ def _read_config(run_dir: str) -> dict:
 
 
 def _label_order(label: str) -> tuple:
+    """softmax, fixed γ from the largest, scheduled γ, learned γ, the rest; partial runs last."""
     partial = "[partial" in label
-    if label.startswith("softmax"):
-        return (0, 0.0, partial)
-    if label.startswith("γ"):
-        return (1, -float(label.split("=")[1].split()[0]), partial)
-    return (2, 0.0, partial)
+    base = base_label(label)
+    if base.startswith("softmax"):
+        return (0, 0.0, base, partial)
+    if base.startswith("γ-sparsemax γ="):
+        return (1, -float(base.split("=")[1]), base, partial)
+    if "→" in base:
+        return (2, 0.0, base, partial)
+    if "learned" in base:
+        return (3, 0.0, base, partial)
+    return (4, 0.0, base, partial)
+
+
+def base_label(label: str) -> str:
+    """The arm of a table label, without its ``[partial: ...]`` note."""
+    return label.split(" [partial")[0]
 
 
 def _finite(xs):
@@ -199,12 +222,21 @@ def collect(runs: list[str]) -> dict:
             lambda snap, cfg=cfg: run_ground_truth(cfg["env"], snap["observation"], snap["groups"]),
         )
         snaps = load_attention_snapshots(run_dir)[-1:]
+        # γ per head over training, logged when it is scheduled or learned
+        heads = sorted(
+            (int(k.rsplit("head", 1)[1]), k) for k in metrics if k.startswith("attn_gamma/head")
+        )
+        gamma_curves = [
+            [(e, v) for e, v in zip(metrics["episodes"], metrics[k]) if v == v] for _, k in heads
+        ]
         data[env][label].append(
             {
                 "run_dir": run_dir,
                 "seed": cfg["seed"],
                 "curve": pairs,
                 "train_curve": train,
+                "gamma_curves": gamma_curves,
+                "n_agents": sum(snaps[0]["n_agents"].values()) if snaps else None,
                 "snapshots": snaps,
                 "records": records,
                 "stats": [{"episodes": r["episodes"], "stats": r["groups"]} for r in records],
@@ -453,6 +485,51 @@ def make_figures(data: dict, out: str) -> list[str]:
                 )
             )
 
+        # exact-zero share of the attention weights over training
+        fig, ax = plt.subplots(figsize=(7, 4.5))
+        for lab in labels:
+            series = [
+                [(s["episodes"], _group_mean(s["stats"], "zero_fraction")) for s in r["stats"]]
+                for r in by_label[lab]
+            ]
+            _plot_band(ax, [s for s in series if s], lab, colors[lab])
+        ax.set_xlabel("training episodes")
+        ax.set_ylabel("share of exact-zero attention weights")
+        ax.set_title(f"{env}: exact zeros in the attention over training")
+        ax.legend(fontsize=8)
+        ax.grid(alpha=0.3)
+        written.append(
+            _save_figure(fig, os.path.join(out, f"zero_share_over_training_{env}.png"), dpi=120)
+        )
+
+        # γ per head over training, where it is scheduled or learned (one line per seed and head)
+        varying = [lab for lab in labels if any(r["gamma_curves"] for r in by_label[lab])]
+        if varying:
+            fig, axes = plt.subplots(
+                1, len(varying), figsize=(6 * len(varying), 4.2), squeeze=False
+            )
+            for ax, lab in zip(axes[0], varying):
+                for r in by_label[lab]:
+                    for h, curve in enumerate(r["gamma_curves"]):
+                        if curve:
+                            ax.plot(
+                                *zip(*curve),
+                                color=plt.cm.tab10(h),
+                                alpha=0.8,
+                                linestyle=("-", "--", ":", "-.")[r["seed"] % 4],
+                                label=f"head {h}, seed {r['seed']}",
+                            )
+                ax.set_yscale("log")
+                ax.set_xlabel("training episodes")
+                ax.set_ylabel("γ")
+                ax.set_title(lab, fontsize=9)
+                ax.grid(alpha=0.3, which="both")
+                ax.legend(fontsize=6, ncol=2)
+            fig.suptitle(f"{env}: γ per attention head over training", fontsize=9)
+            written.append(
+                _save_figure(fig, os.path.join(out, f"gamma_over_training_{env}.png"), dpi=120)
+            )
+
         # Fig. 4: per-head heatmaps at the end of training (first seed), next to ground truth
         last = {
             lab: by_label[lab][0]["snapshots"][-1]
@@ -489,6 +566,220 @@ def make_figures(data: dict, out: str) -> list[str]:
             written.append(
                 _save_figure(fig, os.path.join(out, f"fig4_heatmaps_{env}.png"), dpi=110)
             )
+    return written
+
+
+def learned_gamma_table(data: dict) -> tuple[list[dict], str]:
+    """The γ of every head at the end of each run whose γ is learned or scheduled.
+
+    Heads are exchangeable (each run orders its own), so the table lists every run's heads as
+    they are and summarises them by their geometric mean and range; a row per run, then a
+    row per arm over its seeds' heads.
+    """
+    rows = []
+    for env, by_label in sorted(data.items()):
+        for label in sorted(by_label, key=_label_order):
+            for r in sorted(by_label[label], key=lambda r: r["seed"]):
+                finals = [c[-1][1] for c in r["gamma_curves"] if c]
+                if not finals:
+                    continue
+                halfway = [_value_at(c, c[-1][0] / 2) for c in r["gamma_curves"] if c]
+                rows.append(
+                    {
+                        "env": env,
+                        "normalizer": label,
+                        "seed": r["seed"],
+                        "episodes": r["gamma_curves"][0][-1][0],
+                        "gamma_per_head": finals,
+                        "gamma_per_head_halfway": halfway,
+                        "geometric_mean": _geometric_mean(finals),
+                        "min": min(finals),
+                        "max": max(finals),
+                    }
+                )
+    lines = [
+        "| env | arm | seed | at episode | γ per head at the end | geometric mean | range "
+        "| γ per head halfway |",
+        "|---|---|---:|---:|---|---:|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['env']} | {r['normalizer']} | {r['seed']} | {r['episodes']:.0f} "
+            f"| {', '.join(f'{g:.3g}' for g in r['gamma_per_head'])} "
+            f"| {r['geometric_mean']:.3g} | [{r['min']:.3g}, {r['max']:.3g}] "
+            f"| {', '.join(f'{g:.3g}' for g in r['gamma_per_head_halfway'])} |"
+        )
+    return rows, "\n".join(lines) + "\n"
+
+
+def _value_at(curve, episodes: float) -> float:
+    """The last value of ``[(episodes, value), ...]`` logged at or before ``episodes``."""
+    before = [v for e, v in curve if e <= episodes]
+    return before[-1] if before else math.nan
+
+
+def _geometric_mean(xs) -> float:
+    return math.exp(sum(math.log(x) for x in xs) / len(xs))
+
+
+def _mean_before(curve, budget: float, n: int = FINAL_EVALS) -> float:
+    """Mean of the last ``n`` values logged at or before ``budget`` episodes (NaN if the curve
+    does not reach within one evaluation interval of it)."""
+    before = [(e, v) for e, v in curve if e <= budget]
+    if not before or not curve or curve[-1][0] < budget - _interval(curve):
+        return math.nan
+    return _tail_mean(before, n)
+
+
+def _interval(curve) -> float:
+    return curve[-1][0] - curve[-2][0] if len(curve) > 1 else 0.0
+
+
+def gap_vs_agents(data: dict) -> tuple[list[dict], str]:
+    """Whether the gap between sparse and softmax attention grows with the number of agents.
+
+    Runs of one environment (``config.env.name``) at several team sizes (agents counted from
+    the attention snapshots) are compared at the budget they all have, the smallest planned
+    episodes among the sizes: per size and arm, the greedy return (mean of the last
+    evaluations at or before that budget, over the seeds that reach it; partial runs count),
+    its gap to softmax with the Welch p-value, and the last snapshot's exact-zero share and
+    attention mass on the ground truth (with what a uniform weight over the others would put
+    there: the relevant agents' count over the N - 1 others).
+    """
+    by_env: dict = defaultdict(lambda: defaultdict(lambda: defaultdict(list)))
+    for by_label in data.values():
+        for label, runs in by_label.items():
+            for r in runs:
+                if r["n_agents"] is not None:
+                    name = r["config"]["env"]["name"]
+                    by_env[name][r["n_agents"]][base_label(label)].append(r)
+    rows = []
+    for name, by_n in sorted(by_env.items()):
+        if len(by_n) < 2:
+            continue
+        budget = min(r["episodes"] for arms in by_n.values() for rs in arms.values() for r in rs)
+        for n, arms in sorted(by_n.items()):
+            soft = next((lab for lab in arms if lab.startswith("softmax")), None)
+            returns = {
+                lab: _finite([_mean_before(r["curve"], budget) for r in rs])
+                for lab, rs in arms.items()
+            }
+            for lab in sorted(arms, key=_label_order):
+                rs = arms[lab]
+                m, sd = _mean_std(returns[lab])
+                gap, p = math.nan, math.nan
+                if soft is not None and lab != soft and returns[soft] and returns[lab]:
+                    gap = m - _mean_std(returns[soft])[0]
+                    if len(returns[lab]) > 1 and len(returns[soft]) > 1:
+                        p = welch_t_test(returns[lab], returns[soft])[1]
+                last = [r["stats"][-1]["stats"] for r in rs if r["stats"]]
+                rows.append(
+                    {
+                        "env": name,
+                        "n_agents": n,
+                        "normalizer": lab,
+                        "budget": budget,
+                        "seeds": len(returns[lab]),
+                        "return_mean": m,
+                        "return_std": sd,
+                        "gap_vs_softmax": gap,
+                        "welch_p_vs_softmax": p,
+                        "zero_fraction": _mean_std(
+                            [_group_mean(st, "zero_fraction") for st in last]
+                        )[0],
+                        "mass_on_ground_truth": _mean_std(
+                            [_group_mean(st, "mass_on_relevant") for st in last]
+                        )[0],
+                        "uniform_mass": _mean_std([_uniform_mass(r, n) for r in rs])[0],
+                    }
+                )
+    lines = [
+        "| env | agents | arm | seeds | greedy return at the common budget (mean ± std) "
+        "| gap vs softmax | Welch p | exact-zero weights (end) | attention on ground truth (end) "
+        "| uniform would put |",
+        "|---|---:|---|---:|---|---:|---:|---:|---:|---:|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['env']} | {r['n_agents']} | {r['normalizer']} | {r['seeds']} "
+            f"| {_fmt(r['return_mean'])} ± {_fmt(r['return_std'])} (≤ {r['budget']} episodes) "
+            f"| {_fmt(r['gap_vs_softmax'])} | {_fmt(r['welch_p_vs_softmax'], 3)} "
+            f"| {_fmt(100 * r['zero_fraction'], 1)}% | {_fmt(r['mass_on_ground_truth'], 3)} "
+            f"| {_fmt(r['uniform_mass'], 3)} |"
+        )
+    return rows, "\n".join(lines) + "\n"
+
+
+def _uniform_mass(run: dict, n_agents: int) -> float:
+    """The mass a uniform weight over the other agents puts on the ground truth (last snapshot)."""
+    from envs.ground_truth import run_ground_truth
+
+    if not run["snapshots"]:
+        return math.nan
+    snap = run["snapshots"][-1]
+    gt = run_ground_truth(run["config"]["env"], snap["observation"], snap["groups"])
+    if gt is None:
+        return math.nan
+    return float(gt.sum(-1).double().mean()) / (n_agents - 1)
+
+
+def gap_figures(rows: list[dict], out: str) -> list[str]:
+    """Return, exact zeros and mass on the ground truth vs the number of agents, per arm."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    written = []
+    for name in sorted({r["env"] for r in rows}):
+        mine = [r for r in rows if r["env"] == name]
+        labels = sorted({r["normalizer"] for r in mine}, key=_label_order)
+        fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
+        for i, lab in enumerate(labels):
+            pts = sorted((r["n_agents"], r) for r in mine if r["normalizer"] == lab)
+            ns = [n for n, _ in pts]
+            axes[0].errorbar(
+                ns,
+                [r["return_mean"] for _, r in pts],
+                yerr=[r["return_std"] for _, r in pts],
+                label=lab,
+                color=plt.cm.tab10(i),
+                marker="o",
+                capsize=3,
+            )
+            axes[1].plot(ns, [r["zero_fraction"] for _, r in pts], "o-", color=plt.cm.tab10(i))
+            axes[2].plot(
+                ns, [r["mass_on_ground_truth"] for _, r in pts], "o-", color=plt.cm.tab10(i)
+            )
+        ns = sorted({r["n_agents"] for r in mine})
+        # one value per team size (the arms' last snapshots agree up to sampling)
+        uniform = sorted(
+            {
+                r["n_agents"]: r["uniform_mass"]
+                for r in mine
+                if r["uniform_mass"] == r["uniform_mass"]
+            }.items()
+        )
+        if uniform:
+            axes[2].plot(*zip(*uniform), "k:", label="uniform over the others")
+        budget = mine[0]["budget"]
+        for ax, title in zip(
+            axes,
+            (
+                f"greedy return (last evaluations ≤ {budget} episodes)",
+                "exact-zero attention weights (end)",
+                "attention mass on the ground truth (end)",
+            ),
+        ):
+            ax.set_xscale("log", base=2)
+            ax.set_xticks(ns, [str(n) for n in ns])
+            ax.set_xlabel("agents")
+            ax.set_title(title, fontsize=9)
+            ax.grid(alpha=0.3)
+        axes[0].legend(fontsize=8)
+        axes[2].legend(fontsize=8)
+        fig.suptitle(f"{name}: sparse vs softmax attention as the team grows", fontsize=10)
+        written.append(_save_figure(fig, os.path.join(out, f"gap_vs_agents_{name}.png"), dpi=120))
     return written
 
 
@@ -553,6 +844,19 @@ def analyse(roots: list[str], out: str) -> tuple[str, list[str]]:
         with open(os.path.join(out, "fidelity.json"), "w") as f:
             json.dump(rows, f, indent=1)
     figures = make_figures(data, out)
+    gamma_rows, gamma_text = learned_gamma_table(data)
+    if gamma_rows:
+        with open(os.path.join(out, "learned_gamma.md"), "w") as f:
+            f.write(gamma_text)
+        with open(os.path.join(out, "learned_gamma.json"), "w") as f:
+            json.dump(gamma_rows, f, indent=1)
+    gap_rows, gap_text = gap_vs_agents(data)
+    if gap_rows:
+        with open(os.path.join(out, "gap_vs_agents.md"), "w") as f:
+            f.write(gap_text)
+        with open(os.path.join(out, "gap_vs_agents.json"), "w") as f:
+            json.dump(gap_rows, f, indent=1)
+        figures += gap_figures(gap_rows, out)
     return table, figures
 
 

@@ -133,6 +133,7 @@ def test_reproduce_analysis_writes_every_figure_and_the_table(smoke_runs, tmp_pa
             "fig3_return_rover_tower.png",
             "fig4_heatmaps_rover_tower.png",
             "attention_on_ground_truth_rover_tower.png",
+            "zero_share_over_training_rover_tower.png",
         ]
     )
     for f in figures:
@@ -202,15 +203,22 @@ def test_analysis_rebuilds_from_committed_evidence_alone(tmp_path):
     # tests/data/evidence is what benchmarks/run_queue.py export commits of a run (the last
     # attention snapshot only, every snapshot's statistics in attention_stats.json)
     table, figures = _reproduce().analyse([EVIDENCE], str(tmp_path))
+    per_env = [
+        "fig2_attention_distribution",
+        "fig3_return",
+        "fig4_heatmaps",
+        "attention_on_ground_truth",
+        "zero_share_over_training",
+    ]
     assert sorted(os.path.basename(f) for f in figures) == sorted(
-        [
-            "fig2_attention_distribution_rover_tower.png",
-            "fig3_return_rover_tower.png",
-            "fig4_heatmaps_rover_tower.png",
-            "attention_on_ground_truth_rover_tower.png",
-        ]
+        [f"{name}_{env}.png" for name in per_env for env in ("rover_tower", "rover_tower_n_pairs2")]
+        + ["gamma_over_training_rover_tower_n_pairs2.png", "gap_vs_agents_rover_tower.png"]
     )
-    rows = {r["normalizer"]: r for r in json.load(open(tmp_path / "results.json"))}
+    rows = {
+        r["normalizer"]: r
+        for r in json.load(open(tmp_path / "results.json"))
+        if r["env"] == "rover_tower"
+    }
     assert set(rows) == {"softmax (MAAC)", "γ-sparsemax γ=0.1"}
     # the table's attention columns are the last snapshots' statistics, recomputed here from
     # the committed snapshot files by hand
@@ -235,3 +243,95 @@ def test_analysis_rebuilds_from_committed_evidence_alone(tmp_path):
         assert rows[label]["zero_fraction"] == pytest.approx(sum(zeros) / 2, abs=1e-6)
         assert rows[label]["mass_on_ground_truth"] == pytest.approx(sum(masses) / 2, abs=1e-5)
     assert rows["softmax (MAAC)"]["zero_fraction"] == 0.0
+
+
+def _csv_columns(path):
+    import csv
+
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def test_learned_gamma_table_and_gap_vs_agents_from_committed_evidence(tmp_path):
+    # the fixture's rover_tower_n_pairs2 runs (4 agents: softmax and γ learned per head) beside
+    # the 8-agent ones; every number recomputed here from the committed metrics.csv files
+    reproduce = _reproduce()
+    reproduce.analyse([EVIDENCE], str(tmp_path))
+    (learned,) = json.load(open(tmp_path / "learned_gamma.json"))
+    log = _csv_columns(
+        os.path.join(EVIDENCE, "rover_tower_n_pairs2", "sparsemax-learned", "seed0", "metrics.csv")
+    )
+    final = [float(log[-1][f"attn_gamma/head{h}"]) for h in range(4)]
+    assert learned["normalizer"] == "γ-sparsemax γ learned (from 1)"
+    assert learned["gamma_per_head"] == pytest.approx(final)
+    assert learned["geometric_mean"] == pytest.approx(math.prod(final) ** 0.25)
+    assert len(set(final)) == 4  # the heads learned apart from their common start, γ = 1
+    halfway = [r for r in log if float(r["episodes"]) <= float(log[-1]["episodes"]) / 2][-1]
+    assert learned["gamma_per_head_halfway"] == pytest.approx(
+        [float(halfway[f"attn_gamma/head{h}"]) for h in range(4)]
+    )
+
+    gap = json.load(open(tmp_path / "gap_vs_agents.json"))
+    assert [(r["n_agents"], r["normalizer"]) for r in gap] == [
+        (4, "softmax (MAAC)"),
+        (4, "γ-sparsemax γ learned (from 1)"),
+        (8, "softmax (MAAC)"),
+        (8, "γ-sparsemax γ=0.1"),
+    ]
+    budget = 16  # every fixture run's planned episodes
+
+    def greedy(env, arm, seed):
+        rows = _csv_columns(os.path.join(EVIDENCE, env, arm, f"seed{seed}", "metrics.csv"))
+        vals = [
+            float(r["eval_greedy_return"])
+            for r in rows
+            if r["eval_greedy_return"] and float(r["episodes"]) <= budget
+        ]
+        return sum(vals[-3:]) / len(vals[-3:])
+
+    soft4 = greedy("rover_tower_n_pairs2", "softmax", 0)
+    learned4 = greedy("rover_tower_n_pairs2", "sparsemax-learned", 0)
+    soft8 = [greedy("rover_tower", "softmax", s) for s in (0, 1)]
+    sparse8 = [greedy("rover_tower", "sparsemax-g0.1", s) for s in (0, 1)]
+    assert gap[0]["return_mean"] == pytest.approx(soft4)
+    assert gap[1]["gap_vs_softmax"] == pytest.approx(learned4 - soft4)
+    assert math.isnan(gap[1]["welch_p_vs_softmax"])  # one seed each: no test
+    assert gap[3]["gap_vs_softmax"] == pytest.approx(sum(sparse8) / 2 - sum(soft8) / 2)
+    assert 0.0 < gap[3]["welch_p_vs_softmax"] <= 1.0
+    # one partner per agent among the N - 1 others
+    assert [r["uniform_mass"] for r in gap] == pytest.approx([1 / 3, 1 / 3, 1 / 7, 1 / 7])
+    assert (tmp_path / "gap_vs_agents.md").read_text().count("\n") == 2 + len(gap)
+
+
+def test_arm_labels_keep_scheduled_and_learned_gamma_apart():
+    reproduce = _reproduce()
+
+    def cfg(**attn):
+        base = {"normalizer": "sparsemax", "gamma": 1.0, "gamma_schedule": "constant"}
+        return {"attn": {**base, **attn}}
+
+    labels = [
+        reproduce.run_label(cfg(learn_gamma=True)),
+        reproduce.run_label(cfg(gamma_schedule="exponential", gamma_final=0.01)),
+        reproduce.run_label(cfg(gamma=0.1)),
+        reproduce.run_label({"attn": {"normalizer": "softmax", "gamma": 1.0}}),
+        reproduce.run_label(cfg()),
+    ]
+    assert labels == [
+        "γ-sparsemax γ learned (from 1)",
+        "γ-sparsemax γ 1→0.01 (exponential)",
+        "γ-sparsemax γ=0.1",
+        "softmax (MAAC)",
+        "γ-sparsemax γ=1",
+    ]
+    ordered = sorted(
+        labels + ["γ-sparsemax γ=1 [partial: 12 episodes]"], key=reproduce._label_order
+    )
+    assert ordered == [
+        "softmax (MAAC)",
+        "γ-sparsemax γ=1",
+        "γ-sparsemax γ=1 [partial: 12 episodes]",
+        "γ-sparsemax γ=0.1",
+        "γ-sparsemax γ 1→0.01 (exponential)",
+        "γ-sparsemax γ learned (from 1)",
+    ]
