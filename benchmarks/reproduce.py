@@ -18,6 +18,13 @@ normalizer, γ) and writes the figures (PNG) and the results table (Markdown + J
 * ``fig4_heatmaps_<env>.png``: per-head attention of every agent at the end of training next to
   the ground truth (Fig. 4, Rover-Tower and Grouped CTC);
 * ``attention_on_ground_truth_<env>.png``: attention mass on the relevant agents vs episodes;
+* ``zero_share_over_training_<env>.png``: share of exact-zero attention weights vs episodes;
+* ``gamma_over_training_<env>.png``: γ per head vs episodes, where it is scheduled or learned;
+* ``learned_gamma.md`` / ``.json``: every such run's γ per head at the end and halfway;
+* ``gap_vs_agents.md`` / ``.json`` and ``gap_vs_agents_<env>.png``: where one environment ran
+  at several team sizes (e.g. Rover-Tower's ``n_pairs``), each arm's greedy return at the
+  budget all sizes share, its gap to softmax (Welch p), exact zeros and mass on the ground
+  truth against the number of agents;
 * ``results.md`` / ``results.json``: final return (mean ± std over seeds), episodes to reach 80%
   of the best final return, fraction of exact-zero weights, attention mass on ground truth.
 """

@@ -9,6 +9,7 @@ import signal
 import subprocess
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import pytest
 import torch
@@ -345,28 +346,30 @@ FOREIGN_ENV = [
 def test_kill_and_resume_is_exact(tmp_path, precision, env_args):
     args = [*RESUME_ARGS, *env_args, f"precision={precision}"]
     full = tmp_path / "full"
-    proc = _run_cli([*args, f"hydra.run.dir={full}"])
-    assert proc.returncode == 0, proc.stderr[-3000:]
-
     killed = tmp_path / "killed"
-    p = subprocess.Popen(
-        [sys.executable, TRAIN, *args, f"hydra.run.dir={killed}"],
-        cwd=ROOT,
-        env=ENV,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
-    deadline = time.time() + 240
-    ckpt = killed / "checkpoint.pt"
-    while time.time() < deadline and p.poll() is None:
-        if ckpt.exists():
-            state = load_checkpoint(str(ckpt))
-            if 0 < state["counters"]["episodes"] < 40:
-                break
-        time.sleep(0.05)
-    assert p.poll() is None, "the run finished before it could be killed; raise its budget"
-    os.kill(p.pid, signal.SIGKILL)
-    p.wait()
+    # the uninterrupted run and the one to kill go side by side (one torch thread each)
+    with ThreadPoolExecutor(1) as pool:
+        full_run = pool.submit(_run_cli, [*args, f"hydra.run.dir={full}"])
+        p = subprocess.Popen(
+            [sys.executable, TRAIN, *args, f"hydra.run.dir={killed}"],
+            cwd=ROOT,
+            env=ENV,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+        deadline = time.time() + 240
+        ckpt = killed / "checkpoint.pt"
+        while time.time() < deadline and p.poll() is None:
+            if ckpt.exists():
+                state = load_checkpoint(str(ckpt))
+                if 0 < state["counters"]["episodes"] < 40:
+                    break
+            time.sleep(0.05)
+        assert p.poll() is None, "the run finished before it could be killed; raise its budget"
+        os.kill(p.pid, signal.SIGKILL)
+        p.wait()
+        proc = full_run.result()
+    assert proc.returncode == 0, proc.stderr[-3000:]
     assert not (killed / "final_model.pt").exists()
 
     # the run directory alone: its config comes from its config.yaml
