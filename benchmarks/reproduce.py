@@ -330,6 +330,10 @@ def _fmt(x, digits=2):
     return "n/a" if x != x else f"{x:.{digits}f}"
 
 
+def _pct(x):
+    return "n/a" if x != x else f"{100 * x:.1f}%"
+
+
 def write_table(rows: list[dict], out: str) -> str:
     lines = [
         f"| env | normalizer | seeds | episodes "
@@ -355,7 +359,7 @@ def write_table(rows: list[dict], out: str) -> str:
             f"| {_fmt(r['episodes_to_80pct'], 0)}{reached} "
             f"[{_fmt(r['episodes_to_80pct_ci95'][0], 0)}, "
             f"{_fmt(r['episodes_to_80pct_ci95'][1], 0)}] | "
-            f"{_fmt(100 * r['zero_fraction'], 1)}% | {_fmt(r['mass_on_ground_truth'], 3)} |"
+            f"{_pct(r['zero_fraction'])} | {_fmt(r['mass_on_ground_truth'], 3)} |"
         )
     text = "\n".join(lines) + "\n"
     with open(os.path.join(out, "results.md"), "w") as f:
@@ -649,9 +653,9 @@ def gap_vs_agents(data: dict) -> tuple[list[dict], str]:
     the attention snapshots) are compared at the budget they all have, the smallest planned
     episodes among the sizes: per size and arm, the greedy return (mean of the last
     evaluations at or before that budget, over the seeds that reach it; partial runs count),
-    its gap to softmax with the Welch p-value, and the last snapshot's exact-zero share and
-    attention mass on the ground truth (with what a uniform weight over the others would put
-    there: the relevant agents' count over the N - 1 others).
+    its gap to softmax with the Welch p-value, and the exact-zero share and attention mass on
+    the ground truth of the last snapshot at or before the budget (with what a uniform weight
+    over the others would put there: the relevant agents' count over the N - 1 others).
     """
     by_env: dict = defaultdict(lambda: defaultdict(lambda: defaultdict(list)))
     for by_label in data.values():
@@ -666,10 +670,19 @@ def gap_vs_agents(data: dict) -> tuple[list[dict], str]:
             continue
         budget = min(r["episodes"] for arms in by_n.values() for rs in arms.values() for r in rs)
         for n, arms in sorted(by_n.items()):
+            # the runs that reach the budget (partial ones included), per arm
+            arms = {
+                lab: [
+                    r
+                    for r in rs
+                    if _mean_before(r["curve"], budget) == _mean_before(r["curve"], budget)
+                ]
+                for lab, rs in arms.items()
+            }
+            arms = {lab: rs for lab, rs in arms.items() if rs}
             soft = next((lab for lab in arms if lab.startswith("softmax")), None)
             returns = {
-                lab: _finite([_mean_before(r["curve"], budget) for r in rs])
-                for lab, rs in arms.items()
+                lab: [_mean_before(r["curve"], budget) for r in rs] for lab, rs in arms.items()
             }
             for lab in sorted(arms, key=_label_order):
                 rs = arms[lab]
@@ -679,7 +692,12 @@ def gap_vs_agents(data: dict) -> tuple[list[dict], str]:
                     gap = m - _mean_std(returns[soft])[0]
                     if len(returns[lab]) > 1 and len(returns[soft]) > 1:
                         p = welch_t_test(returns[lab], returns[soft])[1]
-                last = [r["stats"][-1]["stats"] for r in rs if r["stats"]]
+                # the attention as it was at the budget, like the return
+                last = [
+                    at[-1]["stats"]
+                    for at in ([s for s in r["stats"] if s["episodes"] <= budget] for r in rs)
+                    if at
+                ]
                 rows.append(
                     {
                         "env": name,
@@ -702,7 +720,7 @@ def gap_vs_agents(data: dict) -> tuple[list[dict], str]:
                 )
     lines = [
         "| env | agents | arm | seeds | greedy return at the common budget (mean ± std) "
-        "| gap vs softmax | Welch p | exact-zero weights (end) | attention on ground truth (end) "
+        "| gap vs softmax | Welch p | exact-zero weights | attention on ground truth "
         "| uniform would put |",
         "|---|---:|---|---:|---|---:|---:|---:|---:|---:|",
     ]
@@ -711,7 +729,7 @@ def gap_vs_agents(data: dict) -> tuple[list[dict], str]:
             f"| {r['env']} | {r['n_agents']} | {r['normalizer']} | {r['seeds']} "
             f"| {_fmt(r['return_mean'])} ± {_fmt(r['return_std'])} (≤ {r['budget']} episodes) "
             f"| {_fmt(r['gap_vs_softmax'])} | {_fmt(r['welch_p_vs_softmax'], 3)} "
-            f"| {_fmt(100 * r['zero_fraction'], 1)}% | {_fmt(r['mass_on_ground_truth'], 3)} "
+            f"| {_pct(r['zero_fraction'])} | {_fmt(r['mass_on_ground_truth'], 3)} "
             f"| {_fmt(r['uniform_mass'], 3)} |"
         )
     return rows, "\n".join(lines) + "\n"
@@ -774,8 +792,8 @@ def gap_figures(rows: list[dict], out: str) -> list[str]:
             axes,
             (
                 f"greedy return (last evaluations ≤ {budget} episodes)",
-                "exact-zero attention weights (end)",
-                "attention mass on the ground truth (end)",
+                f"exact-zero attention weights (≤ {budget} episodes)",
+                f"attention mass on the ground truth (≤ {budget} episodes)",
             ),
         ):
             ax.set_xscale("log", base=2)
