@@ -671,19 +671,17 @@ def gap_vs_agents(data: dict) -> tuple[list[dict], str]:
         budget = min(r["episodes"] for arms in by_n.values() for rs in arms.values() for r in rs)
         for n, arms in sorted(by_n.items()):
             # the runs that reach the budget (partial ones included), per arm
+            reached = {
+                lab: [(r, _mean_before(r["curve"], budget)) for r in rs] for lab, rs in arms.items()
+            }
             arms = {
-                lab: [
-                    r
-                    for r in rs
-                    if _mean_before(r["curve"], budget) == _mean_before(r["curve"], budget)
-                ]
-                for lab, rs in arms.items()
+                lab: [r for r, v in pairs if not math.isnan(v)] for lab, pairs in reached.items()
+            }
+            returns = {
+                lab: [v for _, v in pairs if not math.isnan(v)] for lab, pairs in reached.items()
             }
             arms = {lab: rs for lab, rs in arms.items() if rs}
             soft = next((lab for lab in arms if lab.startswith("softmax")), None)
-            returns = {
-                lab: [_mean_before(r["curve"], budget) for r in rs] for lab, rs in arms.items()
-            }
             for lab in sorted(arms, key=_label_order):
                 rs = arms[lab]
                 m, sd = _mean_std(returns[lab])
@@ -761,7 +759,9 @@ def gap_figures(rows: list[dict], out: str) -> list[str]:
         labels = sorted({r["normalizer"] for r in mine}, key=_label_order)
         fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
         for i, lab in enumerate(labels):
-            pts = sorted((r["n_agents"], r) for r in mine if r["normalizer"] == lab)
+            pts = sorted(
+                ((r["n_agents"], r) for r in mine if r["normalizer"] == lab), key=lambda p: p[0]
+            )
             ns = [n for n, _ in pts]
             axes[0].errorbar(
                 ns,
