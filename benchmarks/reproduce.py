@@ -392,6 +392,27 @@ def _save_figure(fig, path: str, dpi: int) -> str:
     return path
 
 
+def _statistic_over_training(
+    by_label: dict, labels: list, colors: dict, name: str, ylabel: str, title: str, path: str
+) -> str:
+    """One snapshot statistic (averaged over groups and heads) vs episodes, mean ± std per arm."""
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for lab in labels:
+        series = [
+            [(s["episodes"], _group_mean(s["stats"], name)) for s in r["stats"]]
+            for r in by_label[lab]
+        ]
+        _plot_band(ax, [s for s in series if s], lab, colors[lab])
+    ax.set_xlabel("training episodes")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    return _save_figure(fig, path, dpi=120)
+
+
 def make_figures(data: dict, out: str) -> list[str]:
     import matplotlib
 
@@ -475,42 +496,29 @@ def make_figures(data: dict, out: str) -> list[str]:
             for s in r["stats"]
             for st in s["stats"].values()
         ):
-            fig, ax = plt.subplots(figsize=(7, 4.5))
-            for lab in labels:
-                series = [
-                    [
-                        (s["episodes"], _group_mean(s["stats"], "mass_on_relevant"))
-                        for s in r["stats"]
-                    ]
-                    for r in by_label[lab]
-                ]
-                _plot_band(ax, [s for s in series if s], lab, colors[lab])
-            ax.set_xlabel("training episodes")
-            ax.set_ylabel("attention mass on ground-truth agents")
-            ax.set_title(f"{env}: attention on the relevant agents over training")
-            ax.legend(fontsize=8)
-            ax.grid(alpha=0.3)
             written.append(
-                _save_figure(
-                    fig, os.path.join(out, f"attention_on_ground_truth_{env}.png"), dpi=120
+                _statistic_over_training(
+                    by_label,
+                    labels,
+                    colors,
+                    "mass_on_relevant",
+                    "attention mass on ground-truth agents",
+                    f"{env}: attention on the relevant agents over training",
+                    os.path.join(out, f"attention_on_ground_truth_{env}.png"),
                 )
             )
 
         # exact-zero share of the attention weights over training
-        fig, ax = plt.subplots(figsize=(7, 4.5))
-        for lab in labels:
-            series = [
-                [(s["episodes"], _group_mean(s["stats"], "zero_fraction")) for s in r["stats"]]
-                for r in by_label[lab]
-            ]
-            _plot_band(ax, [s for s in series if s], lab, colors[lab])
-        ax.set_xlabel("training episodes")
-        ax.set_ylabel("share of exact-zero attention weights")
-        ax.set_title(f"{env}: exact zeros in the attention over training")
-        ax.legend(fontsize=8)
-        ax.grid(alpha=0.3)
         written.append(
-            _save_figure(fig, os.path.join(out, f"zero_share_over_training_{env}.png"), dpi=120)
+            _statistic_over_training(
+                by_label,
+                labels,
+                colors,
+                "zero_fraction",
+                "share of exact-zero attention weights",
+                f"{env}: exact zeros in the attention over training",
+                os.path.join(out, f"zero_share_over_training_{env}.png"),
+            )
         )
 
         # γ per head over training, where it is scheduled or learned (one line per seed and head)
