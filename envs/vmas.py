@@ -8,10 +8,13 @@ at ``episode_length`` and turns a world's early termination (VMAS ``balance`` wh
 falls, ``navigation`` when all agents reach their goals) into the ``"episode_terminated"`` flag
 the loss reads. VMAS is the optional extra ``vmas`` (``pip install -e '.[vmas]'``).
 
-VMAS draws its resets from a random state of its own (seeded by ``seed``). :class:`MAACVmasEnv`
-records it before each reset, so :func:`envs.torchrl.env_rng_state` / ``set_env_rng_state``
-make a resumed run's first reset repeat the one the checkpoint followed, and the resumed run
-continues the uninterrupted one exactly.
+VMAS draws its randomness from one random state per process, shared by all its envs.
+:class:`MAACVmasEnv` gives each env a stream of its own (seeded by ``seed``), so a training env
+and its evaluation env do not draw from, or reseed, each other's stream: evaluating more or less
+often leaves the training env's resets as they were. Each env records its stream before each
+reset, so :func:`envs.torchrl.env_rng_state` / ``set_env_rng_state`` make a resumed run's first
+reset repeat the one the checkpoint followed, and the resumed run continues the uninterrupted
+one exactly.
 
 Example:
     >>> env = make_vmas_env("navigation", num_envs=4, episode_length=10, seed=0,
@@ -22,6 +25,7 @@ Example:
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import warnings
 from collections.abc import Mapping
@@ -41,27 +45,51 @@ VMAS_INSTALL_HINT = "pip install -e '.[vmas]' (vmas, gym, pyglet<=1.5.27)"
 
 
 class MAACVmasEnv(VmasEnv):
-    """TorchRL's ``VmasEnv`` whose resets can be repeated exactly after a resume.
+    """TorchRL's ``VmasEnv`` with a random stream of its own, whose resets can be repeated.
 
-    VMAS keeps its own random state (torch, numpy and python generators, shared by all VMAS
-    envs of the process) and swaps it in around every call. This env records that state before
-    each reset; :func:`envs.torchrl.env_rng_state` saves it with the state of the moment, and
-    after :meth:`repeat_reset` the next reset draws what the recorded one drew and leaves VMAS
-    in the saved state of the moment.
+    VMAS keeps one random state (torch, numpy and python generators) for all the VMAS envs of
+    the process and swaps it in around every call. This env swaps its own stream into that
+    slot around its construction, seeding, resets and steps, so two envs (e.g. training and
+    evaluation) never share draws, and the process's generators are left as they were. It
+    records its stream before each reset; :func:`envs.torchrl.env_rng_state` saves that with
+    the stream of the moment, and after :meth:`repeat_reset` the next reset draws what the
+    recorded one drew and leaves the stream in the saved state of the moment.
     """
 
+    def __init__(self, *args, **kwargs):
+        shared = self._shared_slot()
+        outer = list(shared)
+        try:
+            super().__init__(*args, **kwargs)  # builds and seeds the VMAS env
+            self.__dict__["_own_rng"] = list(shared)
+        finally:
+            shared[:] = outer
+
     @staticmethod
-    def _vmas_state() -> list:
+    def _shared_slot() -> list:
         from vmas.simulator.environment.environment import Environment
 
-        torch_state, np_state, py_state = Environment.vmas_random_state
+        return Environment.vmas_random_state
+
+    @contextlib.contextmanager
+    def _own_stream(self):
+        # VMAS replaces the slot's entries with fresh objects on every call: keeping
+        # references (no copies) is safe.
+        shared = self._shared_slot()
+        outer = list(shared)
+        shared[:] = self.__dict__["_own_rng"]
+        try:
+            yield
+        finally:
+            self.__dict__["_own_rng"] = list(shared)
+            shared[:] = outer
+
+    def _vmas_state(self) -> list:
+        torch_state, np_state, py_state = self.__dict__["_own_rng"]
         return [torch_state.clone(), copy.deepcopy(np_state), copy.deepcopy(py_state)]
 
-    @staticmethod
-    def _set_vmas_state(state: list) -> None:
-        from vmas.simulator.environment.environment import Environment
-
-        Environment.vmas_random_state[:] = [
+    def _set_vmas_state(self, state: list) -> None:
+        self.__dict__["_own_rng"] = [
             state[0].clone(),
             copy.deepcopy(state[1]),
             copy.deepcopy(state[2]),
@@ -74,13 +102,22 @@ class MAACVmasEnv(VmasEnv):
             return None
         return {"pre_reset": recorded, "now": self._vmas_state()}
 
+    def _set_seed(self, seed: int | None) -> None:
+        with self._own_stream():
+            super()._set_seed(seed)
+
+    def _step(self, tensordict):
+        with self._own_stream():
+            return super()._step(tensordict)
+
     def _reset(self, tensordict=None, **kwargs):
         pending = self.__dict__.pop("_pending_rng", None)
         if pending is not None:
             self._set_vmas_state(pending["pre_reset"])
         self.__dict__["_recorded_reset_rng"] = self._vmas_state()
         try:
-            return super()._reset(tensordict, **kwargs)
+            with self._own_stream():
+                return super()._reset(tensordict, **kwargs)
         finally:
             if pending is not None:
                 self._set_vmas_state(pending["now"])

@@ -28,6 +28,44 @@ def test_make_vmas_env_has_discrete_actions_and_synchronous_rounds():
     assert not done[:, :-1].any() and done[:, -1].all()
 
 
+def _reset_positions(env, rounds=3):
+    """The agents' observations after each of ``rounds`` resets (navigation resets at random)."""
+    return [env.reset()["agents", "observation"].clone() for _ in range(rounds)]
+
+
+def test_vmas_envs_draw_from_streams_of_their_own():
+    """A second VMAS env (an evaluation env, reseeded and stepped in between) changes nothing
+    in the first one's resets, and VMAS leaves the process's torch generator alone."""
+    import torch
+
+    from envs.vmas import make_vmas_env
+
+    def make(seed):
+        return make_vmas_env(
+            "navigation", num_envs=2, episode_length=5, seed=seed, kwargs={"n_agents": 2}
+        )
+
+    alone = _reset_positions(make(0))
+
+    train, other = make(0), make(1)
+    torch.manual_seed(123)
+    expected_draw = torch.rand(3)
+    torch.manual_seed(123)
+    interleaved = []
+    still = other.full_action_spec.zero()  # a fixed policy: no draws of TorchRL's own
+    for _ in range(3):
+        interleaved.append(train.reset()["agents", "observation"].clone())
+        other.set_seed(7)  # what Trainer.evaluate does to its eval env
+        other.rollout(5, policy=lambda td: td.update(still), break_when_any_done=False)
+    assert torch.equal(torch.rand(3), expected_draw)  # VMAS left the process's stream alone
+    for a, b in zip(alone, interleaved):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    # the streams are the envs' own, and differ between seeds
+    assert not torch.equal(alone[0], _reset_positions(make(1), 1)[0])
+    # a reset draws anew: consecutive rounds start from different positions
+    assert not torch.equal(alone[0], alone[1])
+
+
 def test_train_py_runs_a_vmas_scenario(tmp_path):
     run = tmp_path / "run"
     proc = _run_cli(
