@@ -1,16 +1,18 @@
 """Reproduce the SparseMAAC paper's comparison: run the sweeps, then analyse the run directories.
 
-    # run (Hydra multiruns of train.py), then analyse
+    # run (resumable train.py runs), then analyse
     python benchmarks/reproduce.py run --env rover_tower --episodes 1800 --seeds 0 1 2 --workers 2
     python benchmarks/reproduce.py analyse runs/reproduce --out results/
 
     # analyse any finished train.py runs (directories holding metrics.csv)
     python benchmarks/reproduce.py analyse path/to/runs --out figures/
 
-``run`` launches, per environment, one multirun for MAAC (``attn=softmax``) and one per γ for
-SparseMAAC (``attn=sparsemax attn.gamma=γ``), each over the seeds; ``--workers`` multiruns go at
-once, each with one torch thread. ``analyse`` groups the runs it finds by (environment,
-normalizer, γ) and writes the figures (PNG) and the results table (Markdown + JSON):
+``run`` runs, per environment and seed, MAAC (``attn=softmax``) and SparseMAAC per γ
+(``attn=sparsemax attn.gamma=γ``) in ``<out>/<env>/<arm>/seed<k>`` through the run queue of
+``benchmarks/run_queue.py``: ``--workers`` runs at once, one torch thread each, and running the
+same command again resumes the unfinished runs from their checkpoints and skips the finished.
+``analyse`` groups the runs it finds by (environment, normalizer, γ) and writes the figures
+(PNG) and the results table (Markdown + JSON):
 
 * ``fig2_attention_distribution_<env>.png``: distribution of agent 0's attention weights over
   training, per normalizer (the paper's Fig. 2);
@@ -35,81 +37,16 @@ import argparse
 import json
 import math
 import os
-import subprocess
 import sys
 from collections import defaultdict
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # run_queue, beside this file
 
 from torchrl_sparse_attn.stats import area_under_curve, bootstrap_ci, welch_t_test  # noqa: E402
 
 GAMMAS = (1.0, 0.1, 0.01)
-
-
-# --------------------------------------------------------------------------- running
-def sweep_commands(
-    env: str, episodes: int, seeds, gammas, out_root: str, extra=()
-) -> list[list[str]]:
-    """One ``train.py -m`` command per normalizer setting, each over all seeds."""
-    seeds_arg = "seed=" + ",".join(str(s) for s in seeds)
-    common = [
-        f"env={env}",
-        f"experiment.episodes={episodes}",
-        seeds_arg,
-        "num_threads=1",
-        "progress=false",
-        *extra,
-    ]
-    commands = []
-    settings = [("softmax", ["attn=softmax"])] + [
-        (f"sparsemax-g{g:g}", ["attn=sparsemax", f"attn.gamma={g:g}"]) for g in gammas
-    ]
-    for name, attn in settings:
-        sweep_dir = os.path.join(out_root, env, name)
-        commands.append(
-            [
-                sys.executable,
-                os.path.join(ROOT, "train.py"),
-                "-m",
-                *common,
-                *attn,
-                f"hydra.sweep.dir={sweep_dir}",
-                "hydra.sweep.subdir=seed${seed}",
-            ]
-        )
-    return commands
-
-
-def run_sweeps(commands: list[list[str]], workers: int, log_dir: str) -> int:
-    """Run the commands, ``workers`` at a time; a failing sweep does not stop the others."""
-    os.makedirs(log_dir, exist_ok=True)
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    pending = list(enumerate(commands))
-    running: list[tuple[int, subprocess.Popen]] = []
-    failures = 0
-    while pending or running:
-        while pending and len(running) < workers:
-            i, cmd = pending.pop(0)
-            log = open(os.path.join(log_dir, f"sweep_{i:02d}.log"), "w")
-            log.write(" ".join(cmd) + "\n")
-            log.flush()
-            running.append(
-                (i, subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT))
-            )
-        for item in list(running):
-            i, proc = item
-            if proc.poll() is not None:
-                running.remove(item)
-                status = "ok" if proc.returncode == 0 else f"FAILED ({proc.returncode})"
-                failures += proc.returncode != 0
-                print(f"sweep {i}: {status}: {' '.join(commands[i][2:])}", flush=True)
-        if running:
-            try:
-                running[0][1].wait(timeout=5)
-            except subprocess.TimeoutExpired:
-                pass
-    return failures
 
 
 # --------------------------------------------------------------------------- analysis
@@ -898,7 +835,7 @@ def main(argv=None) -> None:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     sub = parser.add_subparsers(dest="cmd", required=True)
-    run = sub.add_parser("run", help="launch the sweeps (train.py multiruns)")
+    run = sub.add_parser("run", help="run (or resume) the comparison's train.py runs")
     run.add_argument("--env", nargs="+", default=["rover_tower"])
     run.add_argument(
         "--episodes",
@@ -909,9 +846,7 @@ def main(argv=None) -> None:
     )
     run.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     run.add_argument("--gammas", type=float, nargs="+", default=list(GAMMAS))
-    run.add_argument(
-        "--workers", type=int, default=1, help="multiruns at once (one torch thread each)"
-    )
+    run.add_argument("--workers", type=int, default=1, help="runs at once (one torch thread each)")
     run.add_argument("--out", default=os.path.join(ROOT, "runs", "reproduce"))
     run.add_argument(
         "--extra",
@@ -924,14 +859,20 @@ def main(argv=None) -> None:
     an.add_argument("--out", default=os.path.join(ROOT, "results"))
     args = parser.parse_args(argv)
     if args.cmd == "run":
-        episodes = (
-            args.episodes if len(args.episodes) == len(args.env) else args.episodes * len(args.env)
-        )
-        commands = []
-        for env, ep in zip(args.env, episodes):
-            commands += sweep_commands(env, ep, args.seeds, args.gammas, args.out, args.extra)
-        failures = run_sweeps(commands, args.workers, os.path.join(args.out, "logs"))
-        sys.exit(1 if failures else 0)
+        from run_queue import run_queue, sweep_plan
+
+        if len(args.episodes) not in (1, len(args.env)):
+            raise SystemExit(
+                f"error: --episodes {args.episodes}: give one count, or one per --env {args.env}"
+            )
+        if args.workers < 1:
+            raise SystemExit(f"error: --workers must be >= 1, got {args.workers}")
+        episodes = args.episodes * len(args.env) if len(args.episodes) == 1 else args.episodes
+        try:
+            plan = sweep_plan(args.env, episodes, args.seeds, args.gammas, args.out, args.extra)
+        except ValueError as err:
+            raise SystemExit(f"error: --gammas: {err}") from err
+        sys.exit(1 if run_queue(plan, args.workers, export_each=False) else 0)
     table, figures = analyse(args.roots, args.out)
     print(table)
     print("\n".join(figures))

@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import os
 import shutil
 import subprocess
@@ -44,10 +45,14 @@ class PlannedRun:
     arm: str
     seed: int
     episodes: int
-    eval_every: int
+    #: episodes between greedy evaluations (48 episodes) and attention snapshots; ``None``
+    #: keeps the env preset's own
+    eval_every: int | None
     overrides: tuple[str, ...] = ()
     #: how the env is chosen; default: the preset named ``env`` on the vectorized backend
     env_overrides: tuple[str, ...] = ()
+    #: where the run directories live; default: :data:`RUNS_ROOT`
+    root: str | None = None
 
     @property
     def name(self) -> str:
@@ -55,22 +60,32 @@ class PlannedRun:
 
     @property
     def run_dir(self) -> str:
-        return os.path.join(RUNS_ROOT, self.env, self.arm, f"seed{self.seed}")
+        return os.path.join(self.root or RUNS_ROOT, self.env, self.arm, f"seed{self.seed}")
 
     @property
-    def evidence_dir(self) -> str:
+    def evidence_dir(self) -> str | None:
+        """Where ``export`` puts its evidence; None for runs outside the queue's own root."""
+        if self.root is not None:
+            return None
         return os.path.join(EVIDENCE_ROOT, self.env, self.arm, f"seed{self.seed}")
 
     def train_args(self) -> list[str]:
         env = self.env_overrides or (f"env={self.env}", "env.backend=vectorized")
+        evaluation = (
+            ()
+            if self.eval_every is None
+            else (
+                f"experiment.eval_every_episodes={self.eval_every}",
+                "experiment.eval_episodes=48",
+                f"experiment.attention_every_episodes={self.eval_every}",
+            )
+        )
         return [
             *env,
-            *ARMS[self.arm],
+            *arm_overrides(self.arm),
             f"seed={self.seed}",
             f"experiment.episodes={self.episodes}",
-            f"experiment.eval_every_episodes={self.eval_every}",
-            "experiment.eval_episodes=48",
-            f"experiment.attention_every_episodes={self.eval_every}",
+            *evaluation,
             "num_threads=1",
             "precision=fp32",
             "experiment.checkpoint_every_updates=1000",
@@ -95,6 +110,48 @@ ARMS = {
         "attn.gamma_final=0.01",
     ),
 }
+
+
+def arm_overrides(arm: str) -> tuple[str, ...]:
+    """The ``train.py`` overrides of an arm: a name of :data:`ARMS`, or ``sparsemax-g<γ>``."""
+    if arm in ARMS:
+        return ARMS[arm]
+    if arm.startswith("sparsemax-g"):
+        try:
+            gamma = float(arm[len("sparsemax-g") :])
+        except ValueError:
+            gamma = math.nan
+        if gamma > 0 and math.isfinite(gamma):
+            return ("attn=sparsemax", f"attn.gamma={gamma:g}")
+    raise ValueError(
+        f"arm {arm!r}: expected one of {sorted(ARMS)} or sparsemax-g<γ> with a finite γ > 0"
+    )
+
+
+def sweep_plan(envs, episodes, seeds, gammas, root: str, extra=()) -> list[PlannedRun]:
+    """The paper's comparison on ``envs``: MAAC (softmax) and γ-sparsemax per γ, over the seeds.
+
+    ``episodes`` is one count per env; the env presets keep their own evaluation schedule
+    unless ``extra`` (overrides for every run) changes it.
+    """
+    arms = ["softmax", *(f"sparsemax-g{g:g}" for g in gammas)]
+    for arm in arms:
+        arm_overrides(arm)  # a bad γ fails here, before any run starts
+    return [
+        PlannedRun(
+            env,
+            arm,
+            seed,
+            ep,
+            None,
+            overrides=tuple(extra),
+            env_overrides=(f"env={env}",),
+            root=root,
+        )
+        for env, ep in zip(envs, episodes)
+        for arm in arms
+        for seed in seeds
+    ]
 
 
 def reproduction_plan() -> list[PlannedRun]:
@@ -226,7 +283,12 @@ def run_state(run: PlannedRun) -> str:
     if os.path.exists(os.path.join(d, "final_model.pt")):
         return "finished"
     # finished on an earlier machine: its evidence is committed, its run directory gone
-    if not os.path.isdir(d) and os.path.exists(os.path.join(run.evidence_dir, "final_model.pt")):
+    evidence = run.evidence_dir
+    if (
+        evidence is not None
+        and not os.path.isdir(d)
+        and os.path.exists(os.path.join(evidence, "final_model.pt"))
+    ):
         return "finished"
     if any(os.path.exists(os.path.join(d, f)) for f in ("checkpoint.pt", "checkpoint.pt.prev")):
         return "resumable"
@@ -346,9 +408,9 @@ def export_run(run: PlannedRun) -> str | None:
     )
 
     src = run.run_dir
-    if not os.path.exists(os.path.join(src, "metrics.csv")):
-        return None
     dst = run.evidence_dir
+    if dst is None or not os.path.exists(os.path.join(src, "metrics.csv")):
+        return None
     os.makedirs(dst, exist_ok=True)
     for name in ("config.yaml", "metrics.csv", "final_model.pt"):
         if os.path.exists(os.path.join(src, name)):

@@ -3,6 +3,7 @@ commands, and the evidence export (what git keeps of a run)."""
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 import json
 import os
@@ -64,6 +65,41 @@ def test_plans_are_well_formed(queue):
         f"sparsemax-g{g}" for g in ("1", "0.1", "0.01")
     }
     assert all(r.episodes % 12 == 0 and r.episodes >= 10_000 for r in rt)
+
+
+def test_sweep_plan_is_the_papers_comparison_and_rejects_bad_gammas(queue, tmp_path):
+    plan = queue.sweep_plan(
+        ["rover_tower", "treasure_collection"],
+        [24, 12],
+        [0, 1],
+        [1.0, 0.05],
+        str(tmp_path),
+        extra=["env.backend=vectorized"],
+    )
+    assert [r.name for r in plan[:3]] == [
+        "rover_tower/softmax/seed0",
+        "rover_tower/softmax/seed1",
+        "rover_tower/sparsemax-g1/seed0",
+    ]
+    assert len(plan) == 2 * 3 * 2 and {r.episodes for r in plan if r.env != "rover_tower"} == {12}
+    run = plan[-1]
+    assert run.run_dir == str(tmp_path / "treasure_collection" / "sparsemax-g0.05" / "seed1")
+    # runs outside the queue's root are theirs alone: no committed evidence makes them finished
+    committed = os.path.join(queue.EVIDENCE_ROOT, "treasure_collection", "sparsemax-g0.05", "seed1")
+    os.makedirs(committed)
+    open(os.path.join(committed, "final_model.pt"), "wb").close()
+    assert run.evidence_dir is None and queue.run_state(run) == "new"
+    assert queue.run_state(dataclasses.replace(run, root=None)) == "finished"
+    args = run.train_args()
+    assert args[:3] == ["env=treasure_collection", "attn=sparsemax", "attn.gamma=0.05"]
+    assert "env.backend=vectorized" in args
+    # the preset's evaluation schedule stays unless the extra overrides change it
+    assert not any(a.startswith("experiment.eval_every_episodes") for a in args)
+    for bad in (0.0, -1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="finite γ > 0"):
+            queue.sweep_plan(["rover_tower"], [24], [0], [bad], str(tmp_path))
+    with pytest.raises(ValueError, match="sparsemax-learned"):
+        queue.arm_overrides("sparsemax-gfast")
 
 
 def test_states_commands_and_export(queue):
