@@ -39,12 +39,17 @@ import math
 import os
 import sys
 from collections import defaultdict
+from typing import NamedTuple
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # run_queue, beside this file
 
-from torchrl_sparse_attn.stats import area_under_curve, bootstrap_ci, welch_t_test  # noqa: E402
+from torchrl_sparse_attn.stats import (  # noqa: E402
+    area_under_curve,
+    bootstrap_ci,
+    seeds_for_power,
+    welch_t_test,
+)
 
 GAMMAS = (1.0, 0.1, 0.01)
 
@@ -217,8 +222,9 @@ def results_table(data: dict) -> list[dict]:
                 hit = next((e for e, v in r["curve"] if v >= target), math.nan)
                 to80.append(hit)
             last_stats = [r["stats"][-1]["stats"] for r in runs if r["stats"]]
-            zero = _mean_std([_group_mean(st, "zero_fraction") for st in last_stats])[0]
-            mass = _mean_std([_group_mean(st, "mass_on_relevant") for st in last_stats])[0]
+            zeros = [_group_mean(st, "zero_fraction") for st in last_stats]
+            masses = [_group_mean(st, "mass_on_relevant") for st in last_stats]
+            zero, mass = _mean_std(zeros)[0], _mean_std(masses)[0]
             train_m, train_s = _mean_std(
                 [_tail_mean(r["train_curve"]) for r in runs if r["train_curve"]]
             )
@@ -248,8 +254,14 @@ def results_table(data: dict) -> list[dict]:
                     "final_train_return_std": train_s,
                     "episodes_to_80pct": _mean_std(to80)[0],
                     "episodes_to_80pct_reached": sum(1 for x in to80 if x == x),
+                    # per seed; a seed that never reached it counts at its budget (at least)
+                    "episodes_to_80pct_censored": [
+                        x if x == x else r["episodes"] for x, r in zip(to80, runs)
+                    ],
                     "zero_fraction": zero,
+                    "zero_fractions": _finite(zeros),
                     "mass_on_ground_truth": mass,
+                    "masses_on_ground_truth": _finite(masses),
                 }
             )
     return rows
@@ -798,6 +810,162 @@ def fidelity(data: dict) -> tuple[list[dict], str]:
     return rows, "\n".join(lines) + "\n"
 
 
+class Claim(NamedTuple):
+    """One of the paper's claims, tested per environment on one per-seed statistic."""
+
+    name: str
+    statement: str
+    #: the results-table field holding the per-seed values
+    field: str
+    #: +1: the arm's value should be larger than the reference's, -1: smaller, 0: equal
+    direction: int
+    #: the environments it is made for (None: every one that has the statistic)
+    envs: tuple[str, ...] | None = None
+    #: "softmax": each γ-sparsemax arm against MAAC; "next_gamma": each fixed γ against the
+    #: next larger fixed γ
+    reference: str = "softmax"
+
+
+#: the paper's claims (its Sec. 5 and conclusion), in the order RESULTS.md discusses them
+CLAIMS = (
+    Claim(
+        "sparsity",
+        "a smaller γ gives more exact-zero attention weights",
+        "zero_fractions",
+        +1,
+        reference="next_gamma",
+    ),
+    Claim(
+        "return",
+        "γ-sparsemax's final return is above MAAC's on Rover-Tower",
+        "final_returns",
+        +1,
+        envs=("rover_tower",),
+    ),
+    Claim(
+        "convergence",
+        "γ-sparsemax converges faster than MAAC (episodes to 80% of the best final return)",
+        "episodes_to_80pct_censored",
+        -1,
+        envs=("rover_tower", "grouped_treasure_collection"),
+    ),
+    Claim(
+        "equal_return",
+        "γ-sparsemax's final return equals MAAC's on Grouped CTC",
+        "final_returns",
+        0,
+        envs=("grouped_treasure_collection",),
+    ),
+    Claim(
+        "attention",
+        "γ-sparsemax puts more attention on the relevant agents (partner, team) than MAAC",
+        "masses_on_ground_truth",
+        +1,
+    ),
+)
+ALPHA = 0.05
+
+
+def _fixed_gamma(label: str) -> float | None:
+    return float(label.split("=")[1]) if label.startswith("γ-sparsemax γ=") else None
+
+
+def _verdict(claim: Claim, a: list, b: list) -> dict:
+    """Welch's test of ``a`` against ``b``, read in the claim's direction."""
+    out = {"difference": math.nan, "welch_p": math.nan, "seeds_to_decide": math.nan}
+    if len(a) < 2 or len(b) < 2:
+        out["verdict"] = f"n/a ({len(a)} and {len(b)} seeds: a test needs 2 each)"
+        return out
+    diff = _mean_std(a)[0] - _mean_std(b)[0]
+    p = welch_t_test(a, b)[1]
+    sd = math.sqrt((_mean_std(a)[1] ** 2 + _mean_std(b)[1] ** 2) / 2)
+    out.update(difference=diff, welch_p=p)
+    significant = p < ALPHA
+    if claim.direction == 0:
+        out["verdict"] = (
+            "contradicted: the returns differ"
+            if significant
+            else "not contradicted: no significant difference (equivalence not shown)"
+        )
+    elif significant:
+        out["verdict"] = "holds" if diff * claim.direction > 0 else "contradicted"
+    else:
+        out["verdict"] = "not decided"
+    if not significant:
+        out["seeds_to_decide"] = seeds_for_power(sd, abs(diff), alpha=ALPHA)
+    return out
+
+
+def paper_claims(rows: list[dict]) -> tuple[list[dict], str]:
+    """Each of the paper's claims per environment and arm, with Welch's test and a verdict.
+
+    A claim holds (or is contradicted) where Welch's two-sided test is significant at
+    ``ALPHA`` in (against) its direction; otherwise it is not decided, and the row says how many
+    seeds per arm would see the observed difference with 80% power at the observed spread
+    (:func:`~torchrl_sparse_attn.stats.seeds_for_power`). Runs exported before they finished
+    are left out.
+    """
+    finished = [r for r in rows if "[partial" not in r["normalizer"]]
+    by_env: dict = defaultdict(dict)
+    for r in finished:
+        by_env[r["env"]][r["normalizer"]] = r
+    out = []
+    for claim in CLAIMS:
+        for env, arms in sorted(by_env.items()):
+            if claim.envs is not None and env not in claim.envs:
+                continue
+            pairs = []
+            if claim.reference == "softmax" and "softmax (MAAC)" in arms:
+                pairs = [(lab, "softmax (MAAC)") for lab in arms if lab.startswith("γ-sparsemax")]
+            elif claim.reference == "next_gamma":
+                fixed = sorted(
+                    (lab for lab in arms if _fixed_gamma(lab) is not None), key=_fixed_gamma
+                )
+                pairs = list(zip(fixed[:-1], fixed[1:]))
+            for lab, ref in sorted(pairs, key=lambda p: _label_order(p[0])):
+                a, b = _finite(arms[lab][claim.field]), _finite(arms[ref][claim.field])
+                if not a and not b:
+                    continue  # the statistic does not exist here (e.g. no ground truth)
+                out.append(
+                    {
+                        "claim": claim.name,
+                        "statement": claim.statement,
+                        "env": env,
+                        "arm": lab,
+                        "reference": ref,
+                        "statistic": claim.field,
+                        "arm_values": a,
+                        "reference_values": b,
+                        **_verdict(claim, a, b),
+                    }
+                )
+    lines = [
+        f"Welch's two-sided test at α = {ALPHA}; 'seeds to decide': seeds per arm that would "
+        "see the observed difference with 80% power at the observed spread (normal "
+        "approximation, a lower bound). Finished runs only.",
+        "",
+        "| claim | env | arm | against | arm (mean ± std, seeds) | against (mean ± std, seeds) "
+        "| difference | Welch p | verdict | seeds to decide |",
+        "|---|---|---|---|---|---|---:|---:|---|---:|",
+    ]
+    digits = {"zero_fractions": 3, "masses_on_ground_truth": 3, "final_returns": 2}
+    for r in out:
+        d = digits.get(r["statistic"], 0)
+
+        def summary(values, d=d):
+            m, sd = _mean_std(values)
+            return f"{_fmt(m, d)} ± {_fmt(sd, d)} ({len(values)})"
+
+        seeds = r["seeds_to_decide"]
+        lines.append(
+            f"| {r['statement']} | {r['env']} | {r['arm']} | {r['reference']} "
+            f"| {summary(r['arm_values'])} | {summary(r['reference_values'])} "
+            f"| {_fmt(r['difference'], d)} | {_fmt(r['welch_p'], 3)} | {r['verdict']} "
+            f"| {'' if seeds != seeds else ('∞' if seeds == math.inf else seeds)} |"
+        )
+    return out, "\n".join(lines) + "\n"
+
+
 def analyse(roots: list[str], out: str) -> tuple[str, list[str]]:
     runs = [r for root in roots for r in find_runs(root)]
     if not runs:
@@ -806,7 +974,14 @@ def analyse(roots: list[str], out: str) -> tuple[str, list[str]]:
         )
     os.makedirs(out, exist_ok=True)
     data = collect(runs)
-    table = write_table(results_table(data), out)
+    rows = results_table(data)
+    table = write_table(rows, out)
+    claim_rows, claim_text = paper_claims(rows)
+    if claim_rows:
+        with open(os.path.join(out, "claims.md"), "w") as f:
+            f.write(claim_text)
+        with open(os.path.join(out, "claims.json"), "w") as f:
+            json.dump(claim_rows, f, indent=1)
     if "rover_tower" in data:
         rows, text = fidelity(data)
         with open(os.path.join(out, "fidelity.md"), "w") as f:
@@ -859,6 +1034,7 @@ def main(argv=None) -> None:
     an.add_argument("--out", default=os.path.join(ROOT, "results"))
     args = parser.parse_args(argv)
     if args.cmd == "run":
+        sys.path.append(os.path.dirname(os.path.abspath(__file__)))  # after ROOT: envs/ wins
         from run_queue import run_queue, sweep_plan
 
         if len(args.episodes) not in (1, len(args.env)):

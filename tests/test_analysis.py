@@ -335,3 +335,58 @@ def test_arm_labels_keep_scheduled_and_learned_gamma_apart():
         "γ-sparsemax γ 1→0.01 (exponential)",
         "γ-sparsemax γ learned (from 1)",
     ]
+
+
+def _row(env, label, finals, zeros=(), masses=(), to80=()):
+    return {
+        "env": env,
+        "normalizer": label,
+        "final_returns": list(finals),
+        "zero_fractions": list(zeros),
+        "masses_on_ground_truth": list(masses),
+        "episodes_to_80pct_censored": list(to80),
+    }
+
+
+def test_paper_claims_read_each_test_in_the_claims_direction():
+    from torchrl_sparse_attn.stats import seeds_for_power, welch_t_test
+
+    reproduce = _reproduce()
+    soft, g1, g01 = "softmax (MAAC)", "γ-sparsemax γ=1", "γ-sparsemax γ=0.1"
+    rows = [
+        _row("rover_tower", soft, [10, 11, 12], [0, 0, 0], [0.14, 0.15, 0.16], [900, 1000, 1100]),
+        # far above softmax on returns, slower to converge
+        _row(
+            "rover_tower", g1, [30, 31, 32], [0.1, 0.12, 0.11], [0.2, 0.3, 0.4], [2000, 2100, 2200]
+        ),
+        # within noise of softmax on returns
+        _row(
+            "rover_tower", g01, [9, 12, 15], [0.4, 0.42, 0.41], [0.5, 0.6, 0.4], [800, 1000, 1200]
+        ),
+        _row("rover_tower", "γ-sparsemax γ=0.01 [partial: 10 episodes]", [0, 0], [0.9, 0.9]),
+        _row("grouped_treasure_collection", soft, [5, 6], [], [], [300, 400]),
+        _row("grouped_treasure_collection", g01, [5.5, 6.5], [], [], [200]),
+    ]
+    claims, text = reproduce.paper_claims(rows)
+    got = {(c["claim"], c["env"], c["arm"]): c for c in claims}
+    # partial runs never enter a verdict
+    assert not any("partial" in c["arm"] or "partial" in c["reference"] for c in claims)
+    ret = got["return", "rover_tower", g1]
+    assert ret["verdict"] == "holds" and ret["difference"] == pytest.approx(20.0)
+    assert ret["welch_p"] == pytest.approx(welch_t_test([30, 31, 32], [10, 11, 12])[1])
+    undecided = got["return", "rover_tower", g01]
+    assert undecided["verdict"] == "not decided"
+    assert undecided["seeds_to_decide"] == seeds_for_power(math.sqrt((9 + 1) / 2), 1.0)
+    assert got["convergence", "rover_tower", g1]["verdict"] == "contradicted"  # slower
+    # sparsity: each fixed γ against the next larger one
+    sparsity = got["sparsity", "rover_tower", g01]
+    assert sparsity["reference"] == g1 and sparsity["verdict"] == "holds"
+    assert ("sparsity", "rover_tower", g1) not in got  # γ = 1 has no larger fixed γ
+    # equal returns on GCTC; one seed short of a test on convergence
+    assert got["equal_return", "grouped_treasure_collection", g01]["verdict"].startswith(
+        "not contradicted"
+    )
+    assert got["convergence", "grouped_treasure_collection", g01]["verdict"].startswith("n/a")
+    assert ("return", "grouped_treasure_collection", g01) not in got  # an RT claim only
+    assert ("attention", "grouped_treasure_collection", g01) not in got  # no statistic there
+    assert text.count("\n| ") == len(claims) + 1  # the header and a row per claim

@@ -10,6 +10,8 @@ Example:
     (1.5, 3.5)
     >>> area_under_curve([(0, 0.0), (10, 1.0), (20, 1.0)])
     0.75
+    >>> seeds_for_power(sd=1.0, delta=1.0)  # 2 (2.04 + 0.85)^2 = 16.7 at 32 dof
+    17
 """
 
 from __future__ import annotations
@@ -19,7 +21,14 @@ import random
 import statistics
 from collections.abc import Callable, Sequence
 
-__all__ = ["area_under_curve", "bootstrap_ci", "student_t_sf", "welch_t_test"]
+__all__ = [
+    "area_under_curve",
+    "bootstrap_ci",
+    "seeds_for_power",
+    "student_t_quantile",
+    "student_t_sf",
+    "welch_t_test",
+]
 
 
 def student_t_sf(t: float, dof: float, steps: int = 20_000) -> float:
@@ -101,3 +110,60 @@ def area_under_curve(curve: Sequence[tuple[float, float]]) -> float:
         return pts[0][1] if pts else math.nan
     area = sum((x1 - x0) * (y0 + y1) / 2 for (x0, y0), (x1, y1) in zip(pts, pts[1:]))
     return area / (pts[-1][0] - pts[0][0])
+
+
+def student_t_quantile(q: float, dof: float) -> float:
+    """The ``q`` quantile of Student's t with ``dof`` degrees of freedom (bisection on the sf).
+
+    Raises:
+        ValueError: ``q`` outside (0, 1) or ``dof`` not > 0.
+    """
+    if not 0 < q < 1:
+        raise ValueError(f"q must lie in (0, 1), got {q}")
+    if not dof > 0:
+        raise ValueError(f"dof must be > 0, got {dof}")
+    lo, hi = -1.0, 1.0
+    while student_t_sf(lo, dof, steps=2_000) < 1 - q:
+        lo *= 2
+    while student_t_sf(hi, dof, steps=2_000) > 1 - q:
+        hi *= 2
+    for _ in range(60):
+        mid = (lo + hi) / 2
+        if student_t_sf(mid, dof, steps=2_000) > 1 - q:
+            lo = mid
+        else:
+            hi = mid
+    return (lo + hi) / 2
+
+
+def seeds_for_power(sd: float, delta: float, alpha: float = 0.05, power: float = 0.8) -> float:
+    """Seeds per arm for a two-sided test at ``alpha`` to see a difference ``delta`` with
+    probability ``power``, when each arm's seeds spread with standard deviation ``sd``.
+
+    The smallest ``n`` with ``n >= 2 (t_{1-alpha/2} + t_power)^2 sd^2 / delta^2``, the t
+    quantiles taken at the ``2 n - 2`` degrees of freedom of two arms of ``n`` seeds (the usual
+    approximation of the t test's power; with equal spreads Welch's test has about those
+    degrees of freedom). ``inf`` when ``delta`` is 0: no budget decides a null difference.
+
+    Raises:
+        ValueError: ``sd`` negative or not finite, ``delta`` not finite, or ``alpha`` /
+            ``power`` outside (0, 1).
+    """
+    if not (math.isfinite(sd) and sd >= 0):
+        raise ValueError(f"sd must be finite and >= 0, got {sd}")
+    if not math.isfinite(delta):
+        raise ValueError(f"delta must be finite, got {delta}")
+    if not (0 < alpha < 1 and 0 < power < 1):
+        raise ValueError(f"alpha and power must lie in (0, 1), got {alpha} and {power}")
+    if delta == 0:
+        return math.inf
+    ratio = 2 * sd**2 / delta**2
+    normal = statistics.NormalDist()
+    # the normal quantiles are smaller than any t's: their bound is a lower one to count up from
+    n = max(2, math.ceil(ratio * (normal.inv_cdf(1 - alpha / 2) + normal.inv_cdf(power)) ** 2))
+    while True:
+        dof = 2 * n - 2
+        z = student_t_quantile(1 - alpha / 2, dof) + student_t_quantile(power, dof)
+        if n >= ratio * z**2 - 1e-9:
+            return n
+        n += 1
