@@ -28,7 +28,10 @@ same command again resumes the unfinished runs from their checkpoints and skips 
   budget all sizes share, its gap to softmax (Welch p), exact zeros and mass on the ground
   truth against the number of agents;
 * ``results.md`` / ``results.json``: final return (mean ± std over seeds), episodes to reach 80%
-  of the best final return, fraction of exact-zero weights, attention mass on ground truth.
+  of the best final return, fraction of exact-zero weights, attention mass on ground truth;
+* ``claims.md`` / ``claims.json``: each of the paper's claims (:data:`CLAIMS`) per environment
+  and arm, Welch's test in the claim's direction, its verdict and the seeds that would decide
+  it.
 """
 
 from __future__ import annotations
