@@ -881,7 +881,6 @@ def _verdict(claim: Claim, a: list, b: list) -> dict:
         return out
     diff = _mean_std(a)[0] - _mean_std(b)[0]
     p = welch_t_test(a, b)[1]
-    sd = math.sqrt((_mean_std(a)[1] ** 2 + _mean_std(b)[1] ** 2) / 2)
     out.update(difference=diff, welch_p=p)
     significant = p < ALPHA
     if claim.direction == 0:
@@ -895,7 +894,9 @@ def _verdict(claim: Claim, a: list, b: list) -> dict:
     else:
         out["verdict"] = "not decided"
     if not significant:
-        out["seeds_to_decide"] = seeds_for_power(sd, abs(diff), alpha=ALPHA)
+        out["seeds_to_decide"] = seeds_for_power(
+            _mean_std(a)[1], abs(diff), alpha=ALPHA, sd_other=_mean_std(b)[1]
+        )
     return out
 
 
@@ -944,8 +945,8 @@ def paper_claims(rows: list[dict]) -> tuple[list[dict], str]:
                 )
     lines = [
         f"Welch's two-sided test at α = {ALPHA}; 'seeds to decide': seeds per arm that would "
-        "see the observed difference with 80% power at the observed spread (normal "
-        "approximation, a lower bound). Finished runs only.",
+        "see the observed difference with 80% power at the spreads observed in each arm "
+        "(Welch's degrees of freedom). Finished runs only.",
         "",
         "| claim | env | arm | against | arm (mean ± std, seeds) | against (mean ± std, seeds) "
         "| difference | Welch p | verdict | seeds to decide |",

@@ -376,7 +376,7 @@ def test_paper_claims_read_each_test_in_the_claims_direction():
     assert ret["welch_p"] == pytest.approx(welch_t_test([30, 31, 32], [10, 11, 12])[1])
     undecided = got["return", "rover_tower", g01]
     assert undecided["verdict"] == "not decided"
-    assert undecided["seeds_to_decide"] == seeds_for_power(math.sqrt((9 + 1) / 2), 1.0)
+    assert undecided["seeds_to_decide"] == seeds_for_power(3.0, 1.0, sd_other=1.0)
     assert got["convergence", "rover_tower", g1]["verdict"] == "contradicted"  # slower
     # sparsity: each fixed γ against the next larger one
     sparsity = got["sparsity", "rover_tower", g01]

@@ -45,9 +45,21 @@ def test_seeds_for_power_matches_the_exact_t_test_figures(effect, exact):
     assert seeds_for_power(sd=3.0, delta=-3.0 * effect) == exact
 
 
+def test_seeds_for_power_with_unequal_spreads_follows_welchs_dof():
+    # equal spreads given apart are the equal-spread case
+    assert seeds_for_power(1.0, 1.0, sd_other=1.0) == seeds_for_power(1.0, 1.0) == 17
+    # one arm without spread: Welch's test has n - 1 degrees of freedom (not 2 n - 2), and
+    # n >= (t_.975(n - 1) + t_.8(n - 1))^2 (1 + 0) / 2^2 from the t table: n = 4 fails,
+    # (3.182 + 0.978)^2 / 4 = 4.33 > 4; n = 5 holds, (2.776 + 0.941)^2 / 4 = 3.45 <= 5
+    assert seeds_for_power(1.0, 2.0, sd_other=0.0) == 5
+    assert seeds_for_power(0.0, 2.0, sd_other=1.0) == 5  # symmetric
+
+
 def test_seeds_for_power_edges_and_errors():
     assert seeds_for_power(1.0, 0.0) == math.inf
     assert seeds_for_power(0.0, 1.0) == 2  # no spread: two seeds decide any difference
+    with pytest.raises(ValueError, match="sd_other must be finite and >= 0, got -2"):
+        seeds_for_power(1.0, 1.0, sd_other=-2)
     assert seeds_for_power(1.0, 1.0, power=0.9) > seeds_for_power(1.0, 1.0)
     for kwargs, needle in [
         ({"sd": -1.0, "delta": 1.0}, "sd must be finite and >= 0, got -1.0"),

@@ -136,33 +136,47 @@ def student_t_quantile(q: float, dof: float) -> float:
     return (lo + hi) / 2
 
 
-def seeds_for_power(sd: float, delta: float, alpha: float = 0.05, power: float = 0.8) -> float:
-    """Seeds per arm for a two-sided test at ``alpha`` to see a difference ``delta`` with
-    probability ``power``, when each arm's seeds spread with standard deviation ``sd``.
+def seeds_for_power(
+    sd: float,
+    delta: float,
+    alpha: float = 0.05,
+    power: float = 0.8,
+    sd_other: float | None = None,
+) -> float:
+    """Seeds per arm for Welch's two-sided test at ``alpha`` to see a difference ``delta`` with
+    probability ``power``, when one arm's seeds spread with standard deviation ``sd`` and the
+    other's with ``sd_other`` (default: ``sd``).
 
-    The smallest ``n`` with ``n >= 2 (t_{1-alpha/2} + t_power)^2 sd^2 / delta^2``, the t
-    quantiles taken at the ``2 n - 2`` degrees of freedom of two arms of ``n`` seeds (the usual
-    approximation of the t test's power; with equal spreads Welch's test has about those
-    degrees of freedom). ``inf`` when ``delta`` is 0: no budget decides a null difference.
+    The smallest ``n`` with ``n >= (t_{1-alpha/2} + t_power)^2 (sd^2 + sd_other^2) / delta^2``,
+    the t quantiles taken at the Welch-Satterthwaite degrees of freedom of two arms of ``n``
+    seeds with these spreads (``2 n - 2`` for equal ones): the usual approximation of the t
+    test's power. ``inf`` when ``delta`` is 0 (no budget decides a null difference); 2 when
+    neither arm spreads (Welch's test then decides any difference).
 
     Raises:
-        ValueError: ``sd`` negative or not finite, ``delta`` not finite, or ``alpha`` /
+        ValueError: a spread negative or not finite, ``delta`` not finite, or ``alpha`` /
             ``power`` outside (0, 1).
     """
-    if not (math.isfinite(sd) and sd >= 0):
-        raise ValueError(f"sd must be finite and >= 0, got {sd}")
+    sd_other = sd if sd_other is None else sd_other
+    for name, value in (("sd", sd), ("sd_other", sd_other)):
+        if not (math.isfinite(value) and value >= 0):
+            raise ValueError(f"{name} must be finite and >= 0, got {value}")
     if not math.isfinite(delta):
         raise ValueError(f"delta must be finite, got {delta}")
     if not (0 < alpha < 1 and 0 < power < 1):
         raise ValueError(f"alpha and power must lie in (0, 1), got {alpha} and {power}")
     if delta == 0:
         return math.inf
-    ratio = 2 * sd**2 / delta**2
+    va, vb = sd**2, sd_other**2
+    if va + vb == 0:
+        return 2
+    ratio = (va + vb) / delta**2
+    dof_per_seed = (va + vb) ** 2 / (va**2 + vb**2)  # Welch's dof / (n - 1), in [1, 2]
     normal = statistics.NormalDist()
     # the normal quantiles are smaller than any t's: their bound is a lower one to count up from
     n = max(2, math.ceil(ratio * (normal.inv_cdf(1 - alpha / 2) + normal.inv_cdf(power)) ** 2))
     while True:
-        dof = 2 * n - 2
+        dof = dof_per_seed * (n - 1)
         z = student_t_quantile(1 - alpha / 2, dof) + student_t_quantile(power, dof)
         if n >= ratio * z**2 - 1e-9:
             return n
