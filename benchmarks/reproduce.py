@@ -29,6 +29,10 @@ same command again resumes the unfinished runs from their checkpoints and skips 
   truth against the number of agents;
 * ``results.md`` / ``results.json``: final return (mean ± std over seeds), episodes to reach 80%
   of the best final return, fraction of exact-zero weights, attention mass on ground truth;
+* ``maac_reference.md`` / ``.json`` (Rover-Tower): each arm's final returns beside the ~125
+  per episode MAAC's author reports after 50,000 episodes;
+* ``fidelity.md`` / ``.json`` (Rover-Tower): our softmax training return in 120-episode windows
+  over the first 1,200 episodes beside the original MAAC code's;
 * ``claims.md`` / ``claims.json``: each of the paper's claims (:data:`CLAIMS`) per environment
   and arm, Welch's test in the claim's direction, its verdict and the seeds that would decide
   it.
@@ -970,6 +974,47 @@ def paper_claims(rows: list[dict]) -> tuple[list[dict], str]:
     return out, "\n".join(lines) + "\n"
 
 
+#: MAAC on Rover-Tower after 50,000 episodes as its author reports it (~6 per step x 25 steps,
+#: the mean over agents of the episode reward)
+REPORTED_MAAC_RT = 125.0
+
+
+def against_reported_maac(rows: list[dict]) -> tuple[list[dict], str]:
+    """Each Rover-Tower arm's final returns beside MAAC's reported ~125 after 50,000 episodes."""
+    out = []
+    for r in rows:
+        if r["env"] != "rover_tower":
+            continue
+        out.append(
+            {
+                "arm": r["normalizer"],
+                "seeds": r["seeds"],
+                "episodes": r["episodes"],
+                "greedy": r["final_return_mean"],
+                "greedy_std": r["final_return_std"],
+                "greedy_share": r["final_return_mean"] / REPORTED_MAAC_RT,
+                "training": r["final_train_return_mean"],
+                "training_share": r["final_train_return_mean"] / REPORTED_MAAC_RT,
+            }
+        )
+    lines = [
+        f"MAAC's author reports ~{REPORTED_MAAC_RT:g} per episode on Rover-Tower after 50,000 "
+        "episodes (mean over agents of the episode reward).",
+        "",
+        f"| arm | seeds | episodes | final greedy return (last {FINAL_EVALS} evaluations) "
+        f"| share of {REPORTED_MAAC_RT:g} | final training return | share of "
+        f"{REPORTED_MAAC_RT:g} |",
+        "|---|---:|---:|---|---:|---:|---:|",
+    ]
+    for r in out:
+        lines.append(
+            f"| {r['arm']} | {r['seeds']} | {r['episodes']} | {_fmt(r['greedy'])} ± "
+            f"{_fmt(r['greedy_std'])} | {_pct(r['greedy_share'])} | {_fmt(r['training'])} "
+            f"| {_pct(r['training_share'])} |"
+        )
+    return out, "\n".join(lines) + "\n"
+
+
 def analyse(roots: list[str], out: str) -> tuple[str, list[str]]:
     runs = [r for root in roots for r in find_runs(root)]
     if not runs:
@@ -987,11 +1032,14 @@ def analyse(roots: list[str], out: str) -> tuple[str, list[str]]:
         with open(os.path.join(out, "claims.json"), "w") as f:
             json.dump(claim_rows, f, indent=1)
     if "rover_tower" in data:
-        rows, text = fidelity(data)
-        with open(os.path.join(out, "fidelity.md"), "w") as f:
-            f.write(text)
-        with open(os.path.join(out, "fidelity.json"), "w") as f:
-            json.dump(rows, f, indent=1)
+        for name, (found, text) in (
+            ("fidelity", fidelity(data)),
+            ("maac_reference", against_reported_maac(rows)),
+        ):
+            with open(os.path.join(out, f"{name}.md"), "w") as f:
+                f.write(text)
+            with open(os.path.join(out, f"{name}.json"), "w") as f:
+                json.dump(found, f, indent=1)
     figures = make_figures(data, out)
     gamma_rows, gamma_text = learned_gamma_table(data)
     if gamma_rows:

@@ -242,7 +242,17 @@ def test_analysis_rebuilds_from_committed_evidence_alone(tmp_path):
             masses.append(float((mass[:, :4].mean() + mass[:, 4:].mean()) / 2))
         assert rows[label]["zero_fraction"] == pytest.approx(sum(zeros) / 2, abs=1e-6)
         assert rows[label]["mass_on_ground_truth"] == pytest.approx(sum(masses) / 2, abs=1e-5)
+        # the per-seed values the claims are tested on are the same statistics
+        assert sorted(rows[label]["zero_fractions"]) == pytest.approx(sorted(zeros), abs=1e-6)
     assert rows["softmax (MAAC)"]["zero_fraction"] == 0.0
+    # each Rover-Tower arm beside MAAC's reported 125, from the same final returns
+    reference = {r["arm"]: r for r in json.load(open(tmp_path / "maac_reference.json"))}
+    assert set(reference) == set(rows)
+    for label, r in reference.items():
+        assert r["greedy_share"] == pytest.approx(rows[label]["final_return_mean"] / 125.0)
+    # every claim row comes from the finished runs' per-seed values
+    claims = json.load(open(tmp_path / "claims.json"))
+    assert claims and all(c["arm_values"] and c["reference_values"] for c in claims)
 
 
 def _csv_columns(path):
