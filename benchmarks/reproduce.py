@@ -950,7 +950,9 @@ def paper_claims(rows: list[dict]) -> tuple[list[dict], str]:
     lines = [
         f"Welch's two-sided test at α = {ALPHA}; 'seeds to decide': seeds per arm that would "
         "see the observed difference with 80% power at the spreads observed in each arm "
-        "(Welch's degrees of freedom). Finished runs only.",
+        "(Welch's degrees of freedom). Finished runs only; each arm is tested on its own (no "
+        "correction for testing several γ against softmax: with three, one of them reaches "
+        "p < 0.05 by chance about one time in seven).",
         "",
         "| claim | env | arm | against | arm (mean ± std, seeds) | against (mean ± std, seeds) "
         "| difference | Welch p | verdict | seeds to decide |",
