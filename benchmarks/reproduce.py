@@ -959,17 +959,17 @@ def paper_claims(rows: list[dict]) -> tuple[list[dict], str]:
         "|---|---|---|---|---|---|---:|---:|---|---:|",
     ]
     digits = {"zero_fractions": 3, "masses_on_ground_truth": 3, "final_returns": 2}
+
+    def summary(values, d):
+        m, sd = _mean_std(values)
+        return f"{_fmt(m, d)} ± {_fmt(sd, d)} ({len(values)})"
+
     for r in out:
         d = digits.get(r["statistic"], 0)
-
-        def summary(values, d=d):
-            m, sd = _mean_std(values)
-            return f"{_fmt(m, d)} ± {_fmt(sd, d)} ({len(values)})"
-
         seeds = r["seeds_to_decide"]
         lines.append(
             f"| {r['statement']} | {r['env']} | {r['arm']} | {r['reference']} "
-            f"| {summary(r['arm_values'])} | {summary(r['reference_values'])} "
+            f"| {summary(r['arm_values'], d)} | {summary(r['reference_values'], d)} "
             f"| {_fmt(r['difference'], d)} | {_fmt(r['welch_p'], 3)} | {r['verdict']} "
             f"| {'' if seeds != seeds else ('∞' if seeds == math.inf else seeds)} |"
         )
@@ -1017,6 +1017,14 @@ def against_reported_maac(rows: list[dict]) -> tuple[list[dict], str]:
     return out, "\n".join(lines) + "\n"
 
 
+def _write_report(out: str, name: str, rows: list[dict], text: str) -> None:
+    """``<name>.md`` (the table) and ``<name>.json`` (its rows) in ``out``."""
+    with open(os.path.join(out, f"{name}.md"), "w") as f:
+        f.write(text)
+    with open(os.path.join(out, f"{name}.json"), "w") as f:
+        json.dump(rows, f, indent=1)
+
+
 def analyse(roots: list[str], out: str) -> tuple[str, list[str]]:
     runs = [r for root in roots for r in find_runs(root)]
     if not runs:
@@ -1027,35 +1035,18 @@ def analyse(roots: list[str], out: str) -> tuple[str, list[str]]:
     data = collect(runs)
     rows = results_table(data)
     table = write_table(rows, out)
-    claim_rows, claim_text = paper_claims(rows)
-    if claim_rows:
-        with open(os.path.join(out, "claims.md"), "w") as f:
-            f.write(claim_text)
-        with open(os.path.join(out, "claims.json"), "w") as f:
-            json.dump(claim_rows, f, indent=1)
+    reports = {"claims": paper_claims(rows)}
     if "rover_tower" in data:
-        for name, (found, text) in (
-            ("fidelity", fidelity(data)),
-            ("maac_reference", against_reported_maac(rows)),
-        ):
-            with open(os.path.join(out, f"{name}.md"), "w") as f:
-                f.write(text)
-            with open(os.path.join(out, f"{name}.json"), "w") as f:
-                json.dump(found, f, indent=1)
+        reports["fidelity"] = fidelity(data)
+        reports["maac_reference"] = against_reported_maac(rows)
     figures = make_figures(data, out)
-    gamma_rows, gamma_text = learned_gamma_table(data)
-    if gamma_rows:
-        with open(os.path.join(out, "learned_gamma.md"), "w") as f:
-            f.write(gamma_text)
-        with open(os.path.join(out, "learned_gamma.json"), "w") as f:
-            json.dump(gamma_rows, f, indent=1)
-    gap_rows, gap_text = gap_vs_agents(data)
-    if gap_rows:
-        with open(os.path.join(out, "gap_vs_agents.md"), "w") as f:
-            f.write(gap_text)
-        with open(os.path.join(out, "gap_vs_agents.json"), "w") as f:
-            json.dump(gap_rows, f, indent=1)
-        figures += gap_figures(gap_rows, out)
+    reports["learned_gamma"] = learned_gamma_table(data)
+    reports["gap_vs_agents"] = gap_vs_agents(data)
+    for name, (found, text) in reports.items():
+        if found:
+            _write_report(out, name, found, text)
+    if reports["gap_vs_agents"][0]:
+        figures += gap_figures(reports["gap_vs_agents"][0], out)
     return table, figures
 
 
