@@ -84,16 +84,16 @@ class MAACVmasEnv(VmasEnv):
             self.__dict__["_own_rng"] = list(shared)
             shared[:] = outer
 
-    def _vmas_state(self) -> list:
-        torch_state, np_state, py_state = self.__dict__["_own_rng"]
+    @staticmethod
+    def _copied(state: list) -> list:
+        torch_state, np_state, py_state = state
         return [torch_state.clone(), copy.deepcopy(np_state), copy.deepcopy(py_state)]
 
+    def _vmas_state(self) -> list:
+        return self._copied(self.__dict__["_own_rng"])
+
     def _set_vmas_state(self, state: list) -> None:
-        self.__dict__["_own_rng"] = [
-            state[0].clone(),
-            copy.deepcopy(state[1]),
-            copy.deepcopy(state[2]),
-        ]
+        self.__dict__["_own_rng"] = self._copied(state)
 
     @property
     def _pre_reset_rng(self) -> dict | None:
