@@ -35,7 +35,9 @@ same command again resumes the unfinished runs from their checkpoints and skips 
   over the first 1,200 episodes beside the original MAAC code's;
 * ``claims.md`` / ``claims.json``: each of the paper's claims (:data:`CLAIMS`) per environment
   and arm, Welch's test in the claim's direction, its verdict and the seeds that would decide
-  it.
+  it;
+* ``adaptive_vs_fixed_gamma.md`` / ``.json``: each scheduled or learned γ against softmax and
+  each fixed γ (final return, area under the curve, exact zeros, attention on ground truth).
 """
 
 from __future__ import annotations
@@ -252,6 +254,7 @@ def results_table(data: dict) -> list[dict]:
                     "welch_p_vs_softmax": welch_p,
                     "auc_mean": _mean_std(aucs)[0],
                     "auc_std": _mean_std(aucs)[1],
+                    "aucs": _finite(aucs),
                     "episodes_to_80pct_ci95": list(bootstrap_ci(to80)),
                     "seeds": len(runs),
                     "episodes": runs[0]["episodes"],
@@ -877,15 +880,39 @@ def _fixed_gamma(label: str) -> float | None:
     return float(label.split("=")[1]) if label.startswith("γ-sparsemax γ=") else None
 
 
+def _welch_comparison(a: list, b: list) -> dict:
+    """The difference of the means of ``a`` and ``b``, Welch's two-sided p and, where it is not
+    significant at ``ALPHA``, the seeds per arm that would see that difference with 80% power
+    at the two spreads (the test and the seeds are NaN where a side has fewer than 2 values)."""
+    out = {"difference": math.nan, "welch_p": math.nan, "seeds_to_decide": math.nan}
+    if a and b:
+        out["difference"] = _mean_std(a)[0] - _mean_std(b)[0]
+    if len(a) < 2 or len(b) < 2:
+        return out
+    out["welch_p"] = welch_t_test(a, b)[1]
+    if not out["welch_p"] < ALPHA:
+        out["seeds_to_decide"] = seeds_for_power(
+            _mean_std(a)[1], abs(out["difference"]), alpha=ALPHA, sd_other=_mean_std(b)[1]
+        )
+    return out
+
+
+def _seeds_cell(seeds: float) -> str:
+    return "" if seeds != seeds else ("∞" if seeds == math.inf else str(seeds))
+
+
+def _summary(values: list, digits: int) -> str:
+    m, sd = _mean_std(values)
+    return f"{_fmt(m, digits)} ± {_fmt(sd, digits)} ({len(values)})"
+
+
 def _verdict(claim: Claim, a: list, b: list) -> dict:
     """Welch's test of ``a`` against ``b``, read in the claim's direction."""
-    out = {"difference": math.nan, "welch_p": math.nan, "seeds_to_decide": math.nan}
+    out = _welch_comparison(a, b)
     if len(a) < 2 or len(b) < 2:
         out["verdict"] = f"n/a ({len(a)} and {len(b)} seeds: a test needs 2 each)"
         return out
-    diff = _mean_std(a)[0] - _mean_std(b)[0]
-    p = welch_t_test(a, b)[1]
-    out.update(difference=diff, welch_p=p)
+    diff, p = out["difference"], out["welch_p"]
     significant = p < ALPHA
     if claim.direction == 0:
         out["verdict"] = (
@@ -897,10 +924,6 @@ def _verdict(claim: Claim, a: list, b: list) -> dict:
         out["verdict"] = "holds" if diff * claim.direction > 0 else "contradicted"
     else:
         out["verdict"] = "not decided"
-    if not significant:
-        out["seeds_to_decide"] = seeds_for_power(
-            _mean_std(a)[1], abs(diff), alpha=ALPHA, sd_other=_mean_std(b)[1]
-        )
     return out
 
 
@@ -958,20 +981,86 @@ def paper_claims(rows: list[dict]) -> tuple[list[dict], str]:
         "| difference | Welch p | verdict | seeds to decide |",
         "|---|---|---|---|---|---|---:|---:|---|---:|",
     ]
-    digits = {"zero_fractions": 3, "masses_on_ground_truth": 3, "final_returns": 2}
-
-    def summary(values, d):
-        m, sd = _mean_std(values)
-        return f"{_fmt(m, d)} ± {_fmt(sd, d)} ({len(values)})"
-
     for r in out:
-        d = digits.get(r["statistic"], 0)
-        seeds = r["seeds_to_decide"]
+        d = _DIGITS.get(r["statistic"], 0)
         lines.append(
             f"| {r['statement']} | {r['env']} | {r['arm']} | {r['reference']} "
-            f"| {summary(r['arm_values'], d)} | {summary(r['reference_values'], d)} "
+            f"| {_summary(r['arm_values'], d)} | {_summary(r['reference_values'], d)} "
             f"| {_fmt(r['difference'], d)} | {_fmt(r['welch_p'], 3)} | {r['verdict']} "
-            f"| {'' if seeds != seeds else ('∞' if seeds == math.inf else seeds)} |"
+            f"| {_seeds_cell(r['seeds_to_decide'])} |"
+        )
+    return out, "\n".join(lines) + "\n"
+
+
+#: decimals of each per-seed statistic in the comparison tables
+_DIGITS = {"zero_fractions": 3, "masses_on_ground_truth": 3, "final_returns": 2, "aucs": 2}
+
+#: what a scheduled or learned γ is compared on, each with its name in the table
+ADAPTIVE_GAMMA_STATISTICS = (
+    ("final_returns", f"final greedy return (last {FINAL_EVALS} evaluations)"),
+    ("aucs", "area under the greedy curve"),
+    ("zero_fractions", "exact-zero weights (last snapshot)"),
+    ("masses_on_ground_truth", "attention on ground truth (last snapshot)"),
+)
+
+
+def adaptive_vs_fixed_gamma(rows: list[dict]) -> tuple[list[dict], str]:
+    """Each scheduled or learned γ arm against softmax and each fixed γ of its environment.
+
+    Issue #14's question: does annealing γ, or learning it per head, do better than choosing
+    one γ by hand? Per statistic (:data:`ADAPTIVE_GAMMA_STATISTICS`), the difference of the
+    means over seeds (adaptive minus reference), Welch's two-sided p and, where it is not
+    significant at ``ALPHA``, the seeds per arm that would see that difference with 80% power.
+    Finished runs only.
+    """
+    by_env: dict = defaultdict(dict)
+    for r in rows:
+        if "[partial" not in r["normalizer"]:
+            by_env[r["env"]][r["normalizer"]] = r
+    out = []
+    for env, arms in sorted(by_env.items()):
+        ordered = sorted(arms, key=_label_order)
+        adaptive = [lab for lab in ordered if "→" in lab or "learned" in lab]
+        references = [
+            lab for lab in ordered if lab.startswith("softmax") or _fixed_gamma(lab) is not None
+        ]
+        for lab in adaptive:
+            for ref in references:
+                for field, _ in ADAPTIVE_GAMMA_STATISTICS:
+                    a, b = _finite(arms[lab].get(field, [])), _finite(arms[ref].get(field, []))
+                    if not a or not b:
+                        continue  # e.g. no ground truth, or softmax's zero share
+                    out.append(
+                        {
+                            "env": env,
+                            "arm": lab,
+                            "reference": ref,
+                            "statistic": field,
+                            "arm_values": a,
+                            "reference_values": b,
+                            **_welch_comparison(a, b),
+                        }
+                    )
+    names = dict(ADAPTIVE_GAMMA_STATISTICS)
+    lines = [
+        f"Scheduled and learned γ against softmax and each fixed γ. Welch's two-sided test at "
+        f"α = {ALPHA} (significant: p < {ALPHA}); 'seeds to decide': seeds per arm that would "
+        "see the observed difference with 80% power at the observed spreads. Finished runs "
+        "only; no correction for the number of comparisons.",
+        "",
+        "| env | arm | against | statistic | arm (mean ± std, seeds) "
+        "| against (mean ± std, seeds) | difference | Welch p | significant | seeds to decide |",
+        "|---|---|---|---|---|---|---:|---:|---|---:|",
+    ]
+    for r in out:
+        d = _DIGITS[r["statistic"]]
+        p = r["welch_p"]
+        significant = "n/a" if p != p else ("yes" if p < ALPHA else "no")
+        lines.append(
+            f"| {r['env']} | {r['arm']} | {r['reference']} | {names[r['statistic']]} "
+            f"| {_summary(r['arm_values'], d)} | {_summary(r['reference_values'], d)} "
+            f"| {_fmt(r['difference'], d)} | {_fmt(p, 3)} | {significant} "
+            f"| {_seeds_cell(r['seeds_to_decide'])} |"
         )
     return out, "\n".join(lines) + "\n"
 
@@ -1035,7 +1124,10 @@ def analyse(roots: list[str], out: str) -> tuple[str, list[str]]:
     data = collect(runs)
     rows = results_table(data)
     table = write_table(rows, out)
-    reports = {"claims": paper_claims(rows)}
+    reports = {
+        "claims": paper_claims(rows),
+        "adaptive_vs_fixed_gamma": adaptive_vs_fixed_gamma(rows),
+    }
     if "rover_tower" in data:
         reports["fidelity"] = fidelity(data)
         reports["maac_reference"] = against_reported_maac(rows)

@@ -8,6 +8,7 @@ import importlib.util
 import json
 import math
 import os
+import statistics
 import subprocess
 import sys
 
@@ -312,6 +313,17 @@ def test_learned_gamma_table_and_gap_vs_agents_from_committed_evidence(tmp_path)
     assert [r["uniform_mass"] for r in gap] == pytest.approx([1 / 3, 1 / 3, 1 / 7, 1 / 7])
     assert (tmp_path / "gap_vs_agents.md").read_text().count("\n") == 2 + len(gap)
 
+    # the learned γ beside softmax, from the same committed files (one seed each: no test)
+    adaptive = json.load(open(tmp_path / "adaptive_vs_fixed_gamma.json"))
+    (vs_soft,) = [
+        r
+        for r in adaptive
+        if r["env"] == "rover_tower_n_pairs2" and r["statistic"] == "final_returns"
+    ]
+    assert vs_soft["reference"] == "softmax (MAAC)"
+    assert vs_soft["difference"] == pytest.approx(learned4 - soft4)
+    assert math.isnan(vs_soft["welch_p"])
+
 
 def test_arm_labels_keep_scheduled_and_learned_gamma_apart():
     reproduce = _reproduce()
@@ -347,7 +359,7 @@ def test_arm_labels_keep_scheduled_and_learned_gamma_apart():
     ]
 
 
-def _row(env, label, finals, zeros=(), masses=(), to80=()):
+def _row(env, label, finals, zeros=(), masses=(), to80=(), aucs=()):
     return {
         "env": env,
         "normalizer": label,
@@ -355,6 +367,7 @@ def _row(env, label, finals, zeros=(), masses=(), to80=()):
         "zero_fractions": list(zeros),
         "masses_on_ground_truth": list(masses),
         "episodes_to_80pct_censored": list(to80),
+        "aucs": list(aucs),
     }
 
 
@@ -400,3 +413,39 @@ def test_paper_claims_read_each_test_in_the_claims_direction():
     assert ("return", "grouped_treasure_collection", g01) not in got  # an RT claim only
     assert ("attention", "grouped_treasure_collection", g01) not in got  # no statistic there
     assert text.count("\n| ") == len(claims) + 1  # the header and a row per claim
+
+
+def test_adaptive_gamma_is_compared_with_softmax_and_every_fixed_gamma():
+    from torchrl_sparse_attn.stats import seeds_for_power, welch_t_test
+
+    reproduce = _reproduce()
+    soft, g1, g01 = "softmax (MAAC)", "γ-sparsemax γ=1", "γ-sparsemax γ=0.1"
+    learned, annealed = "γ-sparsemax γ learned (from 1)", "γ-sparsemax γ 1→0.01 (exponential)"
+    rows = [
+        _row("rover_tower", soft, [10, 11, 12], [0, 0, 0], [0.14, 0.15, 0.16], aucs=[5, 6, 7]),
+        _row("rover_tower", g1, [20, 22, 24], [0.1, 0.12, 0.11], [0.2, 0.3, 0.4], aucs=[9, 9, 9]),
+        _row("rover_tower", g01, [90, 95, 100], [0.4, 0.42, 0.41], [0.4, 0.5, 0.6]),
+        _row("rover_tower", learned, [88, 96, 98], [0.5, 0.52, 0.51], [0.45, 0.5, 0.55]),
+        _row("rover_tower", f"{annealed} [partial: 10 episodes]", [0, 0], [0.9, 0.9]),
+        _row("rover_tower", annealed, [80], [0.6], [0.5]),
+    ]
+    found, text = reproduce.adaptive_vs_fixed_gamma(rows)
+    got = {(r["arm"], r["reference"], r["statistic"]): r for r in found}
+    # every reference, in the tables' order; partial runs never enter
+    assert [k[1] for k in got if k[0] == learned and k[2] == "final_returns"] == [soft, g1, g01]
+    assert not any("partial" in r["arm"] for r in found)
+    vs_fixed = got[learned, g01, "final_returns"]
+    assert vs_fixed["difference"] == pytest.approx(94 - 95)
+    assert vs_fixed["welch_p"] == pytest.approx(welch_t_test([88, 96, 98], [90, 95, 100])[1])
+    assert vs_fixed["seeds_to_decide"] == seeds_for_power(
+        statistics.stdev([88, 96, 98]), 1.0, sd_other=5.0
+    )
+    vs_soft = got[learned, soft, "final_returns"]
+    assert vs_soft["welch_p"] < 0.05 and math.isnan(vs_soft["seeds_to_decide"])
+    # a statistic the arm or its reference lacks is left out (here: the learned arm's AUC)
+    assert (learned, g1, "aucs") not in got
+    # one finished seed: compared, but not tested
+    one_seed = got[annealed, g01, "final_returns"]
+    assert math.isnan(one_seed["welch_p"]) and one_seed["difference"] == pytest.approx(-15)
+    assert "| n/a |" in text
+    assert text.count("\n| ") == len(found) + 1
