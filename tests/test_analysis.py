@@ -4,7 +4,6 @@ analysis (every figure and the table) on tiny smoke runs (two normalizers x two 
 from __future__ import annotations
 
 import glob
-import importlib.util
 import json
 import math
 import os
@@ -25,15 +24,11 @@ from torchrl_sparse_attn.analysis import (
 from torchrl_sparse_attn.metrics import attention_statistics
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-
-
-def _reproduce():
-    spec = importlib.util.spec_from_file_location(
-        "reproduce", os.path.join(ROOT, "benchmarks", "reproduce.py")
-    )
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+# after the repository on the path: benchmarks/envs.py must not shadow the envs package
+sys.path.append(os.path.join(ROOT, "benchmarks"))
+from run_analysis import analyse  # noqa: E402
+from run_analysis.claims import adaptive_vs_fixed_gamma, paper_claims  # noqa: E402
+from run_analysis.runs import label_order, run_label  # noqa: E402
 
 
 def test_attention_statistics_hand_computed():
@@ -125,8 +120,7 @@ def smoke_runs(tmp_path_factory):
 
 
 def test_reproduce_analysis_writes_every_figure_and_the_table(smoke_runs, tmp_path):
-    reproduce = _reproduce()
-    table, figures = reproduce.analyse([str(smoke_runs)], str(tmp_path))
+    table, figures = analyse([str(smoke_runs)], str(tmp_path))
     names = sorted(os.path.basename(f) for f in figures)
     assert names == sorted(
         [
@@ -178,8 +172,8 @@ def test_snapshot_statistics_agree_with_the_logged_ones(smoke_runs):
 
 
 def test_analyse_refuses_an_empty_directory(tmp_path):
-    with pytest.raises(SystemExit, match="no train.py runs"):
-        _reproduce().analyse([str(tmp_path)], str(tmp_path / "out"))
+    with pytest.raises(FileNotFoundError, match="no train.py runs"):
+        analyse([str(tmp_path)], str(tmp_path / "out"))
 
 
 def test_analysis_of_a_foreign_env_run_says_n_a_for_the_ground_truth(tmp_path):
@@ -189,7 +183,7 @@ def test_analysis_of_a_foreign_env_run_says_n_a_for_the_ground_truth(tmp_path):
         ["env=simple_spread", "experiment=smoke", "progress=false", f"hydra.run.dir={run}"]
     )
     assert proc.returncode == 0, proc.stderr[-2000:]
-    table, figures = _reproduce().analyse([str(tmp_path / "runs")], str(tmp_path / "out"))
+    table, figures = analyse([str(tmp_path / "runs")], str(tmp_path / "out"))
     rows = json.load(open(tmp_path / "out" / "results.json"))
     assert [r["env"] for r in rows] == ["simple_spread_v3"]
     assert math.isnan(rows[0]["mass_on_ground_truth"]) and "| n/a |" in table
@@ -203,7 +197,7 @@ EVIDENCE = os.path.join(ROOT, "tests", "data", "evidence")
 def test_analysis_rebuilds_from_committed_evidence_alone(tmp_path):
     # tests/data/evidence is what benchmarks/run_queue.py export commits of a run (the last
     # attention snapshot only, every snapshot's statistics in attention_stats.json)
-    table, figures = _reproduce().analyse([EVIDENCE], str(tmp_path))
+    table, figures = analyse([EVIDENCE], str(tmp_path))
     per_env = [
         "fig2_attention_distribution",
         "fig3_return",
@@ -266,8 +260,7 @@ def _csv_columns(path):
 def test_learned_gamma_table_and_gap_vs_agents_from_committed_evidence(tmp_path):
     # the fixture's rover_tower_n_pairs2 runs (4 agents: softmax and γ learned per head) beside
     # the 8-agent ones; every number recomputed here from the committed metrics.csv files
-    reproduce = _reproduce()
-    reproduce.analyse([EVIDENCE], str(tmp_path))
+    analyse([EVIDENCE], str(tmp_path))
     (learned,) = json.load(open(tmp_path / "learned_gamma.json"))
     log = _csv_columns(
         os.path.join(EVIDENCE, "rover_tower_n_pairs2", "sparsemax-learned", "seed0", "metrics.csv")
@@ -326,18 +319,17 @@ def test_learned_gamma_table_and_gap_vs_agents_from_committed_evidence(tmp_path)
 
 
 def test_arm_labels_keep_scheduled_and_learned_gamma_apart():
-    reproduce = _reproduce()
 
     def cfg(**attn):
         base = {"normalizer": "sparsemax", "gamma": 1.0, "gamma_schedule": "constant"}
         return {"attn": {**base, **attn}}
 
     labels = [
-        reproduce.run_label(cfg(learn_gamma=True)),
-        reproduce.run_label(cfg(gamma_schedule="exponential", gamma_final=0.01)),
-        reproduce.run_label(cfg(gamma=0.1)),
-        reproduce.run_label({"attn": {"normalizer": "softmax", "gamma": 1.0}}),
-        reproduce.run_label(cfg()),
+        run_label(cfg(learn_gamma=True)),
+        run_label(cfg(gamma_schedule="exponential", gamma_final=0.01)),
+        run_label(cfg(gamma=0.1)),
+        run_label({"attn": {"normalizer": "softmax", "gamma": 1.0}}),
+        run_label(cfg()),
     ]
     assert labels == [
         "γ-sparsemax γ learned (from 1)",
@@ -346,9 +338,7 @@ def test_arm_labels_keep_scheduled_and_learned_gamma_apart():
         "softmax (MAAC)",
         "γ-sparsemax γ=1",
     ]
-    ordered = sorted(
-        labels + ["γ-sparsemax γ=1 [partial: 12 episodes]"], key=reproduce._label_order
-    )
+    ordered = sorted(labels + ["γ-sparsemax γ=1 [partial: 12 episodes]"], key=label_order)
     assert ordered == [
         "softmax (MAAC)",
         "γ-sparsemax γ=1",
@@ -374,7 +364,6 @@ def _row(env, label, finals, zeros=(), masses=(), to80=(), aucs=()):
 def test_paper_claims_read_each_test_in_the_claims_direction():
     from torchrl_sparse_attn.stats import seeds_for_power, welch_t_test
 
-    reproduce = _reproduce()
     soft, g1, g01 = "softmax (MAAC)", "γ-sparsemax γ=1", "γ-sparsemax γ=0.1"
     rows = [
         _row("rover_tower", soft, [10, 11, 12], [0, 0, 0], [0.14, 0.15, 0.16], [900, 1000, 1100]),
@@ -390,7 +379,7 @@ def test_paper_claims_read_each_test_in_the_claims_direction():
         _row("grouped_treasure_collection", soft, [5, 6], [], [], [300, 400]),
         _row("grouped_treasure_collection", g01, [5.5, 6.5], [], [], [200]),
     ]
-    claims, text = reproduce.paper_claims(rows)
+    claims, text = paper_claims(rows)
     got = {(c["claim"], c["env"], c["arm"]): c for c in claims}
     # partial runs never enter a verdict
     assert not any("partial" in c["arm"] or "partial" in c["reference"] for c in claims)
@@ -418,7 +407,6 @@ def test_paper_claims_read_each_test_in_the_claims_direction():
 def test_adaptive_gamma_is_compared_with_softmax_and_every_fixed_gamma():
     from torchrl_sparse_attn.stats import seeds_for_power, welch_t_test
 
-    reproduce = _reproduce()
     soft, g1, g01 = "softmax (MAAC)", "γ-sparsemax γ=1", "γ-sparsemax γ=0.1"
     learned, annealed = "γ-sparsemax γ learned (from 1)", "γ-sparsemax γ 1→0.01 (exponential)"
     rows = [
@@ -429,7 +417,7 @@ def test_adaptive_gamma_is_compared_with_softmax_and_every_fixed_gamma():
         _row("rover_tower", f"{annealed} [partial: 10 episodes]", [0, 0], [0.9, 0.9]),
         _row("rover_tower", annealed, [80], [0.6], [0.5]),
     ]
-    found, text = reproduce.adaptive_vs_fixed_gamma(rows)
+    found, text = adaptive_vs_fixed_gamma(rows)
     got = {(r["arm"], r["reference"], r["statistic"]): r for r in found}
     # every reference, in the tables' order; partial runs never enter
     assert [k[1] for k in got if k[0] == learned and k[2] == "final_returns"] == [soft, g1, g01]

@@ -1,0 +1,261 @@
+"""The paper's claims, and issue #14's adaptive γ, put to Welch's test on the results table.
+
+Every comparison is two arms' per-seed values of one statistic (a row of
+:func:`~run_analysis.tables.results_table`): the difference of the means, Welch's two-sided p
+and, where it is not significant, the seeds per arm that would decide it.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import defaultdict
+from typing import NamedTuple
+
+from torchrl_sparse_attn.stats import seeds_for_power, welch_t_test
+
+from .runs import FINAL_EVALS, finite, fixed_gamma, label_order, mean_std
+from .tables import fmt
+
+
+class Claim(NamedTuple):
+    """One of the paper's claims, tested per environment on one per-seed statistic."""
+
+    name: str
+    statement: str
+    #: the results-table field holding the per-seed values
+    field: str
+    #: +1: the arm's value should be larger than the reference's, -1: smaller, 0: equal
+    direction: int
+    #: the environments it is made for (None: every one that has the statistic)
+    envs: tuple[str, ...] | None = None
+    #: "softmax": each γ-sparsemax arm against MAAC; "next_gamma": each fixed γ against the
+    #: next larger fixed γ
+    reference: str = "softmax"
+
+
+#: the paper's claims (its Sec. 5 and conclusion), in the order RESULTS.md discusses them
+CLAIMS = (
+    Claim(
+        "sparsity",
+        "a smaller γ gives more exact-zero attention weights",
+        "zero_fractions",
+        +1,
+        reference="next_gamma",
+    ),
+    Claim(
+        "return",
+        "γ-sparsemax's final return is above MAAC's on Rover-Tower",
+        "final_returns",
+        +1,
+        envs=("rover_tower",),
+    ),
+    Claim(
+        "convergence",
+        "γ-sparsemax converges faster than MAAC (episodes to 80% of the best final return)",
+        "episodes_to_80pct_censored",
+        -1,
+        envs=("rover_tower", "grouped_treasure_collection"),
+    ),
+    Claim(
+        "equal_return",
+        "γ-sparsemax's final return equals MAAC's on Grouped CTC",
+        "final_returns",
+        0,
+        envs=("grouped_treasure_collection",),
+    ),
+    Claim(
+        "attention",
+        "γ-sparsemax puts more attention on the relevant agents (partner, team) than MAAC",
+        "masses_on_ground_truth",
+        +1,
+    ),
+)
+
+
+ALPHA = 0.05
+
+
+def _welch_comparison(a: list, b: list) -> dict:
+    """The difference of the means of ``a`` and ``b``, Welch's two-sided p and, where it is not
+    significant at ``ALPHA``, the seeds per arm that would see that difference with 80% power
+    at the two spreads (the test and the seeds are NaN where a side has fewer than 2 values)."""
+    out = {"difference": math.nan, "welch_p": math.nan, "seeds_to_decide": math.nan}
+    if a and b:
+        out["difference"] = mean_std(a)[0] - mean_std(b)[0]
+    if len(a) < 2 or len(b) < 2:
+        return out
+    out["welch_p"] = welch_t_test(a, b)[1]
+    if not out["welch_p"] < ALPHA:
+        out["seeds_to_decide"] = seeds_for_power(
+            mean_std(a)[1], abs(out["difference"]), alpha=ALPHA, sd_other=mean_std(b)[1]
+        )
+    return out
+
+
+def _seeds_cell(seeds: float) -> str:
+    return "" if seeds != seeds else ("∞" if seeds == math.inf else str(seeds))
+
+
+def _summary(values: list, digits: int) -> str:
+    m, sd = mean_std(values)
+    return f"{fmt(m, digits)} ± {fmt(sd, digits)} ({len(values)})"
+
+
+def _verdict(claim: Claim, a: list, b: list) -> dict:
+    """Welch's test of ``a`` against ``b``, read in the claim's direction."""
+    out = _welch_comparison(a, b)
+    if len(a) < 2 or len(b) < 2:
+        out["verdict"] = f"n/a ({len(a)} and {len(b)} seeds: a test needs 2 each)"
+        return out
+    diff, p = out["difference"], out["welch_p"]
+    significant = p < ALPHA
+    if claim.direction == 0:
+        out["verdict"] = (
+            "contradicted: the returns differ"
+            if significant
+            else "not contradicted: no significant difference (equivalence not shown)"
+        )
+    elif significant:
+        out["verdict"] = "holds" if diff * claim.direction > 0 else "contradicted"
+    else:
+        out["verdict"] = "not decided"
+    return out
+
+
+def paper_claims(rows: list[dict]) -> tuple[list[dict], str]:
+    """Each of the paper's claims per environment and arm, with Welch's test and a verdict.
+
+    A claim holds (or is contradicted) where Welch's two-sided test is significant at
+    ``ALPHA`` in (against) its direction; otherwise it is not decided, and the row says how many
+    seeds per arm would see the observed difference with 80% power at the observed spread
+    (:func:`~torchrl_sparse_attn.stats.seeds_for_power`). Runs exported before they finished
+    are left out.
+    """
+    finished = [r for r in rows if "[partial" not in r["normalizer"]]
+    by_env: dict = defaultdict(dict)
+    for r in finished:
+        by_env[r["env"]][r["normalizer"]] = r
+    out = []
+    for claim in CLAIMS:
+        for env, arms in sorted(by_env.items()):
+            if claim.envs is not None and env not in claim.envs:
+                continue
+            pairs = []
+            if claim.reference == "softmax" and "softmax (MAAC)" in arms:
+                pairs = [(lab, "softmax (MAAC)") for lab in arms if lab.startswith("γ-sparsemax")]
+            elif claim.reference == "next_gamma":
+                fixed = sorted(
+                    (lab for lab in arms if fixed_gamma(lab) is not None), key=fixed_gamma
+                )
+                pairs = list(zip(fixed[:-1], fixed[1:]))
+            for lab, ref in sorted(pairs, key=lambda p: label_order(p[0])):
+                a, b = finite(arms[lab][claim.field]), finite(arms[ref][claim.field])
+                if not a and not b:
+                    continue  # the statistic does not exist here (e.g. no ground truth)
+                out.append(
+                    {
+                        "claim": claim.name,
+                        "statement": claim.statement,
+                        "env": env,
+                        "arm": lab,
+                        "reference": ref,
+                        "statistic": claim.field,
+                        "arm_values": a,
+                        "reference_values": b,
+                        **_verdict(claim, a, b),
+                    }
+                )
+    lines = [
+        f"Welch's two-sided test at α = {ALPHA}; 'seeds to decide': seeds per arm that would "
+        "see the observed difference with 80% power at the spreads observed in each arm "
+        "(Welch's degrees of freedom). Finished runs only; each arm is tested on its own (no "
+        "correction for testing several γ against softmax: with three, one of them reaches "
+        "p < 0.05 by chance about one time in seven).",
+        "",
+        "| claim | env | arm | against | arm (mean ± std, seeds) | against (mean ± std, seeds) "
+        "| difference | Welch p | verdict | seeds to decide |",
+        "|---|---|---|---|---|---|---:|---:|---|---:|",
+    ]
+    for r in out:
+        d = _DIGITS.get(r["statistic"], 0)
+        lines.append(
+            f"| {r['statement']} | {r['env']} | {r['arm']} | {r['reference']} "
+            f"| {_summary(r['arm_values'], d)} | {_summary(r['reference_values'], d)} "
+            f"| {fmt(r['difference'], d)} | {fmt(r['welch_p'], 3)} | {r['verdict']} "
+            f"| {_seeds_cell(r['seeds_to_decide'])} |"
+        )
+    return out, "\n".join(lines) + "\n"
+
+
+#: decimals of each per-seed statistic in the comparison tables
+_DIGITS = {"zero_fractions": 3, "masses_on_ground_truth": 3, "final_returns": 2, "aucs": 2}
+
+
+#: what a scheduled or learned γ is compared on, each with its name in the table
+ADAPTIVE_GAMMA_STATISTICS = (
+    ("final_returns", f"final greedy return (last {FINAL_EVALS} evaluations)"),
+    ("aucs", "area under the greedy curve"),
+    ("zero_fractions", "exact-zero weights (last snapshot)"),
+    ("masses_on_ground_truth", "attention on ground truth (last snapshot)"),
+)
+
+
+def adaptive_vs_fixed_gamma(rows: list[dict]) -> tuple[list[dict], str]:
+    """Each scheduled or learned γ arm against softmax and each fixed γ of its environment.
+
+    Issue #14's question: does annealing γ, or learning it per head, do better than choosing
+    one γ by hand? Per statistic (:data:`ADAPTIVE_GAMMA_STATISTICS`), the difference of the
+    means over seeds (adaptive minus reference), Welch's two-sided p and, where it is not
+    significant at ``ALPHA``, the seeds per arm that would see that difference with 80% power.
+    Finished runs only.
+    """
+    by_env: dict = defaultdict(dict)
+    for r in rows:
+        if "[partial" not in r["normalizer"]:
+            by_env[r["env"]][r["normalizer"]] = r
+    out = []
+    for env, arms in sorted(by_env.items()):
+        ordered = sorted(arms, key=label_order)
+        adaptive = [lab for lab in ordered if "→" in lab or "learned" in lab]
+        references = [
+            lab for lab in ordered if lab.startswith("softmax") or fixed_gamma(lab) is not None
+        ]
+        for lab in adaptive:
+            for ref in references:
+                for field, _ in ADAPTIVE_GAMMA_STATISTICS:
+                    a, b = finite(arms[lab].get(field, [])), finite(arms[ref].get(field, []))
+                    if not a or not b:
+                        continue  # e.g. no ground truth, or softmax's zero share
+                    out.append(
+                        {
+                            "env": env,
+                            "arm": lab,
+                            "reference": ref,
+                            "statistic": field,
+                            "arm_values": a,
+                            "reference_values": b,
+                            **_welch_comparison(a, b),
+                        }
+                    )
+    names = dict(ADAPTIVE_GAMMA_STATISTICS)
+    lines = [
+        f"Scheduled and learned γ against softmax and each fixed γ. Welch's two-sided test at "
+        f"α = {ALPHA} (significant: p < {ALPHA}); 'seeds to decide': seeds per arm that would "
+        "see the observed difference with 80% power at the observed spreads. Finished runs "
+        "only; no correction for the number of comparisons.",
+        "",
+        "| env | arm | against | statistic | arm (mean ± std, seeds) "
+        "| against (mean ± std, seeds) | difference | Welch p | significant | seeds to decide |",
+        "|---|---|---|---|---|---|---:|---:|---|---:|",
+    ]
+    for r in out:
+        d = _DIGITS[r["statistic"]]
+        p = r["welch_p"]
+        significant = "n/a" if p != p else ("yes" if p < ALPHA else "no")
+        lines.append(
+            f"| {r['env']} | {r['arm']} | {r['reference']} | {names[r['statistic']]} "
+            f"| {_summary(r['arm_values'], d)} | {_summary(r['reference_values'], d)} "
+            f"| {fmt(r['difference'], d)} | {fmt(p, 3)} | {significant} "
+            f"| {_seeds_cell(r['seeds_to_decide'])} |"
+        )
+    return out, "\n".join(lines) + "\n"

@@ -1,0 +1,372 @@
+"""The analysis's tables: each a list of rows (JSON) and its Markdown, from :func:`collect`.
+
+:func:`results_table` (final return, confidence intervals, area under the curve, episodes to
+80%, exact zeros, attention on ground truth), :func:`learned_gamma_table`, :func:`gap_vs_agents`,
+:func:`fidelity` (against the original MAAC code's Rover-Tower run) and
+:func:`against_reported_maac`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections import defaultdict
+
+from torchrl_sparse_attn.stats import area_under_curve, bootstrap_ci, welch_t_test
+
+from .runs import (
+    FINAL_EVALS,
+    base_label,
+    finite,
+    group_mean,
+    label_order,
+    mean_before,
+    mean_std,
+    tail_mean,
+    value_at,
+)
+
+
+def fmt(x, digits=2):
+    return "n/a" if x != x else f"{x:.{digits}f}"
+
+
+def pct(x):
+    return "n/a" if x != x else f"{100 * x:.1f}%"
+
+
+def results_table(data: dict) -> list[dict]:
+    rows = []
+    for env, by_label in sorted(data.items()):
+        finals = {}
+        for label, runs in by_label.items():
+            # one greedy evaluation is a dozen episodes whose returns spread by ~40: average the
+            # last FINAL_EVALS evaluations of each run
+            finals[label] = [tail_mean(r["curve"]) for r in runs if r["curve"]]
+        best = max((mean_std(v)[0] for v in finals.values() if finite(v)), default=math.nan)
+        for label in sorted(by_label, key=label_order):
+            runs = by_label[label]
+            m, s = mean_std(finals[label])
+            to80 = []
+            for r in runs:
+                start = r["curve"][0][1] if r["curve"] else math.nan
+                # 80% of the way from the first evaluation to the best final mean return
+                target = start + 0.8 * (best - start)
+                hit = next((e for e, v in r["curve"] if v >= target), math.nan)
+                to80.append(hit)
+            last_stats = [r["stats"][-1]["stats"] for r in runs if r["stats"]]
+            zeros = [group_mean(st, "zero_fraction") for st in last_stats]
+            masses = [group_mean(st, "mass_on_relevant") for st in last_stats]
+            zero, mass = mean_std(zeros)[0], mean_std(masses)[0]
+            train_m, train_s = mean_std(
+                [tail_mean(r["train_curve"]) for r in runs if r["train_curve"]]
+            )
+            finals_l = finite(finals[label])
+            soft = "softmax (MAAC)" if "softmax (MAAC)" in by_label else None
+            welch_p = math.nan
+            if soft is not None and label != soft:
+                a, b = finals_l, finite(finals[soft])
+                if len(a) > 1 and len(b) > 1:
+                    welch_p = welch_t_test(a, b)[1]
+            aucs = [area_under_curve(r["curve"]) for r in runs if len(r["curve"]) > 1]
+            rows.append(
+                {
+                    "env": env,
+                    "normalizer": label,
+                    "final_returns": finals_l,
+                    "final_return_ci95": list(bootstrap_ci(finals_l)),
+                    "welch_p_vs_softmax": welch_p,
+                    "auc_mean": mean_std(aucs)[0],
+                    "auc_std": mean_std(aucs)[1],
+                    "aucs": finite(aucs),
+                    "episodes_to_80pct_ci95": list(bootstrap_ci(to80)),
+                    "seeds": len(runs),
+                    "episodes": runs[0]["episodes"],
+                    "final_return_mean": m,
+                    "final_return_std": s,
+                    "final_train_return_mean": train_m,
+                    "final_train_return_std": train_s,
+                    "episodes_to_80pct": mean_std(to80)[0],
+                    "episodes_to_80pct_reached": sum(1 for x in to80 if x == x),
+                    # per seed; a seed that never reached it counts at its budget (at least)
+                    "episodes_to_80pct_censored": [
+                        x if x == x else r["episodes"] for x, r in zip(to80, runs)
+                    ],
+                    "zero_fraction": zero,
+                    "zero_fractions": finite(zeros),
+                    "mass_on_ground_truth": mass,
+                    "masses_on_ground_truth": finite(masses),
+                }
+            )
+    return rows
+
+
+def write_table(rows: list[dict], out: str) -> str:
+    lines = [
+        f"| env | normalizer | seeds | episodes "
+        f"| final greedy return (last {FINAL_EVALS} evaluations, mean ± std over seeds) "
+        "| bootstrap 95% CI | Welch p vs softmax | area under the greedy curve "
+        f"| final training return (last {FINAL_EVALS} log rows) | episodes to 80% (95% CI) "
+        "| exact-zero weights | attention on ground truth |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        reached = (
+            f" ({r['episodes_to_80pct_reached']}/{r['seeds']} seeds)"
+            if r["episodes_to_80pct_reached"] < r["seeds"]
+            else ""
+        )
+        lines.append(
+            f"| {r['env']} | {r['normalizer']} | {r['seeds']} | {r['episodes']} "
+            f"| {fmt(r['final_return_mean'])} ± {fmt(r['final_return_std'])} "
+            f"| [{fmt(r['final_return_ci95'][0])}, {fmt(r['final_return_ci95'][1])}] "
+            f"| {fmt(r['welch_p_vs_softmax'], 3)} "
+            f"| {fmt(r['auc_mean'])} ± {fmt(r['auc_std'])} "
+            f"| {fmt(r['final_train_return_mean'])} ± {fmt(r['final_train_return_std'])} "
+            f"| {fmt(r['episodes_to_80pct'], 0)}{reached} "
+            f"[{fmt(r['episodes_to_80pct_ci95'][0], 0)}, "
+            f"{fmt(r['episodes_to_80pct_ci95'][1], 0)}] | "
+            f"{pct(r['zero_fraction'])} | {fmt(r['mass_on_ground_truth'], 3)} |"
+        )
+    text = "\n".join(lines) + "\n"
+    with open(os.path.join(out, "results.md"), "w") as f:
+        f.write(text)
+    with open(os.path.join(out, "results.json"), "w") as f:
+        json.dump(rows, f, indent=2)
+    return text
+
+
+def learned_gamma_table(data: dict) -> tuple[list[dict], str]:
+    """The γ of every head at the end of each run whose γ is learned or scheduled.
+
+    Heads are exchangeable (each run orders its own), so the table lists every run's heads as
+    they are and summarises them by their geometric mean and range; a row per run, then a
+    row per arm over its seeds' heads.
+    """
+    rows = []
+    for env, by_label in sorted(data.items()):
+        for label in sorted(by_label, key=label_order):
+            for r in sorted(by_label[label], key=lambda r: r["seed"]):
+                finals = [c[-1][1] for c in r["gamma_curves"] if c]
+                if not finals:
+                    continue
+                halfway = [value_at(c, c[-1][0] / 2) for c in r["gamma_curves"] if c]
+                rows.append(
+                    {
+                        "env": env,
+                        "normalizer": label,
+                        "seed": r["seed"],
+                        "episodes": r["gamma_curves"][0][-1][0],
+                        "gamma_per_head": finals,
+                        "gamma_per_head_halfway": halfway,
+                        "geometric_mean": _geometric_mean(finals),
+                        "min": min(finals),
+                        "max": max(finals),
+                    }
+                )
+    lines = [
+        "| env | arm | seed | at episode | γ per head at the end | geometric mean | range "
+        "| γ per head halfway |",
+        "|---|---|---:|---:|---|---:|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['env']} | {r['normalizer']} | {r['seed']} | {r['episodes']:.0f} "
+            f"| {', '.join(f'{g:.3g}' for g in r['gamma_per_head'])} "
+            f"| {r['geometric_mean']:.3g} | [{r['min']:.3g}, {r['max']:.3g}] "
+            f"| {', '.join(f'{g:.3g}' for g in r['gamma_per_head_halfway'])} |"
+        )
+    return rows, "\n".join(lines) + "\n"
+
+
+def _geometric_mean(xs) -> float:
+    return math.exp(sum(math.log(x) for x in xs) / len(xs))
+
+
+def gap_vs_agents(data: dict) -> tuple[list[dict], str]:
+    """Whether the gap between sparse and softmax attention grows with the number of agents.
+
+    Runs of one environment (``config.env.name``) at several team sizes (agents counted from
+    the attention snapshots) are compared at the budget they all have, the smallest planned
+    episodes among the sizes: per size and arm, the greedy return (mean of the last
+    evaluations at or before that budget, over the seeds that reach it; partial runs count),
+    its gap to softmax with the Welch p-value, and the exact-zero share and attention mass on
+    the ground truth of the last snapshot at or before the budget (with what a uniform weight
+    over the others would put there: the relevant agents' count over the N - 1 others).
+    """
+    by_env: dict = defaultdict(lambda: defaultdict(lambda: defaultdict(list)))
+    for by_label in data.values():
+        for label, runs in by_label.items():
+            for r in runs:
+                if r["n_agents"] is not None:
+                    name = r["config"]["env"]["name"]
+                    by_env[name][r["n_agents"]][base_label(label)].append(r)
+    rows = []
+    for name, by_n in sorted(by_env.items()):
+        if len(by_n) < 2:
+            continue
+        budget = min(r["episodes"] for arms in by_n.values() for rs in arms.values() for r in rs)
+        for n, arms in sorted(by_n.items()):
+            # the runs that reach the budget (partial ones included), per arm
+            reached = {
+                lab: [(r, mean_before(r["curve"], budget)) for r in rs] for lab, rs in arms.items()
+            }
+            arms = {
+                lab: [r for r, v in pairs if not math.isnan(v)] for lab, pairs in reached.items()
+            }
+            returns = {
+                lab: [v for _, v in pairs if not math.isnan(v)] for lab, pairs in reached.items()
+            }
+            arms = {lab: rs for lab, rs in arms.items() if rs}
+            soft = next((lab for lab in arms if lab.startswith("softmax")), None)
+            for lab in sorted(arms, key=label_order):
+                rs = arms[lab]
+                m, sd = mean_std(returns[lab])
+                gap, p = math.nan, math.nan
+                if soft is not None and lab != soft and returns[soft] and returns[lab]:
+                    gap = m - mean_std(returns[soft])[0]
+                    if len(returns[lab]) > 1 and len(returns[soft]) > 1:
+                        p = welch_t_test(returns[lab], returns[soft])[1]
+                # the attention as it was at the budget, like the return
+                last = [
+                    at[-1]["stats"]
+                    for at in ([s for s in r["stats"] if s["episodes"] <= budget] for r in rs)
+                    if at
+                ]
+                rows.append(
+                    {
+                        "env": name,
+                        "n_agents": n,
+                        "normalizer": lab,
+                        "budget": budget,
+                        "seeds": len(returns[lab]),
+                        "return_mean": m,
+                        "return_std": sd,
+                        "gap_vs_softmax": gap,
+                        "welch_p_vs_softmax": p,
+                        "zero_fraction": mean_std([group_mean(st, "zero_fraction") for st in last])[
+                            0
+                        ],
+                        "mass_on_ground_truth": mean_std(
+                            [group_mean(st, "mass_on_relevant") for st in last]
+                        )[0],
+                        "uniform_mass": mean_std([_uniform_mass(r, n) for r in rs])[0],
+                    }
+                )
+    lines = [
+        "| env | agents | arm | seeds | greedy return at the common budget (mean ± std) "
+        "| gap vs softmax | Welch p | exact-zero weights | attention on ground truth "
+        "| uniform would put |",
+        "|---|---:|---|---:|---|---:|---:|---:|---:|---:|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['env']} | {r['n_agents']} | {r['normalizer']} | {r['seeds']} "
+            f"| {fmt(r['return_mean'])} ± {fmt(r['return_std'])} (≤ {r['budget']} episodes) "
+            f"| {fmt(r['gap_vs_softmax'])} | {fmt(r['welch_p_vs_softmax'], 3)} "
+            f"| {pct(r['zero_fraction'])} | {fmt(r['mass_on_ground_truth'], 3)} "
+            f"| {fmt(r['uniform_mass'], 3)} |"
+        )
+    return rows, "\n".join(lines) + "\n"
+
+
+def _uniform_mass(run: dict, n_agents: int) -> float:
+    """The mass a uniform weight over the other agents puts on the ground truth (last snapshot)."""
+    from envs.ground_truth import run_ground_truth
+
+    if not run["snapshots"]:
+        return math.nan
+    snap = run["snapshots"][-1]
+    gt = run_ground_truth(run["config"]["env"], snap["observation"], snap["groups"])
+    if gt is None:
+        return math.nan
+    return float(gt.sum(-1).double().mean()) / (n_agents - 1)
+
+
+#: the original MAAC code's Rover-Tower training return on this project's machine kind: mean over
+#: agents of the logged episode reward, in 120-episode windows over the first 1,200 episodes
+ORIGINAL_MAAC_RT_WINDOWS = (-15.7, -7.6, -15.3, -10.0, -6.9, -7.6, -2.4, 2.5, -4.5, 6.9)
+
+
+FIDELITY_WINDOW = 120
+
+
+def fidelity(data: dict) -> tuple[list[dict], str]:
+    """Our softmax Rover-Tower training return per 120-episode window beside the original's.
+
+    A run's ``train_return`` logged at episode ``120 k`` is the mean over its last 120
+    episodes (``experiment.log_every_episodes=120``), i.e. window ``k``. Per window: our seeds'
+    values, their range, and whether the original's value lies inside it.
+    """
+    # partial runs count here: the windows are their first 1,200 episodes
+    by_label = data.get("rover_tower", {})
+    runs = [r for lab, rs in by_label.items() if lab.startswith("softmax") for r in rs]
+    rows = []
+    for k, original in enumerate(ORIGINAL_MAAC_RT_WINDOWS, start=1):
+        at = FIDELITY_WINDOW * k
+        ours = [v for r in runs for e, v in r["train_curve"] if e == at]
+        lo, hi = (min(ours), max(ours)) if ours else (math.nan, math.nan)
+        rows.append(
+            {
+                "window": k,
+                "episodes": f"{at - FIDELITY_WINDOW + 1}-{at}",
+                "original": original,
+                "ours": ours,
+                "ours_mean": mean_std(ours)[0],
+                "inside": bool(ours) and lo <= original <= hi,
+            }
+        )
+    lines = [
+        "| window | episodes | original MAAC | ours (per seed) | ours mean | original inside our "
+        "seeds' range |",
+        "|---:|---|---:|---|---:|:---:|",
+    ]
+    for r in rows:
+        ours = ", ".join(f"{v:.1f}" for v in r["ours"]) or "n/a"
+        lines.append(
+            f"| {r['window']} | {r['episodes']} | {r['original']:.1f} | {ours} | "
+            f"{fmt(r['ours_mean'], 1)} | {'yes' if r['inside'] else 'no'} |"
+        )
+    return rows, "\n".join(lines) + "\n"
+
+
+#: MAAC on Rover-Tower after 50,000 episodes as its author reports it (~6 per step x 25 steps,
+#: the mean over agents of the episode reward)
+REPORTED_MAAC_RT = 125.0
+
+
+def against_reported_maac(rows: list[dict]) -> tuple[list[dict], str]:
+    """Each Rover-Tower arm's final returns beside MAAC's reported ~125 after 50,000 episodes."""
+    out = []
+    for r in rows:
+        if r["env"] != "rover_tower":
+            continue
+        out.append(
+            {
+                "arm": r["normalizer"],
+                "seeds": r["seeds"],
+                "episodes": r["episodes"],
+                "greedy": r["final_return_mean"],
+                "greedy_std": r["final_return_std"],
+                "greedy_share": r["final_return_mean"] / REPORTED_MAAC_RT,
+                "training": r["final_train_return_mean"],
+                "training_share": r["final_train_return_mean"] / REPORTED_MAAC_RT,
+            }
+        )
+    lines = [
+        f"MAAC's author reports ~{REPORTED_MAAC_RT:g} per episode on Rover-Tower after 50,000 "
+        "episodes (mean over agents of the episode reward).",
+        "",
+        f"| arm | seeds | episodes | final greedy return (last {FINAL_EVALS} evaluations) "
+        f"| share of {REPORTED_MAAC_RT:g} | final training return | share of "
+        f"{REPORTED_MAAC_RT:g} |",
+        "|---|---:|---:|---|---:|---:|---:|",
+    ]
+    for r in out:
+        lines.append(
+            f"| {r['arm']} | {r['seeds']} | {r['episodes']} | {fmt(r['greedy'])} ± "
+            f"{fmt(r['greedy_std'])} | {pct(r['greedy_share'])} | {fmt(r['training'])} "
+            f"| {pct(r['training_share'])} |"
+        )
+    return out, "\n".join(lines) + "\n"
