@@ -23,7 +23,9 @@ installed, its ``sparsemax`` and ``entmax15`` are timed beside ours on the same 
 (``entmax_bisect`` with alpha = 1.5 too with ``--bisect``: 20-180x ``torch.softmax`` here,
 so it is left out by default), and the largest difference between their outputs and ours is
 checked against 1e-6.  ``--baseline-module PATH`` also times another copy of
-``normalizers.py`` (e.g. the version before a change, from ``git show``) in the same run.
+the normalizers in the same run: the ``torchrl_sparse_attn/normalizers/`` folder of another
+revision (``git archive <rev> torchrl_sparse_attn/normalizers | tar -x -C /tmp/base``), or
+the single ``normalizers.py`` of revisions before it became a package (``git show``).
 
 Goals, each printed and written with met/missed and the measured ratio:
 
@@ -181,11 +183,7 @@ def _methods(args):
     methods = {"torch.softmax": lambda z, m: torch.softmax(_neg_inf(z, m), -1)}
     methods.update(_registry_methods(_Ours))
     if args.baseline_module is not None:
-        spec = importlib.util.spec_from_file_location("baseline_normalizers", args.baseline_module)
-        module = importlib.util.module_from_spec(spec)
-        sys.modules[spec.name] = module  # dataclasses look their module up there
-        spec.loader.exec_module(module)
-        methods.update(_registry_methods(module, prefix="baseline "))
+        methods.update(_registry_methods(_load_baseline(args.baseline_module), prefix="baseline "))
     try:
         import entmax as entmax_pkg  # the `bench` extra
     except ImportError:
@@ -287,7 +285,7 @@ def _agreement(methods, layout, n_agents, seed):
 def _primitives(reps: int):
     """Median time of single passes over the goal's batch (131072 x 31 float32), the unit the
     long-row algorithms are built from, beside torch.softmax."""
-    from torchrl_sparse_attn import normalizers as nz
+    from torchrl_sparse_attn.normalizers import _common as nz
 
     rows, k = BATCH * HEADS * GOAL_N, GOAL_N - 1
     gen = torch.Generator().manual_seed(1)
@@ -607,6 +605,24 @@ def _markdown(result: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _load_baseline(path: Path):
+    """Another copy of the normalizers: a package folder (``torchrl_sparse_attn/normalizers/``
+    as extracted by ``git archive``) or the single ``normalizers.py`` of older revisions."""
+    name = "baseline_normalizers"
+    if path.is_dir():
+        spec = importlib.util.spec_from_file_location(
+            name, path / "__init__.py", submodule_search_locations=[str(path)]
+        )
+    elif path.is_file():
+        spec = importlib.util.spec_from_file_location(name, path)
+    else:
+        raise SystemExit(f"error: --baseline-module {path}: no such file or folder")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module  # dataclasses and the package's relative imports look it up there
+    spec.loader.exec_module(module)
+    return module
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="5 repetitions instead of 25")
@@ -619,7 +635,8 @@ def main(argv=None) -> int:
         "--baseline-module",
         type=Path,
         default=None,
-        help="another normalizers.py to time in the same run (the N = 8 goal's baseline)",
+        help="another normalizers package folder (or normalizers.py) to time in the same run "
+        "(the N = 8 goal's baseline)",
     )
     parser.add_argument("--no-profile", action="store_true", help="skip the per-pass timings")
     parser.add_argument(

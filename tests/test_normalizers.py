@@ -12,7 +12,9 @@ sort-based prefix formula for 1.5-entmax):
 from __future__ import annotations
 
 import dataclasses
+import importlib
 import math
+import pkgutil
 
 import pytest
 import torch
@@ -861,13 +863,26 @@ def test_public_functions_documented():
 # the normalizer registry
 
 
+def _patch_in_every_module(monkeypatch, name: str, value) -> None:
+    """Set one of the package's internals (a tuning constant, a probe) in each of its modules
+    that reads it: each imports it by name from ``_common``."""
+    holders = [
+        importlib.import_module(f"{nz.__name__}.{info.name}")
+        for info in pkgutil.iter_modules(nz.__path__)
+    ]
+    holders = [m for m in holders if hasattr(m, name)]
+    assert holders, f"no module of {nz.__name__} has {name}"
+    for module in holders:
+        monkeypatch.setattr(module, name, value)
+
+
 @pytest.fixture
 def registry():
     """Leaves the registry as the test found it, whatever the test registered or removed."""
-    saved = dict(nz._REGISTRY)
+    saved = dict(nz.registry._REGISTRY)
     yield
-    nz._REGISTRY.clear()
-    nz._REGISTRY.update(saved)
+    nz.registry._REGISTRY.clear()
+    nz.registry._REGISTRY.update(saved)
 
 
 def _tempered(z, dim=-1, mask=None, temperature=1.0):
@@ -1154,10 +1169,10 @@ def test_long_rows_small_chunks(fn, ref, name, monkeypatch):
     z = _scores(500, 31, seed=240, scale=1.5)
     mask = _random_mask(500, 31, seed=241, dead_rows=3)
     expected = fn(z, mask=mask)
-    monkeypatch.setattr(nz, "_CHUNK", 31 * 7)
+    _patch_in_every_module(monkeypatch, "_CHUNK", 31 * 7)
     assert torch.equal(fn(z, mask=mask), expected)
     torch.testing.assert_close(expected, ref(z, mask=mask), atol=1e-9, rtol=0)
-    monkeypatch.setattr(nz, "_ENTMAX_MAX_EVALS", 2)  # most rows finish by sorting
+    _patch_in_every_module(monkeypatch, "_ENTMAX_MAX_EVALS", 2)  # most rows finish by sorting
     torch.testing.assert_close(fn(z, mask=mask), expected, atol=1e-12, rtol=0)
 
 
@@ -1367,7 +1382,7 @@ def test_masked_softmax_without_host_checks_gives_the_same_weights(monkeypatch, 
     mask = torch.rand(64, k, generator=gen) > 0.3
     mask[3] = False  # an all-masked row: zeros, with or without the checks
     expected = nz.masked_softmax(z, mask=mask)
-    monkeypatch.setattr(nz, "_capturing", lambda: True)
+    _patch_in_every_module(monkeypatch, "_capturing", lambda: True)
     got = nz.masked_softmax(z, mask=mask)
     assert torch.equal(got, expected)
     assert torch.equal(got[3], torch.zeros(k, dtype=torch.float64))

@@ -28,9 +28,9 @@ rebuilds every figure and table from committed evidence alone. One module per jo
   per episode MAAC's author reports after 50,000 episodes;
 * ``fidelity.md`` / ``.json`` (Rover-Tower): our softmax training return in 120-episode windows
   over the first 1,200 episodes beside the original MAAC code's;
-* ``claims.md`` / ``claims.json``: each of the paper's claims (:data:`.claims.CLAIMS`) per environment
-  and arm, Welch's test in the claim's direction, its verdict and the seeds that would decide
-  it;
+* ``claims.md`` / ``claims.json``: each of the paper's claims (:data:`.claims.CLAIMS`) per
+  environment and arm, Welch's test in the claim's direction, its verdict and the seeds that
+  would decide it;
 * ``adaptive_vs_fixed_gamma.md`` / ``.json``: each scheduled or learned γ against softmax and
   each fixed γ (final return, area under the curve, exact zeros, attention on ground truth).
 """
