@@ -295,3 +295,19 @@ def test_the_run_identity_holds_what_differs_from_the_defaults():
     assert changed["seed"] == 3 and changed["algo.tau"] == 0.01
     assert not any(k.startswith(("progress", "loggers", "num_threads")) for k in changed)
     assert {k: v for k, v in changed.items() if k not in ("seed", "algo.tau")} == base
+
+
+def test_a_resume_keeps_the_runs_thread_count_unless_the_command_sets_one():
+    from torchrl_sparse_attn.config import resume_config
+
+    saved = _compose(["num_threads=1", "progress=false", "seed=4"])
+    current = _compose(["resume=/runs/a"])
+    cfg = resume_config(saved, current, touched=["resume"])
+    # resume=<dir> alone: the run's own thread count (bit-exact, no oversubscription)
+    assert cfg.num_threads == 1 and cfg.progress is False and cfg.resume == "/runs/a"
+    assert cfg.seed == 4
+    # a thread count typed now wins: it does not change what the run computes
+    typed = resume_config(saved, _compose(["resume=/runs/a", "num_threads=2"]), ["num_threads"])
+    assert typed.num_threads == 2
+    with pytest.raises(ConfigError, match="seed: 4 .run. vs 5 .now."):
+        resume_config(saved, _compose(["resume=/runs/a", "seed=5"]), ["seed"])

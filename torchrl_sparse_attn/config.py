@@ -289,8 +289,10 @@ def resume_config(saved: DictConfig, current: DictConfig, touched: Sequence[str]
         touched: the dotted keys the command line set (directly or through a preset).
 
     Returns:
-        ``saved`` typed by the schema, with the :data:`RUN_INDEPENDENT_KEYS` taken from
-        ``current``.
+        ``saved`` typed by the schema, with those :data:`RUN_INDEPENDENT_KEYS` that the
+        command line sets taken from ``current`` (and ``resume`` always): the others keep the
+        run's own values, so that ``resume=<dir>`` alone continues with the thread count the
+        run was started with (bit-exact, and not every core for each of several resumed runs).
 
     Raises:
         ConfigError: naming every touched key whose value differs from the run's, with both.
@@ -310,8 +312,10 @@ def resume_config(saved: DictConfig, current: DictConfig, touched: Sequence[str]
             "resume: the overrides change the run (" + "; ".join(differ) + "); resume with "
             "the run's own settings (resume=<dir> alone) or start a new run"
         )
+    set_now = {key.split(".")[0] for key in touched}
     for key in RUN_INDEPENDENT_KEYS:
-        base[key] = current[key]
+        if key == "resume" or key in set_now:
+            base[key] = current[key]
     return base
 
 
