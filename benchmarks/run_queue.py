@@ -167,7 +167,11 @@ def reproduction_plan() -> list[PlannedRun]:
     ]
     rt_arms = ("softmax", "sparsemax-g0.1", "sparsemax-g1", "sparsemax-g0.01")
     for seed in (0, 1, 2):
-        plan += [PlannedRun("rover_tower", arm, seed, 10_008, 500) for arm in rt_arms]
+        # seed 2: the fixed γ arms first, as the adaptive-γ comparison of the beyond-the-paper
+        # issue waits on their third seed (softmax's third seed only completes the fidelity
+        # and claims tables, which wait on Grouped CTC anyway)
+        arms = rt_arms if seed < 2 else (*rt_arms[1:], rt_arms[0])
+        plan += [PlannedRun("rover_tower", arm, seed, 10_008, 500) for arm in arms]
         if seed == 1:
             plan += [
                 PlannedRun("treasure_collection", arm, 1, 1_008, 100)
@@ -325,6 +329,8 @@ def _restart_fresh(run: PlannedRun) -> None:
 
 # --------------------------------------------------------------------------- running
 LOCK = "queue.lock"
+#: seconds between looks at runs training under another queue
+POLL_S = 10.0
 
 
 def _pid_alive(pid: int) -> bool:
@@ -334,7 +340,12 @@ def _pid_alive(pid: int) -> bool:
         return False
     except PermissionError:
         return True
-    return True
+    # a process that has exited but whose parent has not reaped it yet (a zombie) is not alive
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except (OSError, IndexError):
+        return True
 
 
 def running_elsewhere(run: PlannedRun) -> bool:
@@ -350,17 +361,33 @@ def running_elsewhere(run: PlannedRun) -> bool:
 def run_queue(runs: list[PlannedRun], workers: int, export_each: bool = True) -> int:
     """Run ``runs`` ``workers`` at a time (one torch thread each), unfinished ones first.
 
-    Returns the number of runs that failed. Each run's evidence is exported when it ends.
+    Runs of ``runs`` still training under an earlier queue (an alive ``queue.lock``) take a
+    worker slot each until they end, so that a restarted queue never puts more torch processes
+    than ``workers`` on the cores; their evidence is exported when they end, as this queue's
+    own runs' is. Returns the number of runs that failed.
     """
     order = sorted(
         (r for r in runs if run_state(r) != "finished"),
         key=lambda r: run_state(r) != "resumable",
     )
+    elsewhere = [r for r in order if running_elsewhere(r)]
+    order = [r for r in order if r not in elsewhere]
+    for run in elsewhere:
+        print(f"{run.name}: running in another queue; it takes a worker until it ends", flush=True)
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     running: list[tuple[PlannedRun, subprocess.Popen]] = []
     failures = 0
-    while order or running:
-        while order and len(running) < workers:
+    while order or running or elsewhere:
+        for run in [r for r in elsewhere if not running_elsewhere(r)]:
+            elsewhere.remove(run)
+            state = run_state(run)
+            stamp = time.strftime("%H:%M:%S")
+            print(f"{stamp} {run.name}: ended in another queue ({state})", flush=True)
+            if state != "finished":  # stopped before its end: this queue resumes it
+                order.insert(0, run)
+            elif export_each:
+                export_run(run)
+        while order and len(running) + len(elsewhere) < workers:
             run = order.pop(0)
             if running_elsewhere(run) or run_state(run) == "finished":
                 print(f"{run.name}: running in another queue or finished, skipped", flush=True)
@@ -392,6 +419,8 @@ def run_queue(runs: list[PlannedRun], workers: int, export_each: bool = True) ->
                 running[0][1].wait(timeout=10)
             except subprocess.TimeoutExpired:
                 pass
+        elif elsewhere:
+            time.sleep(POLL_S)
     return failures
 
 

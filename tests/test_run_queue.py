@@ -147,3 +147,57 @@ def test_states_commands_and_export(queue):
     shutil.rmtree(run.run_dir)
     assert queue.run_state(run) == "finished"
     torch.load(os.path.join(out, "final_model.pt"), weights_only=True)
+
+
+def test_a_run_training_under_an_earlier_queue_takes_a_worker_until_it_ends(queue, monkeypatch):
+    """A restarted queue counts the runs an earlier queue still trains against ``workers``: it
+    never puts more torch processes on the cores, and exports such a run once it ends."""
+    import subprocess
+    import time
+
+    elsewhere = queue.PlannedRun("rover_tower", "softmax", 0, 16, 8)
+    mine = queue.PlannedRun("rover_tower", "softmax", 1, 16, 8)
+    os.makedirs(elsewhere.run_dir)
+    open(os.path.join(elsewhere.run_dir, "checkpoint.pt"), "wb").close()
+    # the earlier queue's training process: finishes its run after a moment
+    finish = os.path.join(elsewhere.run_dir, "final_model.pt")
+    other = subprocess.Popen(
+        [sys.executable, "-c", f"import time; time.sleep(3); open({finish!r}, 'wb').close()"]
+    )
+    with open(os.path.join(elsewhere.run_dir, queue.LOCK), "w") as f:
+        f.write(str(other.pid))
+    assert queue.running_elsewhere(elsewhere)
+
+    started, exported = {}, []
+    real_popen = subprocess.Popen
+
+    def fake_command(run):
+        out = os.path.join(run.run_dir, "final_model.pt")
+        return [sys.executable, "-c", f"open({out!r}, 'wb').close()"]
+
+    def fake_popen(cmd, **kwargs):
+        started[cmd[-1]] = (time.time(), other.poll())
+        return real_popen(cmd, **kwargs)
+
+    monkeypatch.setattr(queue, "command", fake_command)
+    monkeypatch.setattr(queue.subprocess, "Popen", fake_popen)
+    monkeypatch.setattr(queue, "export_run", lambda run: exported.append(run.name))
+    monkeypatch.setattr(queue, "POLL_S", 0.1)
+    assert queue.run_queue([elsewhere, mine], workers=1) == 0
+    # with one worker, this queue's run started only after the other queue's run had ended
+    assert len(started) == 1 and next(iter(started.values()))[1] == 0
+    assert exported == [elsewhere.name, mine.name]
+    assert queue.run_state(mine) == "finished"
+    # with two workers the free slot is used at once, beside the other queue's run
+    os.remove(os.path.join(mine.run_dir, "final_model.pt"))
+    os.remove(finish)
+    other = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(3)"])
+    with open(os.path.join(elsewhere.run_dir, queue.LOCK), "w") as f:
+        f.write(str(other.pid))
+    started.clear()
+    exported.clear()
+    # the other queue's run stops before its end: this queue resumes it afterwards
+    assert queue.run_queue([elsewhere, mine], workers=2) == 0
+    first, second = sorted(started.values())
+    assert first[1] is None and second[1] == 0  # mine beside it; then the stopped one, resumed
+    assert exported == [mine.name, elsewhere.name]
