@@ -9,7 +9,10 @@ A run lives in ``runs/repro/<env>/<arm>/seed<k>`` (ignored by git). Its state is
 directory alone: ``final_model.pt`` means finished, ``checkpoint.pt`` (or ``.prev``) means
 resumable (``train.py resume=<dir>``), anything else starts it afresh (a run whose checkpoint
 was lost with its machine starts over, and ``plan`` says so). The queue can be killed at any
-moment: the next ``run`` begins by resuming the unfinished runs.
+moment: the next ``run`` begins by resuming the unfinished runs. Killing the queue alone leaves
+its training processes running; a queue started beside them counts each against ``--workers``
+(its ``queue.lock``) and exports it when it ends, so a new order or plan can take over without
+stopping a run or putting more torch processes than cores on the machine.
 
 ``export`` copies the evidence that git keeps into ``results/runs/<env>/<arm>/seed<k>/``: the
 resolved ``config.yaml``, ``metrics.csv``, ``attention_stats.json`` (the statistics of every
