@@ -170,7 +170,10 @@ def paper_claims(rows: list[dict]) -> tuple[list[dict], str]:
         "see the observed difference with 80% power at the spreads observed in each arm "
         "(Welch's degrees of freedom). Finished runs only; each arm is tested on its own (no "
         "correction for testing several γ against softmax: with three, one of them reaches "
-        "p < 0.05 by chance about one time in seven).",
+        "p < 0.05 by chance about one time in seven). Episodes to 80%: a seed that never "
+        "reaches 80% of the best final return within its budget counts at its budget, a lower "
+        "bound on its time (when the reference arm's seeds never reach it, the difference is "
+        "understated and the test is conservative).",
         "",
         "| claim | env | arm | against | arm (mean ± std, seeds) | against (mean ± std, seeds) "
         "| difference | Welch p | verdict | seeds to decide |",
