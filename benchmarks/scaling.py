@@ -34,8 +34,54 @@ def groups_for(n_agents: int) -> dict:
     return {"rover": (p, p + 9, 5), "tower": (p, p + 4, 5)}
 
 
-def measure_one(n_agents: int, shared: bool, normalizer: str, batch: int, repeats: int) -> dict:
-    """In this process: median update, critic and policy step ms, and the peak RSS."""
+#: the kinds of work a profiled update's self CPU time is split into
+KINDS = (
+    "attention matmuls (q·k, weights·values: N² per sample)",
+    "per-agent layers (matmuls: N per sample)",
+    "normalizer and the rest (elementwise, reductions, optimizer)",
+)
+
+
+def op_kind(name: str, shapes: list, n_agents: int) -> str:
+    """Which of :data:`KINDS` an operator's self time belongs to.
+
+    The attention's batched matmuls run over ``batch × heads`` matrices of ``N`` rows; the
+    per-agent layers' batched matmuls over one matrix per agent (at most ``N``), their plain
+    matmuls over none: the leading size of the first input tells them apart.
+    """
+    if name in ("aten::bmm", "aten::baddbmm"):
+        lead = shapes[0][0] if shapes and shapes[0] else 0
+        return KINDS[0] if lead > n_agents else KINDS[1]
+    if name in ("aten::mm", "aten::addmm"):
+        return KINDS[1]
+    return KINDS[2]
+
+
+def profile_update(upd, data, n_agents: int, top: int = 6) -> dict:
+    """Self CPU ms of one profiled update, by :data:`KINDS` and for the ``top`` operators."""
+    from torch.profiler import profile
+
+    with profile(record_shapes=True) as prof:
+        upd(data)
+    kinds = dict.fromkeys(KINDS, 0.0)
+    ops: dict[str, float] = {}
+    for evt in prof.key_averages(group_by_input_shape=True):
+        ms = evt.self_cpu_time_total / 1e3
+        kinds[op_kind(evt.key, evt.input_shapes, n_agents)] += ms
+        ops[evt.key] = ops.get(evt.key, 0.0) + ms
+    best = sorted(ops.items(), key=lambda kv: -kv[1])[:top]
+    return {
+        "kinds_ms": {k: round(v, 1) for k, v in kinds.items()},
+        "top_ops_ms": {k: round(v, 1) for k, v in best},
+        "total_ms": round(sum(ops.values()), 1),
+    }
+
+
+def measure_one(
+    n_agents: int, shared: bool, normalizer: str, batch: int, repeats: int, profiled=False
+) -> dict:
+    """In this process: median update, critic and policy step ms, and the peak RSS; with
+    ``profiled``, one more update under torch.profiler (:func:`profile_update`)."""
     import torch
 
     sys.path.insert(0, str(HERE))
@@ -47,6 +93,7 @@ def measure_one(n_agents: int, shared: bool, normalizer: str, batch: int, repeat
     data = make_batch(groups, batch, torch.Generator().manual_seed(1))
     upd(data)  # warm-up
     times = [upd(data) for _ in range(repeats)]
+    profiled_update = profile_update(upd, data, n_agents) if profiled else None
     return {
         "agents": n_agents,
         "shared": shared,
@@ -57,6 +104,7 @@ def measure_one(n_agents: int, shared: bool, normalizer: str, batch: int, repeat
         "policy_step_ms": round(statistics.median(t[1] for t in times) * 1e3, 1),
         "peak_rss_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
         "parameters": sum(p.numel() for p in upd.loss.parameters()),
+        **({"profile": profiled_update} if profiled else {}),
     }
 
 
@@ -79,6 +127,45 @@ def flop_ratio(n_agents: int, batch: int, base: int = 8) -> float:
         update_flops(groups_for(n_agents), batch)["update"]
         / update_flops(groups_for(base), batch)["update"]
     )
+
+
+def _profile_lines(rows: list[dict]) -> list[str]:
+    """Where the time of the smallest and largest profiled team goes, kind by kind."""
+    lines = []
+    for norm in dict.fromkeys(r["normalizer"] for r in rows):
+        for shared in (True, False):
+            sel = sorted(
+                (
+                    r
+                    for r in rows
+                    if "profile" in r and (r["normalizer"], r["shared"]) == (norm, shared)
+                ),
+                key=lambda r: r["agents"],
+            )
+            if len(sel) < 2:
+                continue
+            lo, hi = sel[0], sel[-1]
+            n0, n1 = lo["agents"], hi["agents"]
+            lines += [
+                "",
+                f"### Profile: {norm}, {'shared' if shared else 'unshared'}, {n0} vs {n1} agents",
+                "",
+                "Self CPU time of one update under torch.profiler (its overhead included, so "
+                "the totals exceed the timed update).",
+                "",
+                f"| kind of work | {n0} agents ms | {n1} agents ms | growth | share at {n1} |",
+                "|---|---:|---:|---:|---:|",
+            ]
+            for kind in KINDS:
+                a, b = lo["profile"]["kinds_ms"][kind], hi["profile"]["kinds_ms"][kind]
+                share = b / hi["profile"]["total_ms"]
+                growth = f"{b / a:.1f}x" if a else "n/a"
+                lines.append(f"| {kind} | {a:,.1f} | {b:,.1f} | {growth} | {share:.0%} |")
+            a, b = lo["profile"]["total_ms"], hi["profile"]["total_ms"]
+            lines.append(f"| total | {a:,.1f} | {b:,.1f} | {b / a:.1f}x | 100% |")
+            tops = ", ".join(f"`{k}` {v:,.0f}" for k, v in hi["profile"]["top_ops_ms"].items())
+            lines += ["", f"Top operators at {n1} agents (self ms): {tops}."]
+    return lines
 
 
 def markdown(result: dict) -> str:
@@ -106,6 +193,7 @@ def markdown(result: dict) -> str:
     lines += ["", "## Goal", ""]
     for g in result["goals"]:
         lines.append(f"- {g}")
+    lines += _profile_lines(result["rows"])
     lines += ["", result["note"], ""]
     return "\n".join(lines)
 
@@ -120,6 +208,11 @@ def main(argv=None) -> None:
     parser.add_argument("--note", default="")
     parser.add_argument("--one", nargs=3, metavar=("AGENTS", "SHARED", "NORMALIZER"))
     parser.add_argument(
+        "--profile",
+        action="store_true",
+        help="profile one more update at the smallest and largest N (where the time goes)",
+    )
+    parser.add_argument(
         "--render", action="store_true", help="rewrite the .md from the saved .json, no timing"
     )
     args = parser.parse_args(argv)
@@ -129,7 +222,7 @@ def main(argv=None) -> None:
         return
     if args.one:
         n, shared, norm = int(args.one[0]), args.one[1] == "shared", args.one[2]
-        print(json.dumps(measure_one(n, shared, norm, args.batch, args.repeats)))
+        print(json.dumps(measure_one(n, shared, norm, args.batch, args.repeats, args.profile)))
         return
     sys.path.insert(0, str(REPO))
     from torchrl_sparse_attn.hardware import machine_line
@@ -151,6 +244,8 @@ def main(argv=None) -> None:
                     "--repeats",
                     str(args.repeats),
                 ]
+                if args.profile and n in (min(args.agents), max(args.agents)):
+                    cmd.append("--profile")
                 out = subprocess.run(cmd, capture_output=True, text=True, check=True)
                 rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
                 r = rows[-1]

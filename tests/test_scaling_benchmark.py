@@ -1,0 +1,54 @@
+"""benchmarks/scaling.py: the profile that says where an update's time goes as N grows."""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+import sys
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+@pytest.fixture()
+def scaling(monkeypatch):
+    monkeypatch.syspath_prepend(os.path.join(ROOT, "benchmarks"))
+    spec = importlib.util.spec_from_file_location(
+        "scaling", os.path.join(ROOT, "benchmarks", "scaling.py")
+    )
+    module = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, "scaling", module)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_operators_are_told_apart_by_their_shapes(scaling):
+    attention, layers, rest = scaling.KINDS
+    n = 8
+    # the attention: batch × heads matrices of N rows; a per-agent layer: one matrix per agent
+    assert scaling.op_kind("aten::bmm", [[1024 * 4, n, 32], [1024 * 4, 32, n]], n) == attention
+    assert scaling.op_kind("aten::bmm", [[n // 2, 1024, 128], [n // 2, 128, 128]], n) == layers
+    assert scaling.op_kind("aten::addmm", [[128], [1024, 41], [41, 128], [], []], n) == layers
+    assert scaling.op_kind("aten::mul", [[1024, 4, n, n], [1024, 4, n, n]], n) == rest
+    assert scaling.op_kind("aten::bmm", [], n) == layers  # no shapes recorded: not attention
+
+
+def test_a_profiled_update_splits_all_its_time_and_renders(scaling):
+    rows = [
+        scaling.measure_one(n, True, "sparsemax", batch=16, repeats=1, profiled=True)
+        for n in (4, 8)
+    ]
+    for r in rows:
+        prof = r["profile"]
+        assert set(prof["kinds_ms"]) == set(scaling.KINDS)
+        assert all(v > 0 for v in prof["kinds_ms"].values()), prof["kinds_ms"]
+        # every operator's self time lands in exactly one kind
+        assert sum(prof["kinds_ms"].values()) == pytest.approx(prof["total_ms"], abs=0.5)
+        assert max(prof["top_ops_ms"].values()) <= prof["total_ms"]
+    text = "\n".join(scaling._profile_lines(rows))
+    assert "### Profile: sparsemax, shared, 4 vs 8 agents" in text
+    for kind in scaling.KINDS:
+        assert kind in text
+    # a configuration profiled at one size only has nothing to compare
+    assert scaling._profile_lines(rows[:1]) == []
