@@ -93,8 +93,7 @@ def measure_one(
     data = make_batch(groups, batch, torch.Generator().manual_seed(1))
     upd(data)  # warm-up
     times = [upd(data) for _ in range(repeats)]
-    profiled_update = profile_update(upd, data, n_agents) if profiled else None
-    return {
+    row = {
         "agents": n_agents,
         "shared": shared,
         "normalizer": normalizer,
@@ -104,8 +103,10 @@ def measure_one(
         "policy_step_ms": round(statistics.median(t[1] for t in times) * 1e3, 1),
         "peak_rss_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
         "parameters": sum(p.numel() for p in upd.loss.parameters()),
-        **({"profile": profiled_update} if profiled else {}),
     }
+    if profiled:  # after the peak RSS is read: the profiler's own memory stays out of it
+        row["profile"] = profile_update(upd, data, n_agents)
+    return row
 
 
 def fit_exponent(points: list[tuple[float, float]]) -> float:
@@ -148,10 +149,7 @@ def _profile_lines(rows: list[dict]) -> list[str]:
             n0, n1 = lo["agents"], hi["agents"]
             lines += [
                 "",
-                f"### Profile: {norm}, {'shared' if shared else 'unshared'}, {n0} vs {n1} agents",
-                "",
-                "Self CPU time of one update under torch.profiler (its overhead included, so "
-                "the totals exceed the timed update).",
+                f"### {norm}, {'shared' if shared else 'unshared'}, {n0} vs {n1} agents",
                 "",
                 f"| kind of work | {n0} agents ms | {n1} agents ms | growth | share at {n1} |",
                 "|---|---:|---:|---:|---:|",
@@ -165,7 +163,16 @@ def _profile_lines(rows: list[dict]) -> list[str]:
             lines.append(f"| total | {a:,.1f} | {b:,.1f} | {b / a:.1f}x | 100% |")
             tops = ", ".join(f"`{k}` {v:,.0f}" for k, v in hi["profile"]["top_ops_ms"].items())
             lines += ["", f"Top operators at {n1} agents (self ms): {tops}."]
-    return lines
+    if not lines:
+        return []
+    return [
+        "",
+        "## Where the time goes",
+        "",
+        "Self CPU time of one more update under torch.profiler (its overhead included, so the "
+        "totals exceed the timed update).",
+        *lines,
+    ]
 
 
 def markdown(result: dict) -> str:

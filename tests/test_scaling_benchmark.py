@@ -47,7 +47,7 @@ def test_a_profiled_update_splits_all_its_time_and_renders(scaling):
         assert sum(prof["kinds_ms"].values()) == pytest.approx(prof["total_ms"], abs=0.5)
         assert max(prof["top_ops_ms"].values()) <= prof["total_ms"]
     text = "\n".join(scaling._profile_lines(rows))
-    assert "### Profile: sparsemax, shared, 4 vs 8 agents" in text
+    assert "## Where the time goes" in text and "### sparsemax, shared, 4 vs 8 agents" in text
     for kind in scaling.KINDS:
         assert kind in text
     # a configuration profiled at one size only has nothing to compare
