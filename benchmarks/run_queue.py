@@ -392,8 +392,12 @@ def run_queue(runs: list[PlannedRun], workers: int, export_each: bool = True) ->
                 export_run(run)
         while order and len(running) + len(elsewhere) < workers:
             run = order.pop(0)
-            if running_elsewhere(run) or run_state(run) == "finished":
-                print(f"{run.name}: running in another queue or finished, skipped", flush=True)
+            if run_state(run) == "finished":
+                print(f"{run.name}: finished elsewhere, skipped", flush=True)
+                continue
+            if running_elsewhere(run):  # another queue took it up since this one started
+                print(f"{run.name}: running in another queue; it takes a worker", flush=True)
+                elsewhere.append(run)
                 continue
             _restart_fresh(run)
             os.makedirs(run.run_dir, exist_ok=True)
