@@ -362,7 +362,7 @@ def _row(env, label, finals, zeros=(), masses=(), to80=(), aucs=()):
 
 
 def test_paper_claims_read_each_test_in_the_claims_direction():
-    from torchrl_sparse_attn.stats import seeds_for_power, welch_t_test
+    from torchrl_sparse_attn.stats import seeds_for_power, welch_ci, welch_t_test
 
     soft, g1, g01 = "softmax (MAAC)", "γ-sparsemax γ=1", "γ-sparsemax γ=0.1"
     rows = [
@@ -386,6 +386,7 @@ def test_paper_claims_read_each_test_in_the_claims_direction():
     ret = got["return", "rover_tower", g1]
     assert ret["verdict"] == "holds" and ret["difference"] == pytest.approx(20.0)
     assert ret["welch_p"] == pytest.approx(welch_t_test([30, 31, 32], [10, 11, 12])[1])
+    assert ret["difference_ci"] == pytest.approx(welch_ci([30, 31, 32], [10, 11, 12]))
     undecided = got["return", "rover_tower", g01]
     assert undecided["verdict"] == "not decided"
     assert undecided["seeds_to_decide"] == seeds_for_power(3.0, 1.0, sd_other=1.0)
@@ -394,10 +395,14 @@ def test_paper_claims_read_each_test_in_the_claims_direction():
     sparsity = got["sparsity", "rover_tower", g01]
     assert sparsity["reference"] == g1 and sparsity["verdict"] == "holds"
     assert ("sparsity", "rover_tower", g1) not in got  # γ = 1 has no larger fixed γ
-    # equal returns on GCTC; one seed short of a test on convergence
-    assert got["equal_return", "grouped_treasure_collection", g01]["verdict"].startswith(
-        "not contradicted"
-    )
+    # equal returns on GCTC, as far as two seeds can tell: the verdict says how large a
+    # difference they cannot rule out (the farther end of the 95% interval: 0.5 + t_.975(2) ×
+    # sqrt(0.5 / 2 + 0.5 / 2), t_.975(2) = 4.303 from the t table)
+    equal = got["equal_return", "grouped_treasure_collection", g01]
+    assert equal["verdict"].startswith("not contradicted")
+    far = max(abs(x) for x in welch_ci([5.5, 6.5], [5, 6]))
+    assert far == pytest.approx(0.5 + 4.303 * math.sqrt(0.5), abs=1e-2)
+    assert f"up to {far:.2f}" in equal["verdict"]
     assert got["convergence", "grouped_treasure_collection", g01]["verdict"].startswith("n/a")
     assert ("return", "grouped_treasure_collection", g01) not in got  # an RT claim only
     assert ("attention", "grouped_treasure_collection", g01) not in got  # no statistic there

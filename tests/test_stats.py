@@ -10,6 +10,7 @@ from torchrl_sparse_attn.stats import (
     seeds_for_power,
     student_t_quantile,
     student_t_sf,
+    welch_ci,
     welch_t_test,
 )
 
@@ -31,6 +32,24 @@ def test_welch_matches_a_hand_computation():
     t, p = welch_t_test([5.0, 6.0, 7.0], [1.0, 2.0, 3.0])
     assert t == pytest.approx(4 / math.sqrt(2 / 3))
     assert p == pytest.approx(2 * student_t_sf(t, 4))
+
+
+def test_welch_ci_matches_a_hand_computation_and_inverts_the_test():
+    # the case above: 4 ± t_.975(4) sqrt(2/3), t_.975(4) = 2.776 from the t table
+    lo, hi = welch_ci([5.0, 6.0, 7.0], [1.0, 2.0, 3.0])
+    assert (lo, hi) == pytest.approx((4 - 2.776 * math.sqrt(2 / 3), 4 + 2.776 * math.sqrt(2 / 3)), abs=2e-3)
+    # unequal spreads and sizes: each bound is the difference the test rejects at exactly 5%
+    a, b = [3.0, 9.0, 4.5, 7.0], [1.0, 1.5, 2.5]
+    lo, hi = welch_ci(a, b)
+    for bound in (lo, hi):
+        assert welch_t_test([x - bound for x in a], b)[1] == pytest.approx(0.05, abs=1e-4)
+    wide = welch_ci(a, b, level=0.99)
+    assert wide[0] < lo and wide[1] > hi
+    assert welch_ci([2.0, 2.0], [1.0, 1.0]) == (1.0, 1.0)  # no spread: the difference itself
+    with pytest.raises(ValueError, match="level must lie in"):
+        welch_ci(a, b, level=1.0)
+    with pytest.raises(ValueError, match="2 values per sample, got 1"):
+        welch_ci([1.0], b)
 
 
 @pytest.mark.parametrize(

@@ -6,6 +6,9 @@ Example:
     >>> t, p = welch_t_test([5.0, 6.0, 7.0], [1.0, 2.0, 3.0])
     >>> round(t, 3), round(p, 3)
     (4.899, 0.008)
+    >>> lo, hi = welch_ci([5.0, 6.0, 7.0], [1.0, 2.0, 3.0])  # 4 ± t_.975(4) sqrt(2/3)
+    >>> round(lo, 2), round(hi, 2)
+    (1.73, 6.27)
     >>> bootstrap_ci([1.0, 2.0, 3.0, 4.0], seed=0)
     (1.5, 3.5)
     >>> area_under_curve([(0, 0.0), (10, 1.0), (20, 1.0)])
@@ -27,6 +30,7 @@ __all__ = [
     "seeds_for_power",
     "student_t_quantile",
     "student_t_sf",
+    "welch_ci",
     "welch_t_test",
 ]
 
@@ -47,6 +51,20 @@ def student_t_sf(t: float, dof: float, steps: int = 20_000) -> float:
     return 0.5 - half if t >= 0 else 0.5 + half
 
 
+def _welch_parts(a: Sequence[float], b: Sequence[float]) -> tuple[float, float, float]:
+    """``mean(a) - mean(b)``, its squared standard error and Welch-Satterthwaite's degrees of
+    freedom (NaN where neither sample spreads)."""
+    if len(a) < 2 or len(b) < 2:
+        raise ValueError(f"Welch's test needs 2 values per sample, got {len(a)} and {len(b)}")
+    va, vb = statistics.variance(a), statistics.variance(b)
+    se2 = va / len(a) + vb / len(b)
+    diff = statistics.fmean(a) - statistics.fmean(b)
+    if se2 == 0:
+        return diff, 0.0, math.nan
+    dof = se2**2 / ((va / len(a)) ** 2 / (len(a) - 1) + (vb / len(b)) ** 2 / (len(b) - 1))
+    return diff, se2, dof
+
+
 def welch_t_test(
     a: Sequence[float], b: Sequence[float], alternative: str = "two-sided"
 ) -> tuple[float, float]:
@@ -59,17 +77,12 @@ def welch_t_test(
     Raises:
         ValueError: fewer than 2 values in a sample, or an unknown alternative.
     """
-    if len(a) < 2 or len(b) < 2:
-        raise ValueError(f"Welch's test needs 2 values per sample, got {len(a)} and {len(b)}")
-    va, vb = statistics.variance(a), statistics.variance(b)
-    se2 = va / len(a) + vb / len(b)
-    diff = statistics.fmean(a) - statistics.fmean(b)
+    diff, se2, dof = _welch_parts(a, b)
     if se2 == 0:
         t = math.copysign(math.inf, diff) if diff else 0.0
         p_greater = 0.0 if diff > 0 else (1.0 if diff < 0 else 0.5)
     else:
         t = diff / math.sqrt(se2)
-        dof = se2**2 / ((va / len(a)) ** 2 / (len(a) - 1) + (vb / len(b)) ** 2 / (len(b) - 1))
         p_greater = student_t_sf(t, dof)
     if alternative == "greater":
         return t, p_greater
@@ -78,6 +91,25 @@ def welch_t_test(
     if alternative == "two-sided":
         return t, min(1.0, 2 * min(p_greater, 1.0 - p_greater))
     raise ValueError(f"alternative must be two-sided, greater or less, got {alternative!r}")
+
+
+def welch_ci(a: Sequence[float], b: Sequence[float], level: float = 0.95) -> tuple[float, float]:
+    """Welch's confidence interval of ``mean(a) - mean(b)``: the differences that his two-sided
+    test at ``1 - level`` would not reject.
+
+    Its half-width is the largest difference the data cannot rule out: read an interval that
+    holds 0 as "no difference larger than this", not as "equal".
+
+    Raises:
+        ValueError: fewer than 2 values in a sample, or ``level`` outside (0, 1).
+    """
+    if not 0 < level < 1:
+        raise ValueError(f"level must lie in (0, 1), got {level}")
+    diff, se2, dof = _welch_parts(a, b)
+    if se2 == 0:
+        return diff, diff
+    half = student_t_quantile((1 + level) / 2, dof) * math.sqrt(se2)
+    return diff - half, diff + half
 
 
 def bootstrap_ci(

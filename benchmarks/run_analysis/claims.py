@@ -11,7 +11,7 @@ import math
 from collections import defaultdict
 from typing import NamedTuple
 
-from torchrl_sparse_attn.stats import seeds_for_power, welch_t_test
+from torchrl_sparse_attn.stats import seeds_for_power, welch_ci, welch_t_test
 
 from .runs import FINAL_EVALS, finite, fixed_gamma, label_order, mean_std
 from .tables import fmt
@@ -76,20 +76,33 @@ ALPHA = 0.05
 
 
 def _welch_comparison(a: list, b: list) -> dict:
-    """The difference of the means of ``a`` and ``b``, Welch's two-sided p and, where it is not
-    significant at ``ALPHA``, the seeds per arm that would see that difference with 80% power
-    at the two spreads (the test and the seeds are NaN where a side has fewer than 2 values)."""
-    out = {"difference": math.nan, "welch_p": math.nan, "seeds_to_decide": math.nan}
+    """The difference of the means of ``a`` and ``b``, its Welch ``1 - ALPHA`` confidence
+    interval, Welch's two-sided p and, where it is not significant at ``ALPHA``, the seeds per
+    arm that would see that difference with 80% power at the two spreads (the interval, the
+    test and the seeds are NaN where a side has fewer than 2 values)."""
+    out = {
+        "difference": math.nan,
+        "difference_ci": (math.nan, math.nan),
+        "welch_p": math.nan,
+        "seeds_to_decide": math.nan,
+    }
     if a and b:
         out["difference"] = mean_std(a)[0] - mean_std(b)[0]
     if len(a) < 2 or len(b) < 2:
         return out
     out["welch_p"] = welch_t_test(a, b)[1]
+    out["difference_ci"] = welch_ci(a, b, level=1 - ALPHA)
     if not out["welch_p"] < ALPHA:
         out["seeds_to_decide"] = seeds_for_power(
             mean_std(a)[1], abs(out["difference"]), alpha=ALPHA, sd_other=mean_std(b)[1]
         )
     return out
+
+
+def _difference_cell(row: dict, digits: int) -> str:
+    lo, hi = row["difference_ci"]
+    ci = "" if lo != lo else f" [{fmt(lo, digits)}, {fmt(hi, digits)}]"
+    return fmt(row["difference"], digits) + ci
 
 
 def _seeds_cell(seeds: float) -> str:
@@ -110,11 +123,16 @@ def _verdict(claim: Claim, a: list, b: list) -> dict:
     diff, p = out["difference"], out["welch_p"]
     significant = p < ALPHA
     if claim.direction == 0:
-        out["verdict"] = (
-            "contradicted: the returns differ"
-            if significant
-            else "not contradicted: no significant difference (equivalence not shown)"
-        )
+        if significant:
+            out["verdict"] = "contradicted: the returns differ"
+        else:
+            # what the seeds can say for equality: no difference larger than the interval's
+            # farther end (an equivalence margin is the reader's to choose)
+            bound = max(abs(x) for x in out["difference_ci"])
+            out["verdict"] = (
+                "not contradicted: no significant difference; the data cannot rule out one "
+                f"of up to {fmt(bound, 2)}"
+            )
     elif significant:
         out["verdict"] = "holds" if diff * claim.direction > 0 else "contradicted"
     else:
@@ -166,8 +184,9 @@ def paper_claims(rows: list[dict]) -> tuple[list[dict], str]:
                     }
                 )
     lines = [
-        f"Welch's two-sided test at α = {ALPHA}; 'seeds to decide': seeds per arm that would "
-        "see the observed difference with 80% power at the spreads observed in each arm "
+        f"Welch's two-sided test at α = {ALPHA}, with his {round(100 * (1 - ALPHA))}% confidence "
+        "interval of the difference (the differences the test would not reject); 'seeds to "
+        "decide': seeds per arm that would see the observed difference with 80% power at the spreads observed in each arm "
         "(Welch's degrees of freedom). Finished runs only; each arm is tested on its own (no "
         "correction for testing several γ against softmax: with three, one of them reaches "
         "p < 0.05 by chance about one time in seven). Episodes to 80%: a seed that never "
@@ -176,7 +195,7 @@ def paper_claims(rows: list[dict]) -> tuple[list[dict], str]:
         "understated and the test is conservative).",
         "",
         "| claim | env | arm | against | arm (mean ± std, seeds) | against (mean ± std, seeds) "
-        "| difference | Welch p | verdict | seeds to decide |",
+        f"| difference [{round(100 * (1 - ALPHA))}% CI] | Welch p | verdict | seeds to decide |",
         "|---|---|---|---|---|---|---:|---:|---|---:|",
     ]
     for r in out:
@@ -184,7 +203,7 @@ def paper_claims(rows: list[dict]) -> tuple[list[dict], str]:
         lines.append(
             f"| {r['statement']} | {r['env']} | {r['arm']} | {r['reference']} "
             f"| {_summary(r['arm_values'], d)} | {_summary(r['reference_values'], d)} "
-            f"| {fmt(r['difference'], d)} | {fmt(r['welch_p'], 3)} | {r['verdict']} "
+            f"| {_difference_cell(r, d)} | {fmt(r['welch_p'], 3)} | {r['verdict']} "
             f"| {_seeds_cell(r['seeds_to_decide'])} |"
         )
     return out, "\n".join(lines) + "\n"
@@ -248,7 +267,8 @@ def adaptive_vs_fixed_gamma(rows: list[dict]) -> tuple[list[dict], str]:
         "only; no correction for the number of comparisons.",
         "",
         "| env | arm | against | statistic | arm (mean ± std, seeds) "
-        "| against (mean ± std, seeds) | difference | Welch p | significant | seeds to decide |",
+        f"| against (mean ± std, seeds) | difference [{round(100 * (1 - ALPHA))}% CI] | Welch p "
+        "| significant | seeds to decide |",
         "|---|---|---|---|---|---|---:|---:|---|---:|",
     ]
     for r in out:
@@ -258,7 +278,7 @@ def adaptive_vs_fixed_gamma(rows: list[dict]) -> tuple[list[dict], str]:
         lines.append(
             f"| {r['env']} | {r['arm']} | {r['reference']} | {names[r['statistic']]} "
             f"| {_summary(r['arm_values'], d)} | {_summary(r['reference_values'], d)} "
-            f"| {fmt(r['difference'], d)} | {fmt(p, 3)} | {significant} "
+            f"| {_difference_cell(r, d)} | {fmt(p, 3)} | {significant} "
             f"| {_seeds_cell(r['seeds_to_decide'])} |"
         )
     return out, "\n".join(lines) + "\n"
