@@ -37,7 +37,8 @@ def test_welch_matches_a_hand_computation():
 def test_welch_ci_matches_a_hand_computation_and_inverts_the_test():
     # the case above: 4 ± t_.975(4) sqrt(2/3), t_.975(4) = 2.776 from the t table
     lo, hi = welch_ci([5.0, 6.0, 7.0], [1.0, 2.0, 3.0])
-    assert (lo, hi) == pytest.approx((4 - 2.776 * math.sqrt(2 / 3), 4 + 2.776 * math.sqrt(2 / 3)), abs=2e-3)
+    half = 2.776 * math.sqrt(2 / 3)
+    assert (lo, hi) == pytest.approx((4 - half, 4 + half), abs=2e-3)
     # unequal spreads and sizes: each bound is the difference the test rejects at exactly 5%
     a, b = [3.0, 9.0, 4.5, 7.0], [1.0, 1.5, 2.5]
     lo, hi = welch_ci(a, b)

@@ -186,7 +186,8 @@ def paper_claims(rows: list[dict]) -> tuple[list[dict], str]:
     lines = [
         f"Welch's two-sided test at α = {ALPHA}, with his {round(100 * (1 - ALPHA))}% confidence "
         "interval of the difference (the differences the test would not reject); 'seeds to "
-        "decide': seeds per arm that would see the observed difference with 80% power at the spreads observed in each arm "
+        "decide': seeds per arm that would see the observed difference with 80% power at the "
+        "spreads observed in each arm "
         "(Welch's degrees of freedom). Finished runs only; each arm is tested on its own (no "
         "correction for testing several γ against softmax: with three, one of them reaches "
         "p < 0.05 by chance about one time in seven). Episodes to 80%: a seed that never "
