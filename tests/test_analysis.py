@@ -442,3 +442,38 @@ def test_adaptive_gamma_is_compared_with_softmax_and_every_fixed_gamma():
     assert math.isnan(one_seed["welch_p"]) and one_seed["difference"] == pytest.approx(-15)
     assert "| n/a |" in text
     assert text.count("\n| ") == len(found) + 1
+
+
+def test_fidelity_compares_each_window_and_summarises_the_paired_difference():
+    from run_analysis.tables import FIDELITY_WINDOW, ORIGINAL_MAAC_RT_WINDOWS, fidelity
+
+    from torchrl_sparse_attn.stats import paired_t_test
+
+    def run(offsets):
+        curve = [(FIDELITY_WINDOW * (k + 1), o + d) for k, (o, d) in enumerate(offsets)]
+        return {"train_curve": curve + [(5000, 99.0)]}  # a later row outside the windows
+
+    orig = ORIGINAL_MAAC_RT_WINDOWS
+    # three seeds: the original inside their range exactly in even windows
+    seeds = [
+        run([(o, -1.0 if k % 2 == 0 else 1.0) for k, o in enumerate(orig)]),
+        run([(o, 2.0) for o in orig]),
+        run([(o, 3.0) for o in orig]),
+    ]
+    data = {
+        "rover_tower": {"softmax (MAAC)": seeds[:2], "softmax (MAAC) [partial: 9 eps]": seeds[2:]}
+    }
+    rows, text = fidelity(data)
+    assert [r["inside"] for r in rows] == [k % 2 == 0 for k in range(10)]
+    assert rows[0]["ours"] == pytest.approx([orig[0] - 1, orig[0] + 2, orig[0] + 3])
+    assert rows[0]["episodes"] == "1-120" and rows[9]["episodes"] == "1081-1200"
+    means = [r["ours_mean"] for r in rows]
+    t, p = paired_t_test(means, list(orig))
+    # 5 of 10 inside; chance 1/2 per window with 3 seeds: P(X <= 5) = 638 / 1024
+    assert "in 5 of 10 windows" in text and "probability 0.50 per window" in text
+    assert "5 or fewer of 10 with probability 0.62" in text
+    assert f"paired t = {t:.2f}, p = {p:.2f}" in text
+    assert f"{statistics.fmean(m - o for m, o in zip(means, orig)):+.1f} on average" in text
+    # one seed: the table still shows it, but no range to compare with
+    rows1, text1 = fidelity({"rover_tower": {"softmax (MAAC)": seeds[:1]}})
+    assert len(rows1) == 10 and "too few to compare" in text1

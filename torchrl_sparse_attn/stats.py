@@ -27,6 +27,7 @@ from collections.abc import Callable, Sequence
 __all__ = [
     "area_under_curve",
     "bootstrap_ci",
+    "paired_t_test",
     "seeds_for_power",
     "student_t_quantile",
     "student_t_sf",
@@ -91,6 +92,24 @@ def welch_t_test(
     if alternative == "two-sided":
         return t, min(1.0, 2 * min(p_greater, 1.0 - p_greater))
     raise ValueError(f"alternative must be two-sided, greater or less, got {alternative!r}")
+
+
+def paired_t_test(a: Sequence[float], b: Sequence[float]) -> tuple[float, float]:
+    """Student's paired t statistic and two-sided p of ``mean(a - b)`` (``n - 1`` dof).
+
+    Raises:
+        ValueError: samples of different lengths, or fewer than 2 pairs.
+    """
+    if len(a) != len(b):
+        raise ValueError(f"a paired test needs samples of one length, got {len(a)} and {len(b)}")
+    if len(a) < 2:
+        raise ValueError(f"a paired test needs 2 pairs, got {len(a)}")
+    d = [x - y for x, y in zip(a, b)]
+    mean, sd = statistics.fmean(d), statistics.stdev(d)
+    if sd == 0:
+        return (math.copysign(math.inf, mean) if mean else 0.0), (0.0 if mean else 1.0)
+    t = mean / (sd / math.sqrt(len(d)))
+    return t, min(1.0, 2 * student_t_sf(abs(t), len(d) - 1))
 
 
 def welch_ci(a: Sequence[float], b: Sequence[float], level: float = 0.95) -> tuple[float, float]:

@@ -11,9 +11,15 @@ from __future__ import annotations
 import json
 import math
 import os
+import statistics
 from collections import defaultdict
 
-from torchrl_sparse_attn.stats import area_under_curve, bootstrap_ci, welch_t_test
+from torchrl_sparse_attn.stats import (
+    area_under_curve,
+    bootstrap_ci,
+    paired_t_test,
+    welch_t_test,
+)
 
 from .runs import (
     FINAL_EVALS,
@@ -297,7 +303,10 @@ def fidelity(data: dict) -> tuple[list[dict], str]:
 
     A run's ``train_return`` logged at episode ``120 k`` is the mean over its last 120
     episodes (``experiment.log_every_episodes=120``), i.e. window ``k``. Per window: our seeds'
-    values, their range, and whether the original's value lies inside it.
+    values, their range, and whether the original's value lies inside it; below the table, how
+    often it does against how often a further seed of ours would (``(n - 1) / (n + 1)`` for
+    ``n`` exchangeable seeds), and the paired difference of our seeds' mean and the original
+    over the windows.
     """
     # partial runs count here: the windows are their first 1,200 episodes
     by_label = data.get("rover_tower", {})
@@ -328,7 +337,36 @@ def fidelity(data: dict) -> tuple[list[dict], str]:
             f"| {r['window']} | {r['episodes']} | {r['original']:.1f} | {ours} | "
             f"{fmt(r['ours_mean'], 1)} | {'yes' if r['inside'] else 'no'} |"
         )
-    return rows, "\n".join(lines) + "\n"
+    return rows, "\n".join(lines) + "\n" + _fidelity_summary(rows)
+
+
+def _fidelity_summary(rows: list[dict]) -> str:
+    """How often the original lies inside our seeds' range, and the paired difference."""
+    full = [r for r in rows if r["ours"]]
+    seeds = min((len(r["ours"]) for r in full), default=0)
+    if len(full) < 2 or seeds < 2:
+        return f"\n{len(full)} windows with our runs in them: too few to compare.\n"
+    inside = sum(r["inside"] for r in full)
+    chance = (seeds - 1) / (seeds + 1)
+    # P(at most `inside` of the windows) were the original one more exchangeable seed of ours
+    tail = sum(
+        math.comb(len(full), k) * chance**k * (1 - chance) ** (len(full) - k)
+        for k in range(inside + 1)
+    )
+    ours, original = [r["ours_mean"] for r in full], [r["original"] for r in full]
+    diffs = [a - b for a, b in zip(ours, original)]
+    t, p = paired_t_test(ours, original)
+    n = len(full)
+    return (
+        f"\nThe original lies inside our {seeds} seeds' range in {inside} of {n} windows; were it "
+        f"a further seed of ours it would with probability {chance:.2f} per window, and "
+        f"{inside} or fewer of {n} with probability {tail:.2f} (the windows of one run are "
+        "not independent: a rough guide). Ours (mean over seeds) minus the original, window "
+        f"by window: {statistics.fmean(diffs):+.1f} on average (sd {statistics.stdev(diffs):.1f} "
+        f"over the windows; paired t = {t:.2f}, p = {p:.2f}); over the {n} windows the means "
+        f"are {statistics.fmean(ours):.1f} (ours) and {statistics.fmean(original):.1f} "
+        "(original).\n"
+    )
 
 
 #: MAAC on Rover-Tower after 50,000 episodes as its author reports it (~6 per step x 25 steps,
