@@ -225,6 +225,8 @@ def run(cfg: DictConfig, out_dir: str):
         {
             "actor": actor.state_dict(),
             "critic": critic.state_dict(),
+            # a scheduled γ is a function of the episodes trained: what a reload needs to use it
+            "episodes": int(trainer.counters["episodes"]),
             # plain data only (enums as their names): loadable with weights_only=True
             "config": OmegaConf.to_container(cfg, resolve=True, enum_to_str=True),
         },

@@ -477,3 +477,39 @@ def test_fidelity_compares_each_window_and_summarises_the_paired_difference():
     # one seed: the table still shows it, but no range to compare with
     rows1, text1 = fidelity({"rover_tower": {"softmax (MAAC)": seeds[:1]}})
     assert len(rows1) == 10 and "too few to compare" in text1
+
+
+def test_logit_statistics_and_zero_share_hand_computed():
+    from logit_scale import logit_statistics, zero_share
+
+    # 1 sample, 2 heads, 2 queries, 3 keys; query i may not attend key i
+    z = torch.tensor([[[[0.0, 1.0, 3.0], [2.0, 0.0, 4.0]], [[0.0, 0.5, 0.5], [1.0, 0.0, 1.0]]]])
+    allowed = ~torch.eye(3, dtype=torch.bool)[:2][None, None]
+    stats = logit_statistics(z, allowed)
+    # head 0: keys (1, 3) and (2, 4): std 1 each, top gaps 2 and 2; head 1: (0.5, 0.5), (1, 1)
+    assert stats["std"].tolist() == pytest.approx([1.0, 0.0])
+    assert stats["top_gap"].tolist() == pytest.approx([2.0, 0.0])
+    w = torch.tensor([[[[0.0, 0.0, 1.0], [0.3, 0.0, 0.7]], [[0.0, 0.5, 0.5], [0.0, 0.0, 1.0]]]])
+    assert zero_share(w, allowed).tolist() == pytest.approx([1 / 4, 1 / 4])
+
+
+def test_logit_scale_reads_the_critic_the_run_trained(smoke_runs, tmp_path):
+    from logit_scale import main
+    from omegaconf import OmegaConf
+
+    assert main([str(smoke_runs), "--out", str(tmp_path), "--episodes", "2"]) == 0
+    results = json.loads((tmp_path / "logit_scale.json").read_text())
+    assert len(results) == 4  # two normalizers x two seeds
+    for r in results:
+        sparse = r["normalizer"] == "sparsemax"
+        assert r["gamma"] == ([0.1] * 4 if sparse else None)
+        length = OmegaConf.load(os.path.join(r["run"], "config.yaml")).env.episode_length
+        assert r["samples"] == 2 * length  # two greedy episodes, every step
+        assert all(s > 0 for s in r["logit_std"]) and all(g >= 0 for g in r["top_gap"])
+        # the run's own γ applied to its own logits gives its own attention back
+        if sparse:
+            assert r["zero_share_at"]["0.1"] == pytest.approx(r["zero_share"])
+        else:
+            assert r["zero_share"] == [0.0] * 4
+    text = (tmp_path / "logit_scale.md").read_text()
+    assert text.count("\n| ") == 1 + 2 and "Machine: " in text

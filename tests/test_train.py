@@ -383,6 +383,17 @@ def test_kill_and_resume_is_exact(tmp_path, precision, env_args):
     full_rows, resumed_rows = _rows(full / "metrics.csv"), _rows(killed / "metrics.csv")
     assert [r["episodes"] for r in full_rows] == [r["episodes"] for r in resumed_rows]
     assert full_rows[-1]["loss_qvalue"] == resumed_rows[-1]["loss_qvalue"]
+    if env_args is GAMMA_SCHEDULE:
+        # a reloaded model uses the γ it ended with (0.01 after the 40 annealed episodes)
+        from torchrl_sparse_attn.analysis import load_trained_modules
+
+        assert a["episodes"] == b["episodes"] == 48
+        from torchrl_sparse_attn.config import typed_run_config
+
+        cfg = typed_run_config(torch.load(full / "final_model.pt", weights_only=True)["config"])
+        env = _load_train_module().make_envs(cfg)[1]
+        _, critic, _ = load_trained_modules(str(full), env)
+        assert torch.allclose(critic.current_gamma(), torch.full((4,), 0.01))
 
 
 def test_resume_refuses_changes_foreign_or_damaged_checkpoints_and_falls_back(tmp_path):

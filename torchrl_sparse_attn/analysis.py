@@ -216,9 +216,12 @@ def load_trained_modules(run_dir: str, env):
 
     Returns:
         ``(actor, critic, config)``: modules in eval mode, the critic returning attention, and
-        the run's resolved config as a dict.
+        the run's resolved config as a dict. A learned γ comes with the critic's weights; a
+        scheduled one is set to its value at the episodes the run trained (saved with the
+        model; a model saved before they were is taken to have trained its planned
+        ``experiment.episodes``), not to the schedule's start.
     """
-    from .build import build_modules
+    from .build import build_modules, gamma_schedule_from_config
 
     path = os.path.join(run_dir, "final_model.pt")
     if not os.path.isfile(path):
@@ -228,6 +231,9 @@ def load_trained_modules(run_dir: str, env):
     actor, critic, _ = build_modules(cfg, env, device="cpu")
     actor.load_state_dict(saved["actor"])
     critic.load_state_dict(saved["critic"])
+    schedule = gamma_schedule_from_config(cfg)
+    if schedule is not None:
+        critic.set_gamma(schedule(int(saved.get("episodes", cfg["experiment"]["episodes"]))))
     return actor.eval(), critic.eval(), cfg
 
 

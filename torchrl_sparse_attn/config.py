@@ -21,7 +21,7 @@ Example:
 from __future__ import annotations
 
 import enum
-from collections.abc import Collection, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Dict, List, Optional
 
@@ -43,6 +43,7 @@ __all__ = [
     "import_plugins",
     "leaf_values",
     "resume_config",
+    "typed_run_config",
     "run_identity",
     "normalizer_kwargs",
     "register_configs",
@@ -280,6 +281,18 @@ def leaf_values(cfg: DictConfig, prefix: str = "") -> dict[str, Any]:
     return out
 
 
+def typed_run_config(saved: DictConfig | Mapping) -> DictConfig:
+    """A run's saved config (its ``config.yaml``, or the ``config`` of its ``final_model.pt``)
+    typed by the schema: enums are enums again, as in a freshly composed config.
+
+    Example:
+        >>> cfg = typed_run_config({"env": {"name": "rover_tower", "backend": "vectorized"}})
+        >>> cfg.env.backend.value
+        'vectorized'
+    """
+    return OmegaConf.merge(OmegaConf.structured(TrainConfig), saved)
+
+
 def resume_config(saved: DictConfig, current: DictConfig, touched: Sequence[str]) -> DictConfig:
     """The config a resumed run continues with: its own, checked against what was typed now.
 
@@ -297,7 +310,7 @@ def resume_config(saved: DictConfig, current: DictConfig, touched: Sequence[str]
     Raises:
         ConfigError: naming every touched key whose value differs from the run's, with both.
     """
-    base = OmegaConf.merge(OmegaConf.structured(TrainConfig), saved)
+    base = typed_run_config(saved)
     old, new = leaf_values(base), leaf_values(current)
     differ = []
     for key in sorted(set(touched)):
