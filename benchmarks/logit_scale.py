@@ -12,7 +12,10 @@ every step). Per run and head it reports
 * the spread of the logits: the standard deviation of ``z`` over the keys a query may attend,
   averaged over queries, and the gap between its two largest entries;
 * the exact-zero share of the run's own attention, and the share the *same logits* would give
-  under each of the ``--gammas`` (what γ alone does, the logits held fixed).
+  under each of the ``--gammas`` (what γ alone does, the logits held fixed);
+* the heads whose logits are flat: spread over γ (1 for softmax) below :data:`FLAT`, so that
+  their weights are uniform over the attendable keys to within about 1%: heads that attend to
+  nothing in particular.
 
 Usage:
     python benchmarks/logit_scale.py results/runs/rover_tower --out results/beyond/logit_scale
@@ -39,6 +42,9 @@ sys.path.append(os.path.join(ROOT, "benchmarks"))
 
 from torchrl_sparse_attn.hardware import machine_line  # noqa: E402
 from torchrl_sparse_attn.normalizers import gamma_sparsemax  # noqa: E402
+
+#: a head is flat when the standard deviation of its logits over γ (1 for softmax) is below this
+FLAT = 0.01
 
 
 def logit_statistics(z: torch.Tensor, allowed: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -130,6 +136,8 @@ def run_logit_scale(run_dir: str, episodes: int, gammas: list[float]) -> dict:
         "zero_share": zero_share(weights, mask).tolist(),
         "zero_share_at": {},
     }
+    temperatures = out["gamma"] or [1.0] * n_heads
+    out["flat_heads"] = [s / t < FLAT for s, t in zip(out["logit_std"], temperatures)]
     for g in gammas:
         p = gamma_sparsemax(z, gamma=g, dim=-1, mask=mask.expand_as(z))
         out["zero_share_at"][str(g)] = zero_share(p, mask).tolist()
@@ -167,16 +175,19 @@ def report(results: list[dict], gammas: list[float]) -> str:
     lines = [
         "Mean over heads, then mean ± std over seeds. Logits: the normalizer's input "
         "`z = q·k / sqrt(d)` over the keys each query may attend, on the greedy policy's own "
-        "episodes. 'zeros at γ' re-normalizes the run's logits with that γ: what γ alone does.",
+        "episodes. 'zeros at γ' re-normalizes the run's logits with that γ: what γ alone does. "
+        f"Flat heads: logits' std / γ (1 for softmax) below {FLAT}, weights uniform to ~1%.",
         "",
-        "| arm | seeds | γ (end; mean over heads) | logit std | top-two gap | exact zeros "
-        f"| {at} |",
-        "|---|---:|---|---:|---:|---:|" + "---:|" * len(gammas),
+        "| arm | seeds | γ (end; mean over heads) | logit std | top-two gap | flat heads "
+        f"(per seed) | exact zeros | {at} |",
+        "|---|---:|---|---:|---:|---|---:|" + "---:|" * len(gammas),
     ]
     for arm, rs in sorted(by_arm.items()):
         gam = [statistics.fmean(r["gamma"]) for r in rs if r["gamma"] is not None]
         gcell = ", ".join(f"{g:.3g}" for g in gam) if gam else "softmax"
         cells = [f"{m:.3f} ± {s:.3f}" for m, s in (pooled(rs, "logit_std"), pooled(rs, "top_gap"))]
+        n_heads = len(rs[0]["flat_heads"])
+        cells.append(", ".join(f"{sum(r['flat_heads'])}/{n_heads}" for r in rs))
         zm, zs = pooled(rs, "zero_share")
         cells.append(f"{100 * zm:.1f}% ± {100 * zs:.1f}")
         for g in gammas:

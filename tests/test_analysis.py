@@ -506,6 +506,9 @@ def test_logit_scale_reads_the_critic_the_run_trained(smoke_runs, tmp_path):
         length = OmegaConf.load(os.path.join(r["run"], "config.yaml")).env.episode_length
         assert r["samples"] == 2 * length  # two greedy episodes, every step
         assert all(s > 0 for s in r["logit_std"]) and all(g >= 0 for g in r["top_gap"])
+        temperature = r["gamma"] or [1.0] * 4
+        flat = [s / t < 0.01 for s, t in zip(r["logit_std"], temperature)]
+        assert r["flat_heads"] == flat
         # the run's own γ applied to its own logits gives its own attention back
         if sparse:
             assert r["zero_share_at"]["0.1"] == pytest.approx(r["zero_share"])
