@@ -13,9 +13,14 @@ every step). Per run and head it reports
   averaged over queries, and the gap between its two largest entries;
 * the exact-zero share of the run's own attention, and the share the *same logits* would give
   under each of the ``--gammas`` (what γ alone does, the logits held fixed);
-* the heads whose logits are flat: spread over γ (1 for softmax) below :data:`FLAT`, so that
-  their weights are uniform over the attendable keys to within about 1%: heads that attend to
-  nothing in particular.
+* each head's departure from uniform weights (the standard deviation of its weights over the
+  attendable keys relative to the uniform weight, averaged over queries) and the heads that are
+  flat, whose departure is below :data:`FLAT`: heads that attend to nothing in particular.
+
+Every query row counts, an absent agent's too (the normalizer's mask holds the keys, not the
+queries); the environments analysed here have no absent agents. The exact-zero shares pool the
+attendable entries of all rows (the training log's ``attention_zero_fraction`` averages rows:
+the two agree when every row has as many attendable keys).
 
 Usage:
     python benchmarks/logit_scale.py results/runs/rover_tower --out results/beyond/logit_scale
@@ -43,7 +48,8 @@ sys.path.append(os.path.join(ROOT, "benchmarks"))
 from torchrl_sparse_attn.hardware import machine_line  # noqa: E402
 from torchrl_sparse_attn.normalizers import gamma_sparsemax  # noqa: E402
 
-#: a head is flat when the standard deviation of its logits over γ (1 for softmax) is below this
+#: a head is flat when its weights' standard deviation over the keys, relative to the uniform
+#: weight, is below this on average: uniform to about 1%
 FLAT = 0.01
 
 
@@ -56,19 +62,34 @@ def logit_statistics(z: torch.Tensor, allowed: torch.Tensor) -> dict[str, torch.
     """
     z = z.double()
     allowed = allowed.expand_as(z)
-    count = allowed.sum(-1)  # [M, H, N]
-    rows = count >= 2
-    zm = torch.where(allowed, z, torch.zeros_like(z))
-    mean = zm.sum(-1) / count.clamp_min(1)
-    var = (torch.where(allowed, z - mean[..., None], torch.zeros_like(z)) ** 2).sum(-1)
-    std = (var / count.clamp_min(1)).sqrt()
+    std, rows = _row_std(z, allowed)
     top2 = torch.where(allowed, z, torch.full_like(z, -math.inf)).topk(2, dim=-1).values
     gap = top2[..., 0] - top2[..., 1]
-    per_head = rows.sum((0, 2)).clamp_min(1)
-    return {
-        "std": torch.where(rows, std, 0).sum((0, 2)) / per_head,
-        "top_gap": torch.where(rows, gap, 0).sum((0, 2)) / per_head,
-    }
+    return {"std": _head_mean(std, rows), "top_gap": _head_mean(gap, rows)}
+
+
+def departure_from_uniform(weights: torch.Tensor, allowed: torch.Tensor) -> torch.Tensor:
+    """Per head, the standard deviation of ``weights`` ``[M, H, N, N]`` over each query's
+    allowed keys times their number ``K`` (relative to the uniform weight ``1 / K``), averaged
+    over the queries with at least 2: 0 for uniform weights, ``sqrt(K - 1)`` for one-hot ones.
+    """
+    allowed = allowed.expand_as(weights)
+    std, rows = _row_std(weights.double(), allowed)
+    return _head_mean(std * allowed.sum(-1), rows)
+
+
+def _row_std(x: torch.Tensor, allowed: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The population standard deviation of ``x`` over each row's allowed entries ``[M, H,
+    N]``, and which rows have at least 2 of them."""
+    count = allowed.sum(-1)
+    mean = torch.where(allowed, x, 0).sum(-1) / count.clamp_min(1)
+    var = torch.where(allowed, x - mean[..., None], 0).square().sum(-1) / count.clamp_min(1)
+    return var.sqrt(), count >= 2
+
+
+def _head_mean(x: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+    """``[M, H, N]`` -> ``[H]``: the mean over the ``rows`` that count."""
+    return torch.where(rows, x, 0).sum((0, 2)) / rows.sum((0, 2)).clamp_min(1)
 
 
 def zero_share(weights: torch.Tensor, allowed: torch.Tensor) -> torch.Tensor:
@@ -119,13 +140,21 @@ def run_logit_scale(run_dir: str, episodes: int, gammas: list[float]) -> dict:
     inner = critic.module
     recorder = NormalizerInputs(inner.normalizer)
     inner.normalizer = recorder
+    torch.manual_seed(0)  # each run's rollout on its own, whatever else is analysed
     try:
         rollout_attention(actor, critic, env, steps=int(cfg.env.episode_length))
     finally:
         inner.normalizer = recorder.normalizer
-    ((z, mask, gamma, weights),) = recorder.calls  # the one critic call on the whole rollout
+    if not recorder.calls:
+        raise RuntimeError(f"{run_dir}: the critic never called its attention normalizer")
+    # one call on the whole rollout today; batches of it, should the rollout be split
+    z = torch.cat([c[0] for c in recorder.calls])
+    mask = torch.cat([c[1].expand_as(c[0]) for c in recorder.calls])
+    weights = torch.cat([c[3] for c in recorder.calls])
+    gamma = recorder.calls[-1][2]
     n_heads = z.shape[1]
     stats = logit_statistics(z, mask)
+    departure = departure_from_uniform(weights, mask)
     out = {
         "run": run_dir,
         "normalizer": saved_cfg["attn"]["normalizer"],
@@ -133,11 +162,11 @@ def run_logit_scale(run_dir: str, episodes: int, gammas: list[float]) -> dict:
         "samples": int(z.shape[0]),
         "logit_std": stats["std"].tolist(),
         "top_gap": stats["top_gap"].tolist(),
+        "departure_from_uniform": departure.tolist(),
+        "flat_heads": (departure < FLAT).tolist(),
         "zero_share": zero_share(weights, mask).tolist(),
         "zero_share_at": {},
     }
-    temperatures = out["gamma"] or [1.0] * n_heads
-    out["flat_heads"] = [s / t < FLAT for s, t in zip(out["logit_std"], temperatures)]
     for g in gammas:
         p = gamma_sparsemax(z, gamma=g, dim=-1, mask=mask.expand_as(z))
         out["zero_share_at"][str(g)] = zero_share(p, mask).tolist()
@@ -176,16 +205,18 @@ def report(results: list[dict], gammas: list[float]) -> str:
         "Mean over heads, then mean ± std over seeds. Logits: the normalizer's input "
         "`z = q·k / sqrt(d)` over the keys each query may attend, on the greedy policy's own "
         "episodes. 'zeros at γ' re-normalizes the run's logits with that γ: what γ alone does. "
-        f"Flat heads: logits' std / γ (1 for softmax) below {FLAT}, weights uniform to ~1%.",
+        "Flat heads: the weights' standard deviation over the keys, relative to the uniform "
+        f"weight, below {FLAT} on average (uniform to ~1%).",
         "",
-        "| arm | seeds | γ (end; mean over heads) | logit std | top-two gap | flat heads "
-        f"(per seed) | exact zeros | {at} |",
-        "|---|---:|---|---:|---:|---|---:|" + "---:|" * len(gammas),
+        "| arm | seeds | γ (end; mean over heads) | logit std | top-two gap | departure from "
+        f"uniform | flat heads (per seed) | exact zeros | {at} |",
+        "|---|---:|---|---:|---:|---:|---|---:|" + "---:|" * len(gammas),
     ]
     for arm, rs in sorted(by_arm.items()):
         gam = [statistics.fmean(r["gamma"]) for r in rs if r["gamma"] is not None]
-        gcell = ", ".join(f"{g:.3g}" for g in gam) if gam else "softmax"
-        cells = [f"{m:.3f} ± {s:.3f}" for m, s in (pooled(rs, "logit_std"), pooled(rs, "top_gap"))]
+        gcell = ", ".join(f"{g:.3g}" for g in gam) if gam else f"({rs[0]['normalizer']})"
+        spreads = (pooled(rs, k) for k in ("logit_std", "top_gap", "departure_from_uniform"))
+        cells = [f"{m:.3f} ± {s:.3f}" for m, s in spreads]
         n_heads = len(rs[0]["flat_heads"])
         cells.append(", ".join(f"{sum(r['flat_heads'])}/{n_heads}" for r in rs))
         zm, zs = pooled(rs, "zero_share")

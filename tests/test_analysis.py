@@ -444,43 +444,49 @@ def test_adaptive_gamma_is_compared_with_softmax_and_every_fixed_gamma():
     assert text.count("\n| ") == len(found) + 1
 
 
-def test_fidelity_compares_each_window_and_summarises_the_paired_difference():
+def test_fidelity_compares_each_window_and_the_mean_over_them():
     from run_analysis.tables import FIDELITY_WINDOW, ORIGINAL_MAAC_RT_WINDOWS, fidelity
 
-    from torchrl_sparse_attn.stats import paired_t_test
-
-    def run(offsets):
+    def run(offsets, windows=10):
         curve = [(FIDELITY_WINDOW * (k + 1), o + d) for k, (o, d) in enumerate(offsets)]
-        return {"train_curve": curve + [(5000, 99.0)]}  # a later row outside the windows
+        return {"train_curve": curve[:windows] + [(5000, 99.0)]}  # a row past the windows
 
     orig = ORIGINAL_MAAC_RT_WINDOWS
-    # three seeds: the original inside their range exactly in even windows
+    # three seeds: the original inside their range exactly in the even windows; seed means
+    # over the windows are the original's mean + 0, + 2 and + 3
     seeds = [
         run([(o, -1.0 if k % 2 == 0 else 1.0) for k, o in enumerate(orig)]),
         run([(o, 2.0) for o in orig]),
         run([(o, 3.0) for o in orig]),
     ]
-    data = {
-        "rover_tower": {"softmax (MAAC)": seeds[:2], "softmax (MAAC) [partial: 9 eps]": seeds[2:]}
-    }
+    data = {"rover_tower": {"softmax (MAAC)": seeds[:2], "softmax (MAAC) [partial]": seeds[2:]}}
     rows, text = fidelity(data)
     assert [r["inside"] for r in rows] == [k % 2 == 0 for k in range(10)]
     assert rows[0]["ours"] == pytest.approx([orig[0] - 1, orig[0] + 2, orig[0] + 3])
     assert rows[0]["episodes"] == "1-120" and rows[9]["episodes"] == "1081-1200"
-    means = [r["ours_mean"] for r in rows]
-    t, p = paired_t_test(means, list(orig))
     # 5 of 10 inside; chance 1/2 per window with 3 seeds: P(X <= 5) = 638 / 1024
     assert "in 5 of 10 windows" in text and "probability 0.50 per window" in text
     assert "5 or fewer of 10 with probability 0.62" in text
-    assert f"paired t = {t:.2f}, p = {p:.2f}" in text
-    assert f"{statistics.fmean(m - o for m, o in zip(means, orig)):+.1f} on average" in text
-    # one seed: the table still shows it, but no range to compare with
+    # prediction interval: mean 5/3 above, sd 1.528, t_.975(2) = 4.303 (the t table):
+    # half-width 4.303 x 1.528 x sqrt(4/3) = 7.59 around the original's mean + 1.67
+    o = statistics.fmean(orig)
+    lo, hi = o + 5 / 3 - 4.303 * statistics.stdev([0, 2, 3]) * math.sqrt(4 / 3), o + 9.26
+    assert f"[{lo:.1f}, {hi:.1f}]" in text and "lies inside it" in text
+    # far off: the original outside the interval
+    far = [run([(x, 30.0 + d) for x in orig]) for d in (0.0, 1.0, 2.0)]
+    assert "lies outside it" in fidelity({"rover_tower": {"softmax (MAAC)": far}})[1]
+    # a seed cut short: only the windows every seed reached count
+    short = fidelity(
+        {"rover_tower": {"softmax (MAAC)": [*seeds[:2], run([(x, 3.0) for x in orig], 4)]}}
+    )[1]
+    assert "of 4 windows" in short
+    # one seed: the table still shows it, but there is no range to compare with
     rows1, text1 = fidelity({"rover_tower": {"softmax (MAAC)": seeds[:1]}})
-    assert len(rows1) == 10 and "too few to compare" in text1
+    assert len(rows1) == 10 and "1 seed(s) of ours" in text1
 
 
 def test_logit_statistics_and_zero_share_hand_computed():
-    from logit_scale import logit_statistics, zero_share
+    from logit_scale import departure_from_uniform, logit_statistics, zero_share
 
     # 1 sample, 2 heads, 2 queries, 3 keys; query i may not attend key i
     z = torch.tensor([[[[0.0, 1.0, 3.0], [2.0, 0.0, 4.0]], [[0.0, 0.5, 0.5], [1.0, 0.0, 1.0]]]])
@@ -491,6 +497,11 @@ def test_logit_statistics_and_zero_share_hand_computed():
     assert stats["top_gap"].tolist() == pytest.approx([2.0, 0.0])
     w = torch.tensor([[[[0.0, 0.0, 1.0], [0.3, 0.0, 0.7]], [[0.0, 0.5, 0.5], [0.0, 0.0, 1.0]]]])
     assert zero_share(w, allowed).tolist() == pytest.approx([1 / 4, 1 / 4])
+    # departure from uniform: K x std over the K = 2 allowed keys; one-hot gives sqrt(K - 1)
+    # head 0: (0, 1) -> 1 and (0.3, 0.7) -> 2 x 0.2; head 1: (0.5, 0.5) -> 0, (0, 1) -> 1
+    assert departure_from_uniform(w, allowed).tolist() == pytest.approx([0.7, 0.5])
+    uniform = torch.full((1, 1, 4, 4), 0.25)
+    assert departure_from_uniform(uniform, torch.ones(4, 4, dtype=torch.bool)).item() == 0
 
 
 def test_logit_scale_reads_the_critic_the_run_trained(smoke_runs, tmp_path):
@@ -506,9 +517,9 @@ def test_logit_scale_reads_the_critic_the_run_trained(smoke_runs, tmp_path):
         length = OmegaConf.load(os.path.join(r["run"], "config.yaml")).env.episode_length
         assert r["samples"] == 2 * length  # two greedy episodes, every step
         assert all(s > 0 for s in r["logit_std"]) and all(g >= 0 for g in r["top_gap"])
-        temperature = r["gamma"] or [1.0] * 4
-        flat = [s / t < 0.01 for s, t in zip(r["logit_std"], temperature)]
-        assert r["flat_heads"] == flat
+        for d, zeros, flat in zip(r["departure_from_uniform"], r["zero_share"], r["flat_heads"]):
+            assert flat == (d < 0.01) and d >= 0
+            assert not (zeros > 0 and flat)  # a head with exact zeros is not uniform
         # the run's own γ applied to its own logits gives its own attention back
         if sparse:
             assert r["zero_share_at"]["0.1"] == pytest.approx(r["zero_share"])

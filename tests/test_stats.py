@@ -7,7 +7,6 @@ import math
 import pytest
 
 from torchrl_sparse_attn.stats import (
-    paired_t_test,
     seeds_for_power,
     student_t_quantile,
     student_t_sf,
@@ -35,15 +34,10 @@ def test_welch_matches_a_hand_computation():
     assert p == pytest.approx(2 * student_t_sf(t, 4))
 
 
-def test_paired_t_test_matches_a_hand_computation():
-    # differences 1, 2, 3, 6: mean 3, sd sqrt(14 / 3), t = 3 / (sd / 2) = 2.777 at 3 dof,
-    # just under the table's two-sided 5% point (3.182) and over its 10% point (2.353)
-    t, p = paired_t_test([2.0, 4.0, 6.0, 10.0], [1.0, 2.0, 3.0, 4.0])
-    assert t == pytest.approx(3 / (math.sqrt(14 / 3) / 2))
-    assert 0.05 < p < 0.10 and p == pytest.approx(2 * student_t_sf(t, 3))
-    assert paired_t_test([1.0, 2.0], [1.0, 2.0]) == (0.0, 1.0)  # no difference at all
-    with pytest.raises(ValueError, match="one length, got 2 and 3"):
-        paired_t_test([1.0, 2.0], [1.0, 2.0, 3.0])
+@pytest.mark.parametrize("test", [welch_t_test, welch_ci])
+def test_welch_refuses_values_that_are_not_finite(test):
+    with pytest.raises(ValueError, match=r"finite numbers, got \[inf\]"):
+        test([1.0, 2.0, math.inf], [1.0, 2.0])
 
 
 def test_welch_ci_matches_a_hand_computation_and_inverts_the_test():

@@ -394,6 +394,14 @@ def test_kill_and_resume_is_exact(tmp_path, precision, env_args):
         env = _load_train_module().make_envs(cfg)[1]
         _, critic, _ = load_trained_modules(str(full), env)
         assert torch.allclose(critic.current_gamma(), torch.full((4,), 0.01))
+        # the saved count is what sets it: a model saved at episode 20 of the 40 annealed
+        # ones has γ = 0.01 ** (20 / 40) = 0.1
+        mid = tmp_path / "mid"
+        mid.mkdir()
+        saved = torch.load(full / "final_model.pt", weights_only=True)
+        torch.save({**saved, "episodes": 20}, mid / "final_model.pt")
+        _, critic, _ = load_trained_modules(str(mid), env)
+        assert torch.allclose(critic.current_gamma(), torch.full((4,), 0.1))
 
 
 def test_resume_refuses_changes_foreign_or_damaged_checkpoints_and_falls_back(tmp_path):

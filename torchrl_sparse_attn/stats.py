@@ -27,7 +27,6 @@ from collections.abc import Callable, Sequence
 __all__ = [
     "area_under_curve",
     "bootstrap_ci",
-    "paired_t_test",
     "seeds_for_power",
     "student_t_quantile",
     "student_t_sf",
@@ -52,11 +51,18 @@ def student_t_sf(t: float, dof: float, steps: int = 20_000) -> float:
     return 0.5 - half if t >= 0 else 0.5 + half
 
 
+def _check_finite(*samples: Sequence[float]) -> None:
+    bad = [x for sample in samples for x in sample if not math.isfinite(x)]
+    if bad:
+        raise ValueError(f"the values must be finite numbers, got {bad[:3]}")
+
+
 def _welch_parts(a: Sequence[float], b: Sequence[float]) -> tuple[float, float, float]:
     """``mean(a) - mean(b)``, its squared standard error and Welch-Satterthwaite's degrees of
     freedom (NaN where neither sample spreads)."""
     if len(a) < 2 or len(b) < 2:
         raise ValueError(f"Welch's test needs 2 values per sample, got {len(a)} and {len(b)}")
+    _check_finite(a, b)
     va, vb = statistics.variance(a), statistics.variance(b)
     se2 = va / len(a) + vb / len(b)
     diff = statistics.fmean(a) - statistics.fmean(b)
@@ -76,7 +82,8 @@ def welch_t_test(
         alternative: ``"two-sided"``, ``"greater"`` (mean(a) > mean(b)) or ``"less"``.
 
     Raises:
-        ValueError: fewer than 2 values in a sample, or an unknown alternative.
+        ValueError: fewer than 2 values in a sample, a value not finite, or an unknown
+            alternative.
     """
     diff, se2, dof = _welch_parts(a, b)
     if se2 == 0:
@@ -94,33 +101,17 @@ def welch_t_test(
     raise ValueError(f"alternative must be two-sided, greater or less, got {alternative!r}")
 
 
-def paired_t_test(a: Sequence[float], b: Sequence[float]) -> tuple[float, float]:
-    """Student's paired t statistic and two-sided p of ``mean(a - b)`` (``n - 1`` dof).
-
-    Raises:
-        ValueError: samples of different lengths, or fewer than 2 pairs.
-    """
-    if len(a) != len(b):
-        raise ValueError(f"a paired test needs samples of one length, got {len(a)} and {len(b)}")
-    if len(a) < 2:
-        raise ValueError(f"a paired test needs 2 pairs, got {len(a)}")
-    d = [x - y for x, y in zip(a, b)]
-    mean, sd = statistics.fmean(d), statistics.stdev(d)
-    if sd == 0:
-        return (math.copysign(math.inf, mean) if mean else 0.0), (0.0 if mean else 1.0)
-    t = mean / (sd / math.sqrt(len(d)))
-    return t, min(1.0, 2 * student_t_sf(abs(t), len(d) - 1))
-
-
 def welch_ci(a: Sequence[float], b: Sequence[float], level: float = 0.95) -> tuple[float, float]:
     """Welch's confidence interval of ``mean(a) - mean(b)``: the differences that his two-sided
     test at ``1 - level`` would not reject.
 
-    Its half-width is the largest difference the data cannot rule out: read an interval that
-    holds 0 as "no difference larger than this", not as "equal".
+    Its farther end from 0, ``max(|lo|, |hi|)``, is the largest difference the data cannot
+    rule out: read an interval that holds 0 as "no difference larger than this", not as
+    "equal".
 
     Raises:
-        ValueError: fewer than 2 values in a sample, or ``level`` outside (0, 1).
+        ValueError: fewer than 2 values in a sample, a value not finite, or ``level`` outside
+            (0, 1).
     """
     if not 0 < level < 1:
         raise ValueError(f"level must lie in (0, 1), got {level}")

@@ -17,7 +17,7 @@ from collections import defaultdict
 from torchrl_sparse_attn.stats import (
     area_under_curve,
     bootstrap_ci,
-    paired_t_test,
+    student_t_quantile,
     welch_t_test,
 )
 
@@ -305,8 +305,8 @@ def fidelity(data: dict) -> tuple[list[dict], str]:
     episodes (``experiment.log_every_episodes=120``), i.e. window ``k``. Per window: our seeds'
     values, their range, and whether the original's value lies inside it; below the table, how
     often it does against how often a further seed of ours would (``(n - 1) / (n + 1)`` for
-    ``n`` exchangeable seeds), and the paired difference of our seeds' mean and the original
-    over the windows.
+    ``n`` exchangeable seeds), and whether the original's mean over the windows lies inside
+    the 95% prediction interval of our seeds' means (Student's t, ``n - 1`` dof).
     """
     # partial runs count here: the windows are their first 1,200 episodes
     by_label = data.get("rover_tower", {})
@@ -341,31 +341,37 @@ def fidelity(data: dict) -> tuple[list[dict], str]:
 
 
 def _fidelity_summary(rows: list[dict]) -> str:
-    """How often the original lies inside our seeds' range, and the paired difference."""
-    full = [r for r in rows if r["ours"]]
-    seeds = min((len(r["ours"]) for r in full), default=0)
-    if len(full) < 2 or seeds < 2:
-        return f"\n{len(full)} windows with our runs in them: too few to compare.\n"
+    """How often the original lies inside our seeds' range, and whether its mean over the
+    windows lies inside the prediction interval of one more seed of ours."""
+    seeds = max((len(r["ours"]) for r in rows), default=0)
+    # windows every seed reached (a partial seed would change the range's chance per window)
+    full = [r for r in rows if len(r["ours"]) == seeds]
+    if seeds < 2 or len(full) < 2:
+        return (
+            f"\n{seeds} seed(s) of ours over {len(full)} window(s): a comparison needs 2 "
+            "seeds over 2 windows.\n"
+        )
+    n = len(full)
     inside = sum(r["inside"] for r in full)
     chance = (seeds - 1) / (seeds + 1)
     # P(at most `inside` of the windows) were the original one more exchangeable seed of ours
-    tail = sum(
-        math.comb(len(full), k) * chance**k * (1 - chance) ** (len(full) - k)
-        for k in range(inside + 1)
-    )
-    ours, original = [r["ours_mean"] for r in full], [r["original"] for r in full]
-    diffs = [a - b for a, b in zip(ours, original)]
-    t, p = paired_t_test(ours, original)
-    n = len(full)
+    tail = sum(math.comb(n, k) * chance**k * (1 - chance) ** (n - k) for k in range(inside + 1))
+    # one value per seed and per run: the mean over the windows (curves are smooth, so the
+    # windows of one run are not independent samples; its mean over them is one)
+    per_seed = [statistics.fmean(r["ours"][i] for r in full) for i in range(seeds)]
+    original = statistics.fmean(r["original"] for r in full)
+    m, sd = statistics.fmean(per_seed), statistics.stdev(per_seed)
+    half = student_t_quantile(0.975, seeds - 1) * sd * math.sqrt(1 + 1 / seeds)
+    within = m - half <= original <= m + half
+    seed_means = ", ".join(f"{v:.1f}" for v in per_seed)
     return (
         f"\nThe original lies inside our {seeds} seeds' range in {inside} of {n} windows; were it "
         f"a further seed of ours it would with probability {chance:.2f} per window, and "
         f"{inside} or fewer of {n} with probability {tail:.2f} (the windows of one run are "
-        "not independent: a rough guide). Ours (mean over seeds) minus the original, window "
-        f"by window: {statistics.fmean(diffs):+.1f} on average (sd {statistics.stdev(diffs):.1f} "
-        f"over the windows; paired t = {t:.2f}, p = {p:.2f}); over the {n} windows the means "
-        f"are {statistics.fmean(ours):.1f} (ours) and {statistics.fmean(original):.1f} "
-        "(original).\n"
+        f"not independent: a rough guide). Over the {n} windows the original's mean is "
+        f"{original:.1f}; our seeds' are {seed_means} (mean {m:.1f}, sd {sd:.1f}), whose 95% "
+        f"prediction interval for one more seed is [{m - half:.1f}, {m + half:.1f}]: the "
+        f"original lies {'inside' if within else 'outside'} it.\n"
     )
 
 
