@@ -111,6 +111,7 @@ class NormalizerInputs:
 
     def __call__(self, z, dim=-1, mask=None, **params):
         out = self.normalizer(z, dim=dim, mask=mask, **params)
+        # the γ of the call itself (exact as configured when fixed), not a float32 copy of it
         gamma = params.get("gamma", getattr(self.normalizer, "gamma", None))
         self.calls.append((z.detach(), mask.detach(), gamma, out.detach()))
         return out
@@ -152,13 +153,12 @@ def run_logit_scale(run_dir: str, episodes: int, gammas: list[float]) -> dict:
     mask = torch.cat([c[1].expand_as(c[0]) for c in recorder.calls])
     weights = torch.cat([c[3] for c in recorder.calls])
     gamma = recorder.calls[-1][2]
-    n_heads = z.shape[1]
     stats = logit_statistics(z, mask)
     departure = departure_from_uniform(weights, mask)
     out = {
         "run": run_dir,
         "normalizer": saved_cfg["attn"]["normalizer"],
-        "gamma": _gamma_per_head(gamma, n_heads),
+        "gamma": _gamma_per_head(gamma, z.shape[1]),
         "samples": int(z.shape[0]),
         "logit_std": stats["std"].tolist(),
         "top_gap": stats["top_gap"].tolist(),
@@ -168,17 +168,21 @@ def run_logit_scale(run_dir: str, episodes: int, gammas: list[float]) -> dict:
         "zero_share_at": {},
     }
     for g in gammas:
-        p = gamma_sparsemax(z, gamma=g, dim=-1, mask=mask.expand_as(z))
+        p = gamma_sparsemax(z, gamma=g, dim=-1, mask=mask)
         out["zero_share_at"][str(g)] = zero_share(p, mask).tolist()
     return out
 
 
 def find_finished_runs(roots: list[str]) -> list[str]:
-    found = []
-    for root in roots:
-        for d, _, files in sorted(os.walk(root)):
-            if "final_model.pt" in files and "config.yaml" in files:
-                found.append(d)
+    """The runs under ``roots`` (:func:`~run_analysis.runs.find_runs`) with a ``final_model.pt``."""
+    from run_analysis.runs import find_runs
+
+    found = [
+        d
+        for root in roots
+        for d in find_runs(root)
+        if os.path.isfile(os.path.join(d, "final_model.pt"))
+    ]
     if not found:
         raise FileNotFoundError(f"no finished run (final_model.pt and config.yaml) under {roots}")
     return found
@@ -241,7 +245,6 @@ def main(argv=None) -> int:
     if any(not (g > 0 and math.isfinite(g)) for g in args.gammas):
         ap.error(f"--gammas must be finite and > 0, got {args.gammas}")
     torch.set_num_threads(args.threads)
-    torch.manual_seed(0)
     runs = find_finished_runs(args.roots)
     results = [run_logit_scale(d, args.episodes, args.gammas) for d in runs]
     os.makedirs(args.out, exist_ok=True)
