@@ -185,6 +185,31 @@ def reproduction_plan() -> list[PlannedRun]:
             PlannedRun("grouped_treasure_collection", arm, seed, 2_004, 100)
             for arm in ("softmax", "sparsemax-g1", "sparsemax-g0.1")
         ]
+    # issue #24: the paper's seed counts (5 runs a curve, its Fig. 3a); CTC first, the shorter
+    for seed in (2, 3, 4):
+        plan += [
+            PlannedRun("treasure_collection", arm, seed, 1_008, 100)
+            for arm in ("softmax", "sparsemax-g0.1")
+        ]
+    for seed in (2, 3, 4):
+        plan += [
+            PlannedRun("grouped_treasure_collection", arm, seed, 2_004, 100)
+            for arm in ("softmax", "sparsemax-g1", "sparsemax-g0.1")
+        ]
+    # issue #24: does either arm come to attend to its team given 3x the budget? From scratch
+    # (the committed seed-0 runs have no checkpoint left); the first 2,004 episodes are those of
+    # the committed seed-0 runs where code and CPU kind are the same
+    plan += [
+        PlannedRun(
+            "grouped_treasure_collection_6000",
+            arm,
+            0,
+            6_000,
+            100,
+            env_overrides=("env=grouped_treasure_collection", "env.backend=vectorized"),
+        )
+        for arm in ("softmax", "sparsemax-g0.1")
+    ]
     return plan
 
 
@@ -332,6 +357,45 @@ def _restart_fresh(run: PlannedRun) -> None:
 
 # --------------------------------------------------------------------------- running
 LOCK = "queue.lock"
+#: the commit of the code that trained a run, one line per start or resume (a run resumed from
+#: another commit shows two different lines: the evidence says so)
+COMMIT_FILE = "commits.txt"
+
+
+def _git_commit() -> str:
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True, check=True
+        )
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return out.stdout.strip() + ("-dirty" if dirty else "")
+
+
+#: read once, when the queue starts: the code it launches is the code of this checkout then
+CODE_COMMIT = _git_commit()
+
+
+def _record_commit(run: PlannedRun) -> None:
+    with open(os.path.join(run.run_dir, COMMIT_FILE), "a") as f:
+        f.write(f"{time.strftime('%Y-%m-%dT%H:%M:%S')} {CODE_COMMIT}\n")
+
+
+def run_commits(run_dir: str) -> list[str]:
+    """The distinct commits that started or resumed the run, in order."""
+    try:
+        lines = open(os.path.join(run_dir, COMMIT_FILE)).read().split()
+    except OSError:
+        return []
+    commits = lines[1::2]
+    return list(dict.fromkeys(commits))
 #: seconds between looks at runs training under another queue
 POLL_S = 10.0
 
@@ -401,6 +465,7 @@ def run_queue(runs: list[PlannedRun], workers: int, export_each: bool = True) ->
                 continue
             _restart_fresh(run)
             os.makedirs(run.run_dir, exist_ok=True)
+            _record_commit(run)
             cmd = command(run)
             log = open(os.path.join(run.run_dir, "queue.log"), "a")
             log.write(f"\n# {time.strftime('%Y-%m-%d %H:%M:%S')} {' '.join(cmd)}\n")
@@ -474,10 +539,14 @@ def export_run(run: PlannedRun) -> str | None:
                 "last_logged_episode": last_logged_episode(src),
                 "planned_episodes": run.episodes,
                 "snapshots": len(snaps),
+                "commits": run_commits(src),
             },
             f,
             indent=1,
         )
+    if state == "finished":
+        # the replay chunks (5.5-6.6 GiB a run) serve only a resume; a finished run needs none
+        shutil.rmtree(os.path.join(src, "buffer"), ignore_errors=True)
     return dst
 
 

@@ -65,6 +65,20 @@ def test_plans_are_well_formed(queue):
         f"sparsemax-g{g}" for g in ("1", "0.1", "0.01")
     }
     assert all(r.episodes % 12 == 0 and r.episodes >= 10_000 for r in rt)
+    # issue #24: five seeds a curve on CTC and Grouped CTC, the same budgets as seeds 0-1
+    for env, arms, episodes in (
+        ("treasure_collection", {"softmax", "sparsemax-g0.1"}, 1_008),
+        ("grouped_treasure_collection", {"softmax", "sparsemax-g1", "sparsemax-g0.1"}, 2_004),
+    ):
+        runs = [r for r in repro if r.env == env]
+        assert {(r.arm, r.seed) for r in runs} == {(a, s) for a in arms for s in range(5)}
+        assert {r.episodes for r in runs} == {episodes}
+    long = [r for r in repro if r.env == "grouped_treasure_collection_6000"]
+    assert {(r.arm, r.seed, r.episodes) for r in long} == {
+        ("softmax", 0, 6_000),
+        ("sparsemax-g0.1", 0, 6_000),
+    }
+    assert "env=grouped_treasure_collection" in long[0].train_args()
 
 
 def test_sweep_plan_is_the_papers_comparison_and_rejects_bad_gammas(queue, tmp_path):
