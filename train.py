@@ -8,10 +8,10 @@
 A configuration error is one line, ``error: ...`` (exit code 2), before anything is written.
 
 This script only composes library pieces: the environments (``envs``), the modules, loss,
-optimizer settings and schedule built from the config (:mod:`torchrl_sparse_attn.build`), and
-:class:`~torchrl_sparse_attn.trainer.MAACTrainer`, which runs MAAC's schedule. Outputs go to
-Hydra's run directory: ``config.yaml`` (resolved), ``metrics.csv``, TorchRL logger files,
-``attention/``, ``checkpoint.pt`` and ``final_model.pt``.
+optimizer settings and schedule built from the config (:mod:`torchrl_sparse_attn.training.build`),
+and :class:`~torchrl_sparse_attn.training.trainer.MAACTrainer`, which runs MAAC's schedule.
+Outputs go to Hydra's run directory: ``config.yaml`` (resolved), ``metrics.csv``, TorchRL logger
+files, ``attention/``, ``checkpoint.pt`` and ``final_model.pt``.
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ import warnings
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
-from torchrl_sparse_attn.config import (
+from torchrl_sparse_attn.training.config import (
     FOREIGN_VMAS,
     ConfigError,
     import_plugins,
@@ -144,15 +144,15 @@ def run(cfg: DictConfig, out_dir: str):
     import torch
 
     from envs.torchrl import env_rng_state, set_env_rng_state
-    from torchrl_sparse_attn.build import (
+    from torchrl_sparse_attn.training.build import (
         build_modules,
         gamma_schedule_from_config,
         optim_config,
         schedule_from_config,
     )
-    from torchrl_sparse_attn.checkpoint import atomic_write_bytes, config_fingerprint
-    from torchrl_sparse_attn.run_logger import make_loggers
-    from torchrl_sparse_attn.trainer import MAACTrainer
+    from torchrl_sparse_attn.training.checkpoint import atomic_write_bytes, config_fingerprint
+    from torchrl_sparse_attn.training.logger import make_loggers
+    from torchrl_sparse_attn.training.trainer import MAACTrainer
 
     torch.set_num_threads(_threads(cfg))
     # Subnormal floats (softmax attention weights that sharpen as training goes on) slow CPU
@@ -275,7 +275,7 @@ def _compose(overrides: list[str]) -> DictConfig:
 
 def _touched_keys(overrides: list[str]) -> list[str]:
     """The dotted keys the overrides set: their own, and the leaves a preset they pick sets."""
-    from torchrl_sparse_attn.config import leaf_values
+    from torchrl_sparse_attn.training.config import leaf_values
 
     keys = [o.split("=", 1)[0].lstrip("+~") for o in overrides]
     base, now = leaf_values(_compose([])), leaf_values(_compose(overrides))
@@ -344,7 +344,7 @@ def cli(argv: list[str]) -> int:
 def main(cfg: DictConfig) -> float:
     from hydra.core.hydra_config import HydraConfig
 
-    from torchrl_sparse_attn.checkpoint import atomic_write_bytes
+    from torchrl_sparse_attn.training.checkpoint import atomic_write_bytes
 
     out_dir = HydraConfig.get().runtime.output_dir
     if cfg.resume:  # under a multirun: each job continues its own directory

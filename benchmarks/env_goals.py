@@ -43,8 +43,8 @@ def _final(run_dir: str) -> tuple[float, float, int] | None:
 
 
 def main() -> None:
+    from torchrl_sparse_attn.analysis.stats import welch_t_test
     from torchrl_sparse_attn.hardware import cpu_model
-    from torchrl_sparse_attn.stats import welch_t_test
 
     with open(os.path.join(ROOT, "results", "random_policy.json")) as f:
         random_policy = json.load(f)

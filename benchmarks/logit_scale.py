@@ -128,7 +128,7 @@ def _gamma_per_head(gamma, n_heads: int) -> list[float] | None:
 def run_logit_scale(run_dir: str, episodes: int, gammas: list[float]) -> dict:
     """The logit spread and exact zeros of one finished run's critic, per head (see module)."""
     from torchrl_sparse_attn.analysis import load_trained_modules, rollout_attention
-    from torchrl_sparse_attn.config import typed_run_config
+    from torchrl_sparse_attn.training.config import typed_run_config
     from train import make_envs
 
     saved_cfg = torch.load(

@@ -84,8 +84,8 @@ def _dir_bytes(path: str) -> int:
 
 
 def phase_save(env_name: str, capacity: int, interval: int, run_dir: str) -> dict:
-    from torchrl_sparse_attn.buffer_checkpoint import ReplayCheckpointer
-    from torchrl_sparse_attn.checkpoint import save_checkpoint
+    from torchrl_sparse_attn.training.checkpoint import save_checkpoint
+    from torchrl_sparse_attn.training.replay_store import ReplayCheckpointer
 
     layout = _stored_layout(env_name)
     rb = _buffer(layout, capacity)
@@ -121,8 +121,8 @@ def phase_save(env_name: str, capacity: int, interval: int, run_dir: str) -> dic
 
 
 def phase_resume(env_name: str, capacity: int, run_dir: str) -> dict:
-    from torchrl_sparse_attn.buffer_checkpoint import ReplayCheckpointer
-    from torchrl_sparse_attn.checkpoint import load_checkpoint
+    from torchrl_sparse_attn.training.checkpoint import load_checkpoint
+    from torchrl_sparse_attn.training.replay_store import ReplayCheckpointer
 
     rb = _buffer(_stored_layout(env_name), capacity)
     t0 = time.perf_counter()

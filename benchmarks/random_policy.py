@@ -26,7 +26,7 @@ def compose(overrides: list[str]):
     from hydra import compose as hydra_compose
     from hydra import initialize_config_dir
 
-    from torchrl_sparse_attn.config import register_configs
+    from torchrl_sparse_attn.training.config import register_configs
 
     register_configs()
     with initialize_config_dir(os.path.join(ROOT, "conf"), version_base="1.3"):
@@ -48,7 +48,7 @@ def random_return(overrides: list[str], seed: int) -> float:
     _env, eval_env = train.make_envs(cfg)
     if not getattr(_env, "is_closed", False):
         _env.close()
-    from torchrl_sparse_attn.build import build_modules
+    from torchrl_sparse_attn.training.build import build_modules
 
     _actor, critic, loss = build_modules(cfg, eval_env)  # the groups and the reward keys
     group = cfg.env.report_group or critic.group_names[0]

@@ -396,6 +396,8 @@ def run_commits(run_dir: str) -> list[str]:
         return []
     commits = lines[1::2]
     return list(dict.fromkeys(commits))
+
+
 #: seconds between looks at runs training under another queue
 POLL_S = 10.0
 

@@ -1,5 +1,5 @@
 # Root of the composition: `python train.py env=rover_tower attn=sparsemax attn.gamma=0.01`.
-# Typed by TrainConfig (torchrl_sparse_attn/config.py): unknown keys and wrong types fail
+# Typed by TrainConfig (torchrl_sparse_attn/training/config.py): unknown keys and wrong types fail
 # at compose time.
 defaults:
   - train_schema

@@ -21,7 +21,7 @@ from torchrl_sparse_attn.analysis import (
     attention_mass_on,
     load_attention_snapshots,
 )
-from torchrl_sparse_attn.metrics import attention_statistics
+from torchrl_sparse_attn.analysis.metrics import attention_statistics
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # after the repository on the path: benchmarks/envs.py must not shadow the envs package
@@ -362,7 +362,7 @@ def _row(env, label, finals, zeros=(), masses=(), to80=(), aucs=()):
 
 
 def test_paper_claims_read_each_test_in_the_claims_direction():
-    from torchrl_sparse_attn.stats import seeds_for_power, welch_ci, welch_t_test
+    from torchrl_sparse_attn.analysis.stats import seeds_for_power, welch_ci, welch_t_test
 
     soft, g1, g01 = "softmax (MAAC)", "γ-sparsemax γ=1", "γ-sparsemax γ=0.1"
     rows = [
@@ -410,7 +410,7 @@ def test_paper_claims_read_each_test_in_the_claims_direction():
 
 
 def test_adaptive_gamma_is_compared_with_softmax_and_every_fixed_gamma():
-    from torchrl_sparse_attn.stats import seeds_for_power, welch_t_test
+    from torchrl_sparse_attn.analysis.stats import seeds_for_power, welch_t_test
 
     soft, g1, g01 = "softmax (MAAC)", "γ-sparsemax γ=1", "γ-sparsemax γ=0.1"
     learned, annealed = "γ-sparsemax γ learned (from 1)", "γ-sparsemax γ 1→0.01 (exponential)"

@@ -7,7 +7,11 @@ import os
 import pytest
 import torch
 
-from torchrl_sparse_attn.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from torchrl_sparse_attn.training.checkpoint import (
+    CheckpointError,
+    load_checkpoint,
+    save_checkpoint,
+)
 
 
 def _data_files(d):
@@ -98,7 +102,7 @@ def test_an_old_checkpoint_with_numpy_state_is_refused_with_the_reason(tmp_path)
 def test_plain_data_round_trips_numpy_states():
     import numpy as np
 
-    from torchrl_sparse_attn.checkpoint import from_plain, to_plain
+    from torchrl_sparse_attn.training.checkpoint import from_plain, to_plain
 
     state = np.random.RandomState(3).get_state()
     nested = {"numpy": state, "worlds": [{"buffer": np.arange(6.0).reshape(2, 3)}]}
@@ -129,8 +133,8 @@ _MEMORY_SCRIPT = r"""
 import json, resource, sys, torch
 from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
-import torchrl_sparse_attn.buffer_checkpoint as bc
-from torchrl_sparse_attn.checkpoint import load_checkpoint, save_checkpoint
+import torchrl_sparse_attn.training.replay_store as bc
+from torchrl_sparse_attn.training.checkpoint import load_checkpoint, save_checkpoint
 
 def rss():
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024

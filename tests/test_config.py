@@ -22,7 +22,8 @@ from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
 from torchrl_sparse_attn import MAACActor, MAACLoss, SparseAttentionCritic
-from torchrl_sparse_attn.config import (
+from torchrl_sparse_attn.normalizers import normalizer_names, unregister_normalizer
+from torchrl_sparse_attn.training.config import (
     AlgoConfig,
     AttentionConfig,
     ConfigError,
@@ -32,10 +33,9 @@ from torchrl_sparse_attn.config import (
     register_configs,
     validate_config,
 )
-from torchrl_sparse_attn.normalizers import normalizer_names, unregister_normalizer
-from torchrl_sparse_attn.run_logger import LOGGERS
-from torchrl_sparse_attn.schedule import MAACSchedule
-from torchrl_sparse_attn.trainer import MAACTrainer
+from torchrl_sparse_attn.training.logger import LOGGERS
+from torchrl_sparse_attn.training.schedule import MAACSchedule
+from torchrl_sparse_attn.training.trainer import MAACTrainer
 from torchrl_sparse_attn.updater import MAACOptimConfig
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -172,7 +172,7 @@ def test_every_builtin_normalizer_has_a_preset():
 )
 def test_registry_backed_keys_are_validated(overrides, needle):
     from envs import ENV_NAMES
-    from torchrl_sparse_attn.config import import_plugins
+    from torchrl_sparse_attn.training.config import import_plugins
 
     cfg = _compose(overrides)
     with pytest.raises(ConfigError, match=None) as err:
@@ -186,7 +186,7 @@ PLUGIN = '''
 import torch
 
 from torchrl_sparse_attn.normalizers import masked_softmax, register_normalizer
-from torchrl_sparse_attn.run_logger import register_logger
+from torchrl_sparse_attn.training.logger import register_logger
 
 SEEN = []
 
@@ -268,7 +268,7 @@ def test_a_plugin_normalizer_and_logger_train_through_the_config(plugin, tmp_pat
 
 
 def test_plugin_options_are_checked_by_the_plugin(plugin):
-    from torchrl_sparse_attn.config import import_plugins
+    from torchrl_sparse_attn.training.config import import_plugins
 
     cfg = _compose(
         [f"plugins=[{plugin}]", "attn.normalizer=test_tempered", "+attn.options.temperature=-2"]
@@ -287,7 +287,7 @@ def test_bf16_is_refused_by_the_config_where_it_is_not_native(monkeypatch):
 
 
 def test_the_run_identity_holds_what_differs_from_the_defaults():
-    from torchrl_sparse_attn.config import run_identity
+    from torchrl_sparse_attn.training.config import run_identity
 
     base = run_identity(_compose([]))
     assert "seed" not in base and "algo.tau" not in base  # at their defaults: left out
@@ -298,7 +298,7 @@ def test_the_run_identity_holds_what_differs_from_the_defaults():
 
 
 def test_a_resume_keeps_the_runs_thread_count_unless_the_command_sets_one():
-    from torchrl_sparse_attn.config import resume_config
+    from torchrl_sparse_attn.training.config import resume_config
 
     saved = _compose(["num_threads=1", "progress=false", "seed=4"])
     current = _compose(["resume=/runs/a"])

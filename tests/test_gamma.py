@@ -121,7 +121,7 @@ def _compose(overrides):
 
     from hydra import compose, initialize_config_dir
 
-    from torchrl_sparse_attn.config import register_configs
+    from torchrl_sparse_attn.training.config import register_configs
 
     register_configs()
     conf = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "conf")
@@ -161,7 +161,7 @@ def _compose(overrides):
     ],
 )
 def test_gamma_config_errors_name_the_key(overrides, needle):
-    from torchrl_sparse_attn.config import ConfigError, validate_config
+    from torchrl_sparse_attn.training.config import ConfigError, validate_config
 
     cfg = _compose(["experiment=smoke", *overrides])
     with pytest.raises(ConfigError, match=needle):

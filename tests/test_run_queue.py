@@ -48,7 +48,7 @@ def test_plans_are_well_formed(queue):
     # every planned run's overrides compose and validate (one per distinct setting)
     from hydra import compose, initialize_config_dir
 
-    from torchrl_sparse_attn.config import register_configs, validate_config
+    from torchrl_sparse_attn.training.config import register_configs, validate_config
 
     register_configs()
     settings = {

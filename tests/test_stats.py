@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from torchrl_sparse_attn.stats import (
+from torchrl_sparse_attn.analysis.stats import (
     seeds_for_power,
     student_t_quantile,
     student_t_sf,

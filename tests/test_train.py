@@ -16,10 +16,10 @@ import torch
 from hydra import compose, initialize_config_dir
 from train_cli import ENV, TRAIN, run_train
 
-from torchrl_sparse_attn.checkpoint import CheckpointError, load_checkpoint
-from torchrl_sparse_attn.config import register_configs
 from torchrl_sparse_attn.hardware import bf16_matmul_native
-from torchrl_sparse_attn.trainer import MAACSchedule
+from torchrl_sparse_attn.training.checkpoint import CheckpointError, load_checkpoint
+from torchrl_sparse_attn.training.config import register_configs
+from torchrl_sparse_attn.training.trainer import MAACSchedule
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CONF = os.path.join(ROOT, "conf")
@@ -220,7 +220,7 @@ def test_bad_overrides_fail_in_one_line_naming_the_key_and_write_nothing(
 
 def test_budget_warnings_say_the_numbers(train_module, tmp_path, capsys):
     cfg = _compose(["experiment=smoke", "env.backend=vectorized", "experiment.episodes=5"])
-    from torchrl_sparse_attn.build import schedule_from_config
+    from torchrl_sparse_attn.training.build import schedule_from_config
 
     train_module._warn_about_the_budget(cfg, schedule_from_config(cfg))
     err = capsys.readouterr().err
@@ -388,7 +388,7 @@ def test_kill_and_resume_is_exact(tmp_path, precision, env_args):
         from torchrl_sparse_attn.analysis import load_trained_modules
 
         assert a["episodes"] == b["episodes"] == 48
-        from torchrl_sparse_attn.config import typed_run_config
+        from torchrl_sparse_attn.training.config import typed_run_config
 
         cfg = typed_run_config(torch.load(full / "final_model.pt", weights_only=True)["config"])
         env = _load_train_module().make_envs(cfg)[1]

@@ -9,7 +9,7 @@ import torch
 
 from envs.torchrl import make_torchrl_env
 from torchrl_sparse_attn import MAACLoss, SparseAttentionCritic, make_maac_actor
-from torchrl_sparse_attn.trainer import MAACSchedule, MAACTrainer
+from torchrl_sparse_attn.training.trainer import MAACSchedule, MAACTrainer
 
 
 @pytest.mark.parametrize(
@@ -39,7 +39,7 @@ def test_an_env_whose_episodes_do_not_match_the_schedule_is_refused():
 
 
 def test_checkpoints_hold_only_the_rows_written_since_the_previous_one(tmp_path):
-    from torchrl_sparse_attn.checkpoint import load_checkpoint
+    from torchrl_sparse_attn.training.checkpoint import load_checkpoint
 
     env = make_torchrl_env("rover_tower", num_envs=2, backend="vectorized", seed=0)
     trainer, _, _ = _trainer(env, out_dir=str(tmp_path))
@@ -79,7 +79,7 @@ def test_replay_chunks_wrap_around_and_obsolete_ones_are_deleted(tmp_path):
     from tensordict import TensorDict
     from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
-    from torchrl_sparse_attn.buffer_checkpoint import ReplayCheckpointer
+    from torchrl_sparse_attn.training.replay_store import ReplayCheckpointer
 
     rb = TensorDictReplayBuffer(storage=LazyTensorStorage(10), batch_size=2)
     saver = ReplayCheckpointer(str(tmp_path))
@@ -162,8 +162,8 @@ def test_reward_statistics_resume_exactly_past_evictions(tmp_path):
     from tensordict import TensorDict
     from torchrl.data import LazyTensorStorage
 
-    from torchrl_sparse_attn.buffer_checkpoint import ReplayCheckpointer
     from torchrl_sparse_attn.replay import make_standardized_replay_buffer
+    from torchrl_sparse_attn.training.replay_store import ReplayCheckpointer
 
     def make():
         return make_standardized_replay_buffer(

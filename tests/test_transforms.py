@@ -9,11 +9,11 @@ from omegaconf import OmegaConf
 from torchrl.collectors import Collector
 from torchrl.envs import TransformedEnv
 
-from torchrl_sparse_attn.build import build_modules
-from torchrl_sparse_attn.config import AlgoConfig, AttentionConfig
 from torchrl_sparse_attn.specs import termination_key
 from torchrl_sparse_attn.testing import EarlyTerminationEnv, make_random_teams_env
-from torchrl_sparse_attn.trainer import MAACSchedule, MAACTrainer
+from torchrl_sparse_attn.training.build import build_modules
+from torchrl_sparse_attn.training.config import AlgoConfig, AttentionConfig
+from torchrl_sparse_attn.training.trainer import MAACSchedule, MAACTrainer
 from torchrl_sparse_attn.transforms import EPISODE_TERMINATED, ROUND_STEP, SynchronousEpisodes
 
 # world 0 terminates at step 2, world 1 at step 5, world 2 never (episode length 6)

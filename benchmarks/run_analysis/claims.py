@@ -11,7 +11,7 @@ import math
 from collections import defaultdict
 from typing import NamedTuple
 
-from torchrl_sparse_attn.stats import seeds_for_power, welch_ci, welch_t_test
+from torchrl_sparse_attn.analysis.stats import seeds_for_power, welch_ci, welch_t_test
 
 from .runs import FINAL_EVALS, finite, fixed_gamma, label_order, mean_std
 from .tables import fmt
@@ -146,8 +146,8 @@ def paper_claims(rows: list[dict]) -> tuple[list[dict], str]:
     A claim holds (or is contradicted) where Welch's two-sided test is significant at
     ``ALPHA`` in (against) its direction; otherwise it is not decided, and the row says how many
     seeds per arm would see the observed difference with 80% power at the observed spread
-    (:func:`~torchrl_sparse_attn.stats.seeds_for_power`). Runs exported before they finished
-    are left out.
+    (:func:`~torchrl_sparse_attn.analysis.stats.seeds_for_power`). Runs exported before they
+    finished are left out.
     """
     finished = [r for r in rows if "[partial" not in r["normalizer"]]
     by_env: dict = defaultdict(dict)

@@ -14,7 +14,7 @@ import os
 import statistics
 from collections import defaultdict
 
-from torchrl_sparse_attn.stats import (
+from torchrl_sparse_attn.analysis.stats import (
     area_under_curve,
     bootstrap_ci,
     student_t_quantile,

@@ -1,13 +1,13 @@
 """From a training config to the library's pieces: modules, loss, optimizer settings, schedule.
 
-One place turns the typed config (:mod:`torchrl_sparse_attn.config`) into objects, so that
+One place turns the typed config (:mod:`torchrl_sparse_attn.training.config`) into objects, so that
 ``train.py`` and :func:`torchrl_sparse_attn.analysis.load_trained_modules` build a run's
 networks the same way. ``cfg`` is a composed ``DictConfig`` or the plain dict a run saves in
 ``config.yaml`` / ``final_model.pt``.
 
 Example:
     >>> from omegaconf import OmegaConf
-    >>> from torchrl_sparse_attn.config import AlgoConfig, AttentionConfig
+    >>> from torchrl_sparse_attn.training.config import AlgoConfig, AttentionConfig
     >>> from torchrl_sparse_attn.testing import make_random_teams_env
     >>> cfg = OmegaConf.create({"algo": OmegaConf.structured(AlgoConfig(critic_hidden_dim=16,
     ...     policy_hidden_dim=16)), "attn": AttentionConfig(normalizer="sparsemax", gamma=0.1)})
@@ -24,14 +24,14 @@ from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
 
-from .actor import MAACActor, make_maac_actor
+from ..actor import MAACActor, make_maac_actor
+from ..critic import SparseAttentionCritic
+from ..gamma import GammaSchedule
+from ..loss import MAACLoss
+from ..specs import termination_key
+from ..updater import MAACOptimConfig
 from .config import normalizer_kwargs
-from .critic import SparseAttentionCritic
-from .gamma import GammaSchedule
-from .loss import MAACLoss
 from .schedule import MAACSchedule
-from .specs import termination_key
-from .updater import MAACOptimConfig
 
 __all__ = ["build_modules", "optim_config", "schedule_from_config"]
 
@@ -132,7 +132,7 @@ def gamma_schedule_from_config(cfg: DictConfig | Mapping) -> GammaSchedule | Non
 
 
 def schedule_from_config(cfg: DictConfig | Mapping) -> MAACSchedule:
-    """The :class:`~torchrl_sparse_attn.schedule.MAACSchedule` of ``cfg`` (budget and updates)."""
+    """The :class:`~.schedule.MAACSchedule` of ``cfg`` (budget and updates)."""
     cfg = _as_config(cfg)
     a = cfg.algo
     return MAACSchedule(

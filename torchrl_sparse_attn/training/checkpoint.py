@@ -41,7 +41,7 @@ __all__ = [
     "to_plain",
 ]
 
-_MAGIC = "torchrl_sparse_attn.checkpoint.v2"
+_MAGIC = "torchrl_sparse_attn.training.checkpoint.v2"
 
 
 class CheckpointError(RuntimeError):

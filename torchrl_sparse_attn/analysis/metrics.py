@@ -17,10 +17,11 @@ Example:
 from __future__ import annotations
 
 import math
+from typing import Any, Mapping
 
 import torch
 
-__all__ = ["attention_statistics", "other_agents_mask"]
+__all__ = ["attention_mass_on", "attention_statistics", "other_agents_mask", "snapshot_statistics"]
 
 
 def other_agents_mask(n_agents: int, n_total: int, self_index: torch.Tensor) -> torch.Tensor:
@@ -86,3 +87,63 @@ def attention_statistics(
         "max_weight": max_weight.mean(reduce_dims),
         "uniform_entropy": torch.full((heads,), math.log(max(n_total - 1, 1))),
     }
+
+
+def attention_mass_on(attention: torch.Tensor, relevant: torch.Tensor) -> torch.Tensor:
+    """Per-head attention mass on the relevant agents, averaged over samples and agents.
+
+    Args:
+        attention (torch.Tensor): ``[*batch, n_agents, heads, N]`` weights.
+        relevant (torch.Tensor): ``[*batch, n_agents, N]`` boolean, True where column ``j`` is
+            relevant to row ``i``. Rows with no relevant agent are left out.
+
+    Returns:
+        ``[heads]`` tensor in ``[0, 1]``.
+    """
+    if attention.dim() < 3:
+        raise ValueError(
+            f"attention must be [*batch, n_agents, heads, N], got {tuple(attention.shape)}"
+        )
+    expected = attention.shape[:-2] + attention.shape[-1:]
+    if tuple(relevant.shape) != tuple(expected):
+        raise ValueError(
+            f"relevant must have shape {tuple(expected)} to match attention, "
+            f"got {tuple(relevant.shape)}"
+        )
+    relevant = relevant.to(torch.bool)
+    mass = (attention.float() * relevant.unsqueeze(-2)).sum(-1)  # [*batch, n, H]
+    has = relevant.any(-1)  # [*batch, n]
+    if not has.any():
+        raise ValueError("no row has a relevant agent: the attention mass on them is undefined")
+    mass = mass[has]  # [M, H]
+    return mass.mean(0)
+
+
+def snapshot_statistics(
+    snapshot: Mapping[str, Any], relevance: torch.Tensor | None = None
+) -> dict[str, dict[str, torch.Tensor]]:
+    """Per-group, per-head attention statistics of one snapshot.
+
+    Args:
+        snapshot: one entry of :func:`load_attention_snapshots`.
+        relevance (torch.Tensor, optional): ``[S, N, N]`` boolean ground truth over all agents
+            (row = attending agent, in group order). Adds ``"mass_on_relevant"``.
+
+    Returns:
+        ``{group: {"entropy", "support", "zero_fraction", "max_weight"[, "mass_on_relevant"]}}``,
+        each a ``[heads]`` tensor.
+    """
+    out = {}
+    offset = 0
+    for g in snapshot["groups"]:
+        n = snapshot["n_agents"][g]
+        w = snapshot["attention"][g]
+        stats = attention_statistics(w, self_index=torch.arange(offset, offset + n))
+        stats.pop("uniform_entropy")
+        if relevance is not None:
+            stats["mass_on_relevant"] = attention_mass_on(
+                w, relevance[:, offset : offset + n, :].to(torch.bool)
+            )
+        out[g] = stats
+        offset += n
+    return out

@@ -1,6 +1,6 @@
 """Analysis of trained runs: attention statistics over training, and attention of a trained critic.
 
-A run directory written by :class:`~torchrl_sparse_attn.trainer.MAACTrainer` holds
+A run directory written by :class:`~torchrl_sparse_attn.training.trainer.MAACTrainer` holds
 ``metrics.csv`` (one row per log step), ``attention/episode_*.pt`` (attention weights of the
 critic on recent transitions, with those transitions' observations) and ``final_model.pt``
 (actor and critic weights, the resolved config). The functions here read them back; nothing here
@@ -27,8 +27,8 @@ from typing import Any, Mapping
 import torch
 from tensordict import TensorDictBase
 
-from .checkpoint import safe_load
-from .metrics import attention_statistics
+from ..training.checkpoint import safe_load
+from .metrics import attention_mass_on, snapshot_statistics
 
 __all__ = [
     "ATTENTION_RECORDS",
@@ -42,36 +42,6 @@ __all__ = [
     "load_trained_modules",
     "rollout_attention",
 ]
-
-
-def attention_mass_on(attention: torch.Tensor, relevant: torch.Tensor) -> torch.Tensor:
-    """Per-head attention mass on the relevant agents, averaged over samples and agents.
-
-    Args:
-        attention (torch.Tensor): ``[*batch, n_agents, heads, N]`` weights.
-        relevant (torch.Tensor): ``[*batch, n_agents, N]`` boolean, True where column ``j`` is
-            relevant to row ``i``. Rows with no relevant agent are left out.
-
-    Returns:
-        ``[heads]`` tensor in ``[0, 1]``.
-    """
-    if attention.dim() < 3:
-        raise ValueError(
-            f"attention must be [*batch, n_agents, heads, N], got {tuple(attention.shape)}"
-        )
-    expected = attention.shape[:-2] + attention.shape[-1:]
-    if tuple(relevant.shape) != tuple(expected):
-        raise ValueError(
-            f"relevant must have shape {tuple(expected)} to match attention, "
-            f"got {tuple(relevant.shape)}"
-        )
-    relevant = relevant.to(torch.bool)
-    mass = (attention.float() * relevant.unsqueeze(-2)).sum(-1)  # [*batch, n, H]
-    has = relevant.any(-1)  # [*batch, n]
-    if not has.any():
-        raise ValueError("no row has a relevant agent: the attention mass on them is undefined")
-    mass = mass[has]  # [M, H]
-    return mass.mean(0)
 
 
 def load_metrics(run_dir: str) -> dict[str, list[float]]:
@@ -112,36 +82,6 @@ def load_attention_snapshots(run_dir: str) -> list[dict[str, Any]]:
             "observation": {g: v.float() for g, v in raw.get("_observation", {}).items()},
         }
         out.append(entry)
-    return out
-
-
-def snapshot_statistics(
-    snapshot: Mapping[str, Any], relevance: torch.Tensor | None = None
-) -> dict[str, dict[str, torch.Tensor]]:
-    """Per-group, per-head attention statistics of one snapshot.
-
-    Args:
-        snapshot: one entry of :func:`load_attention_snapshots`.
-        relevance (torch.Tensor, optional): ``[S, N, N]`` boolean ground truth over all agents
-            (row = attending agent, in group order). Adds ``"mass_on_relevant"``.
-
-    Returns:
-        ``{group: {"entropy", "support", "zero_fraction", "max_weight"[, "mass_on_relevant"]}}``,
-        each a ``[heads]`` tensor.
-    """
-    out = {}
-    offset = 0
-    for g in snapshot["groups"]:
-        n = snapshot["n_agents"][g]
-        w = snapshot["attention"][g]
-        stats = attention_statistics(w, self_index=torch.arange(offset, offset + n))
-        stats.pop("uniform_entropy")
-        if relevance is not None:
-            stats["mass_on_relevant"] = attention_mass_on(
-                w, relevance[:, offset : offset + n, :].to(torch.bool)
-            )
-        out[g] = stats
-        offset += n
     return out
 
 
@@ -221,7 +161,7 @@ def load_trained_modules(run_dir: str, env):
         model; a model saved before they were is taken to have trained its planned
         ``experiment.episodes``), not to the schedule's start.
     """
-    from .build import build_modules, gamma_schedule_from_config
+    from ..training.build import build_modules, gamma_schedule_from_config
 
     path = os.path.join(run_dir, "final_model.pt")
     if not os.path.isfile(path):

@@ -10,7 +10,7 @@ Example:
     >>> from hydra import compose, initialize_config_dir
     >>> import os
     >>> register_configs()
-    >>> conf_dir = os.path.join(os.path.dirname(__file__), os.pardir, "conf")
+    >>> conf_dir = os.path.join(os.path.dirname(__file__), os.pardir, os.pardir, "conf")
     >>> with initialize_config_dir(os.path.abspath(conf_dir), version_base="1.3"):
     ...     cfg = compose("config", overrides=["attn=sparsemax", "attn.gamma=0.1"])
     >>> validate_config(cfg)
@@ -27,9 +27,9 @@ from typing import Any, Dict, List, Optional
 
 from omegaconf import MISSING, DictConfig, OmegaConf
 
-from .hardware import PRECISIONS, check_precision
-from .normalizers import make_normalizer, normalizer_names, normalizer_spec
-from .run_logger import logger_names
+from ..hardware import PRECISIONS, check_precision
+from ..normalizers import make_normalizer, normalizer_names, normalizer_spec
+from .logger import logger_names
 
 __all__ = [
     "AlgoConfig",
@@ -387,7 +387,7 @@ def import_plugins(cfg: DictConfig) -> None:
 
 def _check_gamma_control(cfg: DictConfig) -> None:
     """attn.gamma_schedule / attn.learn_gamma: a normalizer with a gamma, consistent values."""
-    from .gamma import GAMMA_SCHEDULES, GammaSchedule
+    from ..gamma import GAMMA_SCHEDULES, GammaSchedule
 
     a = cfg.attn
     takes_gamma = "gamma" in normalizer_spec(a.normalizer).params

@@ -5,7 +5,7 @@
 worlds together), transitions go into a TorchRL replay buffer, and whenever MAAC would update
 (``t % steps_per_update < num_envs`` once the buffer holds a batch) it runs ``num_updates``
 updates of :class:`~torchrl_sparse_attn.updater.MAACUpdater`. It evaluates, logs
-(:class:`~torchrl_sparse_attn.run_logger.RunLogger`), saves attention weights and writes
+(:class:`~torchrl_sparse_attn.training.logger.RunLogger`), saves attention weights and writes
 resumable checkpoints. It holds no algorithm of its own, and no key of its own: what it stores
 is what the loss reads (``loss.in_keys``), and the attention and observations it saves are the
 critic's group specs' keys.
@@ -50,8 +50,11 @@ from torchrl.data import LazyTensorStorage, RandomSampler, TensorDictReplayBuffe
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from .analysis import snapshot_statistics
-from .buffer_checkpoint import ReplayCheckpointer
+from ..analysis.metrics import snapshot_statistics
+from ..gamma import GammaSchedule
+from ..replay import make_standardized_replay_buffer
+from ..transforms import EPISODE_TERMINATED
+from ..updater import MAACOptimConfig, MAACUpdater, clip_grad_norm_per_agent
 from .checkpoint import (
     CheckpointError,
     ForeignCheckpointError,
@@ -62,12 +65,9 @@ from .checkpoint import (
     save_checkpoint,
     to_plain,
 )
-from .gamma import GammaSchedule
-from .replay import make_standardized_replay_buffer
-from .run_logger import ProgressReporter, RunLogger
+from .logger import ProgressReporter, RunLogger
+from .replay_store import ReplayCheckpointer
 from .schedule import Every, MAACSchedule
-from .transforms import EPISODE_TERMINATED
-from .updater import MAACOptimConfig, MAACUpdater, clip_grad_norm_per_agent
 
 __all__ = ["MAACOptimConfig", "MAACSchedule", "MAACTrainer", "clip_grad_norm_per_agent"]
 
