@@ -8,10 +8,9 @@ over both, the way MAAC's reference code is written, holding the batched critic'
 Implementations are interleaved within every repeat, so that a noisy neighbour slows all of
 them alike, and the median over repeats is reported.
 
-Run from the repository root (a script, not ``python -m``: torchrl ships a top-level
-``benchmarks`` package that would shadow this folder)::
+From the repository root::
 
-    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/critic.py
+    OMP_NUM_THREADS=1 .venv/bin/python -m benchmarks.critic
 
 Writes ``benchmarks/results/critic.json`` and ``benchmarks/results/critic.md``.
 """
@@ -166,7 +165,9 @@ def machine_info(args) -> dict:
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "load_average_1_5_15": list(os.getloadavg()),
         "command": "OMP_NUM_THREADS=1 "
-        + " ".join(shlex.quote(a) for a in [".venv/bin/python", *sys.argv]),
+        + " ".join(
+            shlex.quote(a) for a in [".venv/bin/python", "-m", "benchmarks.critic", *sys.argv[1:]]
+        ),
     }
 
 

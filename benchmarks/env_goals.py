@@ -1,7 +1,7 @@
 """The env issue's learning checks, from the committed evidence: each run's final greedy return
 against the uniform random policy's, measured the same way.
 
-    python benchmarks/env_goals.py     # reads results/runs and results/random_policy.json
+    python -m benchmarks.env_goals     # reads results/runs and results/random_policy.json
 
 For every environment of :data:`CHECKS` and every arm: the last greedy evaluation of each seed
 (48 episodes), mean ± std over seeds, the wall time per run, and a one-sided Welch test of the
@@ -12,12 +12,12 @@ Writes ``results/env_goals.md``.
 
 from __future__ import annotations
 
+import argparse
 import csv
 import json
 import math
 import os
 import statistics
-import sys
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -42,7 +42,8 @@ def _final(run_dir: str) -> tuple[float, float, int] | None:
     )
 
 
-def main() -> None:
+def main(argv=None) -> None:
+    argparse.ArgumentParser(description=__doc__.split("\n")[0]).parse_args(argv)
     from torchrl_sparse_attn.analysis.stats import welch_t_test
     from torchrl_sparse_attn.hardware import cpu_model
 
@@ -52,9 +53,9 @@ def main() -> None:
         "# Learning checks on MPE2 simple_spread and VMAS navigation (issue #13)",
         "",
         f"Machine: {cpu_model()}, one torch thread per run, two runs at a time on 2 cores. "
-        "Command: `python benchmarks/env_goals.py` (reads the committed `results/runs/`); the "
-        "runs: `python benchmarks/run_queue.py --plan environments run --workers 2`; the random "
-        "policy: `benchmarks/random_policy.py` (see `results/random_policy.json`).",
+        "Command: `python -m benchmarks.env_goals` (reads the committed `results/runs/`); the "
+        "runs: `python -m benchmarks.run_queue --plan environments run --workers 2`; the random "
+        "policy: `python -m benchmarks.random_policy` (see `results/random_policy.json`).",
         "",
         "| env | arm | seeds | episodes | final greedy return per seed | mean ± std | "
         "random policy | one-sided Welch p | clearly above | wall time per run |",
@@ -98,5 +99,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    sys.path.insert(0, ROOT)
     main()

@@ -7,14 +7,13 @@ cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader || true
 # 1. the update on the GPU, fp32 and bf16, both envs, both normalizers
-timeout 240 "$PY" benchmarks/update.py --device cuda --threads 1 --repeats 20 --warmup 5 \
+timeout 240 "$PY" -m benchmarks.update --device cuda --threads 1 --repeats 20 --warmup 5 \
   --precision fp32 bf16 --no-explain --out benchmarks/results/update_cuda \
   --note "GPU: $(nvidia-smi --query-gpu=name --format=csv,noheader | head -1)"
 # 2. the same update captured as a CUDA graph (cuda_graph=true) against eager, one short run each
 timeout 120 "$PY" - <<'PYEOF'
-import sys, time, torch
-sys.path.insert(0, "benchmarks")
-from update import CONFIGS, Update, make_batch
+import time, torch
+from benchmarks.update import CONFIGS, Update, make_batch
 for graph in (False, True):
     upd = Update(CONFIGS["rover_tower"], "sparsemax", device="cuda")
     if graph:
@@ -31,5 +30,5 @@ for graph in (False, True):
           f"loss_qvalue {out['loss_qvalue']:.4f}", flush=True)
 PYEOF
 # 3. end to end on the paper schedule with the learner on the GPU
-timeout 240 "$PY" benchmarks/train.py --envs rover_tower --backends vectorized --quick \
+timeout 240 "$PY" -m benchmarks.train --envs rover_tower --backends vectorized --quick \
   --threads 2 --device cuda --precision fp32 bf16 --out benchmarks/results/train_cuda

@@ -23,7 +23,7 @@ attendable entries of all rows (the training log's ``attention_zero_fraction`` a
 the two agree when every row has as many attendable keys).
 
 Usage:
-    python benchmarks/logit_scale.py results/runs/rover_tower --out results/beyond/logit_scale
+    python -m benchmarks.logit_scale results/runs/rover_tower --out results/beyond/logit_scale
 
 Every run directory under the given roots with a ``final_model.pt`` is read; the output folder
 gets ``logit_scale.md`` and ``logit_scale.json``.
@@ -41,12 +41,8 @@ from collections import defaultdict
 
 import torch
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, ROOT)
-sys.path.append(os.path.join(ROOT, "benchmarks"))
-
-from torchrl_sparse_attn.hardware import machine_line  # noqa: E402
-from torchrl_sparse_attn.normalizers import gamma_sparsemax  # noqa: E402
+from torchrl_sparse_attn.hardware import machine_line
+from torchrl_sparse_attn.normalizers import gamma_sparsemax
 
 #: a head is flat when its weights' standard deviation over the keys, relative to the uniform
 #: weight, is below this on average: uniform to about 1%
@@ -174,8 +170,9 @@ def run_logit_scale(run_dir: str, episodes: int, gammas: list[float]) -> dict:
 
 
 def find_finished_runs(roots: list[str]) -> list[str]:
-    """The runs under ``roots`` (:func:`~run_analysis.runs.find_runs`) with a ``final_model.pt``."""
-    from run_analysis.runs import find_runs
+    """The runs under ``roots`` (:func:`~benchmarks.run_analysis.runs.find_runs`) with a
+    ``final_model.pt``."""
+    from benchmarks.run_analysis.runs import find_runs
 
     found = [
         d
@@ -249,7 +246,7 @@ def main(argv=None) -> int:
     results = [run_logit_scale(d, args.episodes, args.gammas) for d in runs]
     os.makedirs(args.out, exist_ok=True)
     text = report(results, args.gammas)
-    command = "python benchmarks/logit_scale.py " + " ".join(argv if argv else sys.argv[1:])
+    command = "python -m benchmarks.logit_scale " + " ".join(argv if argv else sys.argv[1:])
     text += f"\nMachine: {machine_line(args.threads)}; `{command}`.\n"
     with open(os.path.join(args.out, "logit_scale.md"), "w") as f:
         f.write(text)

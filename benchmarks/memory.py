@@ -1,7 +1,7 @@
 """Replay memory and checkpoints at the paper's buffer: peak RSS, checkpoint time and size.
 
-    python benchmarks/memory.py                       # CTC, 10^6 transitions (5.2 GiB)
-    python benchmarks/memory.py --env rover_tower --capacity 100000
+    python -m benchmarks.memory                       # CTC, 10^6 transitions (5.2 GiB)
+    python -m benchmarks.memory --env rover_tower --capacity 100000
 
 A synthetic full buffer with the env's exact stored keys and shapes (what the trainer stores:
 the loss's ``in_keys``) goes through what a run does: fill, a first checkpoint (all rows), one
@@ -24,7 +24,6 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 OUT = ROOT / "benchmarks" / "results" / "memory"
 GIB = 1024**3
 
@@ -137,7 +136,11 @@ def phase_resume(env_name: str, capacity: int, run_dir: str) -> dict:
 
 def _child(*args: str) -> dict:
     out = subprocess.run(
-        [sys.executable, __file__, "--phase", *args], capture_output=True, text=True, check=False
+        [sys.executable, "-m", "benchmarks.memory", "--phase", *args],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        check=False,
     )
     if out.returncode != 0:
         raise SystemExit(out.stderr[-3000:])
@@ -178,7 +181,7 @@ def main(argv=None) -> int:
     lines = [
         "# Replay memory and checkpoints",
         "",
-        f"Machine: {machine_line(1)}. Command: `python benchmarks/memory.py --env {args.env} "
+        f"Machine: {machine_line(1)}. Command: `python -m benchmarks.memory --env {args.env} "
         f"--capacity {args.capacity} --interval {args.interval}`.",
         "",
         f"{args.env}: {saved['bytes_per_transition']} bytes per stored transition, "

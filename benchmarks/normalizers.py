@@ -39,11 +39,10 @@ Goals, each printed and written with met/missed and the measured ratio:
 Missed goals come with the data to see why: the cost of single passes over the batch and a
 profile of each long-row method (``--no-profile`` skips it).
 
-Run it by path (``benchmarks`` is not imported as a package: torchrl installs a top-level
-package of that name)::
+From the repository root::
 
-    python benchmarks/normalizers.py            # writes benchmarks/results/normalizers.{json,md}
-    python benchmarks/normalizers.py --quick    # fewer repetitions, same outputs
+    python -m benchmarks.normalizers            # writes benchmarks/results/normalizers.{json,md}
+    python -m benchmarks.normalizers --quick    # fewer repetitions, same outputs
 """
 
 from __future__ import annotations
@@ -61,17 +60,15 @@ import sys
 import time
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parent.parent
-if str(REPO) not in sys.path:  # works from a checkout without `pip install -e .`
-    sys.path.insert(0, str(REPO))
+import torch
 
-import torch  # noqa: E402
-
-from torchrl_sparse_attn.normalizers import (  # noqa: E402
+from torchrl_sparse_attn.normalizers import (
     make_normalizer,
     normalizer_names,
     normalizer_spec,
 )
+
+REPO = Path(__file__).resolve().parent.parent
 
 BATCH, HEADS = 1024, 4
 LAYOUTS = ("rows", "critic")
@@ -735,7 +732,7 @@ def main(argv=None) -> int:
             argv_cmd.append(arg)
     result = {
         "command": " ".join(
-            shlex.quote(a) for a in ["python", "benchmarks/normalizers.py", *argv_cmd]
+            shlex.quote(a) for a in ["python", "-m", "benchmarks.normalizers", *argv_cmd]
         ),
         "load_average_before": list(load_before),
         "load_average_after": list(load_after),

@@ -1,7 +1,7 @@
 """Learning parity of ``precision=bf16`` against fp32: ``experiment=quick`` on Rover-Tower, 3 seeds.
 
-    python benchmarks/precision_parity.py run       # the 6 runs, one at a time (resumable)
-    python benchmarks/precision_parity.py analyse   # -> benchmarks/results/precision_parity.md
+    python -m benchmarks.precision_parity run       # the 6 runs, one at a time (resumable)
+    python -m benchmarks.precision_parity analyse   # -> benchmarks/results/precision_parity.md
 
 Each run is ``python train.py experiment=quick seed=<k> precision=<p> num_threads=1`` into
 ``runs/parity/<p>/seed<k>``; a run killed half way resumes from its checkpoint on the next
@@ -67,7 +67,6 @@ def _final(run_dir: Path) -> dict:
 
 
 def analyse() -> int:
-    sys.path.insert(0, str(ROOT))
     from torchrl_sparse_attn.hardware import machine_line
 
     table, finals = [], {}

@@ -1,7 +1,7 @@
 """The uniform random policy's return, measured as train.py's greedy evaluation measures a run's.
 
-    python benchmarks/random_policy.py --env env=simple_spread --seeds 0 1 2
-    python benchmarks/random_policy.py --env env=vmas env.scenario=navigation \
+    python -m benchmarks.random_policy --env env=simple_spread --seeds 0 1 2
+    python -m benchmarks.random_policy --env env=vmas env.scenario=navigation \
         +env.kwargs.n_agents=3 env.episode_length=50 --name vmas_navigation
 
 For each seed: the evaluation env of that seed's run (``experiment.eval_episodes`` worlds,
@@ -19,7 +19,6 @@ import os
 import sys
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, ROOT)
 
 
 def compose(overrides: list[str]):
@@ -89,7 +88,7 @@ def main(argv=None) -> None:
         "returns": returns,
         "mean": statistics.fmean(returns),
         "std": statistics.stdev(returns) if len(returns) > 1 else 0.0,
-        "command": "python benchmarks/random_policy.py "
+        "command": "python -m benchmarks.random_policy "
         + " ".join(sys.argv[1:] if argv is None else argv),
     }
     results = {}

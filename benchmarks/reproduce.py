@@ -1,18 +1,17 @@
 """Reproduce the SparseMAAC paper's comparison: run the sweeps, then analyse the run directories.
 
     # run (resumable train.py runs), then analyse
-    python benchmarks/reproduce.py run --env rover_tower --episodes 1800 --seeds 0 1 2 --workers 2
-    python benchmarks/reproduce.py analyse runs/reproduce --out results/
+    python -m benchmarks.reproduce run --env rover_tower --episodes 1800 --seeds 0 1 2 --workers 2
+    python -m benchmarks.reproduce analyse runs/reproduce --out results/
 
     # analyse any finished train.py runs (directories holding metrics.csv)
-    python benchmarks/reproduce.py analyse path/to/runs --out figures/
+    python -m benchmarks.reproduce analyse path/to/runs --out figures/
 
 ``run`` runs, per environment and seed, MAAC (``attn=softmax``) and SparseMAAC per γ
 (``attn=sparsemax attn.gamma=γ``) in ``<out>/<env>/<arm>/seed<k>`` through the run queue of
-``benchmarks/run_queue.py``: ``--workers`` runs at once, one torch thread each, and running the
+:mod:`benchmarks.run_queue`: ``--workers`` runs at once, one torch thread each, and running the
 same command again resumes the unfinished runs from their checkpoints and skips the finished.
-``analyse`` writes the tables and figures listed in :mod:`run_analysis` (``benchmarks/
-run_analysis/``).
+``analyse`` writes the tables and figures listed in :mod:`benchmarks.run_analysis`.
 """
 
 from __future__ import annotations
@@ -22,10 +21,6 @@ import os
 import sys
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-# the repository first: this folder holds a benchmark named envs.py, which must not shadow the
-# envs package; run_analysis and run_queue are found in this folder after it
-sys.path.insert(0, ROOT)
-sys.path.append(os.path.dirname(os.path.abspath(__file__)))
 
 GAMMAS = (1.0, 0.1, 0.01)
 
@@ -59,7 +54,7 @@ def main(argv=None) -> None:
     an.add_argument("--out", default=os.path.join(ROOT, "results"))
     args = parser.parse_args(argv)
     if args.cmd == "run":
-        from run_queue import run_queue, sweep_plan
+        from benchmarks.run_queue import run_queue, sweep_plan
 
         if len(args.episodes) not in (1, len(args.env)):
             raise SystemExit(
@@ -73,7 +68,7 @@ def main(argv=None) -> None:
         except ValueError as err:
             raise SystemExit(f"error: --gammas: {err}") from err
         sys.exit(1 if run_queue(plan, args.workers, export_each=False) else 0)
-    from run_analysis import analyse
+    from benchmarks.run_analysis import analyse
 
     try:
         table, figures = analyse(args.roots, args.out)

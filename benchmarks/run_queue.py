@@ -1,9 +1,9 @@
 """The reproduction's run queue: start, resume or skip each planned run; export its evidence.
 
-    python benchmarks/run_queue.py plan                     # the runs, in order, and their state
-    python benchmarks/run_queue.py run --workers 2          # resume what is unfinished, then go on
-    python benchmarks/run_queue.py run --only rover_tower/softmax/seed1
-    python benchmarks/run_queue.py export                   # evidence of every run -> results/runs
+    python -m benchmarks.run_queue plan                     # the runs, in order, and their state
+    python -m benchmarks.run_queue run --workers 2          # resume what is unfinished, then go on
+    python -m benchmarks.run_queue run --only rover_tower/softmax/seed1
+    python -m benchmarks.run_queue export                   # evidence of every run -> results/runs
 
 A run lives in ``runs/repro/<env>/<arm>/seed<k>`` (ignored by git). Its state is read from that
 directory alone: ``final_model.pt`` means finished, ``checkpoint.pt`` (or ``.prev``) means
@@ -34,7 +34,6 @@ import sys
 import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, ROOT)
 
 RUNS_ROOT = os.path.join(ROOT, "runs", "repro")
 EVIDENCE_ROOT = os.path.join(ROOT, "results", "runs")

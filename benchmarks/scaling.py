@@ -1,11 +1,11 @@
 """Critic and update cost against the number of agents: Rover-Tower layouts of 8 to 64 agents.
 
-    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/scaling.py            # all, ~10 min
-    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/scaling.py --agents 8 16 --repeats 2
+    OMP_NUM_THREADS=1 .venv/bin/python -m benchmarks.scaling            # all, ~10 min
+    OMP_NUM_THREADS=1 .venv/bin/python -m benchmarks.scaling --agents 8 16 --repeats 2
 
 Each configuration (N agents = N/2 rovers + N/2 towers with Rover-Tower's scaled observation
 sizes, batch 1024, shared or unshared parameters, softmax or γ-sparsemax γ = 0.1) runs in a
-fresh process: ``MAACUpdater.update`` timed as in ``benchmarks/update.py`` (the trainer's
+fresh process: ``MAACUpdater.update`` timed as in :mod:`benchmarks.update` (the trainer's
 code), its critic step (critic forward + backward + Adam) and policy step, and the process's
 peak resident memory. The exponent ``k`` of ``time ∝ N^k`` is a least-squares fit in log-log.
 Writes ``benchmarks/results/scaling.{json,md}``.
@@ -84,8 +84,7 @@ def measure_one(
     ``profiled``, one more update under torch.profiler (:func:`profile_update`)."""
     import torch
 
-    sys.path.insert(0, str(HERE))
-    from update import Update, make_batch
+    from benchmarks.update import Update, make_batch
 
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
     groups = groups_for(n_agents)
@@ -118,11 +117,10 @@ def fit_exponent(points: list[tuple[float, float]]) -> float:
 
 
 def flop_ratio(n_agents: int, batch: int, base: int = 8) -> float:
-    """Matmul FLOPs of an update at ``n_agents`` over those at ``base`` (benchmarks/update.py's
-    count, without the agent-id columns shared parameters add): the ratio an implementation
-    at a constant fraction of the matmul rate would show."""
-    sys.path.insert(0, str(HERE))
-    from update import update_flops
+    """Matmul FLOPs of an update at ``n_agents`` over those at ``base`` (the count of
+    :mod:`benchmarks.update`, without the agent-id columns shared parameters add): the ratio an
+    implementation at a constant fraction of the matmul rate would show."""
+    from benchmarks.update import update_flops
 
     return (
         update_flops(groups_for(n_agents), batch)["update"]
@@ -231,7 +229,6 @@ def main(argv=None) -> None:
         n, shared, norm = int(args.one[0]), args.one[1] == "shared", args.one[2]
         print(json.dumps(measure_one(n, shared, norm, args.batch, args.repeats, args.profile)))
         return
-    sys.path.insert(0, str(REPO))
     from torchrl_sparse_attn.hardware import machine_line
 
     load_before = [round(x, 2) for x in os.getloadavg()]
@@ -241,7 +238,8 @@ def main(argv=None) -> None:
             for n in args.agents:
                 cmd = [
                     sys.executable,
-                    __file__,
+                    "-m",
+                    "benchmarks.scaling",
                     "--one",
                     str(n),
                     "shared" if shared else "unshared",
@@ -253,7 +251,7 @@ def main(argv=None) -> None:
                 ]
                 if args.profile and n in (min(args.agents), max(args.agents)):
                     cmd.append("--profile")
-                out = subprocess.run(cmd, capture_output=True, text=True, check=True)
+                out = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, check=True)
                 rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
                 r = rows[-1]
                 print(
@@ -287,7 +285,7 @@ def main(argv=None) -> None:
                 )
     result = {
         "machine": machine_line(int(os.environ.get("OMP_NUM_THREADS", "1"))),
-        "command": "OMP_NUM_THREADS=1 .venv/bin/python benchmarks/scaling.py "
+        "command": "OMP_NUM_THREADS=1 .venv/bin/python -m benchmarks.scaling "
         + " ".join(sys.argv[1:] if argv is None else argv),
         "load_before": load_before,
         "load_after": [round(x, 2) for x in os.getloadavg()],

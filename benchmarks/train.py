@@ -6,9 +6,9 @@ trainer's own :class:`~torchrl_sparse_attn.updater.MAACUpdater`) with MAAC's pap
 each environment and backend, and reports end-to-end frames per second, updates per second,
 and the share of wall time spent collecting (env steps + policy) vs updating.
 
-    python benchmarks/train.py             # Rover-Tower 600 episodes, CTC/GCTC 60, both backends
-    python benchmarks/train.py --quick         # a smaller budget
-    python benchmarks/train.py --threads 2
+    python -m benchmarks.train             # Rover-Tower 600 episodes, CTC/GCTC 60, both backends
+    python -m benchmarks.train --quick     # a smaller budget
+    python -m benchmarks.train --threads 2
 
 Reference (the original MAAC code's main.py defaults on a 2-vCPU Intel Xeon with AMX of this
 project's machine kind, 2 threads, paper schedule, Rover-Tower): 30,000 transitions in 440 s,
@@ -26,7 +26,6 @@ import tempfile
 import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, ROOT)
 
 MAAC_RT_FRAMES_PER_S = 30_000 / 440
 
@@ -129,7 +128,7 @@ def main() -> None:
             print(json.dumps(row), flush=True)
 
     machine = f"{machine_line(args.threads)}, {os.cpu_count()} logical CPUs, device {args.device}"
-    command = "python benchmarks/train.py " + " ".join(sys.argv[1:])
+    command = "python -m benchmarks.train " + " ".join(sys.argv[1:])
     os.makedirs(os.path.dirname(args.out), exist_ok=True)
     with open(args.out + ".json", "w") as f:
         json.dump(

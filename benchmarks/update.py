@@ -1,9 +1,9 @@
 """Milliseconds per full MAAC update (critic step, policy step, target update) at batch 1024.
 
-Run by path (TorchRL ships a top-level ``benchmarks`` package, so this folder is not one):
+From the repository root::
 
-    OMP_NUM_THREADS=2 .venv/bin/python benchmarks/update.py
-    .venv/bin/python benchmarks/update.py --configs rover_tower --threads 1 --profile
+    OMP_NUM_THREADS=2 .venv/bin/python -m benchmarks.update
+    .venv/bin/python -m benchmarks.update --configs rover_tower --threads 1 --profile
 
 One update is ``MAACUpdater.update``, the very code ``MAACTrainer`` runs (what MAAC's
 ``update_critic`` + ``update_policies`` + ``update_all_targets`` do): ``MAACLoss.qvalue_loss``
@@ -36,21 +36,17 @@ from pathlib import Path
 import torch
 from tensordict import TensorDict
 
-REPO = Path(__file__).resolve().parents[1]
-if str(REPO) not in sys.path:
-    sys.path.insert(0, str(REPO))
-
-from torchrl_sparse_attn.actor import MAACActorGroupSpec, make_maac_actor  # noqa: E402
-from torchrl_sparse_attn.critic import AttentionCriticGroupSpec, SparseAttentionCritic  # noqa: E402
-from torchrl_sparse_attn.hardware import (  # noqa: E402
+from torchrl_sparse_attn.actor import MAACActorGroupSpec, make_maac_actor
+from torchrl_sparse_attn.critic import AttentionCriticGroupSpec, SparseAttentionCritic
+from torchrl_sparse_attn.hardware import (
     PRECISIONS,
     autocast,
     bf16_matmul_native,
     machine_line,
 )
-from torchrl_sparse_attn.loss import MAACLoss  # noqa: E402
-from torchrl_sparse_attn.normalizers import normalizer_names, normalizer_spec  # noqa: E402
-from torchrl_sparse_attn.updater import MAACUpdater  # noqa: E402
+from torchrl_sparse_attn.loss import MAACLoss
+from torchrl_sparse_attn.normalizers import normalizer_names, normalizer_spec
+from torchrl_sparse_attn.updater import MAACUpdater
 
 # name -> {group: (n_agents, obs_dim, n_actions)}
 CONFIGS = {
@@ -588,7 +584,7 @@ def main(argv=None) -> None:
     meta = {
         "command": shlex.join(
             [f"{k}={os.environ[k]}" for k in ("OMP_NUM_THREADS",) if k in os.environ]
-            + [".venv/bin/python", "benchmarks/update.py"]
+            + [".venv/bin/python", "-m", "benchmarks.update"]
             + list(argv if argv is not None else sys.argv[1:])
         ),
         "machine": f"{platform.node()}: {machine_line()}, {os.cpu_count()} logical CPUs, "

@@ -16,6 +16,9 @@ import pytest
 import torch
 from train_cli import run_train
 
+from benchmarks.run_analysis import analyse
+from benchmarks.run_analysis.claims import adaptive_vs_fixed_gamma, paper_claims
+from benchmarks.run_analysis.runs import label_order, run_label
 from envs.ground_truth import attention_ground_truth
 from torchrl_sparse_attn.analysis import (
     attention_mass_on,
@@ -24,11 +27,6 @@ from torchrl_sparse_attn.analysis import (
 from torchrl_sparse_attn.analysis.metrics import attention_statistics
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-# after the repository on the path: benchmarks/envs.py must not shadow the envs package
-sys.path.append(os.path.join(ROOT, "benchmarks"))
-from run_analysis import analyse  # noqa: E402
-from run_analysis.claims import adaptive_vs_fixed_gamma, paper_claims  # noqa: E402
-from run_analysis.runs import label_order, run_label  # noqa: E402
 
 
 def test_attention_statistics_hand_computed():
@@ -89,7 +87,8 @@ def smoke_runs(tmp_path_factory):
     proc = subprocess.run(
         [
             sys.executable,
-            os.path.join(ROOT, "benchmarks", "reproduce.py"),
+            "-m",
+            "benchmarks.reproduce",
             "run",
             "--env",
             "rover_tower",
@@ -195,7 +194,7 @@ EVIDENCE = os.path.join(ROOT, "tests", "data", "evidence")
 
 
 def test_analysis_rebuilds_from_committed_evidence_alone(tmp_path):
-    # tests/data/evidence is what benchmarks/run_queue.py export commits of a run (the last
+    # tests/data/evidence is what `python -m benchmarks.run_queue export` commits of a run (the last
     # attention snapshot only, every snapshot's statistics in attention_stats.json)
     table, figures = analyse([EVIDENCE], str(tmp_path))
     per_env = [
@@ -445,7 +444,7 @@ def test_adaptive_gamma_is_compared_with_softmax_and_every_fixed_gamma():
 
 
 def test_fidelity_compares_each_window_and_the_mean_over_them():
-    from run_analysis.tables import FIDELITY_WINDOW, ORIGINAL_MAAC_RT_WINDOWS, fidelity
+    from benchmarks.run_analysis.tables import FIDELITY_WINDOW, ORIGINAL_MAAC_RT_WINDOWS, fidelity
 
     def run(offsets, windows=10):
         curve = [(FIDELITY_WINDOW * (k + 1), o + d) for k, (o, d) in enumerate(offsets)]
@@ -486,7 +485,7 @@ def test_fidelity_compares_each_window_and_the_mean_over_them():
 
 
 def test_logit_statistics_and_zero_share_hand_computed():
-    from logit_scale import departure_from_uniform, logit_statistics, zero_share
+    from benchmarks.logit_scale import departure_from_uniform, logit_statistics, zero_share
 
     # 1 sample, 2 heads, 2 queries, 3 keys; query i may not attend key i
     z = torch.tensor([[[[0.0, 1.0, 3.0], [2.0, 0.0, 4.0]], [[0.0, 0.5, 0.5], [1.0, 0.0, 1.0]]]])
@@ -505,8 +504,9 @@ def test_logit_statistics_and_zero_share_hand_computed():
 
 
 def test_logit_scale_reads_the_critic_the_run_trained(smoke_runs, tmp_path):
-    from logit_scale import main
     from omegaconf import OmegaConf
+
+    from benchmarks.logit_scale import main
 
     assert main([str(smoke_runs), "--out", str(tmp_path), "--episodes", "2"]) == 0
     results = json.loads((tmp_path / "logit_scale.json").read_text())

@@ -167,7 +167,7 @@ def test_cli_as_module_with_a_given_policy(tmp_path):
         "        f.write(','.join(sorted(obs)) + '\\n')\n"
         "    return {agent: 0 for agent in obs}\n"
     )
-    env = dict(os.environ, PYTHONPATH=f"{REPO}{os.pathsep}{tmp_path}")
+    env = dict(os.environ, PYTHONPATH=str(tmp_path))  # the policy module; envs is installed
     proc = subprocess.run(
         [
             sys.executable,

@@ -4,7 +4,6 @@ commands, and the evidence export (what git keeps of a run)."""
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
 import json
 import os
 import sys
@@ -13,20 +12,16 @@ import pytest
 import torch
 from train_cli import run_train
 
+from benchmarks import run_queue
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 @pytest.fixture()
 def queue(tmp_path, monkeypatch):
-    spec = importlib.util.spec_from_file_location(
-        "run_queue", os.path.join(ROOT, "benchmarks", "run_queue.py")
-    )
-    module = importlib.util.module_from_spec(spec)
-    monkeypatch.setitem(sys.modules, "run_queue", module)  # dataclasses look their module up
-    spec.loader.exec_module(module)
-    monkeypatch.setattr(module, "RUNS_ROOT", str(tmp_path / "runs"))
-    monkeypatch.setattr(module, "EVIDENCE_ROOT", str(tmp_path / "evidence"))
-    return module
+    monkeypatch.setattr(run_queue, "RUNS_ROOT", str(tmp_path / "runs"))
+    monkeypatch.setattr(run_queue, "EVIDENCE_ROOT", str(tmp_path / "evidence"))
+    return run_queue
 
 
 def _smoke_run(queue, run):

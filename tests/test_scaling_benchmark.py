@@ -1,26 +1,15 @@
-"""benchmarks/scaling.py: the profile that says where an update's time goes as N grows."""
+"""benchmarks.scaling: the profile that says where an update's time goes as N grows."""
 
 from __future__ import annotations
 
-import importlib.util
-import os
-import sys
-
 import pytest
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+from benchmarks import scaling as scaling_module
 
 
 @pytest.fixture()
-def scaling(monkeypatch):
-    monkeypatch.syspath_prepend(os.path.join(ROOT, "benchmarks"))
-    spec = importlib.util.spec_from_file_location(
-        "scaling", os.path.join(ROOT, "benchmarks", "scaling.py")
-    )
-    module = importlib.util.module_from_spec(spec)
-    monkeypatch.setitem(sys.modules, "scaling", module)
-    spec.loader.exec_module(module)
-    return module
+def scaling():
+    return scaling_module
 
 
 def test_operators_are_told_apart_by_their_shapes(scaling):

@@ -1,6 +1,6 @@
 """The analysis of train.py runs behind RESULTS.md: tables, figures and the paper's claims.
 
-Used by ``benchmarks/reproduce.py analyse`` (and its tests); it reads run directories only
+Used by ``python -m benchmarks.reproduce analyse`` (and its tests); it reads run directories only
 (``metrics.csv``, ``config.yaml``, attention snapshots or their committed statistics), so it
 rebuilds every figure and table from committed evidence alone. One module per job:
 :mod:`.runs` (finding and reading runs, naming arms), :mod:`.tables`, :mod:`.claims`,

@@ -3,12 +3,13 @@
 One step is one world advancing all of its agents, so a batched step of ``B`` worlds counts
 ``B`` steps. Each configuration runs random actions (drawn before the clock starts) with
 auto-resets at the episode length, ``--repeats`` times; the table reports the median and the
-spread. Writes ``benchmarks/results/envs.json`` and ``benchmarks/results/envs.md``.
+spread. Writes ``benchmarks/results/env_speed.{json,md}`` (``--suite foreign``: VMAS against
+PettingZoo worlds, ``benchmarks/results/env_speed_foreign.{json,md}``).
 
-Run it by path (TorchRL ships a top-level package named ``benchmarks``, and this file's own
-name would shadow the ``envs`` package if its folder led ``sys.path``)::
+From the repository root::
 
-    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/envs.py
+    OMP_NUM_THREADS=1 .venv/bin/python -m benchmarks.env_speed
+    OMP_NUM_THREADS=1 .venv/bin/python -m benchmarks.env_speed --suite foreign --repeats 3
 """
 
 from __future__ import annotations
@@ -21,11 +22,6 @@ import statistics
 import sys
 import time
 from pathlib import Path
-
-REPO = Path(__file__).resolve().parents[1]
-# Run as a script, this folder is sys.path[0] and "import envs" would find this very file.
-if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
-    sys.path[0] = str(REPO)
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
@@ -389,7 +385,7 @@ def main(argv=None) -> int:
         help="multiply every run's step count (1.0: about a second per run)",
     )
     parser.add_argument("--envs", nargs="+", default=list(NAMES), choices=NAMES)
-    parser.add_argument("--out", default=str(REPO / "benchmarks" / "results"))
+    parser.add_argument("--out", default=str(Path(__file__).resolve().parent / "results"))
     parser.add_argument(
         "--note",
         default="The CPU was shared with other jobs during this run "
@@ -400,13 +396,14 @@ def main(argv=None) -> int:
         "--suite",
         choices=("paper", "foreign"),
         default="paper",
-        help="paper: the paper's envs (envs.md); foreign: VMAS vs PettingZoo (envs_foreign.md)",
+        help="paper: the paper's envs (env_speed.md); foreign: VMAS vs PettingZoo "
+        "(env_speed_foreign.md)",
     )
     args = parser.parse_args(argv)
     if args.repeats < 1 or args.scale <= 0:
         parser.error("--repeats must be >= 1 and --scale > 0")
     torch.set_num_threads(1)
-    command = "OMP_NUM_THREADS=1 .venv/bin/python benchmarks/envs.py " + " ".join(
+    command = "OMP_NUM_THREADS=1 .venv/bin/python -m benchmarks.env_speed " + " ".join(
         sys.argv[1:] if argv is None else argv
     )
     load_before = load_average()
@@ -430,7 +427,7 @@ def main(argv=None) -> int:
     if not args.no_write:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
-        stem = "envs_foreign" if args.suite == "foreign" else "envs"
+        stem = "env_speed_foreign" if args.suite == "foreign" else "env_speed"
         write = markdown_foreign if args.suite == "foreign" else markdown
         (out / f"{stem}.json").write_text(json.dumps(result, indent=2) + "\n")
         (out / f"{stem}.md").write_text(write(result))

@@ -1,0 +1,99 @@
+"""The benchmarks are a package run as modules: none edits sys.path, each one imports, and
+``python -m benchmarks.<name> --help`` works from the repository root."""
+
+from __future__ import annotations
+
+import importlib
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+MODULES = sorted(
+    f"benchmarks.{p.stem}" for p in (ROOT / "benchmarks").glob("*.py") if p.stem != "__init__"
+) + sorted(f"benchmarks.{p.parent.name}" for p in (ROOT / "benchmarks").glob("*/__init__.py"))
+
+#: an edit of the import path: sys.path.insert/append/..., sys.path[...] = or sys.path = ...;
+#: or the repository put on it by pytest's syspath_prepend or a child's PYTHONPATH (a test may
+#: put a user's plugin module from its tmp_path there: the repository is installed, ``pip
+#: install -e .``, and ``benchmarks`` is found from the root, setup.cfg's ``pythonpath``)
+EDIT = re.compile(
+    r"sys\.path\s*(\.\s*(insert|append|extend|remove|pop|clear)\b|\[[^\]]*\]\s*=|\+?=[^=])"
+    r"|(syspath_prepend|PYTHONPATH).*(ROOT|REPO|benchmarks|__file__)"
+)
+
+
+def _sources():
+    for folder in ("benchmarks", "tests"):
+        for path in sorted((ROOT / folder).rglob("*")):
+            if path.suffix in (".py", ".sh") and "results" not in path.parts:
+                yield path
+
+
+def test_no_benchmark_or_test_edits_sys_path():
+    this = Path(__file__).resolve()
+    edits = [
+        f"{path.relative_to(ROOT)}:{n}: {line.strip()}"
+        for path in _sources()
+        if path.resolve() != this
+        for n, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1)
+        if EDIT.search(line)
+    ]
+    assert not edits, "run benchmarks as modules, import them as a package:\n" + "\n".join(edits)
+
+
+def test_the_pattern_catches_the_edits_it_names():
+    for line in (
+        "sys.path.insert(0, ROOT)",
+        "sys.path.append(os.path.join(ROOT, 'benchmarks'))",
+        "sys.path[0] = str(REPO)",
+        "sys.path = [here, *sys.path]",
+        "monkeypatch.syspath_prepend(os.path.join(ROOT, 'benchmarks'))",
+        "env['PYTHONPATH'] = ROOT",
+        'env = dict(os.environ, PYTHONPATH=f"{REPO}{os.pathsep}{tmp_path}")',
+    ):
+        assert EDIT.search(line), line
+    for line in (
+        "none edits ``sys.path``",
+        "if sys.path == before:",
+        "print(sys.path)",
+        "monkeypatch.syspath_prepend(str(tmp_path))",  # a user's plugin module
+    ):
+        assert not EDIT.search(line), line
+
+
+def test_no_benchmark_shadows_a_package():
+    # `envs` is the environments' package: a benchmarks/envs.py once shadowed it
+    assert not (ROOT / "benchmarks" / "envs.py").exists()
+    import envs
+
+    assert Path(envs.__file__).resolve().parent == ROOT / "envs"
+
+
+@pytest.mark.parametrize("name", MODULES)
+def test_each_benchmark_module_imports(name):
+    module = importlib.import_module(name)
+    assert Path(module.__file__).resolve().is_relative_to(ROOT / "benchmarks")
+    doc = module.__doc__ or ""
+    if name not in ("benchmarks.run_analysis",):  # a library of the analysis, not a command
+        # its usage shows the module form, and no script path
+        assert f"python -m {name}" in doc, f"{name}'s docstring shows no `python -m {name}`"
+    assert not re.search(r"python \S*benchmarks/\w+\.py", doc), name
+
+
+@pytest.mark.parametrize("argv", [["benchmarks.update", "--help"], ["benchmarks.env_speed", "-h"]])
+def test_benchmarks_run_as_modules(argv):
+    proc = subprocess.run(
+        [sys.executable, "-m", *argv],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.stdout.startswith("usage: "), proc.stdout[:200]
