@@ -16,9 +16,12 @@ stopping a run or putting more torch processes than cores on the machine.
 
 ``export`` copies the evidence that git keeps into ``results/runs/<env>/<arm>/seed<k>/``: the
 resolved ``config.yaml``, ``metrics.csv``, ``attention_stats.json`` (the statistics of every
-attention snapshot, :func:`torchrl_sparse_attn.analysis.snapshot_record`), the last attention
-snapshot and, once finished, ``final_model.pt``. A run exported before it finished is marked
-``partial`` in ``evidence.json``. The replay buffer and checkpoints stay in ``runs/``.
+attention snapshot, :func:`torchrl_sparse_attn.analysis.snapshot_record`) and, once finished,
+the binaries: ``final_model.pt`` and one compact copy of the last attention snapshot (32 of
+its samples, :func:`compact_snapshot`: ~90 KB for Grouped CTC instead of 690 KB). A run
+exported before it finished is marked ``partial`` in ``evidence.json`` and exports text only,
+so that a run's binaries enter the repository once. ``evidence.json`` lists every file's
+size. The replay buffer and checkpoints stay in ``runs/``.
 """
 
 from __future__ import annotations
@@ -498,8 +501,67 @@ def run_queue(runs: list[PlannedRun], workers: int, export_each: bool = True) ->
 
 
 # --------------------------------------------------------------------------- evidence
+#: samples of the last attention snapshot that a finished run's evidence keeps (of the 256 the
+#: trainer saves): enough for the heatmaps and the ground truth; every snapshot's statistics
+#: are computed from the full snapshots and kept in attention_stats.json
+COMPACT_SAMPLES = 32
+#: what a partial export writes: text only, never the binaries (model, snapshot)
+TEXT_EVIDENCE = ("config.yaml", "metrics.csv")
+
+
+def compact_snapshot(src: str, dst: str, samples: int = COMPACT_SAMPLES) -> dict:
+    """Write a small copy of the attention snapshot ``src`` to ``dst``: ``samples`` of its
+    samples, evenly spaced, with the weights in float32 (float16 would flush small softmax
+    weights to 0 and fake sparsity) and the observations in float16 (they only serve to find
+    the ground truth). The copy reads back with
+    :func:`torchrl_sparse_attn.analysis.load_attention_snapshots` like the original; its
+    ``_meta`` says which samples it kept (``samples``) of how many (``samples_total``).
+    Returns that ``_meta``."""
+    import torch
+
+    if samples < 1:
+        raise ValueError(f"samples must be >= 1, got {samples}")
+    raw = torch.load(src, map_location="cpu", weights_only=True)
+    meta = dict(raw["_meta"])
+    groups = [g for g in meta["groups"] if g in raw]
+    total = int(raw[groups[0]].shape[0]) if groups else 0
+    keep = min(samples, total)
+    index = torch.arange(keep) * total // max(keep, 1)  # evenly spaced, distinct
+    payload = {g: raw[g].index_select(0, index).float().clone() for g in groups}
+    payload["_observation"] = {
+        g: o.index_select(0, index).to(torch.float16).clone()
+        for g, o in raw.get("_observation", {}).items()
+    }
+    meta["samples"] = index.tolist()
+    meta["samples_total"] = total
+    payload["_meta"] = meta
+    tmp = dst + ".tmp"
+    torch.save(payload, tmp)
+    os.replace(tmp, dst)
+    return meta
+
+
+def _evidence_bytes(dst: str) -> dict[str, int]:
+    """The size of every file of an evidence directory, by its path there."""
+    sizes = {}
+    for dirpath, _dirnames, filenames in os.walk(dst):
+        for name in filenames:
+            path = os.path.join(dirpath, name)
+            sizes[os.path.relpath(path, dst)] = os.path.getsize(path)
+    return dict(sorted(sizes.items()))
+
+
 def export_run(run: PlannedRun) -> str | None:
-    """Copy ``run``'s evidence into ``results/runs``; returns the directory, or None if none."""
+    """Copy ``run``'s evidence into ``results/runs``; returns the directory, or None if none.
+
+    Every export writes text: ``config.yaml``, ``metrics.csv``, ``attention_stats.json`` (the
+    statistics of every attention snapshot, from the full snapshots) and ``evidence.json``.
+    Binaries only once the run has finished, so that a run's binaries are committed once:
+    ``final_model.pt`` and one compact copy of its last attention snapshot
+    (:func:`compact_snapshot`). A partial export writes no binary and removes none; a finished
+    run's committed snapshot is never replaced by a compact one (committed evidence is not
+    shrunk).
+    """
     from omegaconf import OmegaConf
 
     from envs.ground_truth import run_ground_truth
@@ -513,8 +575,15 @@ def export_run(run: PlannedRun) -> str | None:
     dst = run.evidence_dir
     if dst is None or not os.path.exists(os.path.join(src, "metrics.csv")):
         return None
+    state = run_state(run)
+    finished = state == "finished" and os.path.exists(os.path.join(src, "final_model.pt"))
+    evidence_path = os.path.join(dst, "evidence.json")
+    exported_finished = False
+    if os.path.exists(evidence_path):
+        with open(evidence_path) as f:
+            exported_finished = json.load(f).get("state") == "finished"
     os.makedirs(dst, exist_ok=True)
-    for name in ("config.yaml", "metrics.csv", "final_model.pt"):
+    for name in TEXT_EVIDENCE + (("final_model.pt",) if finished else ()):
         if os.path.exists(os.path.join(src, name)):
             shutil.copy2(os.path.join(src, name), os.path.join(dst, name))
     cfg = OmegaConf.to_container(OmegaConf.load(os.path.join(src, "config.yaml")), resolve=True)
@@ -525,27 +594,36 @@ def export_run(run: PlannedRun) -> str | None:
     ]
     with open(os.path.join(dst, ATTENTION_RECORDS), "w") as f:
         json.dump(records, f, indent=1)
+    compact = None
     att = os.path.join(dst, "attention")
-    if snaps:
-        if os.path.isdir(att):
-            shutil.rmtree(att)
-        os.makedirs(att)
-        shutil.copy2(snaps[-1]["path"], os.path.join(att, os.path.basename(snaps[-1]["path"])))
-    state = run_state(run)
-    with open(os.path.join(dst, "evidence.json"), "w") as f:
+    if finished and snaps:
+        target = os.path.join(att, os.path.basename(snaps[-1]["path"]))
+        if exported_finished and os.path.exists(target):
+            compact = "kept: the snapshot of the earlier finished export"
+        else:
+            if os.path.isdir(att):
+                shutil.rmtree(att)
+            os.makedirs(att)
+            meta = compact_snapshot(snaps[-1]["path"], target)
+            compact = {"samples": len(meta["samples"]), "of": meta["samples_total"]}
+    sizes = {k: v for k, v in _evidence_bytes(dst).items() if k != "evidence.json"}
+    with open(evidence_path, "w") as f:
         json.dump(
             {
                 "run": run.name,
-                "state": "finished" if state == "finished" else "partial",
+                "state": "finished" if finished else "partial",
                 "last_logged_episode": last_logged_episode(src),
                 "planned_episodes": run.episodes,
                 "snapshots": len(snaps),
                 "commits": run_commits(src),
+                "compact_snapshot": compact,
+                # every other file of the evidence: what the export adds to the repository
+                "bytes": sizes,
             },
             f,
             indent=1,
         )
-    if state == "finished":
+    if finished:
         # the replay chunks (5.5-6.6 GiB a run) serve only a resume; a finished run needs none
         shutil.rmtree(os.path.join(src, "buffer"), ignore_errors=True)
     return dst
@@ -574,7 +652,17 @@ def main(argv=None) -> None:
     run.add_argument("--only", nargs="*", help="run-name prefixes, e.g. rover_tower/softmax")
     ex = sub.add_parser("export", help="copy every run's evidence into results/runs")
     ex.add_argument("--only", nargs="*")
+    ex.add_argument(
+        "--runs-root",
+        help="where the run directories are (default: runs/repro), e.g. the runs/repro of a git "
+        "worktree whose queue trained them: their evidence is exported by this checkout's code",
+    )
     args = parser.parse_args(argv)
+    if args.cmd == "export" and args.runs_root is not None:
+        if not os.path.isdir(args.runs_root):
+            raise SystemExit(f"error: --runs-root {args.runs_root!r} is not a directory")
+        global RUNS_ROOT
+        RUNS_ROOT = os.path.abspath(args.runs_root)
     plan = PLANS[args.plan]()
     if args.cmd == "plan":
         for r in plan:

@@ -527,3 +527,123 @@ def test_logit_scale_reads_the_critic_the_run_trained(smoke_runs, tmp_path):
             assert r["zero_share"] == [0.0] * 4
     text = (tmp_path / "logit_scale.md").read_text()
     assert text.count("\n| ") == 1 + 2 and "Machine: " in text
+
+
+FRESH = os.path.join(ROOT, "tests", "data", "fresh_eval")
+
+
+def _fresh_records():
+    """The committed fixture's fresh-state figures by run directory, read by hand."""
+    out = {}
+    for name in ("rover_tower.json", "rover_tower_n_pairs2.json"):
+        for r in json.load(open(os.path.join(FRESH, name)))["runs"]:
+            out[os.path.join(ROOT, r["run"])] = r
+    return out
+
+
+def test_the_headline_return_is_the_fresh_state_evaluation(tmp_path):
+    # tests/data/fresh_eval: `python -m benchmarks.fresh_eval tests/data/evidence --episodes 24
+    # --out tests/data/fresh_eval`; every table's headline return is those figures, the
+    # in-training figure (the last 3 evaluations, from metrics.csv) beside it
+    from torchrl_sparse_attn.analysis.stats import bootstrap_ci, welch_ci, welch_t_test
+
+    analyse([EVIDENCE], str(tmp_path), fresh_dirs=(FRESH,))
+    fresh = _fresh_records()
+    rows = {
+        r["normalizer"]: r
+        for r in json.load(open(tmp_path / "results.json"))
+        if r["env"] == "rover_tower"
+    }
+    per_arm = {}
+    for arm, label in (("softmax", "softmax (MAAC)"), ("sparsemax-g0.1", "γ-sparsemax γ=0.1")):
+        runs = [os.path.join(EVIDENCE, "rover_tower", arm, f"seed{s}") for s in (0, 1)]
+        greedy = [fresh[r]["greedy"]["mean"] for r in runs]
+        logged = []
+        for r in runs:
+            evals = [
+                float(x["eval_greedy_return"])
+                for x in _csv_columns(os.path.join(r, "metrics.csv"))
+                if x["eval_greedy_return"]
+            ]
+            logged.append(sum(evals[-3:]) / len(evals[-3:]))
+        row = rows[label]
+        assert row["return_source"] == "fresh-state"
+        assert row["final_returns"] == pytest.approx(greedy)
+        assert row["final_return_mean"] == pytest.approx(statistics.fmean(greedy))
+        assert row["final_return_ci95"] == pytest.approx(list(bootstrap_ci(greedy)))
+        assert row["in_training_returns"] == pytest.approx(logged)
+        assert row["fresh_sampled_returns"] == pytest.approx(
+            [fresh[r]["sampled"]["mean"] for r in runs]
+        )
+        assert row["fresh_episodes"] == [24, 24]
+        per_arm[label] = greedy, logged
+    (soft, soft_logged), (sparse, sparse_logged) = per_arm.values()
+    sparse_row = rows["γ-sparsemax γ=0.1"]
+    assert sparse_row["welch_p_vs_softmax"] == pytest.approx(welch_t_test(sparse, soft)[1])
+    assert math.isnan(sparse_row["in_training_welch_p_vs_softmax"]) or sparse_row[
+        "in_training_welch_p_vs_softmax"
+    ] == pytest.approx(welch_t_test(sparse_logged, soft_logged)[1])
+    # the claims test the fresh-state figures, the in-training comparison beside them
+    claims = json.load(open(tmp_path / "claims.json"))
+    (ret,) = [c for c in claims if c["claim"] == "return"]
+    assert ret["source"] == "fresh-state"
+    assert ret["arm_values"] == pytest.approx(sparse)
+    assert ret["reference_values"] == pytest.approx(soft)
+    assert ret["difference_ci"] == pytest.approx(welch_ci(sparse, soft))
+    assert ret["in_training"]["difference"] == pytest.approx(
+        statistics.fmean(sparse_logged) - statistics.fmean(soft_logged)
+    )
+    assert "| fresh-state |" in (tmp_path / "claims.md").read_text()
+    # the reported-MAAC table, and the adaptive-γ comparison of the 4-agent runs
+    reference = {r["arm"]: r for r in json.load(open(tmp_path / "maac_reference.json"))}
+    assert reference["softmax (MAAC)"]["greedy_share"] == pytest.approx(
+        statistics.fmean(soft) / 125.0
+    )
+    assert reference["softmax (MAAC)"]["greedy_source"] == "fresh-state"
+    adaptive = json.load(open(tmp_path / "adaptive_vs_fixed_gamma.json"))
+    by_stat = {r["statistic"]: r for r in adaptive if r["env"] == "rover_tower_n_pairs2"}
+    learned = os.path.join(EVIDENCE, "rover_tower_n_pairs2", "sparsemax-learned", "seed0")
+    assert by_stat["final_returns"]["source"] == "fresh-state"
+    assert by_stat["final_returns"]["arm_values"] == [fresh[learned]["greedy"]["mean"]]
+    assert "in_training_returns" in by_stat
+    text = (tmp_path / "results.md").read_text()
+    assert "fresh-state (24 episodes a seed)" in text
+    # episodes to 80%: each seed's first evaluation + 0.8 (best arm's in-training final - it)
+    best = max(statistics.fmean(v[1]) for v in per_arm.values())
+    assert sparse_row["episodes_to_80pct_best"] == pytest.approx(best)
+    for seed, target in zip((0, 1), sparse_row["episodes_to_80pct_targets"]):
+        log = _csv_columns(
+            os.path.join(EVIDENCE, "rover_tower", "sparsemax-g0.1", f"seed{seed}", "metrics.csv")
+        )
+        first = [float(x["eval_greedy_return"]) for x in log if x["eval_greedy_return"]][0]
+        assert target == pytest.approx(first + 0.8 * (best - first))
+    assert f"{best:.2f}" in text
+
+
+def test_without_every_runs_fresh_figures_the_headline_stays_in_training(tmp_path, capsys):
+    # no fresh-state figures at all: the in-training figure is the headline, and the analysis
+    # names every finished run that lacks them
+    analyse([EVIDENCE], str(tmp_path / "none"), fresh_dirs=())
+    rows = json.load(open(tmp_path / "none" / "results.json"))
+    assert {r["return_source"] for r in rows} == {"in-training"}
+    assert all(r["final_returns"] == r["in_training_returns"] for r in rows)
+    assert "warning: 6 finished run(s) without fresh-state figures" in capsys.readouterr().err
+    # figures for some runs only: that environment keeps the in-training headline and says why
+    partial = tmp_path / "fresh"
+    partial.mkdir()
+    data = json.load(open(os.path.join(FRESH, "rover_tower.json")))
+    data["runs"] = [r for r in data["runs"] if not r["run"].endswith("softmax/seed1")]
+    (partial / "rover_tower.json").write_text(json.dumps(data))
+    analyse([EVIDENCE], str(tmp_path / "some"), fresh_dirs=(str(partial),))
+    rows = json.load(open(tmp_path / "some" / "results.json"))
+    assert {r["return_source"] for r in rows if r["env"] == "rover_tower"} == {"in-training"}
+    assert "softmax/seed1" in capsys.readouterr().err
+    assert "without fresh-state figures" in (tmp_path / "some" / "results.md").read_text()
+    # figures of another model than the run's own are refused, naming the run
+    stale = tmp_path / "stale"
+    stale.mkdir()
+    data = json.load(open(os.path.join(FRESH, "rover_tower.json")))
+    data["runs"][0]["model_sha256"] = "0" * 64
+    (stale / "rover_tower.json").write_text(json.dumps(data))
+    with pytest.raises(ValueError, match=r"fresh-state figures of tests/data/evidence/.* another"):
+        analyse([EVIDENCE], str(tmp_path / "x"), fresh_dirs=(str(stale),))

@@ -22,8 +22,12 @@ rebuilds every figure and table from committed evidence alone. One module per jo
   at several team sizes (e.g. Rover-Tower's ``n_pairs``), each arm's greedy return at the
   budget all sizes share, its gap to softmax (Welch p), exact zeros and mass on the ground
   truth against the number of agents;
-* ``results.md`` / ``results.json``: final return (mean ± std over seeds), episodes to reach 80%
-  of the best final return, fraction of exact-zero weights, attention mass on ground truth;
+* ``results.md`` / ``results.json``: final return (mean ± std over seeds; the headline is the
+  final models' fresh-state evaluation, ``python -m benchmarks.fresh_eval``, read from
+  ``results/fresh_eval`` where every finished run of an environment has one, with the
+  in-training figure, the last 3 evaluations, beside it), episodes until a seed covers 80% of
+  the way from its first evaluation to the best arm's final in-training return, fraction of
+  exact-zero weights, attention mass on ground truth;
 * ``maac_reference.md`` / ``.json`` (Rover-Tower): each arm's final returns beside the ~125
   per episode MAAC's author reports after 50,000 episodes;
 * ``fidelity.md`` / ``.json`` (Rover-Tower): our softmax training return in 120-episode windows

@@ -14,7 +14,7 @@ from typing import NamedTuple
 from torchrl_sparse_attn.analysis.stats import seeds_for_power, welch_ci, welch_t_test
 
 from .runs import FINAL_EVALS, finite, fixed_gamma, label_order, mean_std
-from .tables import fmt
+from .tables import CONVERGENCE_SHARE, IN_TRAINING, fmt
 
 
 class Claim(NamedTuple):
@@ -51,7 +51,9 @@ CLAIMS = (
     ),
     Claim(
         "convergence",
-        "γ-sparsemax converges faster than MAAC (episodes to 80% of the best final return)",
+        "γ-sparsemax converges faster than MAAC (episodes until a seed's greedy evaluation "
+        f"first covers {CONVERGENCE_SHARE:.0%} of the way from its first evaluation to the best "
+        "arm's final in-training return)",
         "episodes_to_80pct_censored",
         -1,
         envs=("rover_tower", "grouped_treasure_collection"),
@@ -140,6 +142,18 @@ def _verdict(claim: Claim, a: list, b: list) -> dict:
     return out
 
 
+def _return_field(field: str, arm: dict, ref: dict) -> tuple[str, str]:
+    """The per-seed field a comparison reads, and the source of its returns: the headline
+    (``final_returns``) where both rows' headlines are of one kind, else both rows' in-training
+    returns (a fresh-state value is never compared with an in-training one)."""
+    if field != "final_returns":
+        return field, ""
+    source = arm.get("return_source", IN_TRAINING)
+    if source == ref.get("return_source", IN_TRAINING):
+        return field, source
+    return "in_training_returns", IN_TRAINING
+
+
 def paper_claims(rows: list[dict]) -> tuple[list[dict], str]:
     """Each of the paper's claims per environment and arm, with Welch's test and a verdict.
 
@@ -167,22 +181,28 @@ def paper_claims(rows: list[dict]) -> tuple[list[dict], str]:
                 )
                 pairs = list(zip(fixed[:-1], fixed[1:]))
             for lab, ref in sorted(pairs, key=lambda p: label_order(p[0])):
-                a, b = finite(arms[lab][claim.field]), finite(arms[ref][claim.field])
+                field, source = _return_field(claim.field, arms[lab], arms[ref])
+                a, b = finite(arms[lab][field]), finite(arms[ref][field])
                 if not a and not b:
                     continue  # the statistic does not exist here (e.g. no ground truth)
-                out.append(
-                    {
-                        "claim": claim.name,
-                        "statement": claim.statement,
-                        "env": env,
-                        "arm": lab,
-                        "reference": ref,
-                        "statistic": claim.field,
-                        "arm_values": a,
-                        "reference_values": b,
-                        **_verdict(claim, a, b),
-                    }
-                )
+                row = {
+                    "claim": claim.name,
+                    "statement": claim.statement,
+                    "env": env,
+                    "arm": lab,
+                    "reference": ref,
+                    "statistic": field,
+                    "source": source,
+                    "arm_values": a,
+                    "reference_values": b,
+                    **_verdict(claim, a, b),
+                }
+                if field == "final_returns":  # the in-training figure beside the headline
+                    row["in_training"] = _welch_comparison(
+                        finite(arms[lab].get("in_training_returns", [])),
+                        finite(arms[ref].get("in_training_returns", [])),
+                    )
+                out.append(row)
     lines = [
         f"Welch's two-sided test at α = {ALPHA}, with his {round(100 * (1 - ALPHA))}% confidence "
         "interval of the difference (the differences the test would not reject); 'seeds to "
@@ -190,33 +210,52 @@ def paper_claims(rows: list[dict]) -> tuple[list[dict], str]:
         "spreads observed in each arm "
         "(Welch's degrees of freedom). Finished runs only; each arm is tested on its own (no "
         "correction for testing several γ against softmax: with three, one of them reaches "
-        "p < 0.05 by chance about one time in seven). Episodes to 80%: a seed that never "
-        "reaches 80% of the best final return within its budget counts at its budget, a lower "
-        "bound on its time (when the reference arm's seeds never reach it, the difference is "
-        "understated and the test is conservative).",
+        "p < 0.05 by chance about one time in seven). Returns: the results table's headline "
+        "final greedy return (its source: fresh-state, the final models on unseen start "
+        f"states, or in-training, the mean of the last {FINAL_EVALS} evaluations), with the "
+        "in-training comparison beside it. Episodes to "
+        f"{CONVERGENCE_SHARE:.0%}: read from the in-training curves; a seed that never covers "
+        f"{CONVERGENCE_SHARE:.0%} of the way from its first evaluation to the best arm's final "
+        "in-training return within its budget counts at its budget, a lower bound on its time "
+        "(when the reference arm's seeds never reach it, the difference is understated and the "
+        "test is conservative).",
         "",
-        "| claim | env | arm | against | arm (mean ± std, seeds) | against (mean ± std, seeds) "
-        f"| difference [{round(100 * (1 - ALPHA))}% CI] | Welch p | verdict | seeds to decide |",
-        "|---|---|---|---|---|---|---:|---:|---|---:|",
+        "| claim | env | arm | against | source | arm (mean ± std, seeds) "
+        f"| against (mean ± std, seeds) | difference [{round(100 * (1 - ALPHA))}% CI] | Welch p "
+        "| verdict | seeds to decide | in-training: difference [CI], p |",
+        "|---|---|---|---|---|---|---|---:|---:|---|---:|---|",
     ]
     for r in out:
         d = _DIGITS.get(r["statistic"], 0)
+        beside = ""
+        if "in_training" in r and r["source"] != IN_TRAINING:
+            it = r["in_training"]
+            beside = f"{_difference_cell(it, d)}, p = {fmt(it['welch_p'], 3)}"
         lines.append(
             f"| {r['statement']} | {r['env']} | {r['arm']} | {r['reference']} "
-            f"| {_summary(r['arm_values'], d)} | {_summary(r['reference_values'], d)} "
+            f"| {r['source']} | {_summary(r['arm_values'], d)} "
+            f"| {_summary(r['reference_values'], d)} "
             f"| {_difference_cell(r, d)} | {fmt(r['welch_p'], 3)} | {r['verdict']} "
-            f"| {_seeds_cell(r['seeds_to_decide'])} |"
+            f"| {_seeds_cell(r['seeds_to_decide'])} | {beside} |"
         )
     return out, "\n".join(lines) + "\n"
 
 
 #: decimals of each per-seed statistic in the comparison tables
-_DIGITS = {"zero_fractions": 3, "masses_on_ground_truth": 3, "final_returns": 2, "aucs": 2}
+_DIGITS = {
+    "zero_fractions": 3,
+    "masses_on_ground_truth": 3,
+    "final_returns": 2,
+    "in_training_returns": 2,
+    "aucs": 2,
+}
 
 
-#: what a scheduled or learned γ is compared on, each with its name in the table
+#: what a scheduled or learned γ is compared on, each with its name in the table (the
+#: headline return's name gets its source)
 ADAPTIVE_GAMMA_STATISTICS = (
-    ("final_returns", f"final greedy return (last {FINAL_EVALS} evaluations)"),
+    ("final_returns", "final greedy return"),
+    ("in_training_returns", f"final greedy return, in-training (last {FINAL_EVALS} evaluations)"),
     ("aucs", "area under the greedy curve"),
     ("zero_fractions", "exact-zero weights (last snapshot)"),
     ("masses_on_ground_truth", "attention on ground truth (last snapshot)"),
@@ -245,7 +284,16 @@ def adaptive_vs_fixed_gamma(rows: list[dict]) -> tuple[list[dict], str]:
         ]
         for lab in adaptive:
             for ref in references:
+                read, headline = _return_field("final_returns", arms[lab], arms[ref])
                 for field, _ in ADAPTIVE_GAMMA_STATISTICS:
+                    source = ""
+                    if field == "final_returns":
+                        if read != field:
+                            continue  # headlines of two kinds: the in-training row says it
+                        source = headline
+                    elif field == "in_training_returns" and read == "final_returns":
+                        if headline == IN_TRAINING:
+                            continue  # the headline is this very figure
                     a, b = finite(arms[lab].get(field, [])), finite(arms[ref].get(field, []))
                     if not a or not b:
                         continue  # e.g. no ground truth, or softmax's zero share
@@ -255,6 +303,7 @@ def adaptive_vs_fixed_gamma(rows: list[dict]) -> tuple[list[dict], str]:
                             "arm": lab,
                             "reference": ref,
                             "statistic": field,
+                            "source": source,
                             "arm_values": a,
                             "reference_values": b,
                             **_welch_comparison(a, b),
@@ -276,8 +325,9 @@ def adaptive_vs_fixed_gamma(rows: list[dict]) -> tuple[list[dict], str]:
         d = _DIGITS[r["statistic"]]
         p = r["welch_p"]
         significant = "n/a" if p != p else ("yes" if p < ALPHA else "no")
+        name = names[r["statistic"]] + (f" ({r['source']})" if r["source"] else "")
         lines.append(
-            f"| {r['env']} | {r['arm']} | {r['reference']} | {names[r['statistic']]} "
+            f"| {r['env']} | {r['arm']} | {r['reference']} | {name} "
             f"| {_summary(r['arm_values'], d)} | {_summary(r['reference_values'], d)} "
             f"| {_difference_cell(r, d)} | {fmt(p, 3)} | {significant} "
             f"| {_seeds_cell(r['seeds_to_decide'])} |"

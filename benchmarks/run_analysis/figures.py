@@ -54,6 +54,10 @@ def _statistic_over_training(
     return _save_figure(fig, path, dpi=120)
 
 
+#: the fresh-state figure drawn at the end of each return panel of Fig. 3
+_FRESH_MODE = {"curve": "greedy"}
+
+
 def make_figures(data: dict, out: str) -> list[str]:
     import matplotlib
 
@@ -78,11 +82,22 @@ def make_figures(data: dict, out: str) -> list[str]:
             for lab in labels:
                 curves = [r[field] for r in by_label[lab] if r[field]]
                 _plot_band(ax, curves, f"{lab} ({len(curves)} seeds)", colors[lab])
+                if field in _FRESH_MODE and all(r.get("fresh") for r in by_label[lab]):
+                    # the final models on the fresh-state evaluation, mean ± std over seeds
+                    fresh = [r["fresh"][_FRESH_MODE[field]]["mean"] for r in by_label[lab]]
+                    m = float(np.mean(fresh))
+                    sd = float(np.std(fresh, ddof=1)) if len(fresh) > 1 else 0.0
+                    at = max(r["episodes"] for r in by_label[lab])
+                    ax.errorbar([at], [m], yerr=[sd], color=colors[lab], marker="D", capsize=4)
             ax.set_xlabel("training episodes")
             ax.set_ylabel(f"mean episode {ylabel}", fontsize=8)
             ax.grid(alpha=0.3)
         axes[0].legend(fontsize=8)
-        fig.suptitle(f"{env}: return vs episodes (mean ± std over seeds)")
+        fig.suptitle(
+            f"{env}: return vs episodes (mean ± std over seeds; ◆: the final models on the "
+            "fresh-state evaluation)",
+            fontsize=10,
+        )
         written.append(_save_figure(fig, os.path.join(out, f"fig3_return_{env}.png"), dpi=120))
 
         # Fig. 2: distribution of agent 0's attention weights over training (from the

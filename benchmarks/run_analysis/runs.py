@@ -58,6 +58,17 @@ def env_label(cfg: dict) -> str:
     return env["name"]
 
 
+def run_env_name(run_dir: str, cfg: dict) -> str:
+    """The environment a run is reported under: for committed evidence the plan's name (the
+    first part of ``evidence.json``'s run, which tells settings beyond the env's apart, e.g.
+    ``grouped_treasure_collection_6000``), else :func:`env_label`."""
+    path = os.path.join(run_dir, "evidence.json")
+    if os.path.exists(path):
+        with open(path) as f:
+            return json.load(f)["run"].split("/")[0]
+    return env_label(cfg)
+
+
 def read_config(run_dir: str) -> dict:
     from omegaconf import OmegaConf
 
@@ -103,8 +114,59 @@ def mean_std(xs):
     return m, s
 
 
-def collect(runs: list[str]) -> dict:
-    """Per (env, label): per-seed curves and attention statistics over training."""
+#: where ``python -m benchmarks.fresh_eval`` writes the fresh-state figures by default, and where
+#: :func:`collect` looks for them unless told otherwise
+FRESH_EVAL_DIR = os.path.join(
+    os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))),
+    "results",
+    "fresh_eval",
+)
+
+
+def load_fresh_figures(fresh_dirs) -> list[dict]:
+    """Every run record of the fresh-state files (``<env>.json``) in ``fresh_dirs`` (missing
+    folders are skipped): each names its run and the sha256 of the model it evaluated."""
+    from benchmarks.fresh_eval import load_records
+
+    records = []
+    for d in fresh_dirs:
+        if not os.path.isdir(d):
+            continue
+        for name in sorted(os.listdir(d)):
+            if name.endswith(".json") and not name.startswith("."):
+                records += load_records(os.path.join(d, name))["runs"]
+    return records
+
+
+def fresh_figures_of(run_dir: str, records: list[dict]) -> dict | None:
+    """The fresh-state record of a run's ``final_model.pt`` (matched by its sha256), or None.
+
+    Raises:
+        ValueError: a record names this run but another model (the run was retrained or its
+            model replaced since it was evaluated): its figures would be of another policy.
+    """
+    from benchmarks.fresh_eval import _display_path, file_sha256
+
+    model = os.path.join(run_dir, "final_model.pt")
+    if not records or not os.path.isfile(model):
+        return None
+    sha = file_sha256(model)
+    found = [r for r in records if r["model_sha256"] == sha]
+    if found:
+        return found[0]
+    name = _display_path(run_dir)
+    if any(r["run"] == name for r in records):
+        raise ValueError(
+            f"the fresh-state figures of {name} are of another final_model.pt than the run's "
+            f"(sha256 {sha[:12]}...): rerun python -m benchmarks.fresh_eval {name}"
+        )
+    return None
+
+
+def collect(runs: list[str], fresh_dirs=(FRESH_EVAL_DIR,)) -> dict:
+    """Per (env, label): per-seed curves and attention statistics over training, and each
+    finished run's fresh-state figures where ``fresh_dirs`` hold them (``"fresh"``, else None).
+    """
     from envs.ground_truth import run_ground_truth
     from torchrl_sparse_attn.analysis import (
         load_attention_records,
@@ -112,17 +174,19 @@ def collect(runs: list[str]) -> dict:
         load_metrics,
     )
 
+    fresh_records = load_fresh_figures(fresh_dirs)
     data: dict = defaultdict(lambda: defaultdict(list))
     for run_dir in runs:
         cfg = read_config(run_dir)
-        env = env_label(cfg)
+        env = run_env_name(run_dir, cfg)
         label = run_label(cfg)
         evidence_path = os.path.join(run_dir, "evidence.json")
+        finished = os.path.isfile(os.path.join(run_dir, "final_model.pt"))
         if os.path.exists(evidence_path):  # committed evidence (benchmarks/run_queue.py)
             with open(evidence_path) as f:
                 evidence = json.load(f)
-            env = evidence["run"].split("/")[0]  # the plan's name: settings beyond the env's
             if evidence["state"] != "finished":
+                finished = False
                 label += f" [partial: {evidence['last_logged_episode']} episodes]"
         metrics = load_metrics(run_dir)
         key = "eval_greedy_return" if "eval_greedy_return" in metrics else "train_return"
@@ -156,6 +220,8 @@ def collect(runs: list[str]) -> dict:
                 "report_group": cfg["env"]["report_group"],
                 "config": cfg,
                 "episodes": cfg["experiment"]["episodes"],
+                "finished": finished,
+                "fresh": fresh_figures_of(run_dir, fresh_records) if finished else None,
             }
         )
     return data

@@ -42,25 +42,65 @@ def pct(x):
     return "n/a" if x != x else f"{100 * x:.1f}%"
 
 
+#: what the headline return of a row is: the fresh-state evaluation of the final models, or,
+#: where an environment's finished runs lack it, the in-training evaluations
+FRESH, IN_TRAINING = "fresh-state", "in-training"
+#: share of the way from a seed's first evaluation to the best final return (episodes to 80%)
+CONVERGENCE_SHARE = 0.8
+
+
+def fresh_source(by_label: dict) -> tuple[bool, list[str]]:
+    """Whether an environment's headline is the fresh-state return (every finished run has
+    fresh-state figures), and the finished runs that lack them."""
+    from benchmarks.fresh_eval import _display_path
+
+    finished = [r for runs in by_label.values() for r in runs if r.get("finished")]
+    missing = [_display_path(r["run_dir"]) for r in finished if not r.get("fresh")]
+    return bool(finished) and not missing, missing
+
+
 def results_table(data: dict) -> list[dict]:
+    """One row per environment and arm (see :func:`write_table` for the columns).
+
+    The headline final return (``final_returns``, per seed) is each finished run's greedy
+    return on the fresh-state evaluation (:mod:`benchmarks.fresh_eval`) where every finished run
+    of the environment has one, else the in-training figure: the mean of a run's last
+    ``FINAL_EVALS`` greedy evaluations (``in_training_returns``, always in the row beside it).
+    Episodes to 80% are read from the in-training curves: the first evaluation at which a seed
+    reaches its first evaluation's return plus ``CONVERGENCE_SHARE`` of the way from there to
+    the best arm's mean in-training final return (``episodes_to_80pct_best``).
+    """
     rows = []
     for env, by_label in sorted(data.items()):
-        finals = {}
+        use_fresh, missing = fresh_source(by_label)
+        logged = {}
         for label, runs in by_label.items():
-            # one greedy evaluation is a dozen episodes whose returns spread by ~40: average the
-            # last FINAL_EVALS evaluations of each run
-            finals[label] = [tail_mean(r["curve"]) for r in runs if r["curve"]]
-        best = max((mean_std(v)[0] for v in finals.values() if finite(v)), default=math.nan)
+            # one greedy evaluation is a few dozen episodes whose returns spread by ~40: average
+            # the last FINAL_EVALS evaluations of each run
+            logged[label] = [tail_mean(r["curve"]) for r in runs if r["curve"]]
+        best = max((mean_std(v)[0] for v in logged.values() if finite(v)), default=math.nan)
+        # a row's headline is fresh-state where its environment's and all its own runs are
+        sources = {
+            label: FRESH if use_fresh and all(r.get("fresh") for r in runs) else IN_TRAINING
+            for label, runs in by_label.items()
+        }
+        finals = {
+            label: [r["fresh"]["greedy"]["mean"] for r in runs]
+            if sources[label] == FRESH
+            else logged[label]
+            for label, runs in by_label.items()
+        }
         for label in sorted(by_label, key=label_order):
             runs = by_label[label]
+            fresh_runs = [r for r in runs if r.get("fresh")]
+            source = sources[label]
             m, s = mean_std(finals[label])
-            to80 = []
+            to80, targets = [], []
             for r in runs:
                 start = r["curve"][0][1] if r["curve"] else math.nan
-                # 80% of the way from the first evaluation to the best final mean return
-                target = start + 0.8 * (best - start)
-                hit = next((e for e, v in r["curve"] if v >= target), math.nan)
-                to80.append(hit)
+                target = start + CONVERGENCE_SHARE * (best - start)
+                targets.append(target)
+                to80.append(next((e for e, v in r["curve"] if v >= target), math.nan))
             last_stats = [r["stats"][-1]["stats"] for r in runs if r["stats"]]
             zeros = [group_mean(st, "zero_fraction") for st in last_stats]
             masses = [group_mean(st, "mass_on_relevant") for st in last_stats]
@@ -69,20 +109,38 @@ def results_table(data: dict) -> list[dict]:
                 [tail_mean(r["train_curve"]) for r in runs if r["train_curve"]]
             )
             finals_l = finite(finals[label])
+            logged_l = finite(logged[label])
             soft = "softmax (MAAC)" if "softmax (MAAC)" in by_label else None
-            welch_p = math.nan
+            welch_p = welch_p_logged = math.nan
             if soft is not None and label != soft:
-                a, b = finals_l, finite(finals[soft])
-                if len(a) > 1 and len(b) > 1:
-                    welch_p = welch_t_test(a, b)[1]
+                # headlines of one kind only (a row of unfinished runs stays in-training)
+                if sources[soft] == source:
+                    welch_p = _welch_p(finals_l, finite(finals[soft]))
+                welch_p_logged = _welch_p(logged_l, finite(logged[soft]))
             aucs = [area_under_curve(r["curve"]) for r in runs if len(r["curve"]) > 1]
+            fresh_sampled = [r["fresh"]["sampled"]["mean"] for r in fresh_runs]
             rows.append(
                 {
                     "env": env,
                     "normalizer": label,
+                    "return_source": source,
                     "final_returns": finals_l,
                     "final_return_ci95": list(bootstrap_ci(finals_l)),
                     "welch_p_vs_softmax": welch_p,
+                    "in_training_returns": logged_l,
+                    "in_training_return_mean": mean_std(logged_l)[0],
+                    "in_training_return_std": mean_std(logged_l)[1],
+                    "in_training_return_ci95": list(bootstrap_ci(logged_l)),
+                    "in_training_welch_p_vs_softmax": welch_p_logged,
+                    "last_logged_returns": [r["curve"][-1][1] for r in runs if r["curve"]],
+                    "fresh_returns": [r["fresh"]["greedy"]["mean"] for r in fresh_runs],
+                    "fresh_sampled_returns": fresh_sampled,
+                    "fresh_sampled_return_mean": mean_std(fresh_sampled)[0],
+                    "fresh_sampled_return_std": mean_std(fresh_sampled)[1],
+                    "fresh_episodes": [r["fresh"]["greedy"]["n"] for r in fresh_runs],
+                    "fresh_missing": [
+                        m for m in missing if any(m == _shown(r["run_dir"]) for r in runs)
+                    ],
                     "auc_mean": mean_std(aucs)[0],
                     "auc_std": mean_std(aucs)[1],
                     "aucs": finite(aucs),
@@ -99,6 +157,8 @@ def results_table(data: dict) -> list[dict]:
                     "episodes_to_80pct_censored": [
                         x if x == x else r["episodes"] for x, r in zip(to80, runs)
                     ],
+                    "episodes_to_80pct_best": best,
+                    "episodes_to_80pct_targets": targets,
                     "zero_fraction": zero,
                     "zero_fractions": finite(zeros),
                     "mass_on_ground_truth": mass,
@@ -108,14 +168,29 @@ def results_table(data: dict) -> list[dict]:
     return rows
 
 
+def _shown(run_dir: str) -> str:
+    from benchmarks.fresh_eval import _display_path
+
+    return _display_path(run_dir)
+
+
+def _welch_p(a: list, b: list) -> float:
+    return welch_t_test(a, b)[1] if len(a) > 1 and len(b) > 1 else math.nan
+
+
+def _per_seed(values: list, digits: int = 1) -> str:
+    return ", ".join(fmt(v, digits) for v in values)
+
+
 def write_table(rows: list[dict], out: str) -> str:
     lines = [
-        f"| env | normalizer | seeds | episodes "
-        f"| final greedy return (last {FINAL_EVALS} evaluations, mean ± std over seeds) "
-        "| bootstrap 95% CI | Welch p vs softmax | area under the greedy curve "
+        "| env | normalizer | seeds | episodes | final greedy return (mean ± std over seeds; "
+        "per seed) | source | bootstrap 95% CI | Welch p vs softmax "
+        f"| in-training: last {FINAL_EVALS} evaluations (mean ± std; per seed) | Welch p "
+        "(in-training) | fresh-state sampled return | area under the greedy curve "
         f"| final training return (last {FINAL_EVALS} log rows) | episodes to 80% (95% CI) "
         "| exact-zero weights | attention on ground truth |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         reached = (
@@ -123,11 +198,20 @@ def write_table(rows: list[dict], out: str) -> str:
             if r["episodes_to_80pct_reached"] < r["seeds"]
             else ""
         )
+        source = r["return_source"]
+        if source == FRESH:
+            n = "/".join(str(x) for x in sorted(set(r["fresh_episodes"])))
+            source += f" ({n} episodes a seed)"
         lines.append(
             f"| {r['env']} | {r['normalizer']} | {r['seeds']} | {r['episodes']} "
             f"| {fmt(r['final_return_mean'])} ± {fmt(r['final_return_std'])} "
+            f"({_per_seed(r['final_returns'])}) | {source} "
             f"| [{fmt(r['final_return_ci95'][0])}, {fmt(r['final_return_ci95'][1])}] "
             f"| {fmt(r['welch_p_vs_softmax'], 3)} "
+            f"| {fmt(r['in_training_return_mean'])} ± {fmt(r['in_training_return_std'])} "
+            f"({_per_seed(r['in_training_returns'])}) "
+            f"| {fmt(r['in_training_welch_p_vs_softmax'], 3)} "
+            f"| {fmt(r['fresh_sampled_return_mean'])} ± {fmt(r['fresh_sampled_return_std'])} "
             f"| {fmt(r['auc_mean'])} ± {fmt(r['auc_std'])} "
             f"| {fmt(r['final_train_return_mean'])} ± {fmt(r['final_train_return_std'])} "
             f"| {fmt(r['episodes_to_80pct'], 0)}{reached} "
@@ -135,12 +219,45 @@ def write_table(rows: list[dict], out: str) -> str:
             f"{fmt(r['episodes_to_80pct_ci95'][1], 0)}] | "
             f"{pct(r['zero_fraction'])} | {fmt(r['mass_on_ground_truth'], 3)} |"
         )
-    text = "\n".join(lines) + "\n"
+    text = "\n".join(lines) + "\n" + table_notes(rows)
     with open(os.path.join(out, "results.md"), "w") as f:
         f.write(text)
     with open(os.path.join(out, "results.json"), "w") as f:
         json.dump(rows, f, indent=2)
     return text
+
+
+def table_notes(rows: list[dict]) -> str:
+    """What the results table's columns are, with each environment's 80% thresholds."""
+    best = {r["env"]: r["episodes_to_80pct_best"] for r in rows}
+    lines = [
+        "",
+        f"Final greedy return: per seed, the {FRESH} evaluation of its final model (greedy "
+        "policy, start states used neither in training nor in the in-training evaluations: "
+        "`python -m benchmarks.fresh_eval`, the episodes a seed in the source column) where "
+        "every finished run of the environment has one; otherwise, and for partial runs, the "
+        f"{IN_TRAINING} figure: the mean of the run's last {FINAL_EVALS} greedy evaluations "
+        "during training (each on the same fixed start states), shown beside it in every row. "
+        "Mean ± std over seeds; the bootstrap interval and Welch's p (against softmax) are of "
+        "the per-seed values. Fresh-state sampled return: the same episodes with sampled "
+        "actions.",
+        "",
+        f"Episodes to 80%: the first in-training evaluation at which a seed's greedy return "
+        f"reaches its first evaluation's return plus {CONVERGENCE_SHARE:g} of the way from there "
+        "to the best arm's mean in-training final return (of its environment: "
+        + ", ".join(f"{env} {fmt(b)}" for env, b in best.items())
+        + "); a seed that never does counts at its budget in the tests. Area under the greedy "
+        "curve: the in-training curve's mean level (trapezoids over the episodes).",
+    ]
+    missing = [m for r in rows for m in r["fresh_missing"]]
+    if missing:
+        lines += [
+            "",
+            f"Finished runs without fresh-state figures (their environments' headline is the "
+            f"{IN_TRAINING} figure): " + ", ".join(missing) + ". Evaluate them with `python -m "
+            "benchmarks.fresh_eval <run dirs>` and rerun the analysis.",
+        ]
+    return "\n".join(lines) + "\n"
 
 
 def learned_gamma_table(data: dict) -> tuple[list[dict], str]:
@@ -200,6 +317,8 @@ def gap_vs_agents(data: dict) -> tuple[list[dict], str]:
     its gap to softmax with the Welch p-value, and the exact-zero share and attention mass on
     the ground truth of the last snapshot at or before the budget (with what a uniform weight
     over the others would put there: the relevant agents' count over the N - 1 others).
+    The returns are in-training evaluations: no model is saved at the common budget of a run
+    that trained longer, so there is no fresh-state figure to read there.
     """
     by_env: dict = defaultdict(lambda: defaultdict(lambda: defaultdict(list)))
     for by_label in data.values():
@@ -261,7 +380,8 @@ def gap_vs_agents(data: dict) -> tuple[list[dict], str]:
                     }
                 )
     lines = [
-        "| env | agents | arm | seeds | greedy return at the common budget (mean ± std) "
+        "| env | agents | arm | seeds | in-training greedy return at the common budget "
+        "(mean ± std) "
         "| gap vs softmax | Welch p | exact-zero weights | attention on ground truth "
         "| uniform would put |",
         "|---|---:|---|---:|---|---:|---:|---:|---:|---:|",
@@ -393,7 +513,11 @@ def against_reported_maac(rows: list[dict]) -> tuple[list[dict], str]:
                 "episodes": r["episodes"],
                 "greedy": r["final_return_mean"],
                 "greedy_std": r["final_return_std"],
+                "greedy_source": r.get("return_source", IN_TRAINING),
                 "greedy_share": r["final_return_mean"] / REPORTED_MAAC_RT,
+                "in_training_greedy": r.get("in_training_return_mean", math.nan),
+                "in_training_greedy_share": r.get("in_training_return_mean", math.nan)
+                / REPORTED_MAAC_RT,
                 "training": r["final_train_return_mean"],
                 "training_share": r["final_train_return_mean"] / REPORTED_MAAC_RT,
             }
@@ -402,15 +526,17 @@ def against_reported_maac(rows: list[dict]) -> tuple[list[dict], str]:
         f"MAAC's author reports ~{REPORTED_MAAC_RT:g} per episode on Rover-Tower after 50,000 "
         "episodes (mean over agents of the episode reward).",
         "",
-        f"| arm | seeds | episodes | final greedy return (last {FINAL_EVALS} evaluations) "
+        "| arm | seeds | episodes | final greedy return (source) "
+        f"| share of {REPORTED_MAAC_RT:g} | in-training greedy (last {FINAL_EVALS} evaluations) "
         f"| share of {REPORTED_MAAC_RT:g} | final training return | share of "
         f"{REPORTED_MAAC_RT:g} |",
-        "|---|---:|---:|---|---:|---:|---:|",
+        "|---|---:|---:|---|---:|---:|---:|---:|---:|",
     ]
     for r in out:
         lines.append(
             f"| {r['arm']} | {r['seeds']} | {r['episodes']} | {fmt(r['greedy'])} ± "
-            f"{fmt(r['greedy_std'])} | {pct(r['greedy_share'])} | {fmt(r['training'])} "
-            f"| {pct(r['training_share'])} |"
+            f"{fmt(r['greedy_std'])} ({r['greedy_source']}) | {pct(r['greedy_share'])} "
+            f"| {fmt(r['in_training_greedy'])} | {pct(r['in_training_greedy_share'])} "
+            f"| {fmt(r['training'])} | {pct(r['training_share'])} |"
         )
     return out, "\n".join(lines) + "\n"
