@@ -20,13 +20,13 @@ import gc
 import io
 import json
 import os
-import signal
 import sys
 import warnings
 
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
+from torchrl_sparse_attn.training.checkpoint import CheckpointError
 from torchrl_sparse_attn.training.config import (
     FOREIGN_VMAS,
     ConfigError,
@@ -98,22 +98,23 @@ def make_envs(cfg: DictConfig):
         return env, eval_env
 
     if cfg.env.name == FOREIGN_VMAS:  # VMAS scenarios: all worlds stepped as one batch
+        from torchrl.envs import TransformedEnv
+
         from envs.vmas import make_vmas_env
+        from torchrl_sparse_attn.transforms import SynchronousEpisodes
 
         e = cfg.env
-        common = dict(
-            episode_length=e.episode_length,
-            device=e.device,
-            kwargs=OmegaConf.to_container(e.kwargs, resolve=True),
+        common = dict(device=e.device, kwargs=OmegaConf.to_container(e.kwargs, resolve=True))
+
+        def synchronous(num_envs: int, seed: int):
+            # VMAS worlds end when VMAS says so; MAAC's rounds end together, every
+            # episode_length steps, and a world that ended early waits (SynchronousEpisodes)
+            base = make_vmas_env(e.scenario, num_envs=num_envs, seed=seed, **common)
+            return TransformedEnv(base, SynchronousEpisodes(e.episode_length))
+
+        return synchronous(e.num_envs, cfg.seed), synchronous(
+            cfg.experiment.eval_episodes, cfg.seed + 100_003
         )
-        env = make_vmas_env(e.scenario, num_envs=e.num_envs, seed=cfg.seed, **common)
-        eval_env = make_vmas_env(
-            e.scenario,
-            num_envs=cfg.experiment.eval_episodes,
-            seed=cfg.seed + 100_003,
-            **common,
-        )
-        return env, eval_env
 
     options = dict(cfg.env.options)
     options["max_cycles"] = cfg.env.episode_length
@@ -150,9 +151,15 @@ def run(cfg: DictConfig, out_dir: str):
         optim_config,
         schedule_from_config,
     )
-    from torchrl_sparse_attn.training.checkpoint import atomic_write_bytes, config_fingerprint
+    from torchrl_sparse_attn.training.checkpoint import (
+        DiskFullError,
+        atomic_write_bytes,
+        config_fingerprint,
+    )
+    from torchrl_sparse_attn.training.hooks import Evaluator
     from torchrl_sparse_attn.training.logger import make_loggers
-    from torchrl_sparse_attn.training.trainer import MAACTrainer
+    from torchrl_sparse_attn.training.trainer import Intervals, MAACTrainer
+    from torchrl_sparse_attn.updater import MAACUpdater
 
     torch.set_num_threads(_threads(cfg))
     # Subnormal floats (softmax attention weights that sharpen as training goes on) slow CPU
@@ -166,60 +173,65 @@ def run(cfg: DictConfig, out_dir: str):
     actor, critic, loss = build_modules(cfg, env)
     identity = run_identity(cfg)
     x = cfg.experiment
+    schedule = schedule_from_config(cfg)
     trainer = MAACTrainer(
         env,
-        actor,
-        critic,
         loss,
-        schedule_from_config(cfg),
-        optim=optim_config(cfg),
+        schedule,
+        intervals=Intervals(
+            log_every_episodes=x.log_every_episodes,
+            eval_every_episodes=x.eval_every_episodes,
+            attention_every_episodes=x.attention_every_episodes,
+            checkpoint_every_updates=x.checkpoint_every_updates,
+        ),
+        updater=MAACUpdater(
+            loss,
+            optim=optim_config(cfg),
+            device=cfg.device,
+            precision=cfg.precision,
+            cuda_graph=cfg.cuda_graph,
+        ),
         buffer_size=cfg.algo.buffer_size,
         standardize_rewards=cfg.algo.standardize_rewards,
-        eval_env=eval_env,
-        eval_every_episodes=x.eval_every_episodes,
-        log_every_episodes=x.log_every_episodes,
-        checkpoint_every_updates=x.checkpoint_every_updates,
-        attention_every_episodes=x.attention_every_episodes,
+        evaluator=Evaluator(
+            eval_env,
+            actor,
+            loss,
+            episode_length=cfg.env.episode_length,
+            seed=cfg.seed,
+            report_group=cfg.env.report_group,
+            fresh_states=x.eval_fresh_states,
+        ),
         attention_samples=x.attention_samples,
-        checkpoint_buffer=x.checkpoint_buffer,
         out_dir=out_dir,
         loggers=make_loggers(cfg.loggers, out_dir),
-        report_group=cfg.env.report_group,
-        seed=cfg.seed,
-        device=cfg.device,
         fingerprint=config_fingerprint(json.dumps(identity, sort_keys=True, default=str)),
-        env_rng_state=env_rng_state,
-        set_env_rng_state=set_env_rng_state,
-        progress=cfg.progress,
-        precision=cfg.precision,
-        cuda_graph=cfg.cuda_graph,
+        config=OmegaConf.to_container(cfg, resolve=True, enum_to_str=True),
+        env_streams=(env_rng_state, set_env_rng_state),
+        checkpoint_buffer=x.checkpoint_buffer,
+        report_group=cfg.env.report_group,
         gamma_schedule=gamma_schedule_from_config(cfg),
+        seed=cfg.seed,
+        progress=cfg.progress,
     )
     _warn_about_the_budget(cfg, trainer.schedule)
     if cfg.resume:
-        trainer.resume(cfg.resume)
+        trainer.resume()
 
-    def stop_at_the_next_step(signum, frame):
-        # The first Ctrl-C stops between two steps (never inside a checkpoint write); a
-        # second one acts at once.
-        signal.signal(signal.SIGINT, signal.default_int_handler)
-        trainer.request_stop()
-
-    previous_handler = signal.signal(signal.SIGINT, stop_at_the_next_step)
     try:
-        row = trainer.train()
+        # the first Ctrl-C (or SIGTERM) stops at the next episode boundary, after a
+        # checkpoint there; a second one interrupts at once
+        with trainer.stop_on_signal():
+            row = trainer.train()
     except KeyboardInterrupt:
-        last = trainer.last_checkpoint
-        where = (
-            f"last checkpoint {trainer.checkpoint_path} (episode {last}); resume with: "
-            f"python train.py resume={out_dir}"
-            if last is not None
-            else "no checkpoint was written yet: nothing to resume"
-        )
-        print(f"interrupted at episode {trainer.counters['episodes']}: {where}", file=sys.stderr)
+        _report_interrupt(trainer, out_dir)
         raise SystemExit(130) from None
-    finally:
-        signal.signal(signal.SIGINT, previous_handler)
+    except DiskFullError as err:
+        print(f"error: {err}", file=sys.stderr)
+        raise SystemExit(1) from None
+    if not trainer.finished:
+        _report_interrupt(trainer, out_dir)
+        raise SystemExit(130)
     final = io.BytesIO()
     torch.save(
         {
@@ -245,6 +257,17 @@ def run(cfg: DictConfig, out_dir: str):
         flush=True,
     )
     return trainer
+
+
+def _report_interrupt(trainer, out_dir: str) -> None:
+    last = trainer.last_checkpoint
+    where = (
+        f"last checkpoint {trainer.checkpointer.latest()} (episode {last}); resume with: "
+        f"python train.py resume={out_dir}"
+        if last is not None
+        else "no checkpoint was written yet: nothing to resume"
+    )
+    print(f"interrupted at episode {trainer.counters['episodes']}: {where}", file=sys.stderr)
 
 
 def _warn_about_the_budget(cfg: DictConfig, schedule) -> None:
@@ -291,8 +314,13 @@ def _resume(resume_dir: str, overrides: list[str]) -> None:
         raise ConfigError(f"resume={resume_dir}: not a run directory (it has no config.yaml)")
     others = [o for o in overrides if not o.startswith("resume=")]
     current = _compose(others + [f"resume={resume_dir}"])
-    cfg = resume_config(OmegaConf.load(saved_path), current, _touched_keys(others))
+    saved = OmegaConf.load(saved_path)
+    cfg = resume_config(saved, current, _touched_keys(others))
     check_config(cfg)
+    if cfg.experiment.episodes != saved.experiment.episodes:  # the budget extended
+        from torchrl_sparse_attn.training.checkpoint import atomic_write_bytes
+
+        atomic_write_bytes(saved_path, OmegaConf.to_yaml(cfg, resolve=True).encode())
     run(cfg, resume_dir)
 
 
@@ -328,8 +356,8 @@ def cli(argv: list[str]) -> int:
             return 0
         if not flags:  # a single run: its config is composed and checked before Hydra writes
             check_config(_compose([o for o in overrides if not o.startswith("hydra")]))
-    except ConfigError as err:
-        print(f"error: {err}", file=sys.stderr)
+    except (ConfigError, CheckpointError) as err:
+        print(f"error: {str(err).splitlines()[0]}", file=sys.stderr)
         return 2
     except Exception as err:  # what Hydra's composition rejects: unknown key, wrong type
         if type(err).__module__.split(".")[0] not in ("hydra", "omegaconf"):

@@ -105,10 +105,14 @@ def bench_foreign(kind: str, scale: float, seed: int) -> tuple[float, float]:
             seed=seed,
         )
     else:
-        from envs.vmas import make_vmas_env
+        from torchrl.envs import TransformedEnv
 
-        env = make_vmas_env(
-            scenario, num_envs=num_envs, episode_length=25, seed=seed, kwargs={"n_agents": 3}
+        from envs.vmas import make_vmas_env
+        from torchrl_sparse_attn.transforms import SynchronousEpisodes
+
+        env = TransformedEnv(
+            make_vmas_env(scenario, num_envs=num_envs, seed=seed, kwargs={"n_agents": 3}),
+            SynchronousEpisodes(25),
         )
     return time_batched(env, num_envs, steps, seed)
 

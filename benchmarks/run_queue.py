@@ -6,7 +6,7 @@
     python -m benchmarks.run_queue export                   # evidence of every run -> results/runs
 
 A run lives in ``runs/repro/<env>/<arm>/seed<k>`` (ignored by git). Its state is read from that
-directory alone: ``final_model.pt`` means finished, ``checkpoint.pt`` (or ``.prev``) means
+directory alone: ``final_model.pt`` means finished, a checkpoint under ``checkpoints/`` means
 resumable (``train.py resume=<dir>``), anything else starts it afresh (a run whose checkpoint
 was lost with its machine starts over, and ``plan`` says so). The queue can be killed at any
 moment: the next ``run`` begins by resuming the unfinished runs. Killing the queue alone leaves
@@ -324,7 +324,10 @@ def run_state(run: PlannedRun) -> str:
         and os.path.exists(os.path.join(evidence, "final_model.pt"))
     ):
         return "finished"
-    if any(os.path.exists(os.path.join(d, f)) for f in ("checkpoint.pt", "checkpoint.pt.prev")):
+    checkpoints = os.path.join(d, "checkpoints")
+    if os.path.isdir(checkpoints) and any(
+        n.startswith("checkpoint-") for n in os.listdir(checkpoints)
+    ):
         return "resumable"
     if os.path.exists(os.path.join(d, "config.yaml")):
         return "started"

@@ -2,11 +2,13 @@
 
 :func:`make_vmas_env` builds ``VmasEnv(scenario, num_envs=..., continuous_actions=False)`` (all
 worlds stepped as one batch on ``device``; 2-D agents have 9 discrete actions, diagonals
-included) without VMAS's own step limit, and wraps it in
-:class:`~torchrl_sparse_attn.transforms.SynchronousEpisodes`, which ends every world's episode
-at ``episode_length`` and turns a world's early termination (VMAS ``balance`` when the package
-falls, ``navigation`` when all agents reach their goals) into the ``"episode_terminated"`` flag
-the loss reads. VMAS is the optional extra ``vmas`` (``pip install -e '.[vmas]'``).
+included) without VMAS's own step limit. Its worlds end their episodes when VMAS says so
+(``balance`` when the package falls, ``navigation`` when all agents reach their goals); MAAC's
+synchronous rounds are the trainer's business: ``train.py`` wraps the env in the plugin's
+``SynchronousEpisodes`` transform, which ends every world's episode at ``episode_length`` and
+turns a world's early termination into the ``"episode_terminated"`` flag the loss reads (this
+package never imports the plugin). VMAS is the optional extra ``vmas`` (``pip install -e
+'.[vmas]'``).
 
 VMAS draws its randomness from one random state per process, shared by all its envs.
 :class:`MAACVmasEnv` gives each env a stream of its own (seeded by ``seed``), so a training env
@@ -17,7 +19,7 @@ reset repeat the one the checkpoint followed, and the resumed run continues the 
 one exactly.
 
 Example:
-    >>> env = make_vmas_env("navigation", num_envs=4, episode_length=10, seed=0,
+    >>> env = make_vmas_env("navigation", num_envs=4, seed=0,
     ...                     kwargs={"n_agents": 3})  # doctest: +SKIP
     >>> env.rollout(10, break_when_any_done=False)["agents", "observation"].shape  # doctest: +SKIP
     torch.Size([4, 10, 3, 18])
@@ -153,19 +155,17 @@ def make_vmas_env(
     scenario: str,
     *,
     num_envs: int,
-    episode_length: int,
     seed: int,
     device: Any = "cpu",
     kwargs: Optional[Mapping[str, Any]] = None,
 ):
-    """``num_envs`` worlds of VMAS's ``scenario`` in one batch, with synchronous rounds.
+    """``num_envs`` worlds of VMAS's ``scenario`` in one batch, without a step limit of VMAS's.
 
     Args:
         scenario: a VMAS scenario name (:func:`vmas_scenarios`).
 
     Keyword Args:
         num_envs: worlds stepped as one batch.
-        episode_length: steps per round; every world's episode ends there.
         seed: seeds VMAS's random state.
         device: where VMAS steps (``"cpu"`` or ``"cuda"``).
         kwargs: the scenario's own options (``n_agents``, ``shared_rew``, ...).
@@ -179,10 +179,6 @@ def make_vmas_env(
         raise ValueError(
             f"env.scenario={scenario!r} is not a VMAS scenario: expected one of {known}"
         )
-    from torchrl.envs import TransformedEnv
-
-    from torchrl_sparse_attn.transforms import SynchronousEpisodes
-
     with warnings.catch_warnings():
         # VMAS warns about gym's deprecation on import
         warnings.simplefilter("ignore")
@@ -200,4 +196,4 @@ def make_vmas_env(
             raise ValueError(
                 f"env.kwargs={dict(kwargs or {})} for VMAS {scenario!r}: {err}"
             ) from err
-    return TransformedEnv(base, SynchronousEpisodes(episode_length))
+    return base

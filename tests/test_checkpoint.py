@@ -1,4 +1,4 @@
-"""Checkpoint files: atomic replacement, the previous one kept, damage and foreign configs."""
+"""Checkpoints: TorchRL's, rotated and verified; damage, foreign configs, full disks."""
 
 from __future__ import annotations
 
@@ -9,66 +9,132 @@ import torch
 
 from torchrl_sparse_attn.training.checkpoint import (
     CheckpointError,
-    load_checkpoint,
-    save_checkpoint,
+    DiskFullError,
+    ForeignCheckpointError,
+    safe_load,
+    torch_bytes,
+    write_new_file,
 )
+from torchrl_sparse_attn.training.run_checkpoint import RunCheckpoint
 
 
-def _data_files(d):
-    return sorted(n for n in os.listdir(d) if n.endswith(".data"))
+class _State:
+    """A checkpoint component holding one dict."""
+
+    def __init__(self, **state):
+        self.state = state
+
+    def state_dict(self):
+        return dict(self.state)
+
+    def load_state_dict(self, state):
+        self.state = dict(state)
 
 
-def test_round_trip_previous_kept_and_old_payloads_removed(tmp_path):
-    path = str(tmp_path / "checkpoint.pt")
+def _ckpt(d, fingerprint="cfg", **state):
+    comp = _State(**state)
+    return RunCheckpoint(str(d), {"run": comp}, fingerprint=fingerprint), comp
+
+
+def test_rotation_keeps_the_newest_two_and_restores_the_newest(tmp_path):
+    ckpt, comp = _ckpt(tmp_path)
     for step in range(4):
-        save_checkpoint(path, {"step": step, "w": torch.full((3,), float(step))}, fingerprint="cfg")
-    assert load_checkpoint(path, fingerprint="cfg")["step"] == 3
-    assert load_checkpoint(path + ".prev", fingerprint="cfg")["step"] == 2
-    assert len(_data_files(tmp_path)) == 2  # the current and the previous payload only
+        comp.state = {"step": step, "w": torch.full((3,), float(step))}
+        ckpt.save(step=step)
+    assert [p.name for p in ckpt.checkpoints()] == [
+        "checkpoint-000000000003",
+        "checkpoint-000000000002",
+    ]
+    fresh, restored = _ckpt(tmp_path)
+    loaded = fresh.load()
+    assert loaded.step == 3 and restored.state["step"] == 3
+    assert torch.equal(restored.state["w"], torch.full((3,), 3.0))
 
 
-def test_foreign_config_truncated_manifest_and_corrupt_payload_are_refused(tmp_path):
-    path = str(tmp_path / "checkpoint.pt")
-    save_checkpoint(path, {"step": 0}, fingerprint="cfg")
-    save_checkpoint(path, {"step": 1}, fingerprint="cfg")
-    with pytest.raises(CheckpointError, match="different configuration"):
-        load_checkpoint(path, fingerprint="other")
-    data = tmp_path / _data_files(tmp_path)[-1]
-    manifest = open(path, "rb").read()
-    # a flipped byte in the payload
-    payload_name = [n for n in _data_files(tmp_path) if n in manifest.decode()][0]
-    raw = bytearray((tmp_path / payload_name).read_bytes())
+def test_foreign_configs_old_formats_and_damage_are_refused_or_fall_back(tmp_path):
+    ckpt, comp = _ckpt(tmp_path)
+    for step in (1, 2):
+        comp.state = {"step": step}
+        ckpt.save(step=step)
+    with pytest.raises(ForeignCheckpointError, match="different configuration"):
+        _ckpt(tmp_path, fingerprint="other")[0].load()
+    # a flipped byte in the newest payload: it is set aside and the one before is used
+    newest = ckpt.latest()
+    payload = next(newest.glob("components/*run/state.pt"))
+    raw = bytearray(payload.read_bytes())
     raw[len(raw) // 2] ^= 0xFF
-    (tmp_path / payload_name).write_bytes(bytes(raw))
-    with pytest.raises(CheckpointError, match="does not match its SHA-256"):
-        load_checkpoint(path)
-    # a truncated manifest
-    open(path, "wb").write(manifest[: len(manifest) // 2])
-    with pytest.raises(CheckpointError, match="truncated or corrupt"):
-        load_checkpoint(path)
-    assert load_checkpoint(path + ".prev")["step"] == 0
-    assert data.exists()
+    payload.write_bytes(bytes(raw))
+    fresh, restored = _ckpt(tmp_path)
+    with pytest.warns(UserWarning, match="does not match its SHA-256"):
+        assert fresh.load().step == 1
+    assert restored.state["step"] == 1
+    assert (tmp_path / "checkpoints" / f"damaged-{newest.name}").is_dir()
+    # every one damaged: refused, saying so
+    for p in fresh.checkpoints():
+        next(p.glob("components/*run/state.sha256")).write_text("0" * 64)
+    with pytest.warns(UserWarning), pytest.raises(CheckpointError, match="no intact checkpoint"):
+        _ckpt(tmp_path)[0].load()
 
 
-def test_missing_payload_and_missing_checkpoint(tmp_path):
-    path = str(tmp_path / "checkpoint.pt")
-    with pytest.raises(CheckpointError, match="no checkpoint"):
-        load_checkpoint(path)
-    save_checkpoint(path, {"step": 0}, fingerprint="cfg")
-    for name in _data_files(tmp_path):
-        os.remove(tmp_path / name)
-    with pytest.raises(CheckpointError, match="payload .* is missing"):
-        load_checkpoint(path)
+def test_a_checkpoint_of_the_earlier_format_is_refused_in_one_line(tmp_path):
+    (tmp_path / "checkpoint.pt").write_text('{"magic": "torchrl_sparse_attn.checkpoint.v2"}')
+    with pytest.raises(ForeignCheckpointError, match="earlier format") as err:
+        _ckpt(tmp_path)[0].load()
+    assert "\n" not in str(err.value)
 
 
-def test_an_interrupted_save_leaves_the_last_checkpoint_usable(tmp_path):
-    path = str(tmp_path / "checkpoint.pt")
-    save_checkpoint(path, {"step": 0}, fingerprint="cfg")
-    # a crash after the payload was half written and before the manifest moved
-    (tmp_path / "checkpoint.pt.data.tmp.999").write_bytes(b"PK\x03\x04 half a zip")
-    assert load_checkpoint(path)["step"] == 0
-    save_checkpoint(path, {"step": 1}, fingerprint="cfg")
-    assert load_checkpoint(path)["step"] == 1
+def test_stage_folders_of_a_killed_save_are_removed_and_the_last_checkpoint_stays(tmp_path):
+    ckpt, comp = _ckpt(tmp_path, step=0)
+    ckpt.save(step=0)
+    # what a SIGKILL in the middle of Checkpoint.save leaves: a stage and a backup folder
+    stage = tmp_path / "checkpoints" / ".checkpoint-000000000001.stage-abc"
+    (stage / "components").mkdir(parents=True)
+    (tmp_path / "checkpoints" / ".checkpoint-000000000000.backup-def").mkdir()
+    fresh, restored = _ckpt(tmp_path)
+    assert sorted(p.name for p in (tmp_path / "checkpoints").iterdir()) == [
+        "checkpoint-000000000000"
+    ]
+    assert fresh.load().step == 0 and restored.state == {"step": 0}
+
+
+def test_a_full_disk_is_one_error_naming_the_path_and_the_space(tmp_path, monkeypatch):
+    import builtins
+
+    ckpt, comp = _ckpt(tmp_path, step=0)
+    ckpt.save(step=0)
+    comp.state = {"step": 1, "w": torch.zeros(1000)}
+    real_open = builtins.open
+
+    def full_open(path, mode="r", *a, **kw):
+        f = real_open(path, mode, *a, **kw)
+        if "w" in mode and "state.pt" in str(path):
+            import errno
+
+            def write(data):
+                raise OSError(errno.ENOSPC, "No space left on device")
+
+            f.write = write
+        return f
+
+    monkeypatch.setattr(builtins, "open", full_open)
+    with pytest.raises(DiskFullError) as err:
+        ckpt.save(step=1)
+    monkeypatch.undo()
+    message = str(err.value)
+    assert "\n" not in message and "state.pt" in message and "MiB needed" in message
+    # nothing published, no stage or temporary file left; the previous checkpoint is intact
+    left = [p.name for p in (tmp_path / "checkpoints").iterdir()]
+    assert left == ["checkpoint-000000000000"], left
+    assert not list(tmp_path.rglob("*.tmp.*"))
+    fresh, restored = _ckpt(tmp_path)
+    assert fresh.load().step == 0 and restored.state == {"step": 0}
+
+
+def test_write_new_file_is_atomic_and_leaves_no_temporary_file(tmp_path):
+    path = str(tmp_path / "f.pt")
+    write_new_file(path, torch_bytes({"x": torch.ones(2)}))
+    assert torch.equal(safe_load(path)["x"], torch.ones(2))
+    assert os.listdir(tmp_path) == ["f.pt"]
 
 
 class _Booby:
@@ -83,20 +149,28 @@ class _Booby:
 
 def test_a_checkpoint_whose_pickle_runs_code_is_refused_and_runs_nothing(tmp_path):
     marker = tmp_path / "ran"
-    path = str(tmp_path / "checkpoint.pt")
-    save_checkpoint(path, {"weights": torch.ones(2), "x": _Booby(marker)}, fingerprint="a")
+    ckpt, comp = _ckpt(tmp_path, weights=torch.ones(2))
+    path = ckpt.save(step=0)
+    payload = next(path.glob("components/*run/state.pt"))
+    data = torch_bytes({"weights": torch.ones(2), "x": _Booby(marker)})
+    payload.write_bytes(data)
+    import hashlib
+
+    next(path.glob("components/*run/state.sha256")).write_text(hashlib.sha256(data).hexdigest())
     with pytest.raises(CheckpointError, match="objects other than tensors and plain data"):
-        load_checkpoint(path, fingerprint="a")
+        safe_load(str(payload))
+    with pytest.warns(UserWarning), pytest.raises(CheckpointError, match="no intact"):
+        _ckpt(tmp_path)[0].load()
     assert not marker.exists()
 
 
-def test_an_old_checkpoint_with_numpy_state_is_refused_with_the_reason(tmp_path):
+def test_a_payload_with_raw_numpy_state_is_refused_with_the_reason(tmp_path):
     import numpy as np
 
-    path = str(tmp_path / "checkpoint.pt")
-    save_checkpoint(path, {"rng": np.random.get_state()}, fingerprint="a")
+    path = str(tmp_path / "old.pt")
+    torch.save({"rng": np.random.get_state()}, path)
     with pytest.raises(CheckpointError, match="numpy"):
-        load_checkpoint(path, fingerprint="a")
+        safe_load(path)
 
 
 def test_plain_data_round_trips_numpy_states():
@@ -134,7 +208,7 @@ import json, resource, sys, torch
 from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 import torchrl_sparse_attn.training.replay_store as bc
-from torchrl_sparse_attn.training.checkpoint import load_checkpoint, save_checkpoint
+from torchrl_sparse_attn.training.checkpoint import safe_load, torch_bytes, write_new_file
 
 def rss():
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
@@ -150,10 +224,10 @@ if mode == "save":
     saver = bc.ReplayCheckpointer(run_dir)
     filled = rss()
     state = saver.save(rb, written=rows)
-    save_checkpoint(run_dir + "/checkpoint.pt", {"rb": state}, fingerprint="m")
+    write_new_file(run_dir + "/replay.pt", torch_bytes({"rb": state}))
     print(json.dumps({"base": base, "filled": filled, "peak": rss()}))
 else:
-    state = load_checkpoint(run_dir + "/checkpoint.pt", fingerprint="m")["rb"]
+    state = safe_load(run_dir + "/replay.pt")["rb"]
     bc.ReplayCheckpointer(run_dir).load(rb, state)
     assert len(rb) == rows
     print(json.dumps({"base": base, "peak": rss()}))

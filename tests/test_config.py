@@ -35,7 +35,7 @@ from torchrl_sparse_attn.training.config import (
 )
 from torchrl_sparse_attn.training.logger import LOGGERS
 from torchrl_sparse_attn.training.schedule import MAACSchedule
-from torchrl_sparse_attn.training.trainer import MAACTrainer
+from torchrl_sparse_attn.training.trainer import Intervals, MAACTrainer
 from torchrl_sparse_attn.updater import MAACOptimConfig
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -83,10 +83,12 @@ def test_library_defaults_equal_the_schema_defaults():
     trainer = _defaults(MAACTrainer.__init__)
     assert trainer["buffer_size"] == algo.buffer_size
     assert trainer["standardize_rewards"] == algo.standardize_rewards
+    intervals = {f.name: f.default for f in dataclasses.fields(Intervals)}
     for f in dataclasses.fields(ExperimentConfig):
-        if f.name in trainer:
-            assert trainer[f.name] == getattr(exp, f.name), f.name
-    assert {"eval_every_episodes", "checkpoint_every_updates"} <= set(trainer)
+        for defaults in (trainer, intervals):
+            if f.name in defaults:
+                assert defaults[f.name] == getattr(exp, f.name), f.name
+    assert {"eval_every_episodes", "checkpoint_every_updates"} <= set(intervals)
 
 
 _GROUP_SCHEMAS = {
@@ -311,3 +313,22 @@ def test_a_resume_keeps_the_runs_thread_count_unless_the_command_sets_one():
     assert typed.num_threads == 2
     with pytest.raises(ConfigError, match="seed: 4 .run. vs 5 .now."):
         resume_config(saved, _compose(["resume=/runs/a", "seed=5"]), ["seed"])
+
+
+def test_a_learned_gamma_starts_at_attn_gamma_and_gamma_is_given_once():
+    """γ has one source, ``attn.gamma``: the normalizer, a learned γ's start and the critic's
+    own γ all read it; ``attn.options.gamma`` is refused naming both."""
+    from envs.torchrl import make_torchrl_env
+    from torchrl_sparse_attn.training.build import build_modules
+
+    env = make_torchrl_env("rover_tower", num_envs=2, backend="vectorized", seed=0)
+    cfg = _compose(["attn=sparsemax", "attn.gamma=0.1", "attn.learn_gamma=true"])
+    validate_config(cfg)
+    _, critic, _ = build_modules(cfg, env)
+    assert critic.learns_gamma
+    assert torch.allclose(critic.current_gamma(), torch.full((4,), 0.1))
+    fixed = _compose(["attn=sparsemax", "attn.gamma=0.1"])
+    _, critic, _ = build_modules(fixed, env)
+    assert critic.gamma == pytest.approx(0.1) and "gamma=0.1" in repr(critic.module.normalizer)
+    with pytest.raises(ConfigError, match=r"attn.options.gamma=0.5: γ is given once"):
+        validate_config(_compose(["attn=sparsemax", "attn.gamma=0.1", "+attn.options.gamma=0.5"]))

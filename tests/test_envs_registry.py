@@ -319,3 +319,21 @@ def test_every_conf_env_yaml_is_a_builtin_scenario_or_a_pettingzoo_or_vmas_prese
     foreign = ("pettingzoo", "vmas")
     scenarios = [p.stem for p in CONF_ENV.glob("*.yaml") if OmegaConf.load(p).name not in foreign]
     assert sorted(scenarios) == sorted(_builtin_names())
+
+
+def test_the_envs_package_imports_no_module_of_the_plugin():
+    """``envs`` is the paper's environments and the foreign-env routes: it stands alone, and
+    the plugin (``torchrl_sparse_attn``) never enters through it."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, importlib, pkgutil, envs\n"
+        "for m in pkgutil.iter_modules(envs.__path__):\n"
+        "    importlib.import_module('envs.' + m.name)\n"
+        "bad = sorted(n for n in sys.modules if n.split('.')[0] == 'torchrl_sparse_attn')\n"
+        "print(bad)\n"
+        "assert not bad, bad\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stdout + proc.stderr[-2000:]

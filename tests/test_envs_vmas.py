@@ -19,7 +19,14 @@ def test_make_vmas_env_has_discrete_actions_and_synchronous_rounds():
     from torchrl_sparse_attn.specs import group_specs_from_env, termination_key
     from torchrl_sparse_attn.transforms import EPISODE_TERMINATED
 
-    env = make_vmas_env("balance", num_envs=3, episode_length=7, seed=0, kwargs={"n_agents": 2})
+    from torchrl.envs import TransformedEnv
+
+    from torchrl_sparse_attn.transforms import SynchronousEpisodes
+
+    env = TransformedEnv(
+        make_vmas_env("balance", num_envs=3, seed=0, kwargs={"n_agents": 2}),
+        SynchronousEpisodes(7),
+    )
     spec = group_specs_from_env(env)["agents"]
     assert (spec.n_agents, spec.n_actions) == (2, 9)  # 2-D agents: 9 actions, diagonals included
     assert termination_key(env) == EPISODE_TERMINATED
@@ -41,9 +48,7 @@ def test_vmas_envs_draw_from_streams_of_their_own():
     from envs.vmas import make_vmas_env
 
     def make(seed):
-        return make_vmas_env(
-            "navigation", num_envs=2, episode_length=5, seed=seed, kwargs={"n_agents": 2}
-        )
+        return make_vmas_env("navigation", num_envs=2, seed=seed, kwargs={"n_agents": 2})
 
     alone = _reset_positions(make(0))
 

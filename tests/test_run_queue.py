@@ -167,7 +167,7 @@ def test_a_run_training_under_an_earlier_queue_takes_a_worker_until_it_ends(queu
     elsewhere = queue.PlannedRun("rover_tower", "softmax", 0, 16, 8)
     mine = queue.PlannedRun("rover_tower", "softmax", 1, 16, 8)
     os.makedirs(elsewhere.run_dir)
-    open(os.path.join(elsewhere.run_dir, "checkpoint.pt"), "wb").close()
+    os.makedirs(os.path.join(elsewhere.run_dir, "checkpoints", "checkpoint-000000000004"))
     # the earlier queue's training process: finishes its run after a moment
     finish = os.path.join(elsewhere.run_dir, "final_model.pt")
     other = subprocess.Popen(

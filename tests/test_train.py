@@ -17,7 +17,6 @@ from hydra import compose, initialize_config_dir
 from train_cli import ENV, TRAIN, run_train
 
 from torchrl_sparse_attn.hardware import bf16_matmul_native
-from torchrl_sparse_attn.training.checkpoint import CheckpointError, load_checkpoint
 from torchrl_sparse_attn.training.config import register_configs
 from torchrl_sparse_attn.training.trainer import MAACSchedule
 
@@ -36,6 +35,14 @@ def _compose(overrides):
     register_configs()
     with initialize_config_dir(CONF, version_base="1.3"):
         return compose("config", overrides=overrides)
+
+
+def _checkpoints(run) -> list:
+    """The run's published checkpoints (TorchRL rotation folders), oldest first."""
+    d = run / "checkpoints"
+    if not d.is_dir():
+        return []
+    return sorted(p for p in d.iterdir() if p.name.startswith("checkpoint-"))
 
 
 def _rows(path):
@@ -121,8 +128,12 @@ def test_smoke_every_env_and_normalizer(train_module, tmp_path, env_name, attn):
     ):
         assert rows[-1][key] not in ("", "nan"), key
         assert torch.isfinite(torch.tensor(float(rows[-1][key])))
-    state = load_checkpoint(os.path.join(out, "checkpoint.pt"))
-    assert state["counters"]["updates"] == int(rows[-1]["updates"])
+    from pathlib import Path
+
+    from torchrl.checkpoint import Checkpoint
+
+    latest = _checkpoints(Path(out))[-1]
+    assert Checkpoint.manifest(latest)["metadata"]["updates"] == int(rows[-1]["updates"])
     assert os.path.exists(os.path.join(out, "final_model.pt"))
     snaps = sorted(os.listdir(os.path.join(out, "attention")))
     assert snaps, "attention weights were not saved"
@@ -140,7 +151,7 @@ def test_cli_smoke_writes_config_log_checkpoint(tmp_path):
     proc = _run_cli(["experiment=smoke", "progress=false", f"hydra.run.dir={run_dir}"])
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "done: 16 episodes" in proc.stdout
-    for name in ("config.yaml", "metrics.csv", "checkpoint.pt", "final_model.pt"):
+    for name in ("config.yaml", "metrics.csv", "checkpoints", "final_model.pt"):
         assert (run_dir / name).exists(), name
     assert "name: rover_tower" in (run_dir / "config.yaml").read_text()
 
@@ -241,7 +252,7 @@ def test_ctrl_c_ends_in_one_line_naming_the_checkpoint_and_the_resume_command(tm
         text=True,
     )
     deadline = time.time() + 120
-    while time.time() < deadline and not (run / "checkpoint.pt").exists():
+    while time.time() < deadline and not _checkpoints(run):
         time.sleep(0.05)
     p.send_signal(signal.SIGINT)
     _, err = p.communicate(timeout=60)
@@ -249,8 +260,13 @@ def test_ctrl_c_ends_in_one_line_naming_the_checkpoint_and_the_resume_command(tm
     lines = [line for line in err.splitlines() if line.strip() and "[torchrl]" not in line]
     assert len(lines) == 1, lines
     assert lines[0].startswith("interrupted at episode ")
-    assert f"last checkpoint {run}/checkpoint.pt" in lines[0]
+    # the stop came at the next episode boundary, with a checkpoint there: nothing is lost
+    stopped_at = int(lines[0].split()[3].rstrip(":"))
+    latest = _checkpoints(run)[-1]
+    assert f"last checkpoint {latest} (episode {stopped_at})" in lines[0]
+    assert latest.name == f"checkpoint-{stopped_at:012d}"
     assert f"python train.py resume={run}" in lines[0]
+    assert not (run / "final_model.pt").exists()  # stopped, not finished
 
 
 @pytest.mark.parametrize("preset", ["simple_spread", "simple_speaker_listener", "simple_reference"])
@@ -358,12 +374,10 @@ def test_kill_and_resume_is_exact(tmp_path, precision, env_args):
             stderr=subprocess.DEVNULL,
         )
         deadline = time.time() + 240
-        ckpt = killed / "checkpoint.pt"
         while time.time() < deadline and p.poll() is None:
-            if ckpt.exists():
-                state = load_checkpoint(str(ckpt))
-                if 0 < state["counters"]["episodes"] < 40:
-                    break
+            found = _checkpoints(killed)
+            if found and 0 < int(found[-1].name.split("-")[1]) < 40:
+                break
             time.sleep(0.05)
         assert p.poll() is None, "the run finished before it could be killed; raise its budget"
         os.kill(p.pid, signal.SIGKILL)
@@ -404,6 +418,82 @@ def test_kill_and_resume_is_exact(tmp_path, precision, env_args):
         assert torch.allclose(critic.current_gamma(), torch.full((4,), 0.1))
 
 
+def _same_rows(a, b):
+    wall = {"wall_time", "frames_per_s", "collect_share"}
+    ra, rb = _rows(a), _rows(b)
+    assert len(ra) == len(rb)
+    for x, y in zip(ra, rb):
+        assert {k: v for k, v in x.items() if k not in wall} == {
+            k: v for k, v in y.items() if k not in wall
+        }
+
+
+def _same_final_params(a, b):
+    pa, pb = _final_params(a), _final_params(b)
+    for part in ("actor", "critic"):
+        for key, value in pa[part].items():
+            assert torch.equal(value, pb[part][key]), f"{part}.{key} differs"
+
+
+def test_a_full_disk_during_a_checkpoint_is_one_line_and_the_run_resumes_exactly(tmp_path):
+    """On a 1.1 MB file system the second checkpoint does not fit: one line naming it and the
+    space, no temporary file or stage folder left; moved to a larger disk the run resumes from
+    its first checkpoint and ends as an uninterrupted run does."""
+    import shutil
+
+    small = tmp_path / "small"
+    small.mkdir()
+    mounted = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", "size=1100k", "tmpfs", str(small)], capture_output=True
+    )
+    if mounted.returncode != 0:
+        pytest.skip(f"cannot mount a small file system here: {mounted.stderr.decode()[:200]}")
+    args = ["experiment=smoke", "progress=false", "seed=5"]
+    try:
+        proc = _run_cli([*args, f"hydra.run.dir={small / 'run'}"])
+        lines = [ln for ln in proc.stderr.splitlines() if ln.strip() and "[torchrl]" not in ln]
+        assert proc.returncode == 1, proc.stderr[-3000:]
+        assert len(lines) == 1 and lines[0].startswith("error: no space left on the disk"), lines
+        assert f"{small / 'run' / 'checkpoints'}/checkpoint-" in lines[0] and "needed" in lines[0]
+        leftovers = [p for p in small.rglob("*") if ".tmp." in p.name or ".stage-" in p.name]
+        assert not leftovers, leftovers
+        assert not (small / "run" / "final_model.pt").exists()
+        shutil.copytree(small / "run", tmp_path / "moved")
+    finally:
+        subprocess.run(["umount", str(small)], capture_output=True)
+    full = tmp_path / "full"
+    proc = _run_cli([*args, f"hydra.run.dir={full}"])
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    proc = _run_cli([f"resume={tmp_path / 'moved'}"], cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    _same_final_params(full, tmp_path / "moved")
+    _same_rows(full / "metrics.csv", tmp_path / "moved" / "metrics.csv")
+
+
+def test_a_finished_run_is_extended_by_a_larger_budget(tmp_path):
+    """``resume=<dir> experiment.episodes=<more>`` continues a finished run; a smaller budget
+    is refused naming both values; resumed as it is, a finished run trains nothing."""
+    run = tmp_path / "run"
+    proc = _run_cli([*RESUME_ARGS, "experiment.episodes=16", f"hydra.run.dir={run}"])
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    first = _rows(run / "metrics.csv")
+    before = (run / "final_model.pt").read_bytes()
+    proc = _run_cli([f"resume={run}"], cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert _rows(run / "metrics.csv") == first
+    assert "done: 16 episodes" in proc.stdout
+    proc = _run_cli([f"resume={run}", "experiment.episodes=8"], cwd=tmp_path)
+    assert proc.returncode == 2
+    assert "experiment.episodes: 16 (run) vs 8 (now): a run's budget can only grow" in proc.stderr
+    proc = _run_cli([f"resume={run}", "experiment.episodes=32"], cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    rows = _rows(run / "metrics.csv")
+    assert rows[: len(first)] == first and int(rows[-1]["episodes"]) == 32
+    assert int(rows[-1]["updates"]) > int(first[-1]["updates"])
+    assert _final_params(run)["episodes"] == 32 and (run / "final_model.pt").read_bytes() != before
+    assert "episodes: 32" in (run / "config.yaml").read_text()
+
+
 def test_resume_refuses_changes_foreign_or_damaged_checkpoints_and_falls_back(tmp_path):
     run = tmp_path / "run"
     proc = _run_cli([*RESUME_ARGS, "experiment.episodes=16", f"hydra.run.dir={run}"])
@@ -420,20 +510,22 @@ def test_resume_refuses_changes_foreign_or_damaged_checkpoints_and_falls_back(tm
     assert proc.returncode != 0 and "different configuration" in proc.stderr
     (run / "config.yaml").write_text(saved)
     # a truncated latest checkpoint: the previous one is used, with a warning that says so
-    data = (run / "checkpoint.pt").read_bytes()
-    (run / "checkpoint.pt").write_bytes(data[: len(data) // 2])
+    older, latest = _checkpoints(run)[-2:]
+    payload = next(latest.glob("components/*trainer/state.pt"))
+    data = payload.read_bytes()
+    payload.write_bytes(data[: len(data) // 2])
     proc = _run_cli([f"resume={run}", "progress=false"], cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    assert "resuming from the previous checkpoint" in proc.stderr
+    assert f"checkpoint {latest} is damaged" in proc.stderr and "the one before" in proc.stderr
     rows = _rows(run / "metrics.csv")
     assert int(rows[-1]["episodes"]) == 16
-    # both damaged: refused, saying so
-    for name in ("checkpoint.pt", "checkpoint.pt.prev"):
-        (run / name).write_bytes(b"{not json")
+    # every checkpoint damaged: refused in one line, saying so
+    for ckpt in _checkpoints(run):
+        for payload in ckpt.glob("components/*/state.pt"):
+            payload.write_bytes(b"not a payload")
     proc = _run_cli([f"resume={run}"], cwd=tmp_path)
-    assert proc.returncode != 0 and "the previous one too" in proc.stderr
-    with pytest.raises(CheckpointError, match="truncated or corrupt"):
-        load_checkpoint(str(run / "checkpoint.pt"))
+    assert proc.returncode == 2 and "no intact checkpoint" in proc.stderr
+    assert proc.stderr.strip().startswith("error: ") and len(proc.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "outputs").exists()  # resuming makes no new run directory
 
 
@@ -483,5 +575,5 @@ def test_a_failing_multirun_job_does_not_stop_the_others(tmp_path):
         ]
     )
     assert "attn.gamma=-1.0 is invalid" in proc.stderr
-    assert not (sweep / "g-1.0" / "checkpoint.pt").exists()
+    assert not (sweep / "g-1.0" / "checkpoints").exists()
     assert (sweep / "g0.5" / "final_model.pt").exists()

@@ -9,7 +9,8 @@ import torch
 
 from envs.torchrl import make_torchrl_env
 from torchrl_sparse_attn import MAACLoss, SparseAttentionCritic, make_maac_actor
-from torchrl_sparse_attn.training.trainer import MAACSchedule, MAACTrainer
+from torchrl_sparse_attn.training.hooks import Evaluator
+from torchrl_sparse_attn.training.trainer import Intervals, MAACSchedule, MAACTrainer
 
 
 @pytest.mark.parametrize(
@@ -28,7 +29,7 @@ def _trainer(env, **kw):
     loss = MAACLoss(actor, critic)
     loss.make_value_estimator(gamma=0.99)
     sched = MAACSchedule(episodes=4, episode_length=25, num_envs=env.batch_size[0], batch_size=32)
-    return MAACTrainer(env, actor, critic, loss, sched, buffer_size=1000, **kw), actor, critic
+    return MAACTrainer(env, loss, sched, buffer_size=1000, **kw), actor, critic
 
 
 def test_an_env_whose_episodes_do_not_match_the_schedule_is_refused():
@@ -39,7 +40,7 @@ def test_an_env_whose_episodes_do_not_match_the_schedule_is_refused():
 
 
 def test_checkpoints_hold_only_the_rows_written_since_the_previous_one(tmp_path):
-    from torchrl_sparse_attn.training.checkpoint import load_checkpoint
+    from torchrl.checkpoint import Checkpoint
 
     env = make_torchrl_env("rover_tower", num_envs=2, backend="vectorized", seed=0)
     trainer, _, _ = _trainer(env, out_dir=str(tmp_path))
@@ -49,8 +50,14 @@ def test_checkpoints_hold_only_the_rows_written_since_the_previous_one(tmp_path)
     trainer.save()
     trainer.replay_buffer.extend(data[:10].select(*trainer._stored_keys))
     trainer.counters["transitions"] = 60
+    trainer.counters["episodes"] = 2  # a later step of the rotation
     trainer.save()
-    saved = load_checkpoint(str(tmp_path / "checkpoint.pt"))["replay_buffer"]
+    latest = trainer.checkpointer.latest()
+    # a TorchRL checkpoint: its manifest names the project's components and format
+    manifest = Checkpoint.manifest(latest)
+    assert {"trainer", "replay_buffer", "rng"} <= set(manifest["components"])
+    assert manifest["metadata"]["format"] == "torchrl_sparse_attn.run_checkpoint.v3"
+    saved = trainer.checkpointer.component_state(latest, "replay_buffer")
     assert saved["capacity"] == 1000 and saved["length"] == 60
     assert [c["count"] for c in saved["chunks"]] == [50, 10]  # not the 1000-row storage
     chunk_files = sorted(os.listdir(tmp_path / "buffer"))
@@ -59,7 +66,7 @@ def test_checkpoints_hold_only_the_rows_written_since_the_previous_one(tmp_path)
         make_torchrl_env("rover_tower", num_envs=2, backend="vectorized", seed=0),
         out_dir=str(tmp_path),
     )
-    fresh.resume(str(tmp_path))
+    fresh.resume()
     assert len(fresh.replay_buffer) == 60
     stored = fresh.replay_buffer.storage[:60]
     assert torch.equal(stored["rover", "observation"][:50], data["rover", "observation"])
@@ -88,6 +95,7 @@ def test_replay_chunks_wrap_around_and_obsolete_ones_are_deleted(tmp_path):
         rb.extend(TensorDict({"x": torch.arange(written, written + 4.0)}, batch_size=[4]))
         written += 4
         states.append(saver.save(rb, written=written))
+        saver.commit(states[-1])
         saver.collect_garbage(states[-2:])
     # rows of the last 10 transitions only; chunks entirely overwritten are gone from disk
     assert all(c["stop"] > written - 10 for c in states[-1]["chunks"])
@@ -135,14 +143,13 @@ def test_the_trainer_stores_and_reads_the_keys_of_the_loss_and_specs(tmp_path):
     sched = MAACSchedule(episodes=4, episode_length=5, num_envs=2, batch_size=8, steps_per_update=4)
     trainer = MAACTrainer(
         SerialEnv(2, _renamed_teams_env),
-        actor,
-        critic,
         loss,
         sched,
         buffer_size=100,
-        eval_env=SerialEnv(2, _renamed_teams_env),
-        log_every_episodes=2,
-        attention_every_episodes=2,
+        evaluator=Evaluator(
+            SerialEnv(2, _renamed_teams_env), actor, loss, episode_length=5, seed=0
+        ),
+        intervals=Intervals(log_every_episodes=2, attention_every_episodes=2),
         attention_samples=4,
         out_dir=str(tmp_path),
     )
@@ -181,6 +188,7 @@ def test_reward_statistics_resume_exactly_past_evictions(tmp_path):
     for k in range(4):  # 16 rows through a 10-row ring: evictions happened
         rb.extend(batch(k))
     state = saver.save(rb, written=16)
+    saver.commit(state)
     assert not any("_ring_" in k for k in state["rest"]["_transforms"])  # rebuilt, not saved
     resumed = make()
     ReplayCheckpointer(str(tmp_path)).load(resumed, state)
@@ -190,3 +198,61 @@ def test_reward_statistics_resume_exactly_past_evictions(tmp_path):
     a, b = rb.transform[0], resumed.transform[0]
     assert torch.equal(a._mean_0, b._mean_0) and torch.equal(a._m2_0, b._m2_0)
     assert torch.equal(a._ring_0, b._ring_0)
+
+
+def _teams_trainer(tmp_path=None, episodes=8, **kw):
+    from torchrl.envs import SerialEnv
+
+    from torchrl_sparse_attn.testing import make_random_teams_env
+
+    probe = make_random_teams_env()
+    critic = SparseAttentionCritic.from_env(probe, hidden_dim=8, n_heads=2, return_attention=True)
+    actor = make_maac_actor(probe, hidden_dim=8)
+    sched = MAACSchedule(
+        episodes=episodes, episode_length=5, num_envs=2, batch_size=8, steps_per_update=4
+    )
+    env = SerialEnv(2, lambda: make_random_teams_env(max_cycles=5))
+    out = None if tmp_path is None else str(tmp_path)
+    return MAACTrainer(env, MAACLoss(actor, critic), sched, buffer_size=100, out_dir=out, **kw)
+
+
+def test_a_user_hook_runs_inside_maacs_schedule():
+    """A hook on TorchRL's stages sees MAAC's rounds: post_optim after every update (never
+    during warm-up or between rounds), post_steps after every env step."""
+    from torchrl.trainers import Trainer
+
+    trainer = _teams_trainer(intervals=Intervals(log_every_episodes=2))
+    assert isinstance(trainer, Trainer)
+    after_update, after_step = [], []
+    trainer.register_op("post_optim", lambda: after_update.append(dict(trainer.counters)))
+    trainer.register_op("post_steps", lambda: after_step.append(trainer.counters["env_steps"]))
+    trainer.train()
+    c = trainer.counters
+    assert c["updates"] == trainer.schedule.counts()["updates"] > 0
+    assert [u["updates"] for u in after_update] == list(range(1, c["updates"] + 1))
+    # every update ran once the buffer held a batch, at a step where MAAC updates
+    s = trainer.schedule
+    assert all(u["transitions"] >= s.batch_size for u in after_update)
+    assert all(s.update_due(u["transitions"], u["transitions"]) for u in after_update)
+    assert after_step == list(range(1, s.env_steps + 1))
+
+
+def test_a_stop_request_stops_at_the_next_episode_boundary_after_a_checkpoint(tmp_path):
+    """What Trainer.stop_on_signal calls: the run ends at an episode boundary, checkpointed
+    there, and is not finished; resumed, it completes the schedule."""
+    trainer = _teams_trainer(tmp_path, episodes=12, intervals=Intervals(checkpoint_every_updates=0))
+
+    def stop_mid_episode():
+        if trainer.counters["env_steps"] == 7:  # step 2 of the second episode round
+            trainer.request_stop("test")
+
+    trainer.register_op("post_steps", stop_mid_episode)
+    trainer.train()
+    assert not trainer.finished
+    assert trainer.counters["env_steps"] == 10  # the end of that round, not step 7
+    assert trainer.last_checkpoint == 4 and trainer.checkpointer.latest().name.endswith("4")
+    resumed = _teams_trainer(tmp_path, episodes=12)
+    resumed.resume()
+    assert resumed.counters["env_steps"] == 10
+    resumed.train()
+    assert resumed.finished and resumed.counters["episodes"] == 12

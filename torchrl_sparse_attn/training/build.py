@@ -30,7 +30,6 @@ from ..gamma import GammaSchedule
 from ..loss import MAACLoss
 from ..specs import termination_key
 from ..updater import MAACOptimConfig
-from .config import normalizer_kwargs
 from .schedule import MAACSchedule
 
 __all__ = ["build_modules", "optim_config", "schedule_from_config"]
@@ -72,7 +71,9 @@ def build_modules(
     critic = SparseAttentionCritic.from_env(
         env,
         normalizer=attn.normalizer,
-        normalizer_kwargs=normalizer_kwargs(attn),
+        # γ once: the critic's own, which the normalizer, a schedule and a learned γ start from
+        gamma=float(attn.gamma),
+        normalizer_kwargs=dict(attn.get("options", None) or {}),
         hidden_dim=a.critic_hidden_dim,
         n_heads=a.attention_heads,
         input_norm=a.input_norm,

@@ -1,47 +1,48 @@
-"""Atomic, verified checkpoints.
+"""Safe reading and atomic writing of a run's files, and the errors they raise.
 
-A checkpoint is two files: the payload, written by ``torch.save`` straight to disk (no in-memory
-copy, which matters for a replay buffer of several GB) under a name that carries its SHA-256
-digest, and a small JSON manifest at the checkpoint's path naming that file, its digest and a
-fingerprint of the configuration. The payload is complete and flushed before the manifest is
-atomically replaced, so a crash (even SIGKILL) leaves either the old checkpoint or the new one,
-never half of one. The previous manifest is kept as ``<name>.prev`` (with its payload); older
-payloads are deleted. :func:`load_checkpoint` refuses a truncated or corrupt checkpoint, or one
-from another configuration, with an error that says which.
+Every file of a run directory (checkpoints, replay chunks, ``final_model.pt``, attention
+snapshots) is read through :func:`safe_load` (tensors and plain data only, no code run) and
+written through :func:`atomic_write_bytes` or :func:`write_new_file` (a reader sees the old
+content or the new one, never half; a full disk is one :class:`DiskFullError` naming the path
+and the space needed, with no temporary file left behind). The checkpoints themselves are
+TorchRL checkpoints (:mod:`torchrl.checkpoint`), assembled in :mod:`.run_checkpoint`.
 
 Example:
     >>> import tempfile, os, torch
     >>> d = tempfile.mkdtemp()
-    >>> path = os.path.join(d, "checkpoint.pt")
-    >>> save_checkpoint(path, {"weights": torch.ones(2)}, fingerprint="abc")
-    >>> load_checkpoint(path, fingerprint="abc")["weights"]
+    >>> path = os.path.join(d, "weights.pt")
+    >>> write_new_file(path, torch_bytes({"weights": torch.ones(2)}))
+    >>> safe_load(path)["weights"]
     tensor([1., 1.])
 """
 
 from __future__ import annotations
 
+import errno
 import hashlib
-import json
+import io
 import os
 import pickle
+import shutil
 from collections.abc import Mapping
 from typing import Any
 
 import torch
+from tensordict import TensorDictBase
 
 __all__ = [
     "CheckpointError",
+    "DiskFullError",
     "ForeignCheckpointError",
+    "atomic_write_bytes",
     "config_fingerprint",
-    "load_checkpoint",
-    "read_manifest",
+    "file_sha256",
     "from_plain",
     "safe_load",
-    "save_checkpoint",
     "to_plain",
+    "torch_bytes",
+    "write_new_file",
 ]
-
-_MAGIC = "torchrl_sparse_attn.training.checkpoint.v2"
 
 
 class CheckpointError(RuntimeError):
@@ -49,7 +50,77 @@ class CheckpointError(RuntimeError):
 
 
 class ForeignCheckpointError(CheckpointError):
-    """An intact checkpoint written by a different configuration."""
+    """An intact checkpoint written by a different configuration, or in another format."""
+
+
+class DiskFullError(CheckpointError):
+    """A file of the run could not be written: the disk has less space than it needs.
+
+    Args:
+        path (str): the file that was being written.
+        needed (int): its size in bytes.
+    """
+
+    def __init__(self, path: str, needed: int) -> None:
+        self.path = path
+        self.needed = needed
+        directory = os.path.dirname(os.path.abspath(path))
+        while not os.path.isdir(directory) and directory != os.path.dirname(directory):
+            directory = os.path.dirname(directory)
+        self.free = shutil.disk_usage(directory).free
+        super().__init__(
+            f"no space left on the disk to write {path} ({_mib(needed)} needed, "
+            f"{_mib(self.free)} free): free some space, or give the run another directory; "
+            "nothing was lost, the run resumes exactly from its previous checkpoint"
+        )
+
+
+def _mib(n: int) -> str:
+    return f"{n / 2**20:.1f} MiB"
+
+
+def _is_disk_full(err: BaseException, path: str, needed: int) -> bool:
+    if isinstance(err, OSError) and err.errno in (errno.ENOSPC, errno.EDQUOT):
+        return True
+    # torch.save to a file reports a short write as "[enforce fail ...] unexpected pos"
+    directory = os.path.dirname(os.path.abspath(path))
+    try:
+        return shutil.disk_usage(directory).free < needed
+    except OSError:
+        return False
+
+
+def torch_bytes(obj: Any) -> bytes:
+    """``torch.save(obj)`` into memory: its size is known before anything is written."""
+    buf = io.BytesIO()
+    torch.save(obj, buf)
+    return buf.getvalue()
+
+
+def write_new_file(path: str, data: bytes) -> None:
+    """Write ``data`` to ``path`` through a synced temporary file renamed into place.
+
+    Raises:
+        DiskFullError: the disk has no room for ``data``; the temporary file is removed.
+    """
+    directory = os.path.dirname(os.path.abspath(path))
+    os.makedirs(directory, exist_ok=True)
+    tmp = f"{path}.tmp.{os.getpid()}"
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException as err:
+        try:
+            os.remove(tmp)
+        except OSError:
+            pass
+        if isinstance(err, Exception) and _is_disk_full(err, path, len(data)):
+            raise DiskFullError(path, len(data)) from None
+        raise
+    _fsync_dir(directory)
 
 
 def config_fingerprint(config: Any) -> str:
@@ -72,100 +143,16 @@ def _fsync_dir(path: str) -> None:
 
 def atomic_write_bytes(path: str, data: bytes) -> None:
     """Write ``data`` to ``path`` so that readers see either the old or the new content."""
-    directory = os.path.dirname(os.path.abspath(path))
-    os.makedirs(directory, exist_ok=True)
-    tmp = f"{path}.tmp.{os.getpid()}"
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    _fsync_dir(directory)
+    write_new_file(path, data)
 
 
-def _file_sha256(path: str) -> str:
+def file_sha256(path: str) -> str:
+    """The SHA-256 hex digest of a file, read in blocks."""
     digest = hashlib.sha256()
     with open(path, "rb") as f:
         for block in iter(lambda: f.read(1 << 22), b""):
             digest.update(block)
     return digest.hexdigest()
-
-
-def read_manifest(path: str) -> dict:
-    """The manifest of a checkpoint (small JSON): fingerprint, digest, payload name, extra."""
-    return _read_manifest(path)
-
-
-def _read_manifest(path: str) -> dict:
-    try:
-        with open(path, "rb") as f:
-            manifest = json.loads(f.read().decode())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise CheckpointError(
-            f"checkpoint {path!r} is truncated or corrupt and cannot be read ({err})"
-        ) from err
-    if not isinstance(manifest, dict) or manifest.get("magic") != _MAGIC:
-        raise CheckpointError(f"{path!r} is not a torchrl_sparse_attn checkpoint")
-    return manifest
-
-
-def save_checkpoint(
-    path: str,
-    payload: dict,
-    *,
-    fingerprint: str,
-    keep_previous: bool = True,
-    extra: dict | None = None,
-) -> None:
-    """Save ``payload`` atomically with its digest and the config fingerprint.
-
-    Args:
-        path (str): where the manifest goes; the payload goes beside it.
-        payload (dict): anything ``torch.save`` can write.
-
-    Keyword Args:
-        fingerprint (str): identifies the configuration; :func:`load_checkpoint` checks it.
-        keep_previous (bool): keep the checkpoint being replaced as ``<path>.prev``. Defaults
-            to ``True``.
-        extra (dict, optional): plain data stored in the manifest itself, readable without
-            the payload (:func:`read_manifest`), e.g. the files the checkpoint depends on.
-    """
-    directory = os.path.dirname(os.path.abspath(path))
-    base = os.path.basename(path)
-    os.makedirs(directory, exist_ok=True)
-    tmp = os.path.join(directory, f"{base}.data.tmp.{os.getpid()}")
-    with open(tmp, "wb") as f:
-        torch.save(payload, f)
-        f.flush()
-        os.fsync(f.fileno())
-    sha = _file_sha256(tmp)
-    data_name = f"{base}.{sha[:16]}.data"
-    os.replace(tmp, os.path.join(directory, data_name))
-    _fsync_dir(directory)
-    manifest = {"magic": _MAGIC, "fingerprint": fingerprint, "sha256": sha, "data": data_name}
-    if extra:
-        manifest["extra"] = extra
-    prev = f"{path}.prev"
-    if keep_previous and os.path.exists(path):
-        try:
-            atomic_write_bytes(prev, open(path, "rb").read())
-        except OSError:
-            pass
-    atomic_write_bytes(path, json.dumps(manifest).encode())
-    # Payloads that neither the checkpoint nor its predecessor name are garbage now.
-    keep = {data_name}
-    for manifest_path in (prev,):
-        try:
-            keep.add(_read_manifest(manifest_path)["data"])
-        except CheckpointError:
-            pass
-    prefix = f"{base}."
-    for name in os.listdir(directory):
-        if name.startswith(prefix) and name.endswith(".data") and name not in keep:
-            try:
-                os.remove(os.path.join(directory, name))
-            except OSError:
-                pass
 
 
 def safe_load(path: str, *, map_location: Any = "cpu", what: str | None = None) -> Any:
@@ -199,44 +186,6 @@ def _unsafe_globals(path: str) -> list[str]:
         return []
 
 
-def load_checkpoint(
-    path: str, *, fingerprint: str | None = None, map_location: Any = "cpu"
-) -> dict:
-    """Load and verify a checkpoint written by :func:`save_checkpoint`.
-
-    Args:
-        path (str): the checkpoint's manifest (``checkpoint.pt`` or ``checkpoint.pt.prev``).
-
-    Keyword Args:
-        fingerprint (str, optional): the expected configuration fingerprint; ``None`` skips
-            the check.
-        map_location: forwarded to ``torch.load``. Defaults to ``"cpu"``.
-
-    Raises:
-        CheckpointError: the checkpoint is missing, unreadable, truncated, corrupt, or was
-            written by a different configuration.
-    """
-    if not os.path.isfile(path):
-        raise CheckpointError(f"no checkpoint at {path!r}")
-    manifest = _read_manifest(path)
-    data = os.path.join(os.path.dirname(os.path.abspath(path)), manifest["data"])
-    if not os.path.isfile(data):
-        raise CheckpointError(
-            f"checkpoint {path!r} is corrupt: its payload {manifest['data']!r} is missing"
-        )
-    if _file_sha256(data) != manifest["sha256"]:
-        raise CheckpointError(
-            f"checkpoint {path!r} is corrupt: its payload does not match its SHA-256 digest"
-        )
-    if fingerprint is not None and manifest["fingerprint"] != fingerprint:
-        raise ForeignCheckpointError(
-            f"checkpoint {path!r} was written by a different configuration (fingerprint "
-            f"{manifest['fingerprint']}, this run {fingerprint}); resume with the same config or "
-            "start a new run"
-        )
-    return safe_load(data, map_location=map_location, what=f"checkpoint {path!r}")
-
-
 _NDARRAY = "__numpy_ndarray__"
 
 
@@ -248,6 +197,8 @@ def to_plain(obj: Any) -> Any:
     """
     import numpy as np
 
+    if isinstance(obj, (torch.Tensor, TensorDictBase)):
+        return obj
     if isinstance(obj, (np.ndarray, np.generic)):
         arr = np.asarray(obj)
         return {_NDARRAY: torch.from_numpy(arr.copy()), "shape": list(arr.shape)}
@@ -261,6 +212,8 @@ def to_plain(obj: Any) -> Any:
 
 def from_plain(obj: Any) -> Any:
     """Undo :func:`to_plain`."""
+    if isinstance(obj, (torch.Tensor, TensorDictBase)):
+        return obj
     if isinstance(obj, Mapping):
         if _NDARRAY in obj:
             return obj[_NDARRAY].numpy().reshape(obj["shape"])

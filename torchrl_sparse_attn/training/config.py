@@ -39,6 +39,7 @@ __all__ = [
     "EnvConfig",
     "ExperimentConfig",
     "TrainConfig",
+    "BUDGET_KEYS",
     "RUN_INDEPENDENT_KEYS",
     "import_plugins",
     "leaf_values",
@@ -177,6 +178,10 @@ class ExperimentConfig:
     eval_every_episodes: int = 1_000
     # Episodes per evaluation, for each of the greedy and the sampled policy.
     eval_episodes: int = 12
+    # New start states at every evaluation (evaluation e seeds its worlds from
+    # seed + 100003 + 1000 * eval_episodes * e); false: the same eval_episodes start states
+    # every time (e = 0), as the runs of the reproduction before issue #24 were evaluated.
+    eval_fresh_states: bool = True
     # Write a log row every this many training episodes.
     log_every_episodes: int = 120
     # Save a checkpoint at the first episode boundary after every this many updates
@@ -234,6 +239,9 @@ class ConfigError(ValueError):
 #: out of its fingerprint. (Thread counts may change the last bits of float sums, so a resumed
 #: run is bit-exact only with the thread count it was started with.)
 RUN_INDEPENDENT_KEYS = ("resume", "progress", "loggers", "num_threads")
+#: The budget: a resumed run may raise it (``resume=<dir> experiment.episodes=<more>`` extends a
+#: finished run), so it stays out of the fingerprint too; nothing before the end depends on it.
+BUDGET_KEYS = ("experiment.episodes",)
 
 
 def run_identity(cfg: DictConfig) -> dict[str, Any]:
@@ -247,7 +255,9 @@ def run_identity(cfg: DictConfig) -> dict[str, Any]:
     return {
         k: v
         for k, v in sorted(leaf_values(cfg).items())
-        if k.split(".")[0] not in RUN_INDEPENDENT_KEYS and defaults.get(k, _ABSENT) != v
+        if k.split(".")[0] not in RUN_INDEPENDENT_KEYS
+        and k not in BUDGET_KEYS
+        and defaults.get(k, _ABSENT) != v
     }
 
 
@@ -306,15 +316,26 @@ def resume_config(saved: DictConfig, current: DictConfig, touched: Sequence[str]
         command line sets taken from ``current`` (and ``resume`` always): the others keep the
         run's own values, so that ``resume=<dir>`` alone continues with the thread count the
         run was started with (bit-exact, and not every core for each of several resumed runs).
+        A larger budget (:data:`BUDGET_KEYS`) set now extends the run.
 
     Raises:
-        ConfigError: naming every touched key whose value differs from the run's, with both.
+        ConfigError: naming every touched key whose value differs from the run's, with both
+            (a budget that shrinks among them).
     """
     base = typed_run_config(saved)
     old, new = leaf_values(base), leaf_values(current)
     differ = []
+    extend = {}
     for key in sorted(set(touched)):
         if key.split(".")[0] in RUN_INDEPENDENT_KEYS or key.startswith("hydra"):
+            continue
+        if key in BUDGET_KEYS and key in old and key in new and new[key] != old[key]:
+            if new[key] > old[key]:
+                extend[key] = new[key]
+                continue
+            differ.append(
+                f"{key}: {old[key]!r} (run) vs {new[key]!r} (now): a run's budget can only grow"
+            )
             continue
         if old.get(key, "<absent>") != new.get(key, "<absent>"):
             differ.append(
@@ -329,6 +350,8 @@ def resume_config(saved: DictConfig, current: DictConfig, touched: Sequence[str]
     for key in RUN_INDEPENDENT_KEYS:
         if key == "resume" or key in set_now:
             base[key] = current[key]
+    for key, value in extend.items():
+        OmegaConf.update(base, key, value)
     return base
 
 
@@ -611,6 +634,11 @@ def _check_normalizer(cfg: DictConfig) -> None:
             f"{list(names)} (a plugin can register more: plugins=[module])"
         )
     declared = normalizer_spec(name).params
+    if "gamma" in cfg.attn.options and "gamma" in declared:
+        raise ConfigError(
+            f"attn.options.gamma={cfg.attn.options.gamma}: γ is given once, as attn.gamma "
+            f"(now {cfg.attn.gamma}); the schedule and a learned γ start from it too"
+        )
     unknown = sorted(set(cfg.attn.options) - set(declared))
     if unknown:
         takes = sorted(declared) or "no options"
@@ -625,9 +653,9 @@ def _check_normalizer(cfg: DictConfig) -> None:
 
 
 def normalizer_kwargs(attn) -> dict:
-    """The keyword arguments of ``attn.normalizer``: ``attn.options``, plus ``attn.gamma`` for a
-    normalizer that declares a ``gamma`` (an explicit ``attn.options.gamma`` wins)."""
+    """The keyword arguments of ``attn.normalizer`` as the critic builds it: ``attn.options``,
+    plus ``attn.gamma`` for a normalizer that declares a ``gamma`` (γ has one source)."""
     kwargs = dict(attn.get("options", None) or {})
     if "gamma" in normalizer_spec(attn.normalizer).params:
-        kwargs.setdefault("gamma", float(attn.gamma))
+        kwargs["gamma"] = float(attn.gamma)
     return kwargs

@@ -11,7 +11,9 @@ checkpoint interval, not to the capacity. Chunks no checkpoint needs any more (a
 overwritten, and not named by the previous checkpoint either) are deleted.
 
 Chunk files are written and synced before the checkpoint that names them, carry their SHA-256
-in that checkpoint, and are read with ``weights_only=True``.
+in that checkpoint, and are read with ``weights_only=True``. A save is a transaction: its chunks
+count only once :meth:`ReplayCheckpointer.commit` is called (after the checkpoint naming them
+is published); :meth:`ReplayCheckpointer.discard` deletes them when that checkpoint failed.
 
 Example:
     >>> import tempfile, torch
@@ -21,9 +23,10 @@ Example:
     >>> rb = TensorDictReplayBuffer(storage=LazyTensorStorage(6), batch_size=2)
     >>> saver = ReplayCheckpointer(d)
     >>> _ = rb.extend(TensorDict({"x": torch.arange(4.0)}, batch_size=[4]))
-    >>> first = saver.save(rb, written=4)
+    >>> saver.commit(saver.save(rb, written=4))
     >>> _ = rb.extend(TensorDict({"x": torch.arange(4.0, 8.0)}, batch_size=[4]))
     >>> state = saver.save(rb, written=8)
+    >>> saver.commit(state)
     >>> [c["count"] for c in state["chunks"]]  # 4 rows, then the 4 new ones
     [4, 4]
     >>> fresh = TensorDictReplayBuffer(storage=LazyTensorStorage(6), batch_size=2)
@@ -34,13 +37,14 @@ Example:
 
 from __future__ import annotations
 
+import hashlib
 import os
 from collections.abc import Iterable, Mapping
 
 import torch
 from tensordict import TensorDict
 
-from .checkpoint import CheckpointError, _file_sha256, _fsync_dir, safe_load
+from .checkpoint import CheckpointError, file_sha256, safe_load, torch_bytes, write_new_file
 
 __all__ = ["ReplayCheckpointer"]
 
@@ -75,18 +79,22 @@ class ReplayCheckpointer:
         capacity = int(buffer.storage.max_size)
         if written < self.written:
             raise ValueError(f"written={written} is behind the last checkpoint's {self.written}")
+        new: list[dict] = []
         if storage.get("initialized") and written > self.written:
             first = max(self.written, written - capacity)  # older rows are overwritten anyway
             row_bytes = sum(
                 t[0].numel() * t.element_size() for t in buffer.storage._storage.values(True, True)
             )
             step = max(1, MAX_CHUNK_BYTES // max(row_bytes, 1))
-            for start in range(first, written, step):
-                stop = min(start + step, written)
-                self.chunks.append(self._write_chunk(buffer, start, stop, capacity))
+            try:
+                for start in range(first, written, step):
+                    stop = min(start + step, written)
+                    new.append(self._write_chunk(buffer, start, stop, capacity))
+            except BaseException:
+                self._remove(new)
+                raise
         # A chunk whose every row has been overwritten since is needed by no later state.
-        self.chunks = [c for c in self.chunks if c["stop"] > written - capacity]
-        self.written = written
+        chunks = [c for c in self.chunks + new if c["stop"] > written - capacity]
         rest = {k: v for k, v in state.items() if k != "_storage"}
         # transforms' copies of what the storage holds (the reward rings) are rebuilt on load
         derived = [f"transforms.{j}.{name}" for j, name in _derived_entries(buffer)]
@@ -97,24 +105,37 @@ class ReplayCheckpointer:
             "written": written,
             "length": int(storage.get("_len", 0)),
             "initialized": bool(storage.get("initialized")),
-            "chunks": [dict(c) for c in self.chunks],
+            "chunks": [dict(c) for c in chunks],
             "rest": rest,
         }
+
+    def commit(self, state: Mapping) -> None:
+        """Makes a :meth:`save` the base of the next one (its checkpoint was published)."""
+        self.chunks = [dict(c) for c in state["chunks"]]
+        self.written = int(state["written"])
+
+    def discard(self, state: Mapping) -> None:
+        """Deletes the chunks a :meth:`save` wrote, whose checkpoint was not published."""
+        known = {c["file"] for c in self.chunks}
+        self._remove([c for c in state["chunks"] if c["file"] not in known])
+
+    def _remove(self, chunks: Iterable[Mapping]) -> None:
+        for c in chunks:
+            try:
+                os.remove(os.path.join(self.run_dir, c["file"]))
+            except OSError:
+                pass
 
     def _write_chunk(self, buffer, start: int, stop: int, capacity: int) -> dict:
         rows = torch.arange(start, stop) % capacity
         data = buffer.storage._storage[rows]  # a gather: a copy of the new rows only
         name = f"rows_{start:012d}_{stop:012d}.pt"
-        os.makedirs(self.chunk_dir, exist_ok=True)
         path = os.path.join(self.chunk_dir, name)
-        tmp = f"{path}.tmp.{os.getpid()}"
-        with open(tmp, "wb") as f:
-            torch.save(data.to_dict(), f)
-            f.flush()
-            os.fsync(f.fileno())
-        sha = _file_sha256(tmp)
-        os.replace(tmp, path)
-        _fsync_dir(self.chunk_dir)
+        # in memory first (at most MAX_CHUNK_BYTES): its size is known if the disk is full
+        payload = torch_bytes(data.to_dict())
+        del data
+        write_new_file(path, payload)
+        sha = hashlib.sha256(payload).hexdigest()
         return {
             "file": f"{CHUNK_DIR}/{name}",
             "start": start,
@@ -124,12 +145,12 @@ class ReplayCheckpointer:
         }
 
     def collect_garbage(self, keep: Iterable[Mapping]) -> None:
-        """Deletes the chunk files none of the given descriptions names."""
+        """Deletes the chunk files (and temporary files) none of the given descriptions names."""
         names = {os.path.basename(c["file"]) for state in keep for c in state.get("chunks", [])}
         if not os.path.isdir(self.chunk_dir):
             return
         for name in os.listdir(self.chunk_dir):
-            if name.endswith(".pt") and name not in names:
+            if (name.endswith(".pt") or ".pt.tmp." in name) and name not in names:
                 try:
                     os.remove(os.path.join(self.chunk_dir, name))
                 except OSError:
@@ -174,14 +195,13 @@ class ReplayCheckpointer:
                     for name, value in transform.derived_state_from_storage(buffer.storage).items():
                         rest["_transforms"][prefix + name] = value
         buffer.load_state_dict({**rest, "_storage": storage_state})
-        self.chunks = [dict(c) for c in state["chunks"]]
-        self.written = int(state["written"])
+        self.commit(state)
 
     def _read_chunk(self, chunk: Mapping) -> dict:
         path = os.path.join(self.run_dir, chunk["file"])
         if not os.path.isfile(path):
             raise CheckpointError(f"replay chunk {path!r} that the checkpoint names is missing")
-        if _file_sha256(path) != chunk["sha256"]:
+        if file_sha256(path) != chunk["sha256"]:
             raise CheckpointError(f"replay chunk {path!r} does not match its SHA-256 digest")
         return safe_load(path, what=f"replay chunk {path!r}")
 
