@@ -15,13 +15,11 @@ def _run_cli(args, cwd):
 
 
 def test_make_vmas_env_has_discrete_actions_and_synchronous_rounds():
-    from envs.vmas import make_vmas_env
-    from torchrl_sparse_attn.specs import group_specs_from_env, termination_key
-    from torchrl_sparse_attn.transforms import EPISODE_TERMINATED
-
     from torchrl.envs import TransformedEnv
 
-    from torchrl_sparse_attn.transforms import SynchronousEpisodes
+    from envs.vmas import make_vmas_env
+    from torchrl_sparse_attn.specs import group_specs_from_env, termination_key
+    from torchrl_sparse_attn.transforms import EPISODE_TERMINATED, SynchronousEpisodes
 
     env = TransformedEnv(
         make_vmas_env("balance", num_envs=3, seed=0, kwargs={"n_agents": 2}),
