@@ -291,6 +291,7 @@ def _warn_about_the_budget(cfg: DictConfig, schedule) -> None:
 def _compose(overrides: list[str]) -> DictConfig:
     from hydra import compose, initialize_config_dir
 
+    register_configs()
     conf = os.path.join(os.path.dirname(os.path.abspath(__file__)), "conf")
     with initialize_config_dir(conf, version_base="1.3"):
         return compose("config", overrides=overrides)
@@ -356,6 +357,8 @@ def cli(argv: list[str]) -> int:
             return 0
         if not flags:  # a single run: its config is composed and checked before Hydra writes
             check_config(_compose([o for o in overrides if not o.startswith("hydra")]))
+        # a plugin imported by the check may have loaded TorchRL's own config groups
+        register_configs()
     except (ConfigError, CheckpointError) as err:
         print(f"error: {str(err).splitlines()[0]}", file=sys.stderr)
         return 2

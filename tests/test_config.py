@@ -332,3 +332,39 @@ def test_a_learned_gamma_starts_at_attn_gamma_and_gamma_is_given_once():
     assert critic.gamma == pytest.approx(0.1) and "gamma=0.1" in repr(critic.module.normalizer)
     with pytest.raises(ConfigError, match=r"attn.options.gamma=0.5: γ is given once"):
         validate_config(_compose(["attn=sparsemax", "attn.gamma=0.1", "+attn.options.gamma=0.5"]))
+
+
+_TORCHRL_CONFIGS_SCRIPT = r"""
+import sys, warnings
+warnings.filterwarnings("ignore")
+import torchrl.trainers.algorithms.configs  # registers TorchRL's env/pettingzoo and env/vmas
+from hydra import compose, initialize_config_dir
+from hydra.core.config_store import ConfigStore
+from torchrl_sparse_attn.training.config import register_configs
+
+register_configs()
+with initialize_config_dir(sys.argv[1], version_base="1.3"):
+    pz = compose("config", overrides=["env=pettingzoo", "env.factory=a:b", "env.episode_length=5"])
+    vm = compose("config", overrides=["env=vmas", "env.scenario=navigation"])
+    print(pz.env.name, pz.env.factory, vm.env.name, vm.env.scenario)
+    envs = ConfigStore.instance().repo["env"]
+    print("torchrl_pettingzoo.yaml" in envs, "torchrl_vmas.yaml" in envs)
+"""
+
+
+def test_torchrl_config_groups_leave_the_projects_env_routes_composing(tmp_path):
+    """Importing TorchRL's trainer configs registers env/pettingzoo and env/vmas of its own;
+    the project's env=pettingzoo / env=vmas still compose, TorchRL's move beside them."""
+    import subprocess
+    import sys
+
+    conf = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "conf")
+    proc = subprocess.run(
+        [sys.executable, "-c", _TORCHRL_CONFIGS_SCRIPT, conf],
+        capture_output=True,
+        text=True,
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+        timeout=300,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert proc.stdout.split() == ["pettingzoo", "a:b", "vmas", "navigation", "True", "True"]

@@ -48,6 +48,7 @@ __all__ = [
     "run_identity",
     "normalizer_kwargs",
     "register_configs",
+    "shelter_torchrl_env_nodes",
     "validate_config",
 ]
 
@@ -376,6 +377,44 @@ def register_configs() -> None:
     cs.store(name="train_schema", node=TrainConfig)
     for group, schema in _SCHEMAS.items():
         cs.store(group=group, name=f"{group}_schema", node=schema)
+    shelter_torchrl_env_nodes()
+
+
+#: the project's env presets that TorchRL's config groups also name (its own env configs)
+_SHARED_ENV_NAMES = ("pettingzoo", "vmas")
+
+
+def shelter_torchrl_env_nodes() -> list[str]:
+    """Keeps ``env=pettingzoo`` / ``env=vmas`` the project's routes once TorchRL's configs load.
+
+    Importing ``torchrl.trainers.algorithms.configs`` (a plugin may, to use TorchRL's collector
+    or logger groups) registers TorchRL's own ``env/pettingzoo`` and ``env/vmas`` nodes, and
+    Hydra then validates ``conf/env/pettingzoo.yaml`` against TorchRL's ``PettingZooEnvConfig``
+    (same name, same group): the project's ``env=pettingzoo`` stops composing. Those two nodes
+    move to ``env/torchrl_pettingzoo`` and ``env/torchrl_vmas`` (still TorchRL's, under a name
+    of their own). Nothing is imported here: without TorchRL's configs loaded (importing them
+    takes 10-25 s) this does nothing. Called by :func:`register_configs` and before every
+    composition of ``train.py``.
+
+    Returns:
+        The nodes moved.
+    """
+    import sys
+
+    if "torchrl.trainers.algorithms.configs" not in sys.modules:
+        return []
+    from hydra.core.config_store import ConfigStore
+
+    repo = ConfigStore.instance().repo.get("env", {})
+    moved = []
+    for name in _SHARED_ENV_NAMES:
+        node = repo.get(f"{name}.yaml")
+        if node is None:
+            continue
+        del repo[f"{name}.yaml"]
+        ConfigStore.instance().store(group="env", name=f"torchrl_{name}", node=node.node)
+        moved.append(f"env/{name} -> env/torchrl_{name}")
+    return moved
 
 
 def _positive(cfg: DictConfig, key: str, *, strict: bool = True) -> None:
