@@ -3,9 +3,11 @@
     python -m benchmarks.fresh_eval results/runs/rover_tower results/runs/treasure_collection \\
         --out results/fresh_eval
 
-A run's in-training evaluations all start from the same ``experiment.eval_episodes`` (48)
-start states (the evaluation env is reseeded ``seed + 100_003`` before each), so its logged
-greedy returns carry that fixed set's luck. This benchmark rebuilds each finished run's policy
+The reproduction's in-training evaluations all start from the same ``experiment.eval_episodes``
+(48) start states (the evaluation env is reseeded ``seed + 100_003`` before each; runs with
+``experiment.eval_fresh_states=true``, the default since issue #24, shift evaluation ``e``'s
+seeds by ``1000 * eval_episodes * e``), so their logged greedy returns carry that fixed set's
+luck. This benchmark rebuilds each finished run's policy
 from ``final_model.pt`` (:func:`torchrl_sparse_attn.analysis.load_trained_modules`) and runs it
 for ``--episodes`` (480) episodes, one per world, from start states that neither its training
 nor its in-training evaluations drew, by construction:
@@ -16,14 +18,15 @@ nor its in-training evaluations drew, by construction:
   1_000_003 e) % 2**31``, a VMAS batch shares one stream seeded ``b``);
 * the fresh batch is seeded :data:`FRESH_SEED` (2,000,000,000): its stream seeds lie in
   ``[2e9, 2e9 + 1000 n)``, where no committed run's training (``seed + 1000 k``, ``k`` <
-  ``env.num_envs``) or in-training evaluation (``seed + 100_003 + 1000 k``) seed lies;
+  ``env.num_envs``) or in-training evaluation (``seed + 100_003 + 1000 m``, ``m`` below
+  ``eval_episodes`` times the evaluations where they draw new states) seed lies;
   :func:`check_disjoint` computes both sets from each run's config and refuses, in one line, a
   run whose sets would meet the fresh one (``tests/test_fresh_eval.py`` proves it for every
   committed run and for every seed 0-999);
 * every model meets the same fresh start states, so arms are compared on identical episodes.
 
 Per run it reports, as the trainer's in-training evaluation defines them
-(:meth:`~torchrl_sparse_attn.training.trainer.MAACTrainer.evaluate`): the greedy and the sampled
+(:meth:`~torchrl_sparse_attn.training.hooks.Evaluator.evaluate`): the greedy and the sampled
 return, each the per-episode sum over time of the report group's reward averaged over its
 agents, with mean, standard deviation and count over the episodes. Beside them: the run's last
 logged evaluation (the same model on the fixed set), that evaluation replayed here from the
@@ -60,7 +63,8 @@ FRESH_SEED = 2_000_000_000
 DEFAULT_EPISODES = 480
 #: train.py's make_envs: the in-training evaluation env is seeded ``seed + EVAL_SEED_OFFSET``
 EVAL_SEED_OFFSET = 100_003
-#: MAACTrainer.evaluate seeds torch with ``seed + SAMPLING_SEED_OFFSET`` before its rollouts
+#: the trainer's Evaluator seeds torch with ``seed + SAMPLING_SEED_OFFSET`` (+ the evaluation's
+#: index where evaluations draw new start states) before its rollouts
 SAMPLING_SEED_OFFSET = 7919
 #: the fresh-state records' format (a file of another version is not mixed with this one)
 FORMAT = 1
@@ -112,11 +116,43 @@ def training_seeds(cfg: dict) -> set[int]:
     return seeds
 
 
+def evaluations_bound(cfg: dict) -> int:
+    """At least the number of in-training evaluations of a run: one every
+    ``experiment.eval_every_episodes`` (at episode boundaries, ``env.num_envs`` episodes apart)
+    and one at the end."""
+    x = cfg["experiment"]
+    every = max(int(x["eval_every_episodes"]), int(cfg["env"]["num_envs"]))
+    return -(-int(x["episodes"]) // every) + 1 if int(x["eval_every_episodes"]) > 0 else 1
+
+
+def eval_fresh_states(cfg: dict) -> bool:
+    """Whether the run's in-training evaluations drew new start states each time
+    (``experiment.eval_fresh_states``; runs from before the option: the same set each time)."""
+    return bool(cfg["experiment"].get("eval_fresh_states", False))
+
+
+def eval_batch_seed(cfg: dict, index: int) -> int:
+    """The env seed of the run's in-training evaluation number ``index`` (0, 1, ...), as
+    :class:`~torchrl_sparse_attn.training.hooks.Evaluator` seeds it: ``seed + 100_003``, shifted
+    by ``1000 * eval_episodes * index`` where every evaluation draws new start states."""
+    n = int(cfg["experiment"]["eval_episodes"])
+    shift = 1000 * n * int(index) if eval_fresh_states(cfg) else 0
+    return int(cfg["seed"]) + EVAL_SEED_OFFSET + shift
+
+
+def eval_torch_seed(cfg: dict, index: int) -> int:
+    """The torch seed of in-training evaluation ``index``'s sampled actions (the Evaluator's)."""
+    return int(cfg["seed"]) + SAMPLING_SEED_OFFSET + (int(index) if eval_fresh_states(cfg) else 0)
+
+
 def in_training_eval_seeds(cfg: dict) -> set[int]:
     """The stream seeds of a run's in-training evaluations: ``experiment.eval_episodes`` worlds
-    seeded ``seed + 100_003``, reseeded before every evaluation (one episode per world)."""
+    seeded ``seed + 100_003``, reseeded before every evaluation (one episode per world); where
+    each evaluation draws new start states, evaluation ``e``'s worlds are shifted by
+    ``1000 * eval_episodes * e`` (:func:`eval_batch_seed`), up to :func:`evaluations_bound`."""
     n = int(cfg["experiment"]["eval_episodes"])
-    return stream_seeds(cfg, int(cfg["seed"]) + EVAL_SEED_OFFSET, n, 1)
+    count = evaluations_bound(cfg) if eval_fresh_states(cfg) else 1
+    return set().union(*(stream_seeds(cfg, eval_batch_seed(cfg, e), n, 1) for e in range(count)))
 
 
 def fresh_seeds(cfg: dict, episodes: int, fresh_seed: int = FRESH_SEED) -> set[int]:
@@ -177,16 +213,20 @@ def build_eval_env(cfg: dict, seed: int, num_envs: int):
             device=cfg["device"],
         )
     if e["name"] == "vmas":
-        from envs.vmas import make_vmas_env
+        from torchrl.envs import TransformedEnv
 
-        return make_vmas_env(
+        from envs.vmas import make_vmas_env
+        from torchrl_sparse_attn.transforms import SynchronousEpisodes
+
+        base = make_vmas_env(
             e["scenario"],
             num_envs=num_envs,
             seed=seed,
-            episode_length=e["episode_length"],
             device=e["device"],
             kwargs=dict(e.get("kwargs") or {}),
         )
+        # MAAC's rounds: every world's episode ends at episode_length, as in training
+        return TransformedEnv(base, SynchronousEpisodes(e["episode_length"]))
     from envs.torchrl import make_torchrl_env
 
     options = dict(e.get("options") or {})
@@ -212,9 +252,10 @@ def episode_returns(
     torch_seed: int,
 ) -> dict[str, list[float]]:
     """Greedy and sampled per-episode returns of ``actor`` on ``env``, one episode per world,
-    as :meth:`MAACTrainer.evaluate` measures them: torch seeded ``torch_seed``, then for each
-    mode the env reseeded ``batch_seed`` and one rollout of ``episode_length`` steps; a return
-    is the sum over time of the ``report_group``'s reward, averaged over its agents."""
+    as the trainer's :class:`~torchrl_sparse_attn.training.hooks.Evaluator` measures them:
+    torch seeded ``torch_seed``, then for each mode the env reseeded ``batch_seed`` and one
+    rollout of ``episode_length`` steps; a return is the sum over time of the
+    ``report_group``'s reward, averaged over its agents."""
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
     if report_group not in groups:
@@ -274,7 +315,7 @@ def protocol(episodes: int, fresh_seed: int) -> dict:
         "definition": (
             "one episode per world of one batch seeded fresh_seed; greedy and sampled policy "
             "on the same start states; return = per-episode sum over time of the report "
-            "group's reward averaged over its agents (MAACTrainer.evaluate); sd over episodes"
+            "group's reward averaged over its agents (training.hooks.Evaluator); sd over episodes"
         ),
     }
 
@@ -308,19 +349,15 @@ def evaluate_run(run_dir: str, episodes: int, fresh_seed: int = FRESH_SEED) -> d
     # the last in-training evaluation again, from the model: the loading's check
     seed = int(cfg["seed"])
     n_eval = int(cfg["experiment"]["eval_episodes"])
-    replay_env = build_eval_env(cfg, seed + EVAL_SEED_OFFSET, n_eval)
+    logged = _logged_evaluations(run_dir)
+    last_index = max(len(logged) - 1, 0)
+    replay_seed = eval_batch_seed(cfg, last_index)
+    replay_env = build_eval_env(cfg, replay_seed, n_eval)
     replay = episode_returns(
-        actor,
-        replay_env,
-        groups,
-        report,
-        length,
-        seed + EVAL_SEED_OFFSET,
-        seed + SAMPLING_SEED_OFFSET,
+        actor, replay_env, groups, report, length, replay_seed, eval_torch_seed(cfg, last_index)
     )
     replay_env.close()
     seconds = time.perf_counter() - start
-    logged = _logged_evaluations(run_dir)
     last = logged[-1] if logged else (math.nan, math.nan, math.nan)
     tail = [g for _, g, _ in logged[-3:]]
     replayed = statistics.fmean(replay["greedy"])
@@ -341,7 +378,12 @@ def evaluate_run(run_dir: str, episodes: int, fresh_seed: int = FRESH_SEED) -> d
         "stream_seeds": {
             "fresh": seed_description(cfg, fresh_seed, episodes),
             "training": seed_description(cfg, seed, int(cfg["env"]["num_envs"])),
-            "in_training_evaluation": seed_description(cfg, seed + EVAL_SEED_OFFSET, n_eval),
+            "in_training_evaluation": seed_description(cfg, seed + EVAL_SEED_OFFSET, n_eval)
+            + (
+                f", evaluation e (e < {evaluations_bound(cfg)}) shifted by {1000 * n_eval} e"
+                if eval_fresh_states(cfg)
+                else ", the same at every evaluation"
+            ),
         },
         "in_training": {
             "evaluation_episodes": n_eval,
@@ -485,7 +527,9 @@ def env_report(data: dict) -> str:
         "greedy | replayed | fresh − last logged | last 3 logged | seconds |",
         "|---|---:|---|---|---:|---:|---:|---:|---:|",
     ]
-    for r in data["runs"]:
+    from benchmarks.run_analysis.runs import label_order
+
+    for r in sorted(data["runs"], key=lambda r: (label_order(r["arm"]), r["seed"])):
         it = r["in_training"]
         g, s = r["greedy"], r["sampled"]
         check = "" if it["replay_matches"] else " (differs)"
@@ -510,8 +554,10 @@ def env_report(data: dict) -> str:
 
 def arm_table(runs: list[dict]) -> list[str]:
     """Per arm: the seeds' fresh greedy means against their last logged evaluations."""
+    from benchmarks.run_analysis.runs import label_order
+
     by_arm: dict[str, list[dict]] = {}
-    for r in runs:
+    for r in sorted(runs, key=lambda r: (label_order(r["arm"]), r["seed"])):
         by_arm.setdefault(r["arm"], []).append(r)
     lines = [
         "| arm | seeds | fresh greedy (mean ± sd over seeds) | last logged greedy | fresh − "

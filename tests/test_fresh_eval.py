@@ -50,12 +50,36 @@ def test_fresh_seeds_meet_no_training_or_evaluation_seed_of_any_committed_run():
     # nor any seed of another committed run: one set of fresh start states for all
     for cfg in configs:
         assert not fresh_seeds(cfg, fresh_eval.DEFAULT_EPISODES) & used
-    # and for every run seed 0-999 of each committed kind of run (its budget and batch sizes)
+    # and for every run seed 0-999 of each committed kind of run (its budget and batch sizes),
+    # its in-training evaluations drawing the same or new start states each time
     for cfg in {fresh_eval.env_kind(c): c for c in configs}.values():
         fresh = fresh_seeds(cfg, fresh_eval.DEFAULT_EPISODES)
-        for seed in range(1000):
-            other = {**cfg, "seed": seed}
-            assert not fresh & (training_seeds(other) | in_training_eval_seeds(other)), seed
+        for fresh_states in (False, True):
+            x = {**cfg["experiment"], "eval_fresh_states": fresh_states}
+            for seed in range(1000):
+                other = {**cfg, "seed": seed, "experiment": x}
+                assert not fresh & (training_seeds(other) | in_training_eval_seeds(other)), seed
+
+
+def test_the_in_training_evaluation_seeds_are_the_evaluators():
+    from types import SimpleNamespace
+
+    from torchrl_sparse_attn.training.hooks import Evaluator
+
+    cfg = read_config(RUN)
+    loss = SimpleNamespace(group_names=["rover"], group_key=lambda name, g: (g, name))
+    env = SimpleNamespace(batch_size=torch.Size([cfg["experiment"]["eval_episodes"]]))
+    for fresh_states in (False, True):
+        c = {**cfg, "experiment": {**cfg["experiment"], "eval_fresh_states": fresh_states}}
+        ev = Evaluator(
+            env, None, loss, episode_length=25, seed=c["seed"], fresh_states=fresh_states
+        )
+        for index in range(5):
+            assert fresh_eval.eval_batch_seed(c, index) == ev.env_seed(index)
+        n = c["experiment"]["eval_episodes"]
+        worlds = {ev.env_seed(e) + 1000 * k for e in range(3) for k in range(n)}
+        assert worlds <= in_training_eval_seeds(c)
+        assert (len(in_training_eval_seeds(c)) > n) == fresh_states
 
 
 def test_the_seed_sets_are_the_envs_own_streams():
@@ -146,19 +170,39 @@ def test_the_evaluation_is_the_trainers_it_replays_the_last_logged_one():
     assert g["mean"] == pytest.approx(np.mean(g["returns"]), abs=1e-4)
     assert g["sd"] == pytest.approx(np.std(g["returns"], ddof=1), abs=1e-4)
     assert record["stream_seeds"]["fresh"] == "world k (k < 6): 2000000000 + 1000 k"
-    assert record["stream_seeds"]["in_training_evaluation"] == "world k (k < 2): 100004 + 1000 k"
+    assert record["stream_seeds"]["in_training_evaluation"] == (
+        "world k (k < 2): 100004 + 1000 k, the same at every evaluation"
+    )
 
 
-def test_the_eval_env_is_the_one_train_py_builds():
+@pytest.mark.parametrize(
+    "run",
+    [
+        RUN,
+        os.path.join(ROOT, "results", "runs", "simple_spread", "softmax", "seed1"),
+        os.path.join(ROOT, "results", "runs", "vmas_navigation", "softmax", "seed1"),
+    ],
+    ids=["rover_tower", "pettingzoo", "vmas"],
+)
+def test_the_eval_env_is_the_one_train_py_builds(run):
     from torchrl_sparse_attn.training.config import typed_run_config
     from train import make_envs
 
-    cfg = read_config(RUN)
+    if not os.path.isdir(run):
+        pytest.skip(f"{run} is not committed")
+    if fresh_eval.env_kind(read_config(run)) == "vmas":
+        pytest.importorskip("vmas")
+    cfg = read_config(run)
+    cfg["experiment"]["eval_episodes"] = 3
+    cfg["env"]["num_envs"] = 2
     _, theirs = make_envs(typed_run_config(cfg))
-    mine = fresh_eval.build_eval_env(cfg, cfg["seed"] + 100_003, cfg["experiment"]["eval_episodes"])
+    mine = fresh_eval.build_eval_env(cfg, cfg["seed"] + 100_003, 3)
+    assert type(mine) is type(theirs)
     a, b = theirs.reset(), mine.reset()
-    for g in ("rover", "tower"):
-        assert torch.equal(a[g, "observation"], b[g, "observation"])
+    keys = [k for k in a.keys(True, True) if k[-1] == "observation"]
+    assert keys
+    for k in keys:
+        assert torch.equal(a[k], b[k])
 
 
 def test_cli_writes_keeps_and_skips_runs(tmp_path, capsys):
