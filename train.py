@@ -143,23 +143,20 @@ def run(cfg: DictConfig, out_dir: str):
     check_config(cfg)
     import numpy as np
     import torch
+    from hydra.utils import instantiate
 
     from envs.torchrl import env_rng_state, set_env_rng_state
     from torchrl_sparse_attn.training.build import (
         build_modules,
+        build_updater,
         gamma_schedule_from_config,
-        optim_config,
-        schedule_from_config,
     )
     from torchrl_sparse_attn.training.checkpoint import (
         DiskFullError,
         atomic_write_bytes,
         config_fingerprint,
     )
-    from torchrl_sparse_attn.training.hooks import Evaluator
     from torchrl_sparse_attn.training.logger import make_loggers
-    from torchrl_sparse_attn.training.trainer import Intervals, MAACTrainer
-    from torchrl_sparse_attn.updater import MAACUpdater
 
     torch.set_num_threads(_threads(cfg))
     # Subnormal floats (softmax attention weights that sharpen as training goes on) slow CPU
@@ -170,50 +167,26 @@ def run(cfg: DictConfig, out_dir: str):
     np.random.seed(cfg.seed)
 
     env, eval_env = make_envs(cfg)
+    # the config's _target_ nodes (critic, actor, loss, updater, evaluator, trainer), each value
+    # from the one key a user sets
     actor, critic, loss = build_modules(cfg, env)
     identity = run_identity(cfg)
-    x = cfg.experiment
-    schedule = schedule_from_config(cfg)
-    trainer = MAACTrainer(
-        env,
-        loss,
-        schedule,
-        intervals=Intervals(
-            log_every_episodes=x.log_every_episodes,
-            eval_every_episodes=x.eval_every_episodes,
-            attention_every_episodes=x.attention_every_episodes,
-            checkpoint_every_updates=x.checkpoint_every_updates,
-        ),
-        updater=MAACUpdater(
-            loss,
-            optim=optim_config(cfg),
-            device=cfg.device,
-            precision=cfg.precision,
-            cuda_graph=cfg.cuda_graph,
-        ),
-        buffer_size=cfg.algo.buffer_size,
-        standardize_rewards=cfg.algo.standardize_rewards,
-        evaluator=Evaluator(
-            eval_env,
-            actor,
-            loss,
-            episode_length=cfg.env.episode_length,
-            seed=cfg.seed,
-            report_group=cfg.env.report_group,
-            fresh_states=x.eval_fresh_states,
-        ),
-        attention_samples=x.attention_samples,
+    # partial: the runtime objects below are passed as they are, not instantiated again
+    make_trainer = instantiate(cfg.trainer, _partial_=True, _convert_="all")
+    trainer = make_trainer(
+        env=env,
+        loss=loss,
+        updater=build_updater(cfg, loss),
+        evaluator=instantiate(cfg.evaluator, eval_env, actor, loss, _convert_="all"),
         out_dir=out_dir,
         loggers=make_loggers(cfg.loggers, out_dir),
         fingerprint=config_fingerprint(json.dumps(identity, sort_keys=True, default=str)),
-        config=OmegaConf.to_container(cfg, resolve=True, enum_to_str=True),
+        run_config=OmegaConf.to_container(cfg, resolve=True, enum_to_str=True),
         env_streams=(env_rng_state, set_env_rng_state),
-        checkpoint_buffer=x.checkpoint_buffer,
-        report_group=cfg.env.report_group,
         gamma_schedule=gamma_schedule_from_config(cfg),
-        seed=cfg.seed,
-        progress=cfg.progress,
     )
+    for hook in cfg.hooks:
+        trainer.register_op(hook.stage, _import_hook(hook.fn)(trainer))
     _warn_about_the_budget(cfg, trainer.schedule)
     if cfg.resume:
         trainer.resume()
@@ -257,6 +230,14 @@ def run(cfg: DictConfig, out_dir: str):
         flush=True,
     )
     return trainer
+
+
+def _import_hook(path: str):
+    """``module:function``, a function of the trainer returning the hook to register."""
+    import importlib
+
+    module, _, name = path.partition(":")
+    return getattr(importlib.import_module(module), name)
 
 
 def _report_interrupt(trainer, out_dir: str) -> None:

@@ -258,3 +258,21 @@ def test_checkpoint_and_resume_memory_stay_near_the_buffer_size(tmp_path):
     resumed = phase("resume")
     # the storage once, plus a chunk at a time: well under twice the buffer
     assert resumed["peak"] - resumed["base"] < 1.25 * buffer_bytes
+
+
+def test_a_checkpoint_damaged_twice_at_one_step_is_set_aside_twice(tmp_path):
+    ckpt, comp = _ckpt(tmp_path, step=0)
+    ckpt.save(step=0)
+    for round_ in range(2):
+        comp.state = {"step": 1}
+        ckpt.save(step=1)
+        next(ckpt.latest().glob("components/*run/state.pt")).write_bytes(b"damaged")
+        fresh, restored = _ckpt(tmp_path)
+        with pytest.warns(UserWarning, match="set aside"):
+            assert fresh.load().step == 0
+    names = sorted(p.name for p in (tmp_path / "checkpoints").iterdir())
+    assert names == [
+        "checkpoint-000000000000",
+        "damaged-checkpoint-000000000001",
+        "damaged-checkpoint-000000000001.2",
+    ]

@@ -368,3 +368,31 @@ def test_torchrl_config_groups_leave_the_projects_env_routes_composing(tmp_path)
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert proc.stdout.split() == ["pettingzoo", "a:b", "vmas", "navigation", "True", "True"]
+
+
+def test_the_runs_objects_are_target_configs_derived_from_one_key_each():
+    """``critic``, ``actor``, ``loss``, ``updater``, ``evaluator`` and ``trainer`` are
+    ``_target_`` nodes whose values interpolate the keys a user sets; instantiating them builds
+    the run; setting a derived value directly is refused, naming the key to set."""
+    from hydra.utils import instantiate
+
+    from torchrl_sparse_attn.training.schedule import MAACSchedule
+
+    cfg = _compose(["attn=sparsemax", "attn.gamma=0.1", "algo.batch_size=64"])
+    validate_config(cfg)
+    assert cfg.critic._target_.endswith("SparseAttentionCritic.from_env")
+    assert OmegaConf.is_interpolation(cfg.critic, "gamma") and cfg.critic.gamma == 0.1
+    schedule = instantiate(cfg.trainer.schedule)
+    assert isinstance(schedule, MAACSchedule) and schedule.batch_size == 64
+    optim = instantiate(cfg.updater.optim)
+    assert isinstance(optim, MAACOptimConfig) and optim.tau == cfg.algo.tau
+    with pytest.raises(
+        ConfigError, match="critic.hidden_dim is derived from algo.critic_hidden_dim"
+    ):
+        validate_config(_compose(["critic.hidden_dim=64"]))
+    with pytest.raises(ConfigError, match="trainer.schedule.batch_size is derived from algo"):
+        validate_config(_compose(["trainer.schedule.batch_size=8"]))
+    # the derived nodes stay out of the run's fingerprint: their sources are in it
+    from torchrl_sparse_attn.training.config import TARGETS, run_identity
+
+    assert not any(k.split(".")[0] in TARGETS for k in run_identity(cfg))

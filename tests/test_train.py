@@ -577,3 +577,55 @@ def test_a_failing_multirun_job_does_not_stop_the_others(tmp_path):
     assert "attn.gamma=-1.0 is invalid" in proc.stderr
     assert not (sweep / "g-1.0" / "checkpoints").exists()
     assert (sweep / "g0.5" / "final_model.pt").exists()
+
+
+@pytest.mark.parametrize(
+    "name,args",
+    [
+        ("rover_tower_seed3", ["env=rover_tower", "seed=3"]),
+        (
+            "grouped_treasure_collection_g0.1_seed1",
+            ["env=grouped_treasure_collection", "attn=sparsemax", "attn.gamma=0.1", "seed=1"],
+        ),
+    ],
+)
+def test_smoke_runs_write_the_metrics_of_the_trainer_before_torchrls(tmp_path, name, args):
+    """The trainer on TorchRL's Trainer draws the same random numbers in the same order as the
+    loop it replaced: the same rows (tests/data/smoke_before_trainer, written by that loop).
+    Counters must match exactly; losses and returns to 1e-4 (another CPU's float kernels)."""
+    run = tmp_path / "run"
+    proc = _run_cli(
+        [
+            *args,
+            "experiment=smoke",
+            "num_threads=1",
+            "progress=false",
+            "experiment.eval_fresh_states=false",
+            f"hydra.run.dir={run}",
+        ]
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    before = _rows(os.path.join(ROOT, "tests", "data", "smoke_before_trainer", f"{name}.csv"))
+    after = _rows(run / "metrics.csv")
+    assert [list(r) for r in after] == [list(r) for r in before]  # the same columns
+    wall = {"wall_time", "frames_per_s", "collect_share"}
+    for old, new in zip(before, after, strict=True):
+        for key, value in old.items():
+            if key in wall or value == new[key]:
+                continue
+            assert float(new[key]) == pytest.approx(float(value), rel=1e-4, abs=1e-6), key
+
+
+def test_a_hook_from_the_config_runs_after_every_update(tmp_path):
+    run = tmp_path / "run"
+    hook = '[{stage: post_optim, fn: "torchrl_sparse_attn.testing.hooks:record_updates"}]'
+    proc = _run_cli(["experiment=smoke", "progress=false", f"hooks={hook}", f"hydra.run.dir={run}"])
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    seen = [int(x) for x in (run / "hook_updates.txt").read_text().split()]
+    updates = int(_rows(run / "metrics.csv")[-1]["updates"])
+    assert seen == list(range(1, updates + 1)) and updates > 0
+    # a hook that cannot be found is one line, before anything is written
+    bad = '[{stage: post_optim, fn: "torchrl_sparse_attn.testing.hooks:nothing"}]'
+    proc = _run_cli(["experiment=smoke", f"hooks={bad}", f"hydra.run.dir={tmp_path / 'bad'}"])
+    assert proc.returncode == 2 and proc.stderr.startswith("error: hooks[0].fn=")
+    assert len(proc.stderr.strip().splitlines()) == 1 and not (tmp_path / "bad").exists()

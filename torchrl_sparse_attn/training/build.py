@@ -1,6 +1,7 @@
-"""From a training config to the library's pieces: modules, loss, optimizer settings, schedule.
+"""From a training config to the library's pieces: modules, loss, updater, schedule.
 
-One place turns the typed config (:mod:`torchrl_sparse_attn.training.config`) into objects, so that
+One place turns the typed config (:mod:`torchrl_sparse_attn.training.config`) into objects, by
+:func:`hydra.utils.instantiate` on its ``_target_`` nodes, so that
 ``train.py`` and :func:`torchrl_sparse_attn.analysis.load_trained_modules` build a run's
 networks the same way. ``cfg`` is a composed ``DictConfig`` or the plain dict a run saves in
 ``config.yaml`` / ``final_model.pt``.
@@ -22,17 +23,25 @@ import enum
 from collections.abc import Mapping
 from typing import Any
 
+from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
-from ..actor import MAACActor, make_maac_actor
+from ..actor import MAACActor
 from ..critic import SparseAttentionCritic
 from ..gamma import GammaSchedule
 from ..loss import MAACLoss
 from ..specs import termination_key
-from ..updater import MAACOptimConfig
+from ..updater import MAACOptimConfig, MAACUpdater
+from .config import typed_run_config
 from .schedule import MAACSchedule
 
-__all__ = ["build_modules", "optim_config", "schedule_from_config"]
+__all__ = [
+    "build_modules",
+    "build_updater",
+    "gamma_schedule_from_config",
+    "optim_config",
+    "schedule_from_config",
+]
 
 
 def _plain(obj: Any) -> Any:
@@ -47,9 +56,12 @@ def _plain(obj: Any) -> Any:
 
 
 def _as_config(cfg: DictConfig | Mapping) -> DictConfig:
-    if isinstance(cfg, DictConfig):
+    if isinstance(cfg, DictConfig) and "critic" in cfg:
         return cfg
-    return OmegaConf.create(_plain(cfg))
+    # a saved config (plain data) or a partial one: typed, its _target_ nodes derived again
+    return typed_run_config(
+        _plain(OmegaConf.to_container(cfg) if OmegaConf.is_config(cfg) else cfg)
+    )
 
 
 def build_modules(
@@ -57,65 +69,37 @@ def build_modules(
 ) -> tuple[MAACActor, SparseAttentionCritic, MAACLoss]:
     """The critic (returning attention), the actor and the loss of a run, for ``env``'s groups.
 
+    Instantiates the config's ``critic``, ``actor`` and ``loss`` nodes
+    (:func:`hydra.utils.instantiate`), whose values are the keys ``attn.*`` and ``algo.*``.
+
     Args:
-        cfg: the run's config (``algo`` and ``attn`` are read).
+        cfg: the run's config.
         env: a TorchRL multi-agent env whose specs give the groups and sizes.
 
     Keyword Args:
         device: where the modules go. Defaults to ``cfg.device`` if set, else the CPU.
     """
     cfg = _as_config(cfg)
-    a, attn = cfg.algo, cfg.attn
     device = device if device is not None else cfg.get("device", None) or "cpu"
     # The critic is built first: the order of parameter initialization is part of a seeded run.
-    critic = SparseAttentionCritic.from_env(
-        env,
-        normalizer=attn.normalizer,
-        # γ once: the critic's own, which the normalizer, a schedule and a learned γ start from
-        gamma=float(attn.gamma),
-        normalizer_kwargs=dict(attn.get("options", None) or {}),
-        hidden_dim=a.critic_hidden_dim,
-        n_heads=a.attention_heads,
-        input_norm=a.input_norm,
-        share_params=a.share_critic_params,
-        return_attention=True,
-        learn_gamma=bool(attn.get("learn_gamma", False)),
-        gamma_min=float(attn.get("gamma_min", 1e-3)),
-        gamma_max=float(attn.get("gamma_max", 10.0)),
-    ).to(device)
-    actor = make_maac_actor(
-        env,
-        hidden_dim=a.policy_hidden_dim,
-        share_params=a.share_policy_params,
-        input_norm=a.input_norm,
-    ).to(device)
-    loss = MAACLoss(
-        actor,
-        critic,
-        alpha=a.alpha,
-        attention_reg=a.attention_reg,
-        policy_logit_reg=a.policy_logit_reg,
-    )
+    critic = instantiate(cfg.critic, env, _convert_="all").to(device)
+    actor = instantiate(cfg.actor, env, _convert_="all").to(device)
+    loss = instantiate(cfg.loss, actor, critic, _convert_="all")
     terminated = termination_key(env, critic.group_names)
     if terminated != ("{group}", "terminated"):  # not the loss's default: VMAS, root-level done
         loss.set_keys(terminated=terminated)
-    loss.make_value_estimator(gamma=a.discount)
+    loss.make_value_estimator(gamma=cfg.algo.discount)
     return actor, critic, loss
 
 
+def build_updater(cfg: DictConfig | Mapping, loss: MAACLoss) -> MAACUpdater:
+    """The run's :class:`~torchrl_sparse_attn.MAACUpdater` (its ``updater`` node)."""
+    return instantiate(_as_config(cfg).updater, loss, _convert_="all")
+
+
 def optim_config(cfg: DictConfig | Mapping) -> MAACOptimConfig:
-    """The :class:`~torchrl_sparse_attn.updater.MAACOptimConfig` of ``cfg.algo``."""
-    a = _as_config(cfg).algo
-    return MAACOptimConfig(
-        policy_lr=a.policy_lr,
-        critic_lr=a.critic_lr,
-        critic_weight_decay=a.critic_weight_decay,
-        critic_grad_clip_per_agent=a.critic_grad_clip_per_agent,
-        policy_grad_clip=a.policy_grad_clip,
-        scale_shared_grads=a.scale_shared_grads,
-        tau=a.tau,
-        gamma_lr=float(_as_config(cfg).attn.get("gamma_lr", 1e-3)),
-    )
+    """The :class:`~torchrl_sparse_attn.updater.MAACOptimConfig` of the run (``updater.optim``)."""
+    return instantiate(_as_config(cfg).updater.optim, _convert_="all")
 
 
 def gamma_schedule_from_config(cfg: DictConfig | Mapping) -> GammaSchedule | None:
@@ -133,14 +117,5 @@ def gamma_schedule_from_config(cfg: DictConfig | Mapping) -> GammaSchedule | Non
 
 
 def schedule_from_config(cfg: DictConfig | Mapping) -> MAACSchedule:
-    """The :class:`~.schedule.MAACSchedule` of ``cfg`` (budget and updates)."""
-    cfg = _as_config(cfg)
-    a = cfg.algo
-    return MAACSchedule(
-        episodes=cfg.experiment.episodes,
-        episode_length=cfg.env.episode_length,
-        num_envs=cfg.env.num_envs,
-        steps_per_update=a.steps_per_update,
-        num_updates=a.num_updates,
-        batch_size=a.batch_size,
-    )
+    """The :class:`~.schedule.MAACSchedule` of the run (``trainer.schedule``)."""
+    return instantiate(_as_config(cfg).trainer.schedule, _convert_="all")

@@ -38,6 +38,9 @@ __all__ = [
     "ConfigError",
     "EnvConfig",
     "ExperimentConfig",
+    "HOOK_STAGES",
+    "HookConfig",
+    "TARGETS",
     "TrainConfig",
     "BUDGET_KEYS",
     "RUN_INDEPENDENT_KEYS",
@@ -196,6 +199,166 @@ class ExperimentConfig:
     checkpoint_buffer: bool = True
 
 
+#: the stages of :meth:`torchrl.trainers.Trainer.register_op` a hook from the config may use
+HOOK_STAGES = (
+    "batch_process",
+    "pre_optim_steps",
+    "process_optim_batch",
+    "post_optim",
+    "post_steps",
+    "pre_steps_log",
+    "post_steps_log",
+    "post_optim_log",
+    "setup",
+    "shutdown",
+)
+
+
+@dataclass
+class HookConfig:
+    """One entry of ``hooks``: ``fn`` (``module:function``) is called with the trainer and
+    returns the callable registered at ``stage`` (``trainer.register_op(stage, ...)``)."""
+
+    stage: str = MISSING
+    fn: str = MISSING
+
+
+# ---------------------------------------------------------------------------------------------
+# The run's objects as ``_target_`` configs. Their fields are interpolations of the keys above
+# (``attn.gamma``, ``algo.critic_hidden_dim``, ...): each value has one source, the key a user
+# sets, and the run is built from these nodes by ``hydra.utils.instantiate``. A derived field
+# set directly is refused by :func:`validate_config`, naming the key to set instead.
+
+
+@dataclass
+class CriticTarget:
+    """``critic``: :meth:`~torchrl_sparse_attn.SparseAttentionCritic.from_env` (its env given
+    at instantiation)."""
+
+    _target_: str = "torchrl_sparse_attn.critic.SparseAttentionCritic.from_env"
+    normalizer: str = "${attn.normalizer}"
+    gamma: float = "${attn.gamma}"  # type: ignore[assignment]
+    normalizer_kwargs: Any = "${attn.options}"
+    hidden_dim: int = "${algo.critic_hidden_dim}"  # type: ignore[assignment]
+    n_heads: int = "${algo.attention_heads}"  # type: ignore[assignment]
+    input_norm: bool = "${algo.input_norm}"  # type: ignore[assignment]
+    share_params: bool = "${algo.share_critic_params}"  # type: ignore[assignment]
+    learn_gamma: bool = "${attn.learn_gamma}"  # type: ignore[assignment]
+    gamma_min: float = "${attn.gamma_min}"  # type: ignore[assignment]
+    gamma_max: float = "${attn.gamma_max}"  # type: ignore[assignment]
+    return_attention: bool = True
+
+
+@dataclass
+class ActorTarget:
+    """``actor``: :func:`~torchrl_sparse_attn.make_maac_actor` (its env given at instantiation)."""
+
+    _target_: str = "torchrl_sparse_attn.actor.make_maac_actor"
+    hidden_dim: int = "${algo.policy_hidden_dim}"  # type: ignore[assignment]
+    share_params: bool = "${algo.share_policy_params}"  # type: ignore[assignment]
+    input_norm: bool = "${algo.input_norm}"  # type: ignore[assignment]
+
+
+@dataclass
+class LossTarget:
+    """``loss``: :class:`~torchrl_sparse_attn.MAACLoss` (actor and critic given)."""
+
+    _target_: str = "torchrl_sparse_attn.loss.MAACLoss"
+    alpha: float = "${algo.alpha}"  # type: ignore[assignment]
+    attention_reg: float = "${algo.attention_reg}"  # type: ignore[assignment]
+    policy_logit_reg: float = "${algo.policy_logit_reg}"  # type: ignore[assignment]
+
+
+@dataclass
+class OptimTarget:
+    """``updater.optim``: :class:`~torchrl_sparse_attn.MAACOptimConfig`."""
+
+    _target_: str = "torchrl_sparse_attn.updater.MAACOptimConfig"
+    policy_lr: float = "${algo.policy_lr}"  # type: ignore[assignment]
+    critic_lr: float = "${algo.critic_lr}"  # type: ignore[assignment]
+    critic_weight_decay: float = "${algo.critic_weight_decay}"  # type: ignore[assignment]
+    critic_grad_clip_per_agent: float = "${algo.critic_grad_clip_per_agent}"  # type: ignore
+    policy_grad_clip: float = "${algo.policy_grad_clip}"  # type: ignore[assignment]
+    scale_shared_grads: bool = "${algo.scale_shared_grads}"  # type: ignore[assignment]
+    tau: float = "${algo.tau}"  # type: ignore[assignment]
+    gamma_lr: float = "${attn.gamma_lr}"  # type: ignore[assignment]
+
+
+@dataclass
+class UpdaterTarget:
+    """``updater``: :class:`~torchrl_sparse_attn.MAACUpdater` (the loss given)."""
+
+    _target_: str = "torchrl_sparse_attn.updater.MAACUpdater"
+    optim: OptimTarget = field(default_factory=OptimTarget)
+    device: str = "${device}"
+    precision: str = "${precision}"
+    cuda_graph: bool = "${cuda_graph}"  # type: ignore[assignment]
+
+
+@dataclass
+class ScheduleTarget:
+    """``trainer.schedule``: :class:`~torchrl_sparse_attn.training.MAACSchedule`."""
+
+    _target_: str = "torchrl_sparse_attn.training.schedule.MAACSchedule"
+    episodes: int = "${experiment.episodes}"  # type: ignore[assignment]
+    episode_length: int = "${env.episode_length}"  # type: ignore[assignment]
+    num_envs: int = "${env.num_envs}"  # type: ignore[assignment]
+    steps_per_update: int = "${algo.steps_per_update}"  # type: ignore[assignment]
+    num_updates: int = "${algo.num_updates}"  # type: ignore[assignment]
+    batch_size: int = "${algo.batch_size}"  # type: ignore[assignment]
+
+
+@dataclass
+class IntervalsTarget:
+    """``trainer.intervals``: :class:`~torchrl_sparse_attn.training.trainer.Intervals`."""
+
+    _target_: str = "torchrl_sparse_attn.training.trainer.Intervals"
+    log_every_episodes: int = "${experiment.log_every_episodes}"  # type: ignore[assignment]
+    eval_every_episodes: int = "${experiment.eval_every_episodes}"  # type: ignore[assignment]
+    attention_every_episodes: int = "${experiment.attention_every_episodes}"  # type: ignore
+    checkpoint_every_updates: int = "${experiment.checkpoint_every_updates}"  # type: ignore
+
+
+@dataclass
+class EvaluatorTarget:
+    """``evaluator``: :class:`~torchrl_sparse_attn.training.hooks.Evaluator` (its env, actor
+    and loss given)."""
+
+    _target_: str = "torchrl_sparse_attn.training.hooks.Evaluator"
+    episode_length: int = "${env.episode_length}"  # type: ignore[assignment]
+    seed: int = "${seed}"  # type: ignore[assignment]
+    report_group: Optional[str] = "${env.report_group}"
+    fresh_states: bool = "${experiment.eval_fresh_states}"  # type: ignore[assignment]
+
+
+@dataclass
+class TrainerTarget:
+    """``trainer``: :class:`~torchrl_sparse_attn.training.MAACTrainer` (env, loss, updater,
+    evaluator and the run's files given)."""
+
+    _target_: str = "torchrl_sparse_attn.training.trainer.MAACTrainer"
+    schedule: ScheduleTarget = field(default_factory=ScheduleTarget)
+    intervals: IntervalsTarget = field(default_factory=IntervalsTarget)
+    buffer_size: int = "${algo.buffer_size}"  # type: ignore[assignment]
+    standardize_rewards: bool = "${algo.standardize_rewards}"  # type: ignore[assignment]
+    attention_samples: int = "${experiment.attention_samples}"  # type: ignore[assignment]
+    checkpoint_buffer: bool = "${experiment.checkpoint_buffer}"  # type: ignore[assignment]
+    report_group: Optional[str] = "${env.report_group}"
+    seed: int = "${seed}"  # type: ignore[assignment]
+    progress: bool = "${progress}"  # type: ignore[assignment]
+
+
+#: the ``_target_`` nodes of the root config, each derived from the keys a user sets
+TARGETS = {
+    "critic": CriticTarget,
+    "actor": ActorTarget,
+    "loss": LossTarget,
+    "updater": UpdaterTarget,
+    "evaluator": EvaluatorTarget,
+    "trainer": TrainerTarget,
+}
+
+
 @dataclass
 class TrainConfig:
     """Schema of ``conf/config.yaml``, the root of the composition."""
@@ -224,6 +387,17 @@ class TrainConfig:
     # Modules imported before anything is built, e.g. one that registers a normalizer or a
     # logger: plugins=[mypkg.my_normalizer].
     plugins: List[str] = field(default_factory=list)
+    # Hooks of the user's own on the trainer's stages, e.g.
+    # hooks='[{stage: post_optim, fn: "mypkg.hooks:make_hook"}]' (make_hook(trainer) -> callable).
+    hooks: List[HookConfig] = field(default_factory=list)
+    # The run's objects, built by hydra.utils.instantiate: derived from the keys above (not set
+    # directly; `python train.py --cfg job` shows them).
+    critic: CriticTarget = field(default_factory=CriticTarget)
+    actor: ActorTarget = field(default_factory=ActorTarget)
+    loss: LossTarget = field(default_factory=LossTarget)
+    updater: UpdaterTarget = field(default_factory=UpdaterTarget)
+    evaluator: EvaluatorTarget = field(default_factory=EvaluatorTarget)
+    trainer: TrainerTarget = field(default_factory=TrainerTarget)
 
 
 #: ``env.name`` of a PettingZoo env built by ``env.factory`` (not one of the registry's).
@@ -257,6 +431,7 @@ def run_identity(cfg: DictConfig) -> dict[str, Any]:
         k: v
         for k, v in sorted(leaf_values(cfg).items())
         if k.split(".")[0] not in RUN_INDEPENDENT_KEYS
+        and k.split(".")[0] not in TARGETS  # derived from the keys that are counted
         and k not in BUDGET_KEYS
         and defaults.get(k, _ABSENT) != v
     }
@@ -301,7 +476,11 @@ def typed_run_config(saved: DictConfig | Mapping) -> DictConfig:
         >>> cfg.env.backend.value
         'vectorized'
     """
-    return OmegaConf.merge(OmegaConf.structured(TrainConfig), saved)
+    if not isinstance(saved, DictConfig):
+        saved = OmegaConf.create(dict(saved))
+    # a saved config holds the derived nodes resolved: they are derived again, from its keys
+    own = OmegaConf.masked_copy(saved, [k for k in saved if k not in TARGETS])
+    return OmegaConf.merge(OmegaConf.structured(TrainConfig), own)
 
 
 def resume_config(saved: DictConfig, current: DictConfig, touched: Sequence[str]) -> DictConfig:
@@ -328,7 +507,8 @@ def resume_config(saved: DictConfig, current: DictConfig, touched: Sequence[str]
     differ = []
     extend = {}
     for key in sorted(set(touched)):
-        if key.split(".")[0] in RUN_INDEPENDENT_KEYS or key.startswith("hydra"):
+        top = key.split(".")[0]
+        if top in RUN_INDEPENDENT_KEYS or top in TARGETS or key.startswith("hydra"):
             continue
         if key in BUDGET_KEYS and key in old and key in new and new[key] != old[key]:
             if new[key] > old[key]:
@@ -551,6 +731,52 @@ def _check_env_source(
         )
 
 
+def _check_hooks(cfg: DictConfig) -> None:
+    import importlib
+
+    for i, hook in enumerate(cfg.get("hooks", None) or []):
+        if hook.stage not in HOOK_STAGES:
+            raise ConfigError(
+                f"hooks[{i}].stage={hook.stage!r} is not a trainer stage: expected one of "
+                f"{list(HOOK_STAGES)}"
+            )
+        module, sep, name = str(hook.fn).partition(":")
+        try:
+            fn = getattr(importlib.import_module(module), name) if sep and name else None
+        except (ImportError, AttributeError) as err:
+            raise ConfigError(f"hooks[{i}].fn={hook.fn!r} cannot be imported: {err}") from None
+        if not callable(fn):
+            raise ConfigError(
+                f"hooks[{i}].fn={hook.fn!r}: expected module:function, a function of the trainer "
+                "returning the hook"
+            )
+
+
+def _check_targets_are_derived(cfg: DictConfig) -> None:
+    """Every field of the ``_target_`` nodes is still its interpolation: one source a value."""
+    for name, schema in TARGETS.items():
+        if name not in cfg:
+            continue
+        expected = OmegaConf.structured(schema)
+
+        def walk(node, ref, prefix):
+            for key in ref.keys():
+                own = ref._get_node(key)
+                if key == "_target_":
+                    continue  # a class or factory of the user's own may replace ours
+                if OmegaConf.is_interpolation(ref, key):
+                    if not OmegaConf.is_interpolation(node, key):
+                        source = own._value()[2:-1]
+                        raise ConfigError(
+                            f"{prefix}{key} is derived from {source}: set {source}="
+                            f"{node[key]} instead (each value has one source)"
+                        )
+                elif OmegaConf.is_config(own):
+                    walk(node._get_node(key), own, f"{prefix}{key}.")
+
+        walk(cfg._get_node(name), expected, f"{name}.")
+
+
 def validate_config(
     cfg: DictConfig,
     *,
@@ -574,6 +800,8 @@ def validate_config(
     Raises:
         ConfigError: naming the first invalid key, its value and what was expected.
     """
+    _check_targets_are_derived(cfg)
+    _check_hooks(cfg)
     for key in (
         "attn.gamma",
         "algo.buffer_size",

@@ -14,7 +14,8 @@ Example:
     >>> from torchrl_sparse_attn.testing import make_random_teams_env
     >>> from torchrl_sparse_attn import MAACLoss, SparseAttentionCritic, make_maac_actor
     >>> env = make_random_teams_env(max_cycles=5)
-    >>> critic = SparseAttentionCritic.from_env(env, hidden_dim=8, n_heads=2)
+    >>> critic = SparseAttentionCritic.from_env(env, hidden_dim=8, n_heads=2,
+    ...                                         return_attention=True)
     >>> actor = make_maac_actor(env, hidden_dim=8)
     >>> loss = MAACLoss(actor, critic)
     >>> evaluator = Evaluator(env, actor, loss, episode_length=5, seed=0)

@@ -283,6 +283,10 @@ class RunCheckpoint:
             except (CheckpointError, TorchRLCheckpointError, OSError) as err:
                 failures.append(f"{path.name}: {str(err).splitlines()[0]}")
                 aside = path.with_name(f"damaged-{path.name}")
+                n = 1
+                while aside.exists():  # set aside before, at the same step: keep both
+                    n += 1
+                    aside = path.with_name(f"damaged-{path.name}.{n}")
                 os.replace(path, aside)
                 warnings.warn(
                     f"checkpoint {path} is damaged ({failures[-1]}); set aside as {aside.name}, "

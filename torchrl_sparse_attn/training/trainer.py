@@ -130,7 +130,7 @@ class MAACTrainer(Trainer):
             ``checkpoints/``, ``buffer/``; ``None`` writes nothing.
         loggers (sequence of torchrl Loggers): receive every logged scalar.
         fingerprint (str): identifies the configuration in checkpoints. Defaults to ``""``.
-        config (Mapping, optional): the resolved run config, saved in every checkpoint.
+        run_config (Mapping, optional): the resolved run config, saved in every checkpoint.
         env_streams (tuple of callables, optional): ``(get, set)`` of the env's own random
             streams (see :class:`~.hooks.EnvStreams`); with them a resume is exact.
         checkpoint_buffer (bool): include the replay buffer in checkpoints. Defaults to ``True``.
@@ -160,7 +160,7 @@ class MAACTrainer(Trainer):
         out_dir: str | None = None,
         loggers: Sequence[Any] = (),
         fingerprint: str = "",
-        config: Mapping | None = None,
+        run_config: Mapping | None = None,
         env_streams: tuple | None = None,
         checkpoint_buffer: bool = True,
         report_group: str | None = None,
@@ -281,7 +281,7 @@ class MAACTrainer(Trainer):
                 out_dir,
                 components,
                 fingerprint=fingerprint,
-                config=config,
+                config=run_config,
                 on_saved=self._saved,
                 on_failed=self._replay.discard if self._replay is not None else None,
             )
