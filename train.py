@@ -86,7 +86,12 @@ def make_envs(cfg: DictConfig):
 
         e = cfg.env
         group_map = OmegaConf.to_container(e.group_map, resolve=True) or None
-        common = dict(kwargs=OmegaConf.to_container(e.kwargs, resolve=True), group_map=group_map)
+        common = dict(
+            kwargs=OmegaConf.to_container(e.kwargs, resolve=True),
+            group_map=group_map,
+            # the episode length once: a factory with PettingZoo's max_cycles gets it
+            episode_length=e.episode_length,
+        )
         env = make_pettingzoo_env(e.factory, num_envs=e.num_envs, seed=cfg.seed, **common)
         eval_env = make_pettingzoo_env(
             e.factory,

@@ -23,6 +23,7 @@ Example:
 from __future__ import annotations
 
 import importlib
+import inspect
 import re
 from collections.abc import Mapping, Sequence
 from typing import Any, Callable, Optional
@@ -189,6 +190,52 @@ def _make_world(factory: str, kwargs: dict, seed, group_map, device: str):
     return MAACPettingZooWrapper(EpisodeSeeded(env), seed=seed, group_map=group_map, device=device)
 
 
+def with_step_limit(
+    make: Callable[..., Any], kwargs: Mapping[str, Any], episode_length: int, name: str = ""
+) -> dict:
+    """``kwargs`` with ``max_cycles=episode_length`` when the factory takes PettingZoo's step
+    limit, so that the episode length is given once.
+
+    A factory declaring ``max_cycles`` gets it; one taking ``**kwargs`` only (PettingZoo's
+    ``parallel_env`` wrappers) is asked once, and keeps ``kwargs`` as they are if it refuses
+    the keyword; any other factory has no step limit of its own (the trainer checks that its
+    episodes end at ``episode_length``).
+
+    Raises:
+        ValueError: ``kwargs`` holds a ``max_cycles`` other than ``episode_length``.
+
+    Examples:
+        >>> def make(n=2, max_cycles=25): ...
+        >>> with_step_limit(make, {"n": 3}, 10)
+        {'n': 3, 'max_cycles': 10}
+        >>> with_step_limit(lambda n=2: None, {"n": 3}, 10)
+        {'n': 3}
+    """
+    kwargs = dict(kwargs)
+    if "max_cycles" in kwargs:
+        if kwargs["max_cycles"] != episode_length:
+            raise ValueError(
+                f"env.kwargs.max_cycles={kwargs['max_cycles']} and env.episode_length="
+                f"{episode_length}: give the episode length once, as env.episode_length"
+            )
+        return kwargs
+    try:
+        params = inspect.signature(make).parameters
+    except (TypeError, ValueError):
+        return kwargs
+    if "max_cycles" in params:
+        return {**kwargs, "max_cycles": episode_length}
+    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
+        try:
+            make(**kwargs, max_cycles=episode_length).close()
+        except TypeError as err:
+            if "max_cycles" in str(err):
+                return kwargs
+            raise
+        return {**kwargs, "max_cycles": episode_length}
+    return kwargs
+
+
 def make_pettingzoo_env(
     factory: str,
     *,
@@ -197,6 +244,7 @@ def make_pettingzoo_env(
     seed: Optional[int] = 0,
     group_map: Optional[Mapping[str, Sequence[str]]] = None,
     device: str = "cpu",
+    episode_length: Optional[int] = None,
 ):
     """``num_envs`` worlds of the PettingZoo env ``factory(**kwargs)`` as one TorchRL env.
 
@@ -210,6 +258,8 @@ def make_pettingzoo_env(
         group_map (Mapping, optional): group name -> agent names; defaults to
             :func:`group_by_name` of the env's agents.
         device (str): device of the returned tensors. Defaults to ``"cpu"``.
+        episode_length (int, optional): steps per episode; a factory that takes PettingZoo's
+            ``max_cycles`` gets it (:func:`with_step_limit`). Defaults to ``None``.
 
     Raises:
         ValueError / TypeError: see :func:`load_factory` and :func:`check_parallel_env`; a
@@ -222,7 +272,10 @@ def make_pettingzoo_env(
     kwargs = dict(kwargs or {})
     num_envs = _check_num_envs(num_envs)
     seed = _check_seed(seed)
-    probe = check_parallel_env(load_factory(factory)(**kwargs), factory)
+    make = load_factory(factory)
+    if episode_length is not None:
+        kwargs = with_step_limit(make, kwargs, episode_length, factory)
+    probe = check_parallel_env(make(**kwargs), factory)
     agents = list(probe.possible_agents)
     probe.close()
     if group_map is None:

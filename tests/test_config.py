@@ -396,3 +396,11 @@ def test_the_runs_objects_are_target_configs_derived_from_one_key_each():
     from torchrl_sparse_attn.training.config import TARGETS, run_identity
 
     assert not any(k.split(".")[0] in TARGETS for k in run_identity(cfg))
+
+
+def test_a_second_episode_length_for_a_pettingzoo_factory_is_refused():
+    cfg = _compose(
+        ["env=pettingzoo", "env.factory=a:b", "env.episode_length=10", "+env.kwargs.max_cycles=25"]
+    )
+    with pytest.raises(ConfigError, match="env.kwargs.max_cycles=25 and env.episode_length=10"):
+        validate_config(cfg)

@@ -76,3 +76,21 @@ def test_worlds_are_seeded_and_their_streams_restore_exactly():
         second["scout", "observation"],
     )
     assert not torch.equal(third, second["scout", "observation"])
+
+
+def test_the_episode_length_is_given_once_and_sets_the_factorys_max_cycles():
+    """``env.episode_length`` alone truncates a factory that takes PettingZoo's max_cycles
+    (declared, or through **kwargs); a different env.kwargs.max_cycles is refused."""
+    from envs.external import make_pettingzoo_env, with_step_limit
+
+    env = make_pettingzoo_env(
+        "torchrl_sparse_attn.testing.envs:RandomTeamsEnv", num_envs=2, seed=0, episode_length=7
+    )
+    done = env.rollout(7, break_when_any_done=False)["next", "done"].reshape(2, 7)  # worlds, t
+    assert not done[:, :-1].any() and done[:, -1].all()
+    # PettingZoo's parallel_env wrappers take **kwargs only: asked, they take max_cycles
+    from mpe2 import simple_spread_v3
+
+    assert with_step_limit(simple_spread_v3.parallel_env, {"N": 3}, 9) == {"N": 3, "max_cycles": 9}
+    with pytest.raises(ValueError, match="give the episode length once"):
+        with_step_limit(simple_spread_v3.parallel_env, {"max_cycles": 5}, 9)

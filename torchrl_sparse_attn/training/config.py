@@ -705,6 +705,13 @@ def _check_env_source(
                 "env.name=pettingzoo needs env.factory: the import path of a callable that "
                 "returns a PettingZoo ParallelEnv, e.g. env.factory=mypkg.envs:make_env"
             )
+        limit = (e.kwargs or {}).get("max_cycles", None)
+        if limit is not None and limit != e.episode_length:
+            raise ConfigError(
+                f"env.kwargs.max_cycles={limit} and env.episode_length={e.episode_length}: the "
+                "episode length is given once, as env.episode_length (it sets the factory's "
+                "max_cycles too): drop env.kwargs.max_cycles"
+            )
     elif e.name == FOREIGN_VMAS:
         known = sorted(vmas_scenarios) if vmas_scenarios is not None else None
         if not e.scenario:
