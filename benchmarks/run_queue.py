@@ -554,6 +554,20 @@ def _evidence_bytes(dst: str) -> dict[str, int]:
     return dict(sorted(sizes.items()))
 
 
+def _committed(path: str) -> bool:
+    """Whether git tracks ``path`` (committed evidence, which an export never shrinks); True
+    where git cannot tell."""
+    try:
+        out = subprocess.run(
+            ["git", "ls-files", "--error-unmatch", os.path.abspath(path)],
+            cwd=os.path.dirname(os.path.abspath(path)),
+            capture_output=True,
+        )
+    except OSError:
+        return True
+    return out.returncode == 0 or b"not a git repository" in out.stderr
+
+
 def export_run(run: PlannedRun) -> str | None:
     """Copy ``run``'s evidence into ``results/runs``; returns the directory, or None if none.
 
@@ -562,8 +576,9 @@ def export_run(run: PlannedRun) -> str | None:
     Binaries only once the run has finished, so that a run's binaries are committed once:
     ``final_model.pt`` and one compact copy of its last attention snapshot
     (:func:`compact_snapshot`). A partial export writes no binary and removes none; a finished
-    run's committed snapshot is never replaced by a compact one (committed evidence is not
-    shrunk).
+    run's snapshot that git already tracks is never replaced by a compact one (committed
+    evidence is not shrunk), an untracked one is (e.g. evidence copied from another checkout's
+    export).
     """
     from omegaconf import OmegaConf
 
@@ -601,8 +616,8 @@ def export_run(run: PlannedRun) -> str | None:
     att = os.path.join(dst, "attention")
     if finished and snaps:
         target = os.path.join(att, os.path.basename(snaps[-1]["path"]))
-        if exported_finished and os.path.exists(target):
-            compact = "kept: the snapshot of the earlier finished export"
+        if exported_finished and os.path.exists(target) and _committed(target):
+            compact = "kept: the committed snapshot of the earlier finished export"
         else:
             if os.path.isdir(att):
                 shutil.rmtree(att)

@@ -103,3 +103,32 @@ def test_the_analysis_reads_compact_evidence(trained, tmp_path):
     assert 0.0 <= row["mass_on_ground_truth"] <= 1.0 and row["seeds"] == 1
     snap = load_attention_snapshots(out)[-1]
     assert snap["attention"]["rover"].shape[0] == 32
+
+
+def test_an_untracked_full_snapshot_is_compacted_a_committed_one_kept(trained, tmp_path):
+    import shutil
+    import subprocess
+
+    repo = tmp_path / "repo"
+    repo.mkdir()
+    git = ["git", "-c", "user.name=t", "-c", "user.email=t@t", "-C", str(repo)]
+    subprocess.run([*git, "init", "-q"], check=True)
+    patch = pytest.MonkeyPatch()
+    patch.setattr(run_queue, "EVIDENCE_ROOT", str(repo))
+    try:
+        out = run_queue.export_run(trained)
+        (name,) = os.listdir(os.path.join(out, "attention"))
+        snap = os.path.join(out, "attention", name)
+        full = os.path.join(trained.run_dir, "attention", name)
+        # an export by older code (the full snapshot), not committed yet: compacted again
+        shutil.copy2(full, snap)
+        run_queue.export_run(trained)
+        assert torch.load(snap, weights_only=True)["rover"].shape[0] == 32
+        # the same, committed: kept as it is
+        shutil.copy2(full, snap)
+        subprocess.run([*git, "add", "."], check=True)
+        subprocess.run([*git, "commit", "-q", "-m", "evidence"], check=True)
+        run_queue.export_run(trained)
+        assert torch.load(snap, weights_only=True)["rover"].shape[0] == 48
+    finally:
+        patch.undo()
