@@ -36,6 +36,7 @@ from torchrl_sparse_attn.training.config import (
     run_identity,
     validate_config,
 )
+from torchrl_sparse_attn.training.run_lock import RunLock, RunLockedError
 
 register_configs()
 warnings.filterwarnings("ignore", message="PettingZoo in TorchRL is tested")
@@ -301,14 +302,16 @@ def _resume(resume_dir: str, overrides: list[str]) -> None:
         raise ConfigError(f"resume={resume_dir}: not a run directory (it has no config.yaml)")
     others = [o for o in overrides if not o.startswith("resume=")]
     current = _compose(others + [f"resume={resume_dir}"])
-    saved = OmegaConf.load(saved_path)
-    cfg = resume_config(saved, current, _touched_keys(others))
-    check_config(cfg)
-    if cfg.experiment.episodes != saved.experiment.episodes:  # the budget extended
-        from torchrl_sparse_attn.training.checkpoint import atomic_write_bytes
+    # one process trains a run: a second one refuses before it touches anything
+    with RunLock(resume_dir):
+        saved = OmegaConf.load(saved_path)
+        cfg = resume_config(saved, current, _touched_keys(others))
+        check_config(cfg)
+        if cfg.experiment.episodes != saved.experiment.episodes:  # the budget extended
+            from torchrl_sparse_attn.training.checkpoint import atomic_write_bytes
 
-        atomic_write_bytes(saved_path, OmegaConf.to_yaml(cfg, resolve=True).encode())
-    run(cfg, resume_dir)
+            atomic_write_bytes(saved_path, OmegaConf.to_yaml(cfg, resolve=True).encode())
+        run(cfg, resume_dir)
 
 
 def _one_line(err: Exception) -> str:
@@ -345,7 +348,7 @@ def cli(argv: list[str]) -> int:
             check_config(_compose([o for o in overrides if not o.startswith("hydra")]))
         # a plugin imported by the check may have loaded TorchRL's own config groups
         register_configs()
-    except (ConfigError, CheckpointError) as err:
+    except (ConfigError, CheckpointError, RunLockedError) as err:
         print(f"error: {str(err).splitlines()[0]}", file=sys.stderr)
         return 2
     except Exception as err:  # what Hydra's composition rejects: unknown key, wrong type
@@ -363,17 +366,23 @@ def main(cfg: DictConfig) -> float:
 
     from torchrl_sparse_attn.training.checkpoint import atomic_write_bytes
 
-    out_dir = HydraConfig.get().runtime.output_dir
-    if cfg.resume:  # under a multirun: each job continues its own directory
-        out_dir = cfg.resume
-        # (Hydra's own composition is running: the typed overrides are not re-read here)
-        cfg = resume_config(OmegaConf.load(os.path.join(out_dir, "config.yaml")), cfg, [])
-    check_config(cfg)
-    if not cfg.resume:
-        atomic_write_bytes(
-            os.path.join(out_dir, "config.yaml"), OmegaConf.to_yaml(cfg, resolve=True).encode()
-        )
-    row = run(cfg, out_dir).last_row
+    out_dir = cfg.resume or HydraConfig.get().runtime.output_dir
+    try:
+        lock = RunLock(out_dir).acquire()
+    except RunLockedError as err:  # a job of a sweep: the other jobs go on
+        print(f"error: {err}", file=sys.stderr)
+        return float("nan")
+    with lock:
+        if cfg.resume:  # under a multirun: each job continues its own directory
+            # (Hydra's own composition is running: the typed overrides are not re-read here)
+            cfg = resume_config(OmegaConf.load(os.path.join(out_dir, "config.yaml")), cfg, [])
+        check_config(cfg)
+        if not cfg.resume:
+            atomic_write_bytes(
+                os.path.join(out_dir, "config.yaml"),
+                OmegaConf.to_yaml(cfg, resolve=True).encode(),
+            )
+        row = run(cfg, out_dir).last_row
     # Under a multirun every job runs in this process: free this job's replay buffer (GBs for
     # CTC at MAAC's 10^6 transitions) before the next job allocates its own.
     gc.collect()

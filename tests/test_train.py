@@ -629,3 +629,39 @@ def test_a_hook_from_the_config_runs_after_every_update(tmp_path):
     proc = _run_cli(["experiment=smoke", f"hooks={bad}", f"hydra.run.dir={tmp_path / 'bad'}"])
     assert proc.returncode == 2 and proc.stderr.startswith("error: hooks[0].fn=")
     assert len(proc.stderr.strip().splitlines()) == 1 and not (tmp_path / "bad").exists()
+
+
+def test_two_processes_on_one_run_the_second_refuses_and_touches_nothing(tmp_path):
+    """A run being trained holds a kernel lock on its directory; a resume= of the same run
+    refuses in one line naming the holder (pid@host) and writes nothing; once the holder is
+    killed, the kernel has released its lock and the run resumes."""
+    run = tmp_path / "run"
+    first = subprocess.Popen(
+        [sys.executable, TRAIN, *RESUME_ARGS, "experiment.episodes=4000", f"hydra.run.dir={run}"],
+        cwd=ROOT,
+        env=ENV,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        deadline = time.time() + 180
+        while time.time() < deadline and not _checkpoints(run):
+            time.sleep(0.05)
+        holder = (run / "run.lock").read_text().strip()
+        assert holder.startswith(f"{first.pid}@")
+        config = (run / "config.yaml").read_bytes()
+        second = _run_cli([f"resume={run}", "experiment.episodes=8000"], cwd=tmp_path)
+        assert second.returncode == 2, second.stderr[-2000:]
+        lines = [ln for ln in second.stderr.splitlines() if ln.strip()]
+        assert len(lines) == 1 and f"is being trained by {holder}" in lines[0], lines
+        assert (run / "config.yaml").read_bytes() == config  # its budget was not written
+        first.send_signal(signal.SIGKILL)
+        first.wait(timeout=60)
+    finally:
+        if first.poll() is None:
+            first.kill()
+    # the kernel released the killed holder's lock: the next process takes it
+    from torchrl_sparse_attn.training.run_lock import RunLock
+
+    with RunLock(str(run)) as lock:
+        assert lock.holder == RunLock.me() == (run / "run.lock").read_text()
