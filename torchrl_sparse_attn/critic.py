@@ -21,6 +21,8 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 from torch.nn import functional as F
 
+from torchrl_sparse_attn.fused import FUSED_OPTIONS, attention_chain, resolve_route
+from torchrl_sparse_attn.fused._reference import NORMALIZERS as _FUSABLE
 from torchrl_sparse_attn.gamma import LearnedGamma
 from torchrl_sparse_attn.layers import (
     StackedLinear,
@@ -55,6 +57,15 @@ def _resolve_normalizer(
     if "gamma" in normalizer_spec(normalizer).params:
         kwargs.setdefault("gamma", float(gamma))
     return make_normalizer(normalizer, **kwargs)
+
+
+def _fusable_name(normalizer: Normalizer) -> str | None:
+    """The fused chain's name for a built-in normalizer of the registry, else ``None``."""
+    fn = getattr(normalizer, "_fn", None)
+    for name, ref in _FUSABLE.items():
+        if fn is ref:
+            return name
+    return None
 
 
 def _check_obs(obs: torch.Tensor, group: str, n_agents: int, obs_dim: int) -> None:
@@ -153,8 +164,17 @@ class _AttentionCriticNet(nn.Module):
         norm_kwargs: dict,
         device: torch.device | str | None,
         learned_gamma: LearnedGamma | None = None,
+        fused: str = "off",
     ) -> None:
         super().__init__()
+        if fused not in FUSED_OPTIONS:
+            raise ValueError(f"fused={fused!r} is unknown: expected one of {list(FUSED_OPTIONS)}")
+        self.fused = fused
+        self.fused_normalizer = _fusable_name(normalizer)
+        # γ for the fused routes, [heads] on the logits' device, updated in place by
+        # SparseAttentionCritic.set_gamma (a plain attribute, as scheduled_gamma: online and
+        # target critic read the same one, and a CUDA graph sees each new value).
+        self._gamma_t: torch.Tensor | None = None
         self.group_names = list(group_specs)
         self.specs = list(group_specs.values())
         self.n_agents = [s.n_agents for s in self.specs]
@@ -170,7 +190,7 @@ class _AttentionCriticNet(nn.Module):
         # the target critic keeps its own Polyak-averaged copy) or set from a schedule by the
         # trainer (a plain attribute: online and target critic use the current value).
         self.learned_gamma = learned_gamma
-        self.scheduled_gamma: float | None = None
+        self._scheduled_gamma: float | None = None
         self.groups = nn.ModuleList(
             _GroupCriticNet(
                 spec,
@@ -196,6 +216,45 @@ class _AttentionCriticNet(nn.Module):
             return {"gamma": self.scheduled_gamma}
         return {}
 
+    def _fused_gamma(self, like: torch.Tensor) -> torch.Tensor | float | None:
+        """γ of the fused routes: the learned ``[heads]`` (with its graph), or ``[heads]`` on
+        ``like``'s device holding the scheduled or fixed value."""
+        if self.fused_normalizer != "sparsemax":
+            return None
+        if self.learned_gamma is not None:
+            return self.learned_gamma()
+        value = self.scheduled_gamma
+        if value is None:
+            value = float(self.normalizer.params["gamma"])
+        g = self._gamma_t
+        if g is None or g.device != like.device or g.dtype != like.dtype:
+            g = torch.full((self.n_heads,), value, dtype=like.dtype, device=like.device)
+            self._gamma_t = g
+        return g
+
+    @property
+    def scheduled_gamma(self) -> float | None:
+        """The scheduled γ (``None``: the normalizer's own), set by the trainer."""
+        return self._scheduled_gamma
+
+    @scheduled_gamma.setter
+    def scheduled_gamma(self, value: float | None) -> None:
+        self._scheduled_gamma = None if value is None else float(value)
+        if self._gamma_t is not None:  # in place: a captured CUDA graph reads the new value
+            fixed = self.normalizer.params.get("gamma", 1.0)
+            self._gamma_t.fill_(float(fixed) if value is None else float(value))
+
+    def set_scheduled_gamma(self, value: float) -> None:
+        """The scheduled γ from now on (also written into the fused routes' γ tensor)."""
+        self.scheduled_gamma = value
+
+    def attention_route(self, device, dtype) -> str:
+        """The route the attention chain takes for logits of ``device`` and ``dtype`` (see
+        :func:`torchrl_sparse_attn.fused.resolve_route`); ``"reference"`` is today's path."""
+        if self.fused_normalizer is None:
+            return "reference"
+        return resolve_route(self.fused, device, dtype, self.fused_normalizer)
+
     def shared_modules(self) -> list[nn.Module]:
         """The modules MAAC scales by 1/N: attention extractors and state-action encoders."""
         return [self.key, self.query, self.value] + [g.sa_encoder for g in self.groups]
@@ -219,26 +278,35 @@ class _AttentionCriticNet(nn.Module):
             return (*values, *attentions, *regs)
         return tuple(values)
 
-    def _allowed(self, presence, m: int, device) -> torch.Tensor:
+    def _present(self, presence, m: int, device) -> torch.Tensor | None:
+        """``[M, N]`` boolean, which agents are present (``None``: all of them)."""
+        if not any(p is not None for p in presence):
+            return None
+        return torch.cat(
+            [
+                p if p is not None else torch.ones(m, n, dtype=torch.bool, device=device)
+                for p, n in zip(presence, self.n_agents)
+            ],
+            dim=-1,
+        )
+
+    def _allowed(self, present: torch.Tensor | None, m: int, device) -> torch.Tensor:
         """``[M, H, N, N]`` boolean: whom each agent may attend (not itself, nobody absent)."""
         n_total = self.n_total
         allowed = ~torch.eye(n_total, dtype=torch.bool, device=device)
-        if any(p is not None for p in presence):
-            present = torch.cat(
-                [
-                    p if p is not None else torch.ones(m, n, dtype=torch.bool, device=device)
-                    for p, n in zip(presence, self.n_agents)
-                ],
-                dim=-1,
-            )  # [M, N]
+        if present is not None:
             allowed = allowed & present[:, None, None, :]
         else:
             allowed = allowed.expand(1, 1, n_total, n_total)
         return allowed.expand(m, self.n_heads, n_total, n_total)
 
-    def _attend(self, q, k, v, allowed) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Agent-major ``q, k, v`` ``[N, M, H·dh]`` -> raw logits and weights ``[M, H, N, N]``
-        and the attended values ``[N, M, H·dh]``."""
+    def _attend(self, q, k, v, present) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Agent-major ``q, k, v`` ``[N, M, H·dh]`` -> the weights ``[M, H, N, N]``, the attended
+        values ``[N, M, H·dh]`` and MAAC's regularizer ``[M, N]``.
+
+        The chain from the logits to the weights and the regularizer is one call of a fused
+        route where one applies (:meth:`attention_route`), else today's op-by-op path.
+        """
         n_total, m = q.shape[0], q.shape[1]
         n_heads, head_dim = self.n_heads, self.head_dim
 
@@ -246,11 +314,30 @@ class _AttentionCriticNet(nn.Module):
             return t.reshape(n_total, m, n_heads, head_dim).permute(1, 2, 0, 3)
 
         logits = heads(q) @ heads(k).transpose(-1, -2)  # [M, H, N(query), N(key)], unscaled
-        weights = self.normalizer(
-            logits / math.sqrt(head_dim), dim=-1, mask=allowed, **self._gamma_override()
-        )
+        route = self.attention_route(logits.device, logits.dtype)
+        if route != "reference":
+            weights, reg_rows = attention_chain(
+                logits,
+                present,
+                normalizer=self.fused_normalizer,
+                gamma=self._fused_gamma(logits),
+                head_dim=head_dim,
+                route=route,
+            )
+            reg_all = reg_rows.sum(1)  # [M, N]
+        else:
+            allowed = self._allowed(present, m, logits.device)
+            weights = self.normalizer(
+                logits / math.sqrt(head_dim), dim=-1, mask=allowed, **self._gamma_override()
+            )
+            # float32 at least: under bf16 autocast the logits are bf16 (a loss term is taken)
+            logits_f = logits if logits.dtype == torch.float64 else logits.float()
+            allowed_f = allowed.to(logits_f.dtype)
+            n_valid = allowed_f.sum(-1).clamp_min(1.0)
+            # MAAC's regularizer: per head, the mean squared raw logit over the attended agents.
+            reg_all = ((logits_f.square() * allowed_f).sum(-1) / n_valid).sum(1)  # [M, N]
         x = weights @ heads(v)  # [M, H, N, dh]
-        return logits, weights, x.permute(2, 0, 1, 3).reshape(n_total, m, n_heads * head_dim)
+        return weights, x.permute(2, 0, 1, 3).reshape(n_total, m, n_heads * head_dim), reg_all
 
     def compute(
         self,
@@ -310,20 +397,14 @@ class _AttentionCriticNet(nn.Module):
         q = self.query(s_all)
         k = self.key(e_all)
         v = F.leaky_relu_(self.value(e_all), self.negative_slope)
-        allowed = self._allowed(presence, m, e_all.device)
-        logits, weights, x = self._attend(q, k, v, allowed)
+        present = self._present(presence, m, e_all.device)
+        weights, x, reg_all = self._attend(q, k, v, present)
 
         values, attentions, regs = [], [], []
         lead = tuple(batch_shape)
         offsets = [0]
         for n in self.n_agents:
             offsets.append(offsets[-1] + n)
-        # float32 at least: under bf16 autocast the logits are bf16 (a loss term is taken here)
-        logits_f = logits if logits.dtype == torch.float64 else logits.float()
-        allowed_f = allowed.to(logits_f.dtype)
-        n_valid = allowed_f.sum(-1).clamp_min(1.0)
-        # MAAC's regularizer: per head, the mean squared raw logit over the attended agents.
-        reg_all = ((logits_f.square() * allowed_f).sum(-1) / n_valid).sum(1)  # [M, N]
         attn_all = weights.transpose(1, 2)  # [M, N(query), H, N(key)]
         # split rather than slicing: the backward of a slice zero-fills a full-size gradient
         # per group, split's backward is one cat.
@@ -394,6 +475,13 @@ class SparseAttentionCritic(TensorDictModule):
             the critic loss; needs a normalizer with a ``gamma``. Defaults to ``False``.
         gamma_min (float): the smallest learned γ. Defaults to ``1e-3``.
         gamma_max (float): the largest learned γ. Defaults to ``10.0``.
+        fused (str): the attention chain from the logits to the weights and the regularizer
+            (scale, masks, normalizer, squares, and their backward) in one fused call:
+            ``"auto"`` (the C++ extension on CPU, compiled on first use, Triton on CUDA; today's
+            path where neither can run), ``"cpp"``, ``"compile"`` (``torch.compile``),
+            ``"triton"``, or ``"off"`` (today's op-by-op path). Only the built-in normalizers
+            (softmax, sparsemax, entmax15) are fused; every route equals today's path to
+            float rounding (:mod:`torchrl_sparse_attn.fused`). Defaults to ``"off"``.
         device (torch.device, optional): where the parameters are created. Defaults to ``None``.
 
     Keys:
@@ -477,6 +565,7 @@ class SparseAttentionCritic(TensorDictModule):
         learn_gamma: bool = False,
         gamma_min: float = 1e-3,
         gamma_max: float = 10.0,
+        fused: str = "off",
         device: torch.device | str | None = None,
     ) -> None:
         if not isinstance(group_specs, Mapping) or not group_specs:
@@ -518,6 +607,7 @@ class SparseAttentionCritic(TensorDictModule):
             },
             device=device,
             learned_gamma=learned,
+            fused=fused,
         )
         self._takes_gamma = takes_gamma
         in_keys = []
@@ -552,7 +642,7 @@ class SparseAttentionCritic(TensorDictModule):
             raise ValueError("gamma is learned (learn_gamma=True): it cannot be set")
         if isinstance(gamma, bool) or not isinstance(gamma, (int, float)) or not gamma > 0:
             raise ValueError(f"gamma must be a positive number, got {gamma!r}")
-        self.module.scheduled_gamma = float(gamma)
+        self.module.set_scheduled_gamma(gamma)
 
     def current_gamma(self) -> torch.Tensor | None:
         """``[heads]`` γ in use now (learned, scheduled or fixed), or None without a gamma."""

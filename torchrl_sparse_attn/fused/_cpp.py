@@ -1,0 +1,71 @@
+"""The C++ route: ``csrc/attention_chain.cpp`` compiled on first use, or ``None`` without one.
+
+:func:`load` builds the extension with ``torch.utils.cpp_extension.load`` against the
+installed torch (``-O3 -march=native``: the build is for the machine it runs on, so the
+extension's name carries a digest of the source, the compiler flags and the CPU model, and a
+cache shared by different CPUs never hands one a binary built for another). The build goes to
+torch's extension cache (``$TORCH_EXTENSIONS_DIR``, by default ``~/.cache/torch_extensions``):
+the first use of a new source compiles (tens of seconds), every later process loads the built
+library (well under a second). A machine without a working compiler (or ninja) gets ``None``
+and one warning, and the critic keeps today's path.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import os
+import warnings
+from pathlib import Path
+from types import ModuleType
+
+from ..hardware import cpu_model
+
+SOURCE = Path(__file__).resolve().parent / "csrc" / "attention_chain.cpp"
+CFLAGS = ("-O3", "-march=native", "-fno-math-errno")
+# Set to any value to refuse the build (as on a machine without a compiler): tests, benchmarks.
+DISABLE_ENV = "TORCHRL_SPARSE_ATTN_NO_CPP"
+
+
+def extension_name() -> str:
+    """The extension's name: a digest of its source, flags and the CPU model it is built for."""
+    digest = hashlib.sha256()
+    digest.update(SOURCE.read_bytes())
+    digest.update(" ".join(CFLAGS).encode())
+    digest.update(cpu_model().encode())
+    return f"torchrl_sparse_attn_chain_{digest.hexdigest()[:12]}"
+
+
+@functools.lru_cache(maxsize=1)
+def load() -> ModuleType | None:
+    """The compiled extension (built on first use, then cached on disk), or ``None``.
+
+    ``None`` when ``$TORCHRL_SPARSE_ATTN_NO_CPP`` is set or the build fails (no compiler, no
+    ninja, no headers); the failure is reported once as a warning.
+    """
+    if os.environ.get(DISABLE_ENV):
+        return None
+    try:
+        from torch.utils import cpp_extension
+
+        return cpp_extension.load(
+            name=extension_name(),
+            sources=[str(SOURCE)],
+            extra_cflags=list(CFLAGS),
+            verbose=False,
+        )
+    except Exception as exc:  # no compiler, no ninja, a failed build: today's path
+        first = str(exc).strip().splitlines()[:1]
+        warnings.warn(
+            "torchrl_sparse_attn: the fused attention chain's C++ extension could not be built "
+            f"({type(exc).__name__}: {first[0] if first else ''}); the critic uses the "
+            "unfused path",
+            RuntimeWarning,
+            stacklevel=2,
+        )
+        return None
+
+
+def available() -> bool:
+    """Whether the C++ route can run here (building it on first call)."""
+    return load() is not None
