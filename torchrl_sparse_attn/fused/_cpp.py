@@ -21,8 +21,20 @@ from types import ModuleType
 
 from ..hardware import cpu_model
 
-SOURCE = Path(__file__).resolve().parent / "csrc" / "attention_chain.cpp"
-CFLAGS = ("-O3", "-march=native", "-fno-math-errno")
+CSRC = Path(__file__).resolve().parent / "csrc"
+SOURCE = CSRC / "attention_chain.cpp"
+HEADERS = (CSRC / "chain_kernels.h",)
+# -fassociative-math (with the two flags it needs) lets g++ vectorize the row sums; no
+# -ffinite-math-only, which would fold away the NaN and +inf checks.
+CFLAGS = (
+    "-O3",
+    "-march=native",
+    "-fno-math-errno",
+    "-fassociative-math",
+    "-fno-signed-zeros",
+    "-fno-trapping-math",
+    "-std=c++20",
+)
 # Set to any value to refuse the build (as on a machine without a compiler): tests, benchmarks.
 DISABLE_ENV = "TORCHRL_SPARSE_ATTN_NO_CPP"
 
@@ -30,7 +42,8 @@ DISABLE_ENV = "TORCHRL_SPARSE_ATTN_NO_CPP"
 def extension_name() -> str:
     """The extension's name: a digest of its source, flags and the CPU model it is built for."""
     digest = hashlib.sha256()
-    digest.update(SOURCE.read_bytes())
+    for path in (SOURCE, *HEADERS):
+        digest.update(path.read_bytes())
     digest.update(" ".join(CFLAGS).encode())
     digest.update(cpu_model().encode())
     return f"torchrl_sparse_attn_chain_{digest.hexdigest()[:12]}"
@@ -52,6 +65,7 @@ def load() -> ModuleType | None:
             name=extension_name(),
             sources=[str(SOURCE)],
             extra_cflags=list(CFLAGS),
+            extra_include_paths=[str(CSRC)],
             verbose=False,
         )
     except Exception as exc:  # no compiler, no ninja, a failed build: today's path

@@ -35,7 +35,14 @@ import torch
 
 from . import _compiled, _cpp, _reference
 
-__all__ = ["FUSED_OPTIONS", "NORMALIZERS", "ROUTES", "attention_chain", "resolve_route"]
+__all__ = [
+    "FUSED_OPTIONS",
+    "NORMALIZERS",
+    "ROUTES",
+    "attention_chain",
+    "normalize_rows",
+    "resolve_route",
+]
 
 #: the normalizers the fused routes implement (registry names)
 NORMALIZERS = ("softmax", "sparsemax", "entmax15")
@@ -113,19 +120,21 @@ def _gamma_tensor(gamma: GammaLike, n_heads: int, like: torch.Tensor) -> torch.T
 
 class _CppChain(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, logits, gamma, present, sqrt_d, kind, normalizer):
+    def forward(ctx, logits, gamma, present, sqrt_d, kind, normalizer, chain=True):
         ext = _cpp.load()
         g = gamma.detach().to(logits.dtype).contiguous() if kind == 1 else None
-        weights, reg, flags = ext.chain_forward(logits, present, g, sqrt_d, kind, True)
+        weights, reg, flags = ext.chain_forward(logits, present, g, sqrt_d, kind, chain, chain)
         _raise_flags(int(flags), normalizer)
         ctx.save_for_backward(logits, weights, g if g is not None else logits.new_empty(0))
-        ctx.present, ctx.sqrt_d, ctx.kind = present, sqrt_d, kind
+        ctx.present, ctx.sqrt_d, ctx.kind, ctx.chain = present, sqrt_d, kind, chain
         ctx.set_materialize_grads(False)
+        if not chain:
+            return weights
         return weights, reg
 
     @staticmethod
     @torch.autograd.function.once_differentiable
-    def backward(ctx, grad_w, grad_reg):
+    def backward(ctx, grad_w, grad_reg=None):
         logits, weights, g = ctx.saved_tensors
         need_gamma = ctx.kind == 1 and ctx.needs_input_grad[1]
         if grad_w is None:
@@ -140,9 +149,10 @@ class _CppChain(torch.autograd.Function):
             ctx.sqrt_d,
             ctx.kind,
             need_gamma,
+            ctx.chain,
         )
         dgamma = grad_g.sum((0, 2)) if need_gamma else None
-        return grad_z if ctx.needs_input_grad[0] else None, dgamma, None, None, None, None
+        return grad_z if ctx.needs_input_grad[0] else None, dgamma, None, None, None, None, None
 
 
 class _CompiledChain(torch.autograd.Function):
@@ -177,6 +187,36 @@ class _CompiledChain(torch.autograd.Function):
             need_gamma,
         )
         return grad_z if ctx.needs_input_grad[0] else None, dgamma, None, None, None, None
+
+
+def normalize_rows(
+    z: torch.Tensor, normalizer: str = "softmax", gamma: GammaLike = None
+) -> torch.Tensor:
+    """The C++ route's normalizer alone over the last dimension of ``z`` (no mask, no scale, no
+    regularizer), with its backward: what ``python -m benchmarks.normalizers`` compares with
+    ``torch.softmax`` on rows. The reference normalizer where the extension cannot be built, or
+    for dtypes other than float32 and float64.
+
+    Example:
+        >>> import torch
+        >>> normalize_rows(torch.tensor([[1.0, 0.5, -1.0]]), "sparsemax", 1.0)
+        tensor([[0.7500, 0.2500, 0.0000]])
+    """
+    if normalizer not in NORMALIZERS:
+        raise ValueError(f"normalizer={normalizer!r}: expected one of {list(NORMALIZERS)}")
+    if (
+        not _cpp.available()
+        or z.device.type != "cpu"
+        or z.dtype not in (torch.float32, torch.float64)
+        or torch._C._are_functorch_transforms_active()
+    ):
+        kwargs = {"gamma": 1.0 if gamma is None else gamma} if normalizer == "sparsemax" else {}
+        return _reference.NORMALIZERS[normalizer](z, dim=-1, **kwargs)
+    k = z.shape[-1]
+    z4 = z.reshape(-1, 1, 1, k).contiguous()
+    gamma_t = _gamma_tensor(gamma, 1, z4)
+    p = _CppChain.apply(z4, gamma_t, None, 1.0, _KIND[normalizer], normalizer, False)
+    return p.view(z.shape)
 
 
 def attention_chain(
