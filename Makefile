@@ -15,7 +15,7 @@ $(STAMP): setup.cfg pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet "$(TORCH)"
-	$(PY) -m pip install --quiet -e '.[test,lint,bench,vmas]'
+	$(PY) -m pip install --quiet -e '.[test,lint,bench,vmas,triton]'
 	touch $(STAMP)
 
 train: setup

@@ -214,9 +214,16 @@ def test_attention_reg_is_mean_squared_raw_logit_summed_over_heads():
 
 @pytest.mark.parametrize("train", [True, False])
 @pytest.mark.parametrize("share", [False, True])
-def test_own_action_never_changes_own_q_row(train, share):
+@pytest.mark.parametrize(
+    "normalizer,fused", [("softmax", "off"), ("softmax", "cpp"), ("sparsemax", "cpp")]
+)
+def test_own_action_never_changes_own_q_row(train, share, normalizer, fused):
+    # MAAC's counterfactual baseline needs Q_i(o, ·) independent of agent i's own action, on
+    # today's path and on the fused attention chain alike.
     specs = make_specs(LAYOUTS["rover_tower"])
-    critic = SparseAttentionCritic(specs, share_params=share, **SMALL).train(train)
+    critic = SparseAttentionCritic(
+        specs, share_params=share, normalizer=normalizer, gamma=0.2, fused=fused, **SMALL
+    ).train(train)
     td = make_td(specs, batch=(12,), seed=5)
     q0 = critic(td.clone())
     for agent in range(4):
@@ -233,9 +240,10 @@ def test_own_action_never_changes_own_q_row(train, share):
 
 
 @pytest.mark.parametrize("train", [True, False])
-def test_masked_agent_inputs_do_not_change_anyone_else(train):
+@pytest.mark.parametrize("fused", ["off", "cpp"])
+def test_masked_agent_inputs_do_not_change_anyone_else(train, fused):
     specs = make_specs(LAYOUTS["ctc"], masked=("collector", "deposit"))
-    critic = SparseAttentionCritic(specs, return_attention=True, **SMALL).train(train)
+    critic = SparseAttentionCritic(specs, return_attention=True, fused=fused, **SMALL).train(train)
     td = make_td(specs, batch=(16,), seed=6, mask_p=0.25)
     absent = ~td["deposit", "mask"][:, 1]
     assert absent.any() and (~absent).any()
@@ -278,7 +286,10 @@ def test_masked_agent_inputs_do_not_change_anyone_else(train):
     ],
 )
 @pytest.mark.parametrize("train", [True, False])
-def test_agrees_with_per_agent_per_head_loop(layout, normalizer, gamma, share, masked, train):
+@pytest.mark.parametrize("fused", ["off", "cpp", "compile"])
+def test_agrees_with_per_agent_per_head_loop(
+    layout, normalizer, gamma, share, masked, train, fused
+):
     specs = make_specs(LAYOUTS[layout], masked=masked)
     critic = SparseAttentionCritic(
         specs,
@@ -286,6 +297,7 @@ def test_agrees_with_per_agent_per_head_loop(layout, normalizer, gamma, share, m
         gamma=gamma,
         share_params=share,
         return_attention=True,
+        fused=fused,
         **SMALL,
     )
     # Non-trivial running statistics, so that eval mode is checked on them too.

@@ -77,8 +77,8 @@ def _with_params(module, params):
     return clone
 
 
-def _make_loss(sizes, normalizer="softmax", gamma=0.1, **loss_kwargs):
-    actor, critic = _nets(sizes, normalizer=normalizer, gamma=gamma)
+def _make_loss(sizes, normalizer="softmax", gamma=0.1, fused="off", **loss_kwargs):
+    actor, critic = _nets(sizes, normalizer=normalizer, gamma=gamma, fused=fused)
     loss = MAACLoss(actor, critic, **loss_kwargs)
     SoftUpdate(loss, tau=0.001)  # registers an updater (silences TorchRL's missing-updater warning)
     _perturb_(loss.target_critic_network_params, seed=5)
@@ -150,11 +150,16 @@ def _reference_actor(sizes, batch, actor, critic, *, alpha, logit_coef):
 
 @pytest.mark.parametrize("sizes", [ONE_GROUP, TWO_GROUPS], ids=["one_group", "two_groups"])
 @pytest.mark.parametrize("one_hot", [False, True], ids=["categorical", "one_hot"])
-@pytest.mark.parametrize("normalizer", ["softmax", "sparsemax"])
-def test_losses_match_the_spec(sizes, one_hot, normalizer):
+@pytest.mark.parametrize(
+    "normalizer,fused",
+    [("softmax", "off"), ("sparsemax", "off"), ("softmax", "cpp"), ("sparsemax", "cpp")],
+)
+def test_losses_match_the_spec(sizes, one_hot, normalizer, fused):
+    # The fused attention chain (fused="cpp", today's path where no compiler is found) keeps
+    # the counterfactual baseline and every loss term exact.
     alpha, gamma = 0.05, 0.9
     loss, actor, critic = _make_loss(
-        sizes, normalizer, alpha=alpha, attention_reg=0.02, policy_logit_reg=0.03
+        sizes, normalizer, fused=fused, alpha=alpha, attention_reg=0.02, policy_logit_reg=0.03
     )
     loss.make_value_estimator(gamma=gamma)
     batch = _batch(sizes, one_hot=one_hot, terminated=_random_flags(sizes, 16, 3))

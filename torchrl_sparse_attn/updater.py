@@ -346,12 +346,16 @@ def _check_capturable(critic) -> None:
     """A CUDA graph runs a fixed sequence of kernels: the normalizer must not sync the host."""
     from .normalizers import normalizer_spec
 
-    name = getattr(getattr(getattr(critic, "module", None), "normalizer", None), "name", None)
+    net = getattr(critic, "module", None)
+    name = getattr(getattr(net, "normalizer", None), "name", None)
+    if hasattr(net, "attention_route") and net.attention_route("cuda", torch.float32) == "triton":
+        return  # the Triton chain runs every normalizer without a host sync
     if name is not None and not normalizer_spec(name).capturable:
         raise ValueError(
             f"cuda_graph=True with the {name!r} normalizer: its exact threshold search takes "
             "a data-dependent number of steps (host syncs), which a CUDA graph cannot hold; "
-            "use cuda_graph=False, or a capturable normalizer (softmax)"
+            "use cuda_graph=False, attn.fused=triton (the Triton chain, no host sync), or a "
+            "capturable normalizer (softmax)"
         )
 
 

@@ -99,7 +99,7 @@ def backward_math(logits, p, g, greg, present, gamma, sqrt_d: float, kind: int, 
 
 
 # One graph per shape, dtype, normalizer and flags: more than dynamo's default of 8 per function.
-RECOMPILE_LIMIT = 64
+RECOMPILE_LIMIT = 512
 
 
 @functools.lru_cache(maxsize=None)

@@ -82,6 +82,7 @@ def build_modules(
         learn_gamma=bool(attn.get("learn_gamma", False)),
         gamma_min=float(attn.get("gamma_min", 1e-3)),
         gamma_max=float(attn.get("gamma_max", 10.0)),
+        fused=str(attn.get("fused", "off")),
     ).to(device)
     actor = make_maac_actor(
         env,

@@ -116,6 +116,12 @@ class AttentionConfig:
     gamma_lr: float = 1e-3
     gamma_min: float = 1e-3
     gamma_max: float = 10.0
+    # The critic's attention chain (scale, masks, normalizer, regularizer, and their backward)
+    # fused into one call: auto (the C++ extension on CPU, compiled on first use; Triton on
+    # CUDA), cpp, compile (torch.compile), triton, or off (today's op-by-op path). Every route
+    # equals off to float rounding; off where a route cannot run (no compiler, bf16, a plugin
+    # normalizer).
+    fused: str = "off"
 
 
 @dataclass
@@ -408,6 +414,15 @@ def import_plugins(cfg: DictConfig) -> None:
             ) from err
 
 
+def _check_fused(cfg: DictConfig) -> None:
+    """attn.fused: one of the fused chain's options."""
+    from ..fused import FUSED_OPTIONS
+
+    fused = cfg.attn.get("fused", "off")
+    if fused not in FUSED_OPTIONS:
+        raise ConfigError(f"attn.fused={fused!r} is unknown: expected one of {list(FUSED_OPTIONS)}")
+
+
 def _check_gamma_control(cfg: DictConfig) -> None:
     """attn.gamma_schedule / attn.learn_gamma: a normalizer with a gamma, consistent values."""
     from ..gamma import GAMMA_SCHEDULES, GammaSchedule
@@ -591,6 +606,7 @@ def validate_config(
             f"{list(known)}"
         )
     _check_normalizer(cfg)
+    _check_fused(cfg)
     _check_env_source(cfg, env_names, vmas_scenarios)
     _check_gamma_control(cfg)
     device = str(cfg.device)
