@@ -116,6 +116,7 @@ class Update:
         precision: str = "fp32",
         device: str = "cpu",
         share_params: bool = False,
+        fused: str = "off",
     ) -> None:
         torch.manual_seed(seed)
         self.device = device
@@ -130,6 +131,7 @@ class Update:
             n_heads=HEADS,
             return_attention=True,
             share_params=share_params,
+            fused=fused,
             device=device,
         )
         self.actor = make_maac_actor(

@@ -1,0 +1,309 @@
+"""The fused attention chain against today's path: rows, the critic's layout, builds, updates.
+
+From the repository root::
+
+    OMP_NUM_THREADS=1 .venv/bin/python -m benchmarks.attention_chain
+    .venv/bin/python -m benchmarks.attention_chain --sections rows chain --repeats 11
+
+Four sections, each route timed in the same process, interleaved (route A, B, C, A, B, C, ...),
+medians, so that a load on the machine hits every route alike:
+
+- ``rows``: the normalizers alone, forward + backward over ``1024 · 4 · N`` rows of ``N - 1``
+  (no mask): ``torch.softmax``, the reference normalizers, and the C++ route's
+  (:func:`torchrl_sparse_attn.fused.normalize_rows`), at one thread.
+- ``chain``: the whole chain in the critic's layout (logits ``[1024, 4, N, N]`` → scale, self
+  mask, normalizer, regularizer, and the backward of both): today's path, the C++ route and the
+  ``torch.compile`` route.
+- ``build``: the first use of each route in a fresh process with an empty cache (the C++
+  extension's build, inductor's compilation) and again with the cache filled.
+- ``update``: ``MAACUpdater.update`` (batch 1024) with ``fused=off`` and ``fused=cpp``:
+  Rover-Tower and CTC at 8 agents at 1 and 2 threads against the matmul bound measured in the
+  same run (:mod:`benchmarks.update`'s count), and the shared-parameter Rover-Tower update at 8
+  and 64 agents against the FLOP floor's ratio (:mod:`benchmarks.scaling`'s layouts).
+
+Writes ``benchmarks/results/attention_chain.{json,md}``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import resource
+import shlex
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+from torchrl_sparse_attn.fused import _cpp, attention_chain, normalize_rows
+from torchrl_sparse_attn.hardware import machine_line
+from torchrl_sparse_attn.normalizers import entmax15, gamma_sparsemax, masked_softmax
+
+HERE = Path(__file__).resolve().parent
+REPO = HERE.parent
+NORMALIZERS = ("softmax", "sparsemax", "entmax15")
+
+
+def interleaved(fns: dict, repeats: int) -> dict:
+    """Median milliseconds of each callable, called in turn ``repeats`` times."""
+    times = {k: [] for k in fns}
+    for f in fns.values():
+        f()  # warm-up
+    for _ in range(repeats):
+        for k, f in fns.items():
+            t = time.perf_counter()
+            f()
+            times[k].append(time.perf_counter() - t)
+    return {k: round(statistics.median(v) * 1e3, 3) for k, v in times.items()}
+
+
+def fwd_bwd(fn, z, cot):
+    def run():
+        x = z.detach().requires_grad_(True)
+        out = fn(x)
+        if isinstance(out, tuple):
+            torch.autograd.backward(list(out), list(cot))
+        else:
+            out.backward(cot)
+
+    return run
+
+
+def rows_section(repeats: int) -> list[dict]:
+    torch.set_num_threads(1)
+    gen = torch.Generator().manual_seed(0)
+    out = []
+    for n in (8, 32):
+        z = torch.randn(1024 * 4 * n, n - 1, generator=gen)
+        cot = torch.randn(z.shape, generator=gen)
+        fns = {"torch.softmax": fwd_bwd(lambda x: torch.softmax(x, -1), z, cot)}
+        fns["reference softmax"] = fwd_bwd(masked_softmax, z, cot)
+        for g in (1.0, 0.1):
+            fns[f"reference γ-sparsemax γ={g}"] = fwd_bwd(
+                lambda x, g=g: gamma_sparsemax(x, gamma=g), z, cot
+            )
+        fns["reference entmax15"] = fwd_bwd(entmax15, z, cot)
+        fns["cpp softmax"] = fwd_bwd(lambda x: normalize_rows(x, "softmax"), z, cot)
+        for g in (1.0, 0.1):
+            fns[f"cpp γ-sparsemax γ={g}"] = fwd_bwd(
+                lambda x, g=g: normalize_rows(x, "sparsemax", g), z, cot
+            )
+        fns["cpp entmax15"] = fwd_bwd(lambda x: normalize_rows(x, "entmax15"), z, cot)
+        ms = interleaved(fns, repeats)
+        base = ms["torch.softmax"]
+        for k, v in ms.items():
+            out.append({"N": n, "rows": z.shape[0], "K": n - 1, "method": k, "ms": v,
+                        "ratio_to_torch_softmax": round(v / base, 3)})  # fmt: skip
+    return out
+
+
+def chain_section(repeats: int, threads: int, sizes=(8, 32, 64)) -> list[dict]:
+    torch.set_num_threads(threads)
+    gen = torch.Generator().manual_seed(1)
+    out = []
+    routes = ["reference", "cpp", "compile"] if _cpp.available() else ["reference", "compile"]
+    for n in sizes:
+        logits = 3 * torch.randn(1024, 4, n, n, generator=gen)
+        cot = (torch.randn(logits.shape, generator=gen), torch.randn(1024, 4, n, generator=gen))
+        for norm in NORMALIZERS:
+            fns = {
+                route: fwd_bwd(
+                    lambda x, route=route, norm=norm: attention_chain(
+                        x, None, normalizer=norm, gamma=0.1, head_dim=32, route=route
+                    ),
+                    logits,
+                    cot,
+                )
+                for route in routes
+            }
+            ms = interleaved(fns, repeats)
+            for route, v in ms.items():
+                out.append({"N": n, "threads": threads, "normalizer": norm, "route": route,
+                            "ms": v, "vs_reference": round(v / ms["reference"], 3)})  # fmt: skip
+    return out
+
+
+BUILD_CODE = """
+import time, torch
+t = time.perf_counter()
+from torchrl_sparse_attn.fused import attention_chain
+z = torch.randn(64, 4, 8, 8, requires_grad=True)
+w, reg = attention_chain(z, None, normalizer="sparsemax", gamma=0.5, head_dim=32, route="{route}")
+(w.sum() + reg.sum()).backward()
+print(time.perf_counter() - t)
+"""
+
+
+def build_section() -> list[dict]:
+    out = []
+    with tempfile.TemporaryDirectory() as tmp:
+        env = {**os.environ, "OMP_NUM_THREADS": "1", "TORCH_EXTENSIONS_DIR": f"{tmp}/ext",
+               "TORCHINDUCTOR_CACHE_DIR": f"{tmp}/inductor"}  # fmt: skip
+        for route in ("cpp", "compile"):
+            for state in ("empty cache", "filled cache"):
+                t = time.perf_counter()
+                res = subprocess.run(
+                    [sys.executable, "-c", BUILD_CODE.format(route=route)],
+                    cwd=REPO, env=env, capture_output=True, text=True, timeout=900,
+                )  # fmt: skip
+                wall = time.perf_counter() - t
+                if res.returncode != 0:
+                    raise SystemExit(f"error: the {route} build failed: {res.stderr[-2000:]}")
+                first = float(res.stdout.strip().splitlines()[-1])
+                out.append({"route": route, "cache": state, "first_call_s": round(first, 2),
+                            "process_s": round(wall, 2)})  # fmt: skip
+    return out
+
+
+def update_section(repeats: int, threads_list, big: int) -> list[dict]:
+    from benchmarks.scaling import flop_ratio, groups_for
+    from benchmarks.update import CONFIGS, Update, make_batch, matmul_gflops, update_flops
+
+    out = []
+    fused = ["off", "cpp"] if _cpp.available() else ["off"]
+    for threads in threads_list:
+        torch.set_num_threads(threads)
+        rate = matmul_gflops(threads)
+        for name in ("rover_tower", "ctc"):
+            for norm in ("softmax", "sparsemax"):
+                groups = CONFIGS[name]
+                data = make_batch(groups, 1024, torch.Generator().manual_seed(1))
+                upds = {f: Update(groups, norm, fused=f) for f in fused}
+                ms = interleaved({f: (lambda u=u, d=data: u(d)) for f, u in upds.items()}, repeats)
+                flops = update_flops(groups, 1024)["update"]
+                for f, v in ms.items():
+                    out.append({"config": name, "agents": 8, "normalizer": norm, "fused": f,
+                                "threads": threads, "ms": v, "matmul_gflops": round(rate, 1),
+                                "matmul_bound_ms": round(flops / rate / 1e6, 1),
+                                "of_matmul_bound": round(flops / rate / 1e6 / v, 3)})  # fmt: skip
+    torch.set_num_threads(1)
+    for norm in ("softmax", "sparsemax"):
+        per = {}
+        for n in (8, big):
+            groups = groups_for(n)
+            data = make_batch(groups, 1024, torch.Generator().manual_seed(1))
+            upds = {f: Update(groups, norm, share_params=True, fused=f) for f in fused}
+            reps = repeats if n == 8 else max(2, repeats // 3)
+            per[n] = interleaved({f: (lambda u=u, d=data: u(d)) for f, u in upds.items()}, reps)
+            del upds
+        for f in fused:
+            out.append({"config": f"shared {big} vs 8 agents", "normalizer": norm, "fused": f,
+                        "threads": 1, "ms_8": per[8][f], f"ms_{big}": per[big][f],
+                        "ratio": round(per[big][f] / per[8][f], 2),
+                        "flop_floor_ratio": round(flop_ratio(big, 1024), 2)})  # fmt: skip
+    out.append({"peak_rss_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)})
+    return out
+
+
+def markdown(result: dict) -> str:
+    lines = ["# Fused attention chain", "", f"- machine: {result['machine']}",
+             f"- command: `{result['command']}`", f"- date: {result['date']}",
+             f"- conditions: {result['note'] or 'as found (see the load average)'}; load "
+             f"average before / after: {result['load_before']} / {result['load_after']}", "",
+             "Routes timed in one process, interleaved, medians (ms); forward + backward "
+             "everywhere. The C++ route is `fused=cpp` (`attn.fused=cpp`), `compile` is "
+             "torch.compile, `reference` / `off` today's path.", ""]  # fmt: skip
+    if result.get("rows"):
+        lines += [
+            "## Normalizers on rows (1 thread)",
+            "",
+            "| N | rows × K | method | ms | / torch.softmax |",
+            "|---:|---|---|---:|---:|",
+        ]
+        for r in result["rows"]:
+            lines.append(f"| {r['N']} | {r['rows']} × {r['K']} | {r['method']} | {r['ms']:.2f} "
+                         f"| {r['ratio_to_torch_softmax']:.2f}× |")  # fmt: skip
+        lines.append("")
+    if result.get("chain"):
+        lines += ["## The chain in the critic's layout: logits [1024, 4, N, N]", "",
+                  "| N | threads | normalizer | route | ms | / reference |",
+                  "|---:|---:|---|---|---:|---:|"]  # fmt: skip
+        for r in result["chain"]:
+            lines.append(f"| {r['N']} | {r['threads']} | {r['normalizer']} | {r['route']} | "
+                         f"{r['ms']:.2f} | {r['vs_reference']:.2f}× |")  # fmt: skip
+        lines.append("")
+    if result.get("build"):
+        lines += [
+            "## First use: builds and caches",
+            "",
+            "| route | cache | first call s | whole process s |",
+            "|---|---|---:|---:|",
+        ]
+        for r in result["build"]:
+            lines.append(f"| {r['route']} | {r['cache']} | {r['first_call_s']} | "
+                         f"{r['process_s']} |")  # fmt: skip
+        lines.append("")
+    if result.get("update"):
+        lines += ["## MAAC update (batch 1024)", "",
+                  "| config | normalizer | fused | threads | ms | matmul bound ms | of bound |",
+                  "|---|---|---|---:|---:|---:|---:|"]  # fmt: skip
+        scal, rss = [], None
+        for r in result["update"]:
+            if "of_matmul_bound" in r:
+                lines.append(f"| {r['config']} | {r['normalizer']} | {r['fused']} | "
+                             f"{r['threads']} | {r['ms']:.1f} | {r['matmul_bound_ms']} | "
+                             f"{100 * r['of_matmul_bound']:.0f}% |")  # fmt: skip
+            elif "ratio" in r:
+                scal.append(r)
+            else:
+                rss = r["peak_rss_mib"]
+        if scal:
+            big = [k for k in scal[0] if k.startswith("ms_") and k != "ms_8"][0]
+            lines += [
+                "",
+                f"| shared update | normalizer | fused | 8 agents ms | "
+                f"{big[3:]} agents ms | ratio | FLOP floor |",
+                "|---|---|---|---:|---:|---:|---:|",
+            ]
+            for r in scal:
+                lines.append(f"| {r['config']} | {r['normalizer']} | {r['fused']} | "
+                             f"{r['ms_8']:.0f} | {r[big]:.0f} | {r['ratio']}× | "
+                             f"{r['flop_floor_ratio']}× |")  # fmt: skip
+        if rss is not None:
+            lines += ["", f"Peak RSS of the process: {rss} MiB."]
+        lines.append("")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--sections", nargs="+", default=["rows", "chain", "build", "update"],
+                        choices=["rows", "chain", "build", "update"])  # fmt: skip
+    parser.add_argument("--repeats", type=int, default=11)
+    parser.add_argument("--update-repeats", type=int, default=6)
+    parser.add_argument("--threads", nargs="+", type=int, default=[1, 2])
+    parser.add_argument("--big", type=int, default=64, help="agents of the large shared update")
+    parser.add_argument("--note", default="")
+    parser.add_argument("--out", default=str(HERE / "results" / "attention_chain"))
+    args = parser.parse_args(argv)
+    result = {
+        "machine": machine_line(),
+        "command": "python -m benchmarks.attention_chain " + shlex.join(sys.argv[1:]),
+        "date": datetime.datetime.now().isoformat(timespec="seconds"),
+        "note": args.note,
+        "load_before": [round(x, 2) for x in os.getloadavg()],
+    }
+    if "rows" in args.sections:
+        result["rows"] = rows_section(args.repeats)
+    if "chain" in args.sections:
+        result["chain"] = [r for t in args.threads for r in chain_section(args.repeats, t)]
+    if "build" in args.sections:
+        result["build"] = build_section()
+    if "update" in args.sections:
+        result["update"] = update_section(args.update_repeats, args.threads, args.big)
+    result["load_after"] = [round(x, 2) for x in os.getloadavg()]
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.with_suffix(".json").write_text(json.dumps(result, indent=1) + "\n")
+    out.with_suffix(".md").write_text(markdown(result))
+    print(markdown(result))
+
+
+if __name__ == "__main__":
+    main()
