@@ -11,11 +11,11 @@ STAMP := $(VENV)/.installed
 # One set-up target shared by `train` and `test`: idempotent, re-run only when the metadata changes.
 setup: $(STAMP)
 
-$(STAMP): setup.cfg pyproject.toml
+$(STAMP): setup.cfg pyproject.toml Makefile
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet "$(TORCH)"
-	$(PY) -m pip install --quiet -e '.[test,lint,bench,vmas]'
+	$(PY) -m pip install --quiet -e '.[test,lint,bench,vmas,sweep]'
 	touch $(STAMP)
 
 train: setup

@@ -29,8 +29,11 @@ from omegaconf import DictConfig, OmegaConf
 from torchrl_sparse_attn.training.checkpoint import CheckpointError
 from torchrl_sparse_attn.training.config import (
     FOREIGN_VMAS,
+    RESUME_AUTO,
     ConfigError,
+    check_arm,
     import_plugins,
+    load_arms,
     register_configs,
     resume_config,
     run_identity,
@@ -38,6 +41,7 @@ from torchrl_sparse_attn.training.config import (
 )
 from torchrl_sparse_attn.training.run_lock import RunLock, RunLockedError
 
+CONF = os.path.join(os.path.dirname(os.path.abspath(__file__)), "conf")
 register_configs()
 warnings.filterwarnings("ignore", message="PettingZoo in TorchRL is tested")
 
@@ -76,6 +80,7 @@ def check_config(cfg: DictConfig) -> None:
         except ImportError as err:
             raise ConfigError(str(err)) from err
     validate_config(cfg, env_names=ENV_NAMES, vmas_scenarios=scenarios)
+    check_arm(cfg, load_arms(CONF))
 
 
 def make_envs(cfg: DictConfig):
@@ -197,10 +202,14 @@ def run(cfg: DictConfig, out_dir: str):
     if cfg.resume:
         trainer.resume()
 
+    # Slurm's warning before the time limit (submitit asks for SIGUSR2): the run stops at the next
+    # episode boundary after a checkpoint there, then the handler that was installed before
+    # (submitit's, which requeues the job) runs; it is chained, never replaced
+    preemption = _Preemption(trainer)
     try:
         # the first Ctrl-C (or SIGTERM) stops at the next episode boundary, after a
         # checkpoint there; a second one interrupts at once
-        with trainer.stop_on_signal():
+        with trainer.stop_on_signal(), preemption:
             row = trainer.train()
     except KeyboardInterrupt:
         _report_interrupt(trainer, out_dir)
@@ -210,6 +219,7 @@ def run(cfg: DictConfig, out_dir: str):
         raise SystemExit(1) from None
     if not trainer.finished:
         _report_interrupt(trainer, out_dir)
+        preemption.hand_over()
         raise SystemExit(130)
     final = io.BytesIO()
     torch.save(
@@ -236,6 +246,40 @@ def run(cfg: DictConfig, out_dir: str):
         flush=True,
     )
     return trainer
+
+
+class _Preemption:
+    """SIGUSR2 (a cluster's warning before preemption or the time limit) as a stop request at
+    the next episode boundary; the handler it displaced runs once the checkpoint is written."""
+
+    def __init__(self, trainer) -> None:
+        self.trainer = trainer
+        self.previous = None
+        self.received = False
+
+    def __enter__(self):
+        import signal
+
+        self.previous = signal.signal(signal.SIGUSR2, self._handle)
+        return self
+
+    def _handle(self, signum, frame) -> None:
+        self.received = True
+        self.frame = frame
+        self.trainer.request_stop("SIGUSR2")
+
+    def __exit__(self, *exc) -> None:
+        import signal
+
+        signal.signal(signal.SIGUSR2, self.previous or signal.SIG_DFL)
+
+    def hand_over(self) -> None:
+        """After the checkpoint: the displaced handler (submitit requeues the job there)."""
+        import signal
+
+        if self.received and callable(self.previous):
+            print("preempted (SIGUSR2): checkpoint written, handing over", file=sys.stderr)
+            self.previous(signal.SIGUSR2, self.frame)
 
 
 def _import_hook(path: str):
@@ -279,8 +323,7 @@ def _compose(overrides: list[str]) -> DictConfig:
     from hydra import compose, initialize_config_dir
 
     register_configs()
-    conf = os.path.join(os.path.dirname(os.path.abspath(__file__)), "conf")
-    with initialize_config_dir(conf, version_base="1.3"):
+    with initialize_config_dir(CONF, version_base="1.3"):
         return compose("config", overrides=overrides)
 
 
@@ -340,6 +383,8 @@ def cli(argv: list[str]) -> int:
     overrides = [a for a in argv if not a.startswith("-")]
     flags = [a for a in argv if a.startswith("-")]
     resume = next((o.split("=", 1)[1] for o in overrides if o.startswith("resume=")), None)
+    if resume == RESUME_AUTO:  # decided by each job in its own directory (main)
+        resume = None
     try:
         if resume and not flags:
             _resume(resume, overrides)
@@ -357,7 +402,65 @@ def cli(argv: list[str]) -> int:
         print(f"error: {_one_line(err)}", file=sys.stderr)
         return 2
     main()
-    return 0
+    # a job refused in one line (a sweep's others went on) makes the command fail at its end
+    return 2 if _FAILED_JOBS else 0
+
+
+#: the jobs of this process that were refused (their error printed in one line)
+_FAILED_JOBS: list[str] = []
+
+
+def _decide_auto(cfg: DictConfig, out_dir: str) -> DictConfig | None:
+    """``resume=auto``: the job's own directory decides, before anything is written. Returns
+    None for a finished run, the config to resume with for a checkpointed one (refusing a
+    changed run), or the config of a fresh start (stale outputs of a run that left no
+    checkpoint removed)."""
+    from torchrl_sparse_attn.training.build import schedule_from_config
+    from torchrl_sparse_attn.training.config import typed_run_config
+    from torchrl_sparse_attn.training.run_dir import (
+        clear_stale_outputs,
+        finished_episodes,
+        run_state,
+    )
+
+    episodes = schedule_from_config(cfg).counts()["episodes"]
+    state = run_state(out_dir, episodes)
+    if state == "finished":
+        print(f"{out_dir}: finished ({finished_episodes(out_dir)} episodes), skipped", flush=True)
+        return None
+    cfg = cfg.copy()
+    if state == "new":
+        removed = clear_stale_outputs(out_dir)
+        if removed:
+            print(f"{out_dir}: no checkpoint, starting again ({', '.join(removed)} removed)")
+        cfg.resume = None
+        return cfg
+    saved = typed_run_config(OmegaConf.load(os.path.join(out_dir, "config.yaml")))
+    old, new = run_identity(saved), run_identity(cfg)
+    differ = [
+        f"{k}: {old.get(k, '<absent>')!r} (run) vs {new.get(k, '<absent>')!r} (now)"
+        for k in sorted(set(old) | set(new))
+        if old.get(k, "<absent>") != new.get(k, "<absent>")
+    ]
+    if cfg.experiment.episodes < saved.experiment.episodes:
+        differ.append(
+            f"experiment.episodes: {saved.experiment.episodes} (run) vs "
+            f"{cfg.experiment.episodes} (now): a run's budget can only grow"
+        )
+    if differ:
+        raise ConfigError(
+            f"resume=auto: {out_dir} holds another run (" + "; ".join(differ) + "); give the "
+            "sweep another hydra.sweep.dir or remove that run"
+        )
+    print(f"{out_dir}: resuming from its checkpoint", flush=True)
+    from torchrl_sparse_attn.training.checkpoint import atomic_write_bytes
+
+    cfg.resume = out_dir
+    # the budget may have grown: the run's config says what it now runs to
+    atomic_write_bytes(
+        os.path.join(out_dir, "config.yaml"), OmegaConf.to_yaml(cfg, resolve=True).encode()
+    )
+    return cfg
 
 
 @hydra.main(version_base="1.3", config_path="conf", config_name="config")
@@ -366,17 +469,28 @@ def main(cfg: DictConfig) -> float:
 
     from torchrl_sparse_attn.training.checkpoint import atomic_write_bytes
 
-    out_dir = cfg.resume or HydraConfig.get().runtime.output_dir
+    auto = cfg.resume == RESUME_AUTO
+    out_dir = HydraConfig.get().runtime.output_dir if auto else cfg.resume
+    out_dir = out_dir or HydraConfig.get().runtime.output_dir
     try:
         lock = RunLock(out_dir).acquire()
     except RunLockedError as err:  # a job of a sweep: the other jobs go on
         print(f"error: {err}", file=sys.stderr)
+        _FAILED_JOBS.append(out_dir)
         return float("nan")
     with lock:
-        if cfg.resume:  # under a multirun: each job continues its own directory
-            # (Hydra's own composition is running: the typed overrides are not re-read here)
-            cfg = resume_config(OmegaConf.load(os.path.join(out_dir, "config.yaml")), cfg, [])
-        check_config(cfg)
+        try:
+            cfg = _decide_auto(cfg, out_dir) if auto else cfg
+            if cfg is None:
+                return float("nan")  # finished: nothing to train
+            if cfg.resume:  # a job that continues its own directory
+                # (Hydra's own composition is running: the typed overrides are not re-read)
+                cfg = resume_config(OmegaConf.load(os.path.join(out_dir, "config.yaml")), cfg, [])
+            check_config(cfg)
+        except ConfigError as err:  # this job only: the sweep's other jobs go on
+            print(f"error: {err}", file=sys.stderr)
+            _FAILED_JOBS.append(out_dir)
+            return float("nan")
         if not cfg.resume:
             atomic_write_bytes(
                 os.path.join(out_dir, "config.yaml"),

@@ -8,6 +8,8 @@ defaults:
   - attn: softmax
   - algo: maac
   - experiment: paper
+  # an arm of a comparison (conf/arm/): arm=sparsemax-g0.1; none by default
+  - arm: null
   - override hydra/job_logging: default
 
 # The top-level keys (seed, device, num_threads, resume, loggers, progress, precision,
@@ -19,6 +21,26 @@ hydra:
     dir: outputs/${hydra:runtime.choices.env}/${hydra:runtime.choices.attn}-g${attn.gamma}/seed${seed}/${now:%Y-%m-%d_%H-%M-%S}
   sweep:
     dir: multirun/${now:%Y-%m-%d_%H-%M-%S}
-    subdir: ${hydra.job.num}_${hydra:runtime.choices.env}_${hydra:runtime.choices.attn}-g${attn.gamma}_seed${seed}
+    # one fixed directory per job: <env>/<arm>/seed<k>, the other swept overrides after the seed
+    # (no time, no job number), so that re-running a sweep with resume=auto finishes it
+    subdir: ${hydra:runtime.choices.env}/${maac_arm_label:${arm},${hydra:runtime.choices.attn},${attn.gamma}}/seed${seed}${maac_dir_suffix:${hydra.job.override_dirname}}
   job:
     chdir: false
+    config:
+      override_dirname:
+        exclude_keys:
+          - seed
+          - env
+          - arm
+          - attn
+          - attn.gamma
+          - resume
+          # the budget: a larger one extends the same runs (resume=auto)
+          - experiment
+          - experiment.episodes
+          - num_threads
+          - progress
+          - loggers
+          - hydra.sweep.dir
+          - hydra/launcher
+          - hydra.launcher.n_jobs

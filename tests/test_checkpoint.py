@@ -121,7 +121,7 @@ def test_a_full_disk_is_one_error_naming_the_path_and_the_space(tmp_path, monkey
         ckpt.save(step=1)
     monkeypatch.undo()
     message = str(err.value)
-    assert "\n" not in message and "state.pt" in message and "MiB needed" in message
+    assert "\n" not in message and "checkpoint-000000000001" in message and "MiB needed" in message
     # nothing published, no stage or temporary file left; the previous checkpoint is intact
     left = [p.name for p in (tmp_path / "checkpoints").iterdir()]
     assert left == ["checkpoint-000000000000"], left

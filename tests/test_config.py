@@ -404,3 +404,24 @@ def test_a_second_episode_length_for_a_pettingzoo_factory_is_refused():
     )
     with pytest.raises(ConfigError, match="env.kwargs.max_cycles=25 and env.episode_length=10"):
         validate_config(cfg)
+
+
+def test_every_arm_names_itself_and_sets_only_attention(tmp_path):
+    """conf/arm/ is the registry of the comparisons' arms: each file's ``arm`` is its name and
+    it sets attn.* only; a file naming another arm is refused."""
+    from torchrl_sparse_attn.training.config import check_arm, load_arms
+
+    conf = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "conf")
+    arms = load_arms(conf)
+    assert {"softmax", "sparsemax-g1", "sparsemax-g0.1", "sparsemax-g0.01"} <= set(arms)
+    for name in arms:
+        node = OmegaConf.load(os.path.join(conf, "arm", f"{name}.yaml"))
+        assert set(node) == {"arm", "attn"}, name
+        cfg = _compose([f"arm={name}", "attn.gamma_anneal_episodes=10"])
+        assert cfg.arm == name
+        check_arm(cfg, arms)
+    bad = tmp_path / "arm"
+    bad.mkdir()
+    (bad / "mine.yaml").write_text("arm: yours\nattn:\n  normalizer: softmax\n")
+    with pytest.raises(ConfigError, match="arm='yours', expected its file's name 'mine'"):
+        load_arms(str(tmp_path))

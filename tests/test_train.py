@@ -665,3 +665,167 @@ def test_two_processes_on_one_run_the_second_refuses_and_touches_nothing(tmp_pat
 
     with RunLock(str(run)) as lock:
         assert lock.holder == RunLock.me() == (run / "run.lock").read_text()
+
+
+def _sweep_args(sweep, *extra):
+    return [
+        "-m",
+        "env=rover_tower",
+        "arm=softmax,sparsemax-g0.1",
+        "seed=0",
+        "experiment=smoke",
+        "progress=false",
+        "resume=auto",
+        f"hydra.sweep.dir={sweep}",
+        *extra,
+    ]
+
+
+def _run_files(run):
+    names = ["metrics.csv", "final_model.pt", "config.yaml"]
+    files = {n: (run / n).read_bytes() for n in names}
+    for p in sorted((run / "checkpoints").rglob("*")):
+        if p.is_file():
+            files[str(p.relative_to(run))] = p.read_bytes()
+    return files
+
+
+@pytest.mark.skipif(
+    importlib.util.find_spec("hydra_plugins.hydra_joblib_launcher") is None,
+    reason="the `sweep` extra is not installed",
+)
+def test_a_sweep_with_resume_auto_is_idempotent_in_fixed_run_directories(tmp_path):
+    """Jobs live in <sweep>/<env>/<arm>/seed<k>; run again, the sweep trains nothing, says each
+    run is finished and leaves every file of theirs as it was."""
+    sweep = tmp_path / "sweep"
+    args = _sweep_args(sweep, "hydra/launcher=joblib", "hydra.launcher.n_jobs=2")
+    proc = _run_cli(args)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    runs = [sweep / "rover_tower" / arm / "seed0" for arm in ("softmax", "sparsemax-g0.1")]
+    assert all((r / "final_model.pt").exists() for r in runs)
+    assert "arm: sparsemax-g0.1" in (runs[1] / "config.yaml").read_text()
+    before = [_run_files(r) for r in runs]
+    proc = _run_cli(args)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    out = proc.stdout + proc.stderr
+    for run in runs:
+        assert f"{run}: finished (16 episodes), skipped" in out
+    assert [_run_files(r) for r in runs] == before
+
+
+def test_a_killed_sweep_job_resumes_when_the_sweep_runs_again(tmp_path):
+    """Kill a sweep mid-run; the same command again finishes it: the killed job resumes from its
+    checkpoint and its metrics.csv equals an uninterrupted run's; the finished one is skipped."""
+    sweep = tmp_path / "sweep"
+    args = _sweep_args(
+        sweep, "experiment.episodes=48", "experiment.checkpoint_every_updates=8", "seed=5"
+    )
+    args.remove("seed=0")
+    p = subprocess.Popen(
+        [sys.executable, TRAIN, *args],
+        cwd=ROOT,
+        env=ENV,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    # the other overrides name the run after its seed: <sweep>/<env>/<arm>/seed5,<overrides>
+    suffix = "seed5,experiment.checkpoint_every_updates=8"
+    second = sweep / "rover_tower" / "sparsemax-g0.1" / suffix
+    deadline = time.time() + 300
+    while time.time() < deadline and p.poll() is None:
+        found = _checkpoints(second)
+        if found and 0 < int(found[-1].name.split("-")[1]) < 48:
+            break
+        time.sleep(0.05)
+    assert p.poll() is None, "the sweep finished before it could be killed; raise its budget"
+    os.kill(p.pid, signal.SIGKILL)
+    p.wait()
+    assert (sweep / "rover_tower" / "softmax" / suffix / "final_model.pt").exists()
+    assert not (second / "final_model.pt").exists()
+    proc = _run_cli(args)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    out = proc.stdout + proc.stderr
+    assert f"softmax/{suffix}: finished (48 episodes), skipped" in out
+    assert f"{second}: resuming from its checkpoint" in out
+    full = tmp_path / "full"
+    alone = _run_cli(
+        [
+            "env=rover_tower",
+            "arm=sparsemax-g0.1",
+            "seed=5",
+            "experiment=smoke",
+            "progress=false",
+            "experiment.episodes=48",
+            "experiment.checkpoint_every_updates=8",
+            f"hydra.run.dir={full}",
+        ]
+    )
+    assert alone.returncode == 0, alone.stderr[-3000:]
+    _same_rows(full / "metrics.csv", second / "metrics.csv")
+    _same_final_params(full, second)
+
+
+def test_an_arm_and_an_attn_override_that_contradicts_it_are_refused(tmp_path):
+    proc = _run_cli(["arm=sparsemax-g0.1", "attn.gamma=0.5", f"hydra.run.dir={tmp_path / 'r'}"])
+    assert proc.returncode == 2
+    assert proc.stderr.strip() == (
+        "error: arm=sparsemax-g0.1 sets attn.gamma=0.1, but attn.gamma=0.5 was given: a run "
+        "carries its arm's name, so drop the attn.gamma override or the arm"
+    )
+    assert not (tmp_path / "r").exists()
+
+
+_SUBMITIT_LIKE = r"""
+import runpy, signal, sys
+marker, train = sys.argv[1], sys.argv[2]
+
+def requeue(signum, frame):  # what submitit's handler does: checkpoint() -> requeue, exit
+    open(marker, "w").write("requeued")
+    sys.exit(0)
+
+signal.signal(signal.SIGUSR2, requeue)
+sys.argv = [train, *sys.argv[3:]]
+runpy.run_path(train, run_name="__main__")
+"""
+
+
+def test_a_preempted_job_checkpoints_at_the_boundary_hands_over_and_resumes_exactly(tmp_path):
+    """SIGUSR2 (Slurm's warning, as submitit asks for it): the run stops at the next episode
+    boundary with a checkpoint there, then the handler it displaced (submitit's requeue) runs;
+    the requeued job resumes and ends as an uninterrupted run does."""
+    run, marker = tmp_path / "run", tmp_path / "requeued"
+    p = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            _SUBMITIT_LIKE,
+            str(marker),
+            TRAIN,
+            *RESUME_ARGS,
+            f"hydra.run.dir={run}",
+        ],
+        cwd=ROOT,
+        env=ENV,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    deadline = time.time() + 240
+    while time.time() < deadline and p.poll() is None and not _checkpoints(run):
+        time.sleep(0.05)
+    assert p.poll() is None, "the run finished before it could be signalled; raise its budget"
+    p.send_signal(signal.SIGUSR2)
+    _, err = p.communicate(timeout=240)
+    assert marker.read_text() == "requeued", err[-2000:]
+    assert "preempted (SIGUSR2): checkpoint written" in err
+    stopped = [ln for ln in err.splitlines() if ln.startswith("interrupted at episode ")][0]
+    episode = int(stopped.split()[3].rstrip(":"))
+    assert _checkpoints(run)[-1].name == f"checkpoint-{episode:012d}" and episode < 48
+    assert not (run / "final_model.pt").exists()
+    proc = _run_cli([f"resume={run}"], cwd=tmp_path)  # the requeued job
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    full = tmp_path / "full"
+    proc = _run_cli([*RESUME_ARGS, f"hydra.run.dir={full}"])
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    _same_final_params(full, run)
+    _same_rows(full / "metrics.csv", run / "metrics.csv")

@@ -39,6 +39,9 @@ __all__ = [
     "EnvConfig",
     "ExperimentConfig",
     "HOOK_STAGES",
+    "RESUME_AUTO",
+    "check_arm",
+    "load_arms",
     "HookConfig",
     "TARGETS",
     "TrainConfig",
@@ -373,8 +376,12 @@ class TrainConfig:
     device: str = "cpu"
     # Torch threads of this job; 0 picks one from the cores and the number of jobs run at once.
     num_threads: int = 0
-    # A previous run directory to continue from its last checkpoint.
+    # A previous run directory to continue from its last checkpoint; auto (for sweeps): the
+    # job's own directory is skipped if finished, resumed if checkpointed, started otherwise.
     resume: Optional[str] = None
+    # The arm of a comparison (conf/arm/<name>.yaml: its attention settings, and this name,
+    # which names the run's directory in sweeps); null: no arm, the attn.* keys as they are.
+    arm: Optional[str] = None
     # Loggers besides the always-written metrics.csv: any of csv, tensorboard, wandb.
     loggers: List[str] = field(default_factory=lambda: ["csv"])
     # Report progress on stderr: a bar on a terminal, a line every 30 s otherwise (a log file).
@@ -554,10 +561,27 @@ def register_configs() -> None:
     from hydra.core.config_store import ConfigStore
 
     cs = ConfigStore.instance()
+    _register_resolvers()
     cs.store(name="train_schema", node=TrainConfig)
     for group, schema in _SCHEMAS.items():
         cs.store(group=group, name=f"{group}_schema", node=schema)
     shelter_torchrl_env_nodes()
+
+
+def arm_label(arm: Optional[str], attn_choice: str, gamma: float) -> str:
+    """The arm part of a sweep job's directory: the arm's name, else ``<attn>-g<gamma>``."""
+    return str(arm) if arm else f"{attn_choice}-g{gamma}"
+
+
+def dir_suffix(override_dirname: str) -> str:
+    """The other swept overrides of a job, after its seed (``seed0,algo.tau=0.01``)."""
+    return f",{override_dirname}" if override_dirname else ""
+
+
+def _register_resolvers() -> None:
+    for name, fn in (("maac_arm_label", arm_label), ("maac_dir_suffix", dir_suffix)):
+        if not OmegaConf.has_resolver(name):
+            OmegaConf.register_new_resolver(name, fn)
 
 
 #: the project's env presets that TorchRL's config groups also name (its own env configs)
@@ -736,6 +760,51 @@ def _check_env_source(
             f"env.name={e.name!r} is not a known environment: expected one of "
             f"{sorted(env_names) + [FOREIGN_PETTINGZOO, FOREIGN_VMAS]}"
         )
+
+
+#: ``resume`` of a sweep's job: skip it when finished, resume it when checkpointed, else start
+RESUME_AUTO = "auto"
+
+
+def load_arms(conf_dir: str) -> dict[str, dict]:
+    """Each arm of ``<conf_dir>/arm/`` (its file's stem) and the ``attn`` settings it makes.
+
+    Raises:
+        ConfigError: an arm file whose ``arm`` is not its own name.
+    """
+    import glob
+    import os
+
+    arms = {}
+    for path in sorted(glob.glob(os.path.join(conf_dir, "arm", "*.yaml"))):
+        name = os.path.splitext(os.path.basename(path))[0]
+        node = OmegaConf.load(path)
+        if node.get("arm") != name:
+            raise ConfigError(f"{path}: arm={node.get('arm')!r}, expected its file's name {name!r}")
+        arms[name] = OmegaConf.to_container(node.get("attn", {}), resolve=False)
+    return arms
+
+
+def check_arm(cfg: DictConfig, arms: Mapping[str, Mapping]) -> None:
+    """An arm's name says what the run runs: no ``attn.*`` override contradicts the arm's own.
+
+    Raises:
+        ConfigError: naming the arm, the key, the arm's value and the value given.
+    """
+    name = cfg.get("arm", None)
+    if name is None:
+        return
+    if name not in arms:
+        raise ConfigError(
+            f"arm={name!r} is not an arm of conf/arm/: expected one of {sorted(arms)}"
+        )
+    for key, value in arms[name].items():
+        given = cfg.attn.get(key)
+        if given != value:
+            raise ConfigError(
+                f"arm={name} sets attn.{key}={value}, but attn.{key}={given} was given: a run "
+                f"carries its arm's name, so drop the attn.{key} override or the arm"
+            )
 
 
 def _check_hooks(cfg: DictConfig) -> None:
