@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import resource
 import subprocess
 import sys
@@ -82,10 +81,32 @@ def _dir_bytes(path: str) -> int:
     return sum(p.stat().st_size for p in Path(path).rglob("*") if p.is_file())
 
 
-def phase_save(env_name: str, capacity: int, interval: int, run_dir: str) -> dict:
-    from torchrl_sparse_attn.training.checkpoint import save_checkpoint
+def _checkpoint(run_dir: str, rb, written: list[int]):
+    """The trainer's own checkpoint of a replay buffer: a RunCheckpoint with its
+    ReplayComponent (chunks of the new rows in the run's store, committed once published)."""
+    from torchrl_sparse_attn.training.hooks import ReplayComponent
     from torchrl_sparse_attn.training.replay_store import ReplayCheckpointer
+    from torchrl_sparse_attn.training.run_checkpoint import RunCheckpoint
 
+    replay = ReplayComponent(rb, ReplayCheckpointer(run_dir), lambda: written[0])
+
+    def saved(path):
+        replay.commit()
+        replay.store.collect_garbage(
+            [checkpoint.component_state(p, "replay_buffer") for p in checkpoint.checkpoints()]
+        )
+
+    checkpoint = RunCheckpoint(
+        run_dir,
+        {"replay_buffer": replay},
+        fingerprint="memory",
+        on_saved=saved,
+        on_failed=replay.discard,
+    )
+    return checkpoint
+
+
+def phase_save(env_name: str, capacity: int, interval: int, run_dir: str) -> dict:
     layout = _stored_layout(env_name)
     rb = _buffer(layout, capacity)
     _fill(rb, layout, capacity, start=0)
@@ -93,18 +114,17 @@ def phase_save(env_name: str, capacity: int, interval: int, run_dir: str) -> dic
         sum(t.numel() * t.element_size() for t in rb.storage._storage.values(True, True)) / GIB
     )
     after_fill = _rss_gib()
-    saver = ReplayCheckpointer(run_dir)
-    path = os.path.join(run_dir, "checkpoint.pt")
+    written = [capacity]
+    checkpoint = _checkpoint(run_dir, rb, written)
     t0 = time.perf_counter()
-    state = saver.save(rb, written=capacity)
-    save_checkpoint(path, {"replay_buffer": state}, fingerprint="memory")
+    checkpoint.save(step=1)
     first_s = time.perf_counter() - t0
     first_bytes = _dir_bytes(run_dir)
     _fill(rb, layout, interval, start=1)
+    written[0] = capacity + interval
     before = _dir_bytes(run_dir)
     t0 = time.perf_counter()
-    state = saver.save(rb, written=capacity + interval)
-    save_checkpoint(path, {"replay_buffer": state}, fingerprint="memory")
+    checkpoint.save(step=2)
     interval_s = time.perf_counter() - t0
     return {
         "bytes_per_transition": int(buffer_gib * GIB / capacity),
@@ -120,13 +140,9 @@ def phase_save(env_name: str, capacity: int, interval: int, run_dir: str) -> dic
 
 
 def phase_resume(env_name: str, capacity: int, run_dir: str) -> dict:
-    from torchrl_sparse_attn.training.checkpoint import load_checkpoint
-    from torchrl_sparse_attn.training.replay_store import ReplayCheckpointer
-
     rb = _buffer(_stored_layout(env_name), capacity)
     t0 = time.perf_counter()
-    state = load_checkpoint(os.path.join(run_dir, "checkpoint.pt"), fingerprint="memory")
-    ReplayCheckpointer(run_dir).load(rb, state["replay_buffer"])
+    _checkpoint(run_dir, rb, [0]).load()
     return {
         "resume_s": round(time.perf_counter() - t0, 2),
         "resumed_length": len(rb),

@@ -34,7 +34,7 @@ def run(python: str) -> None:
             out = RUNS / precision / f"seed{seed}"
             if (out / "final_model.pt").exists():
                 continue
-            if (out / "checkpoint.pt").exists():
+            if (out / "checkpoints").is_dir():
                 cmd = [python, "train.py", f"resume={out}"]
             else:
                 cmd = [
