@@ -28,6 +28,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from torchrl_sparse_attn.training.checkpoint import CheckpointError
 from torchrl_sparse_attn.training.config import (
+    FOREIGN_PETTINGZOO,
     FOREIGN_VMAS,
     ConfigError,
     import_plugins,
@@ -38,6 +39,8 @@ from torchrl_sparse_attn.training.config import (
 )
 
 register_configs()
+#: set by cli() once every job of a multirun has been checked (and its errors printed)
+_CHECKED_BEFORE_THE_SWEEP = False
 warnings.filterwarnings("ignore", message="PettingZoo in TorchRL is tested")
 
 
@@ -62,7 +65,8 @@ def _threads(cfg: DictConfig) -> int:
 
 
 def check_config(cfg: DictConfig) -> None:
-    """Plugins imported, then every constraint of the config checked (names from registries)."""
+    """Plugins imported, then every constraint of the config checked (names from registries),
+    then a foreign env probed: its factory, its spaces and its replay memory."""
     from envs import ENV_NAMES
 
     import_plugins(cfg)
@@ -75,46 +79,94 @@ def check_config(cfg: DictConfig) -> None:
         except ImportError as err:
             raise ConfigError(str(err)) from err
     validate_config(cfg, env_names=ENV_NAMES, vmas_scenarios=scenarios)
+    probe_env(cfg)
+
+
+def probe_env(cfg: DictConfig) -> None:
+    """Builds one world of a PettingZoo or VMAS env as the run would and checks that MAAC can
+    train on it (:func:`torchrl_sparse_attn.specs.check_env`, ``algo.action_kind``).
+
+    Raises:
+        ConfigError: one line: a factory that cannot be imported or is no callable, an env
+            whose spaces MAAC cannot take, a replay buffer larger than the machine's memory.
+    """
+    if cfg.env.name not in (FOREIGN_PETTINGZOO, FOREIGN_VMAS):
+        return  # the registry's own scenarios: discrete, flat, small
+    from torchrl_sparse_attn.specs import check_env
+    from torchrl_sparse_attn.training.build import check_action_kind
+
+    env = None
+    try:
+        env = _world_env(cfg, num_envs=1, seed=cfg.seed)
+        check_env(env, buffer_size=int(cfg.algo.buffer_size))
+        check_action_kind(env, cfg.algo.get("action_kind", "auto"))
+    except ConfigError:
+        raise
+    except (ValueError, TypeError, ImportError) as err:
+        raise ConfigError(str(err).splitlines()[0] if str(err) else repr(err)) from err
+    finally:
+        if env is not None:
+            try:
+                env.close()
+            except Exception:  # a probe that never started has nothing to close
+                pass
+
+
+def _world_env(cfg: DictConfig, num_envs: int, seed: int, device: str = "cpu"):
+    """``num_envs`` worlds of a PettingZoo or VMAS env, observations flattened, rounds kept
+    synchronous (a world that ends early waits, SynchronousEpisodes)."""
+    from torchrl.envs import Compose, TransformedEnv
+
+    from torchrl_sparse_attn.transforms import FlattenAgentObservations, SynchronousEpisodes
+
+    e = cfg.env
+    kwargs = OmegaConf.to_container(e.kwargs, resolve=True)
+    if e.name == FOREIGN_PETTINGZOO:
+        from envs.external import make_pettingzoo_env
+
+        group_map = OmegaConf.to_container(e.group_map, resolve=True) or None
+        base = make_pettingzoo_env(
+            e.factory,
+            kwargs=kwargs,
+            group_map=group_map,
+            num_envs=num_envs,
+            seed=seed,
+            device=device,
+        )
+        # PettingZoo worlds that end before the round (SISL pursuit's caught evaders) wait
+        synchronous = SynchronousEpisodes(e.episode_length, group_done=True)
+    else:
+        from envs.vmas import make_vmas_env
+
+        base = make_vmas_env(
+            e.scenario,
+            num_envs=num_envs,
+            seed=seed,
+            device=e.device,
+            kwargs=kwargs,
+            continuous_actions=bool(e.get("continuous_actions", False)),
+        )
+        synchronous = SynchronousEpisodes(e.episode_length)
+    flatten = FlattenAgentObservations.from_env(base)
+    transforms = [synchronous] if flatten is None else [flatten, synchronous]
+    return TransformedEnv(base, Compose(*transforms))
 
 
 def make_envs(cfg: DictConfig):
     """The collection env (``env.num_envs`` worlds) and the evaluation env of a run."""
     from envs.torchrl import make_torchrl_env
 
-    if cfg.env.name == "pettingzoo":  # any PettingZoo env, by import path
-        from envs.external import make_pettingzoo_env
-
+    if cfg.env.name in (FOREIGN_PETTINGZOO, FOREIGN_VMAS):
+        # any PettingZoo env by import path, or a VMAS scenario (all worlds in one batch); its
+        # worlds end when the env says so, MAAC's rounds end together every episode_length
+        # steps and a world that ended early waits (SynchronousEpisodes); observations of any
+        # shape are flattened for the networks (FlattenAgentObservations)
         e = cfg.env
-        group_map = OmegaConf.to_container(e.group_map, resolve=True) or None
-        common = dict(kwargs=OmegaConf.to_container(e.kwargs, resolve=True), group_map=group_map)
-        env = make_pettingzoo_env(e.factory, num_envs=e.num_envs, seed=cfg.seed, **common)
-        eval_env = make_pettingzoo_env(
-            e.factory,
-            num_envs=cfg.experiment.eval_episodes,
-            seed=cfg.seed + 100_003,
-            device=cfg.device,
-            **common,
+        env = _world_env(cfg, e.num_envs, cfg.seed)
+        eval_env = _world_env(
+            cfg, cfg.experiment.eval_episodes, cfg.seed + 100_003, device=cfg.device
         )
         return env, eval_env
-
-    if cfg.env.name == FOREIGN_VMAS:  # VMAS scenarios: all worlds stepped as one batch
-        from torchrl.envs import TransformedEnv
-
-        from envs.vmas import make_vmas_env
-        from torchrl_sparse_attn.transforms import SynchronousEpisodes
-
-        e = cfg.env
-        common = dict(device=e.device, kwargs=OmegaConf.to_container(e.kwargs, resolve=True))
-
-        def synchronous(num_envs: int, seed: int):
-            # VMAS worlds end when VMAS says so; MAAC's rounds end together, every
-            # episode_length steps, and a world that ended early waits (SynchronousEpisodes)
-            base = make_vmas_env(e.scenario, num_envs=num_envs, seed=seed, **common)
-            return TransformedEnv(base, SynchronousEpisodes(e.episode_length))
-
-        return synchronous(e.num_envs, cfg.seed), synchronous(
-            cfg.experiment.eval_episodes, cfg.seed + 100_003
-        )
 
     options = dict(cfg.env.options)
     options["max_cycles"] = cfg.env.episode_length
@@ -341,21 +393,61 @@ def _one_line(err: Exception) -> str:
     return text
 
 
+def _sweep_jobs(overrides: list[str]) -> list[list[str]]:
+    """The overrides of every job of a multirun, as Hydra's basic sweeper expands them."""
+    from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    parsed = OverridesParser.create().parse_overrides(overrides)
+    batches = BasicSweeper.split_arguments(parsed, max_batch_size=None)
+    return [job for batch in batches for job in batch]
+
+
+def _check_jobs(overrides: list[str]) -> tuple[int, int]:
+    """Checks every job of a multirun before Hydra writes anything; one line per failing job.
+
+    Returns ``(failed, jobs)``. Under another sweeper than Hydra's basic one (which may expand
+    a sweep its own way) nothing is checked here: each job checks itself in :func:`main`.
+    """
+    if any(o.lstrip("+~").startswith("hydra/sweeper") for o in overrides):
+        return 0, 0
+    jobs = _sweep_jobs([o for o in overrides if not o.lstrip("+~").startswith("hydra")])
+    failed = 0
+    for number, job in enumerate(jobs):
+        try:
+            check_config(_compose(job))
+        except (ConfigError, CheckpointError) as err:
+            failed += 1
+            label = f"job #{number} ({' '.join(job)}): " if len(jobs) > 1 else ""
+            print(f"error: {label}{str(err).splitlines()[0]}", file=sys.stderr)
+    return failed, len(jobs)
+
+
 def cli(argv: list[str]) -> int:
     """train.py's entry point: checks first (one line per error, nothing written), then runs.
 
     ``resume=<dir>`` runs in place, with the run's own config (no new output directory);
-    anything else goes to Hydra (run or multirun directories, sweeps, launchers).
+    anything else goes to Hydra (run or multirun directories, sweeps, launchers). Every job of
+    a multirun is checked before Hydra starts: when all fail nothing is written (exit code 2);
+    otherwise the jobs that pass run, the failing ones are skipped, and the exit code is 2.
     """
+    global _CHECKED_BEFORE_THE_SWEEP
     overrides = [a for a in argv if not a.startswith("-")]
     flags = [a for a in argv if a.startswith("-")]
     resume = next((o.split("=", 1)[1] for o in overrides if o.startswith("resume=")), None)
+    multirun = any(f in ("-m", "--multirun") for f in flags)
+    failed = 0
     try:
         if resume and not flags:
             _resume(resume, overrides)
             return 0
         if not flags:  # a single run: its config is composed and checked before Hydra writes
             check_config(_compose([o for o in overrides if not o.startswith("hydra")]))
+        elif multirun and not resume:
+            failed, jobs = _check_jobs(overrides)
+            _CHECKED_BEFORE_THE_SWEEP = jobs > 0
+            if failed and failed == jobs:
+                return 2
     except (ConfigError, CheckpointError) as err:
         print(f"error: {str(err).splitlines()[0]}", file=sys.stderr)
         return 2
@@ -365,7 +457,7 @@ def cli(argv: list[str]) -> int:
         print(f"error: {_one_line(err)}", file=sys.stderr)
         return 2
     main()
-    return 0
+    return 2 if failed else 0
 
 
 @hydra.main(version_base="1.3", config_path="conf", config_name="config")
@@ -379,7 +471,16 @@ def main(cfg: DictConfig) -> float:
         out_dir = cfg.resume
         # (Hydra's own composition is running: the typed overrides are not re-read here)
         cfg = resume_config(OmegaConf.load(os.path.join(out_dir, "config.yaml")), cfg, [])
-    check_config(cfg)
+    try:
+        check_config(cfg)
+    except ConfigError as err:
+        # a multirun's job that fails its check (reported before the sweep started, or here
+        # under a launcher that expands the sweep itself) is skipped: the others run
+        if HydraConfig.get().mode.name != "MULTIRUN":
+            raise
+        if not _CHECKED_BEFORE_THE_SWEEP:
+            print(f"error: {str(err).splitlines()[0]}", file=sys.stderr)
+        return float("nan")
     if not cfg.resume:
         atomic_write_bytes(
             os.path.join(out_dir, "config.yaml"), OmegaConf.to_yaml(cfg, resolve=True).encode()

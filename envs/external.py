@@ -23,15 +23,18 @@ Example:
 from __future__ import annotations
 
 import importlib
+import math
 import re
+import types
 from collections.abc import Mapping, Sequence
 from typing import Any, Callable, Optional
 
-from gymnasium.spaces import Discrete
+from gymnasium.spaces import Box, Discrete, MultiDiscrete
 from pettingzoo import ParallelEnv
 
 __all__ = [
     "EpisodeSeeded",
+    "action_kind",
     "check_parallel_env",
     "group_by_name",
     "load_factory",
@@ -39,6 +42,8 @@ __all__ = [
 ]
 
 EPISODE_SEED_STRIDE = 1_000_003
+# callables a PettingZoo env module offers, in the order a factory is suggested
+_FACTORY_NAMES = ("parallel_env", "env", "raw_env")
 _TRAILING_INDEX = re.compile(r"^(.*)_(\d+)$")
 
 
@@ -47,7 +52,9 @@ def load_factory(path: str) -> Callable[..., Any]:
 
     Raises:
         ValueError: the path is malformed, its module cannot be imported, or it names no
-            callable.
+            callable (a module names a callable of its own when it has one, e.g. PettingZoo's
+            ``parallel_env``: ``mpe2.simple_spread_v3`` suggests
+            ``mpe2.simple_spread_v3:parallel_env``).
 
     Examples:
         >>> callable(load_factory("mpe2.simple_spread_v3:parallel_env"))
@@ -56,6 +63,10 @@ def load_factory(path: str) -> Callable[..., Any]:
         Traceback (most recent call last):
         ...
         ValueError: env.factory='mpe2.no_such_module:make': cannot import module ...
+        >>> load_factory("mpe2.simple_spread_v3")  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        ValueError: env.factory='mpe2.simple_spread_v3' names a module, not a callable: ...
     """
     if not isinstance(path, str) or not path.strip():
         raise ValueError(f"env.factory={path!r}: expected 'module:callable' or 'module.callable'")
@@ -67,14 +78,28 @@ def load_factory(path: str) -> Callable[..., Any]:
     try:
         module = importlib.import_module(module_name)
     except Exception as err:  # the factory's own import errors are the user's to see
+        reason = str(err).splitlines()[0] if str(err) else type(err).__name__
         raise ValueError(
-            f"env.factory={path!r}: cannot import module {module_name!r} ({err})"
+            f"env.factory={path!r}: cannot import module {module_name!r} ({reason})"
         ) from None
     factory = module
     for part in attr.split("."):
         factory = getattr(factory, part, None)
+        if factory is None and not sep:  # "pkg.module" may name a submodule not imported yet
+            try:
+                factory = importlib.import_module(path)
+            except Exception:
+                factory = None
         if factory is None:
             raise ValueError(f"env.factory={path!r}: module {module_name!r} has no {attr!r}")
+    if isinstance(factory, types.ModuleType):
+        names = [n for n in _FACTORY_NAMES if callable(getattr(factory, n, None))]
+        hint = (
+            f"did you mean env.factory={factory.__name__}:{names[0]}?"
+            if names
+            else "expected 'module:callable'"
+        )
+        raise ValueError(f"env.factory={path!r} names a module, not a callable: {hint}")
     if not callable(factory):
         raise ValueError(f"env.factory={path!r}: {attr!r} is not callable")
     return factory
@@ -94,28 +119,85 @@ def group_by_name(agents: Sequence[str]) -> dict[str, list[str]]:
     return groups
 
 
+def _space_name(space) -> str:
+    text = repr(space)
+    return text if len(text) <= 80 else text[:77] + "..."
+
+
+def action_kind(env: ParallelEnv, factory: str = "the factory") -> str:
+    """``"discrete"`` or ``"continuous"``: the one kind of action space all agents of ``env`` have.
+
+    Raises:
+        ValueError: an agent's space is neither ``Discrete`` nor a bounded ``Box``
+            (``MultiDiscrete`` included), or the agents' kinds differ.
+
+    Examples:
+        >>> from mpe2 import simple_spread_v3
+        >>> action_kind(simple_spread_v3.parallel_env(continuous_actions=True))
+        'continuous'
+    """
+    kinds = {}
+    for agent in env.possible_agents:
+        space = env.action_space(agent)
+        if isinstance(space, Discrete):
+            kinds[agent] = "discrete"
+        elif isinstance(space, Box) and len(space.shape) == 1:
+            bounded = bool(
+                (space.low > -math.inf).all()
+                and (space.high < math.inf).all()
+                and (space.high > space.low).all()
+            )
+            if not bounded:
+                raise ValueError(
+                    f"env.factory={factory!r}: agent {agent!r} acts in {_space_name(space)}: "
+                    "MAAC's continuous policies squash into finite bounds (low < high)"
+                )
+            kinds[agent] = "continuous"
+        else:
+            raise ValueError(
+                f"env.factory={factory!r}: agent {agent!r} acts in {_space_name(space)}: MAAC "
+                "takes Discrete or one-dimensional bounded Box action spaces"
+                + (
+                    " (MultiDiscrete: one Discrete per agent instead)"
+                    if isinstance(space, MultiDiscrete)
+                    else ""
+                )
+            )
+    if len(set(kinds.values())) > 1:
+        by_kind = {k: [a for a, v in kinds.items() if v == k] for k in sorted(set(kinds.values()))}
+        raise ValueError(
+            f"env.factory={factory!r}: the agents mix action kinds ({by_kind}): MAAC trains one "
+            "kind per env, all Discrete or all Box"
+        )
+    return next(iter(kinds.values()), "discrete")
+
+
 def check_parallel_env(env: Any, factory: str = "the factory") -> ParallelEnv:
-    """``env`` if it is a PettingZoo ``ParallelEnv`` whose agents all act discretely.
+    """``env`` if it is a PettingZoo ``ParallelEnv`` whose spaces MAAC can take.
+
+    Every agent acts in a ``Discrete`` space, or every agent in a bounded ``Box``
+    (:func:`action_kind`), and observes a ``Box`` (of any shape: trailing dimensions are
+    flattened for the networks).
 
     Raises:
         TypeError: not a ``ParallelEnv``.
-        ValueError: an agent with a non-discrete action space (MAAC's policies are categorical).
+        ValueError: an action or observation space MAAC cannot take, naming the agent and the
+            space.
     """
     if not isinstance(env, ParallelEnv):
         raise TypeError(
             f"env.factory={factory!r} returned a {type(env).__name__}: expected a PettingZoo "
             "ParallelEnv (for an AEC env, pettingzoo.utils.conversions.aec_to_parallel)"
         )
-    bad = {
-        agent: type(env.action_space(agent)).__name__
-        for agent in env.possible_agents
-        if not isinstance(env.action_space(agent), Discrete)
-    }
-    if bad:
-        raise ValueError(
-            f"env.factory={factory!r}: MAAC needs discrete actions, but {bad} are not "
-            "gymnasium Discrete spaces (for MPE envs: continuous_actions=False)"
-        )
+    action_kind(env, factory)
+    for agent in env.possible_agents:
+        space = env.observation_space(agent)
+        if not isinstance(space, Box):
+            raise ValueError(
+                f"env.factory={factory!r}: agent {agent!r} observes {_space_name(space)}: MAAC "
+                "takes Box observations of any shape (flatten a Dict or Tuple space in the "
+                "factory, e.g. with gymnasium.spaces.flatten)"
+            )
     return env
 
 
@@ -147,10 +229,12 @@ class EpisodeSeeded(ParallelEnv):
         self.metadata = getattr(env, "metadata", {})
         self.possible_agents = list(env.possible_agents)
         self.render_mode = getattr(env, "render_mode", None)
+        self._ended = None
 
     @property
     def agents(self) -> list[str]:
-        return self.env.agents
+        # a world waiting for its round's end still lists its agents (the wrapper steps them)
+        return self.possible_agents if self._ended is not None else self.env.agents
 
     def observation_space(self, agent):
         return self.env.observation_space(agent)
@@ -165,10 +249,25 @@ class EpisodeSeeded(ParallelEnv):
         elif counter.base is not None:
             seed = (counter.base + EPISODE_SEED_STRIDE * counter.episode) % 2**31
         counter.episode += 1
+        self._ended = None
         return self.env.reset(seed=seed, options=options)
 
     def step(self, actions):
-        return self.env.step(actions)
+        if self._ended is not None:  # the world ended before its round: it waits
+            return self._ended
+        out = self.env.step(actions)
+        obs, rewards, terminations, truncations, infos = out
+        if not self.env.agents and any(terminations.values()):
+            # every agent is gone: later steps of the round repeat the last observation, with no
+            # reward and the termination kept (SynchronousEpisodes stores none of them)
+            self._ended = (
+                dict(obs),
+                {a: 0.0 for a in rewards},
+                dict(terminations),
+                dict(truncations),
+                {a: {} for a in infos},
+            )
+        return out
 
     def render(self):
         return self.env.render()

@@ -2,13 +2,14 @@
 
 :func:`make_vmas_env` builds ``VmasEnv(scenario, num_envs=..., continuous_actions=False)`` (all
 worlds stepped as one batch on ``device``; 2-D agents have 9 discrete actions, diagonals
-included) without VMAS's own step limit. Its worlds end their episodes when VMAS says so
-(``balance`` when the package falls, ``navigation`` when all agents reach their goals); MAAC's
-synchronous rounds are the trainer's business: ``train.py`` wraps the env in the plugin's
-``SynchronousEpisodes`` transform, which ends every world's episode at ``episode_length`` and
-turns a world's early termination into the ``"episode_terminated"`` flag the loss reads (this
-package never imports the plugin). VMAS is the optional extra ``vmas`` (``pip install -e
-'.[vmas]'``).
+included) without VMAS's own step limit; ``continuous_actions=True`` gives VMAS's own
+continuous actions (forces in ``[-u_range, u_range]``, a ``Bounded`` action spec). Its worlds
+end their episodes when VMAS says so (``balance`` when the package falls, ``navigation`` when
+all agents reach their goals); MAAC's synchronous rounds are the trainer's business:
+``train.py`` wraps the env in the plugin's ``SynchronousEpisodes`` transform, which ends every
+world's episode at ``episode_length`` and turns a world's early termination into the
+``"episode_terminated"`` flag the loss reads (this package never imports the plugin). VMAS is
+the optional extra ``vmas`` (``pip install -e '.[vmas]'``).
 
 VMAS draws its randomness from one random state per process, shared by all its envs.
 :class:`MAACVmasEnv` gives each env a stream of its own (seeded by ``seed``), so a training env
@@ -158,6 +159,7 @@ def make_vmas_env(
     seed: int,
     device: Any = "cpu",
     kwargs: Optional[Mapping[str, Any]] = None,
+    continuous_actions: bool = False,
 ):
     """``num_envs`` worlds of VMAS's ``scenario`` in one batch, without a step limit of VMAS's.
 
@@ -169,6 +171,7 @@ def make_vmas_env(
         seed: seeds VMAS's random state.
         device: where VMAS steps (``"cpu"`` or ``"cuda"``).
         kwargs: the scenario's own options (``n_agents``, ``shared_rew``, ...).
+        continuous_actions: VMAS's continuous actions instead of the discrete ones.
 
     Raises:
         ImportError: VMAS is not installed.
@@ -186,7 +189,7 @@ def make_vmas_env(
             base = MAACVmasEnv(
                 scenario,
                 num_envs=num_envs,
-                continuous_actions=False,
+                continuous_actions=bool(continuous_actions),
                 max_steps=None,
                 seed=seed,
                 device=device,

@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
-from gymnasium.spaces import Box
+from gymnasium.spaces import Box, Dict, MultiDiscrete
 
 from envs.external import group_by_name, load_factory, make_pettingzoo_env
 from envs.torchrl import env_rng_state, set_env_rng_state
@@ -18,12 +19,47 @@ class _ContinuousTeams(RandomTeamsEnv):
         return Box(-1.0, 1.0, (2,))
 
 
+class _MultiDiscreteTeams(RandomTeamsEnv):
+    def action_space(self, agent):
+        return MultiDiscrete([3, 2])
+
+
+class _MixedTeams(RandomTeamsEnv):
+    def action_space(self, agent):
+        return Box(-1.0, 1.0, (2,)) if agent.startswith("base") else super().action_space(agent)
+
+
+class _DictObservations(RandomTeamsEnv):
+    def observation_space(self, agent):
+        return Dict({"pos": Box(-1.0, 1.0, (2,))})
+
+
 def not_an_env():
     return object()
 
 
 def continuous():
     return _ContinuousTeams()
+
+
+def multi_discrete():
+    return _MultiDiscreteTeams()
+
+
+def mixed():
+    return _MixedTeams()
+
+
+def dict_observations():
+    return _DictObservations()
+
+
+def unbounded():
+    class _Unbounded(RandomTeamsEnv):
+        def action_space(self, agent):
+            return Box(-np.inf, np.inf, (2,))
+
+    return _Unbounded()
 
 
 @pytest.mark.parametrize(
@@ -34,13 +70,40 @@ def continuous():
         ("torchrl_sparse_attn.testing.envs:DEFAULT_TEAMS", ValueError, "not callable"),
         ("justonename", ValueError, "expected 'module:callable'"),
         ("tests.test_envs_external:not_an_env", TypeError, "expected a PettingZoo ParallelEnv"),
-        ("tests.test_envs_external:continuous", ValueError, "needs discrete actions"),
+        ("tests.test_envs_external:multi_discrete", ValueError, "acts in MultiDiscrete([3 2])"),
+        ("tests.test_envs_external:mixed", ValueError, "the agents mix action kinds"),
+        ("tests.test_envs_external:dict_observations", ValueError, "observes Dict("),
+        ("tests.test_envs_external:unbounded", ValueError, "squash into finite bounds"),
+        ("mpe2.simple_spread_v3", ValueError, "did you mean env.factory=mpe2.simple_spread_v3:par"),
     ],
 )
 def test_bad_factories_are_refused_clearly(path, error, needle):
     with pytest.raises(error, match=None) as err:
         make_pettingzoo_env(path, num_envs=1)
     assert needle in str(err.value) and repr(path) in str(err.value)
+
+
+def test_box_actions_are_accepted_as_continuous():
+    env = make_pettingzoo_env("tests.test_envs_external:continuous", num_envs=2)
+    spec = env.full_action_spec_unbatched["scout", "action"]
+    assert spec.shape == (2, 2) and spec.dtype.is_floating_point
+
+
+def test_a_world_that_ended_waits_with_its_agents_listed_and_no_reward():
+    """After every agent terminated (SISL pursuit's caught evaders) a further step returns the
+    last observation, reward 0 and the termination, without stepping the ended env."""
+    from envs.external import EpisodeSeeded
+
+    env = EpisodeSeeded(RandomTeamsEnv(terminate_at=2))
+    env.reset(seed=0)
+    env.step({a: 0 for a in env.agents})
+    obs, rewards, terms, _, _ = env.step({a: 0 for a in env.agents})
+    assert all(terms.values()) and env.agents == env.possible_agents
+    again, rewards2, terms2, _, _ = env.step({a: 0 for a in env.agents})
+    assert all(np.array_equal(again[a], obs[a]) for a in obs)
+    assert set(rewards2.values()) == {0.0} and all(terms2.values())
+    env.reset()
+    assert env.agents == env.possible_agents and env.env.agents == env.possible_agents
 
 
 def test_groups_by_name_and_an_explicit_group_map():

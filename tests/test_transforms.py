@@ -97,7 +97,7 @@ def test_the_trainer_stores_only_the_steps_inside_an_episode():
     schedule = MAACSchedule(
         episodes=3 * rounds, episode_length=T, num_envs=3, batch_size=8, steps_per_update=6
     )
-    trainer = MAACTrainer(env, actor, critic, loss, schedule, buffer_size=1000)
+    trainer = MAACTrainer(env, loss, schedule, buffer_size=1000)
     trainer.train()
     # per round: 2 + 5 + 6 steps belong to an episode
     assert len(trainer.replay_buffer) == rounds * (2 + 5 + 6)

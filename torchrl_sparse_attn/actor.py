@@ -1,4 +1,7 @@
-"""MAAC's decentralized discrete policies, one TorchRL actor for all agent groups.
+"""MAAC's decentralized policies, one TorchRL actor for all agent groups.
+
+Discrete groups get MAAC's categorical policies; continuous groups (``Box`` actions) the same
+network with a tanh-Gaussian head, squashed into each group's own action bounds.
 
 References:
     - Iqbal, S. and Sha, F. *Actor-Attention-Critic for Multi-Agent Reinforcement Learning.*
@@ -16,11 +19,13 @@ from torch.distributions import Categorical
 from torch.nn import functional as F
 from torchrl.data import OneHot
 from torchrl.envs import EnvBase
-from torchrl.modules import OneHotCategorical, ProbabilisticActor
+from torchrl.modules import OneHotCategorical, ProbabilisticActor, TanhNormal
 
 from torchrl_sparse_attn.layers import (
     StackedLinear,
     append_agent_id,
+    encode_observations,
+    encoder_features,
     make_input_norm,
     per_group_flags,
 )
@@ -30,7 +35,15 @@ from torchrl_sparse_attn.specs import (
     group_specs_from_env,
 )
 
-__all__ = ["MAACActor", "MAACActorGroupSpec", "make_maac_actor"]
+__all__ = ["LOG_STD_MAX", "LOG_STD_MIN", "MAACActor", "MAACActorGroupSpec", "make_maac_actor"]
+
+#: the range of a tanh-Gaussian policy's log standard deviation (a smooth squash into it)
+LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+
+
+def squashed_log_std(raw: torch.Tensor) -> torch.Tensor:
+    """The network's raw output mapped smoothly into ``[LOG_STD_MIN, LOG_STD_MAX]``."""
+    return LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(raw) + 1.0)
 
 
 class _MAACPolicyNet(nn.Module):
@@ -56,6 +69,9 @@ class _MAACPolicyNet(nn.Module):
         negative_slope: float,
         norm_kwargs: dict,
         device: torch.device | str | None,
+        continuous: bool = False,
+        encoder: nn.Module | None = None,
+        group: str = "",
     ) -> None:
         super().__init__()
         self.n_agents = n_agents
@@ -63,42 +79,53 @@ class _MAACPolicyNet(nn.Module):
         self.n_actions = n_actions
         self.shared = shared
         self.negative_slope = negative_slope
+        self.continuous = bool(continuous)
+        self.encoder = encoder.to(device) if encoder is not None else None
+        features = encoder_features(encoder, obs_dim, group)
         id_dim = n_agents if shared else 0
-        self.norm = make_input_norm(input_norm, n_agents, obs_dim, device=device, **norm_kwargs)
+        self.norm = make_input_norm(input_norm, n_agents, features, device=device, **norm_kwargs)
         self.fc1 = StackedLinear(
-            n_agents, obs_dim + id_dim, hidden_dim, shared=shared, device=device
+            n_agents, features + id_dim, hidden_dim, shared=shared, device=device
         )
         self.fc2 = StackedLinear(n_agents, hidden_dim, hidden_dim, shared=shared, device=device)
-        self.fc3 = StackedLinear(n_agents, hidden_dim, n_actions, shared=shared, device=device)
+        out = 2 * n_actions if self.continuous else n_actions  # (loc, log std) per dimension
+        self.fc3 = StackedLinear(n_agents, hidden_dim, out, shared=shared, device=device)
 
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+    def forward(self, obs: torch.Tensor) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
         n, d = self.n_agents, self.obs_dim
         if obs.ndim < 2 or tuple(obs.shape[-2:]) != (n, d):
             raise ValueError(
                 f"Expected observations of shape [*B, {n}, {d}], got {tuple(obs.shape)}"
             )
         lead = obs.shape[:-2]
-        x = self.norm(obs.reshape(-1, n, d).transpose(0, 1))  # agent-major [n, M, d]
+        x = encode_observations(self.encoder, obs.reshape(-1, n, d).transpose(0, 1))
+        x = self.norm(x)  # agent-major [n, M, features]
         if self.shared:
             x = append_agent_id(x)
         # In place: a matmul's backward does not need its output, only the activation does.
         x = F.leaky_relu_(self.fc1(x), self.negative_slope)
         x = F.leaky_relu_(self.fc2(x), self.negative_slope)
-        logits = self.fc3(x)
-        return logits.transpose(0, 1).reshape(*lead, n, self.n_actions)
+        out = self.fc3(x).transpose(0, 1)
+        if not self.continuous:
+            return out.reshape(*lead, n, self.n_actions)
+        loc, raw = out.reshape(*lead, n, 2 * self.n_actions).chunk(2, dim=-1)
+        return loc, squashed_log_std(raw).exp()
 
 
 def _as_actor_spec(name: str, spec) -> MAACActorGroupSpec:
     if isinstance(spec, MAACActorGroupSpec):
         return spec.resolve(name)
     if isinstance(spec, AttentionCriticGroupSpec):
-        # Reuse the critic's layout so that one set of group specs can build both modules.
+        # Reuse the critic's layout so that one set of group specs can build both modules
+        # (a continuous group's bounds are then [-1, 1]).
         return MAACActorGroupSpec(
             n_agents=spec.n_agents,
             obs_dim=spec.obs_dim,
             n_actions=spec.n_actions,
             obs_key=spec.obs_key,
             action_key=spec.action_key,
+            continuous=spec.continuous,
+            obs_shape=spec.obs_shape,
         ).resolve(name)
     raise TypeError(
         f"group_specs[{name!r}] must be a MAACActorGroupSpec or an AttentionCriticGroupSpec, "
@@ -119,6 +146,13 @@ class MAACActor(TensorDictSequential):
     ``ExplorationType.DETERMINISTIC`` (and when no exploration type is set, TorchRL's default
     for probabilistic actors).
 
+    A continuous group (``continuous=True``) has the same network with ``2·dims`` outputs, the
+    mean ``μ`` and (smoothly bounded) log standard deviation of a Gaussian, and acts with
+    TorchRL's ``TanhNormal``: ``a = low + (high - low)·(tanh(u) + 1)/2``, ``u ~ N(μ, σ)``, in the
+    group's own bounds (MPE2's ``[0, 1]``, VMAS's ``[-u_range, u_range]``); the deterministic
+    action is ``tanh(μ)`` so squashed. It writes ``loc`` (``μ``) and ``scale`` (``σ``) instead of
+    logits.
+
     Args:
         group_specs (Mapping[str, MAACActorGroupSpec | AttentionCriticGroupSpec]): group name ->
             sizes and keys.
@@ -134,12 +168,18 @@ class MAACActor(TensorDictSequential):
             always uses batch statistics. Defaults to ``True``.
         action_specs (Mapping[str, TensorSpec], optional): per group, the env's action spec,
             used instead of one built from the group spec. Defaults to ``None``.
+        obs_encoders (Mapping[str, nn.Module], optional): group -> observation encoder run on
+            each agent's observation before the input norm (``[M, obs_dim]`` to
+            ``[M, out_features]``, e.g. :class:`~torchrl_sparse_attn.encoders.ConvEncoder`).
+            Defaults to ``None``.
         device (torch.device, optional): where the parameters are created. Defaults to ``None``.
 
     Keys:
         Reads ``obs_key``; writes ``logits_key`` ``[*B, n_g, A_g]``, ``action_key`` (int64
         ``[*B, n_g]``, or one-hot ``[*B, n_g, A_g]`` with ``one_hot=True``) and
-        ``log_prob_key`` ``[*B, n_g]``, for every group ``g``.
+        ``log_prob_key`` ``[*B, n_g]``, for every group ``g``; a continuous group writes
+        ``logits_key`` (``loc``) and ``scale_key``, ``[*B, n_g, dims]`` each, and a float
+        ``action_key`` ``[*B, n_g, dims]``.
 
     .. note::
         In train mode the input normalization uses the statistics of the batch it is given
@@ -164,6 +204,16 @@ class MAACActor(TensorDictSequential):
         (torch.Size([10, 6]), torch.int64)
         >>> td["deposit", "logits"].shape, td["deposit", "action_log_prob"].shape
         (torch.Size([10, 2, 5]), torch.Size([10, 2]))
+
+        Continuous actions in ``[0, 1]`` (MPE2's bounds):
+
+        >>> cont = MAACActor({"agent": MAACActorGroupSpec(3, 18, 5, continuous=True,
+        ...                                               action_low=0.0, action_high=1.0)})
+        >>> td = TensorDict({"agent": {"observation": torch.randn(4, 3, 18)}}, batch_size=[4])
+        >>> with set_exploration_type(ExplorationType.RANDOM):
+        ...     a = cont(td)["agent", "action"]
+        >>> a.shape, bool(((a >= 0) & (a <= 1)).all())
+        (torch.Size([4, 3, 5]), True)
     """
 
     def __init__(
@@ -177,6 +227,7 @@ class MAACActor(TensorDictSequential):
         norm_momentum: float = 0.1,
         norm_track_running_stats: bool = True,
         action_specs: Mapping | None = None,
+        obs_encoders: Mapping[str, nn.Module] | None = None,
         device: torch.device | str | None = None,
     ) -> None:
         if not isinstance(group_specs, Mapping) or not group_specs:
@@ -188,6 +239,12 @@ class MAACActor(TensorDictSequential):
         unknown = sorted(set(action_specs) - set(resolved))
         if unknown:
             raise ValueError(f"action_specs names unknown group(s) {unknown}")
+        encoders = dict(obs_encoders or {})
+        unknown = sorted(set(encoders) - set(resolved))
+        if unknown:
+            raise ValueError(
+                f"obs_encoders names unknown group(s) {unknown}; the groups are {list(resolved)}"
+            )
         shared = per_group_flags(share_params, list(resolved), "share_params")
         norm_kwargs = {"momentum": norm_momentum, "track_running_stats": norm_track_running_stats}
         actors = []
@@ -202,7 +259,28 @@ class MAACActor(TensorDictSequential):
                 negative_slope=negative_slope,
                 norm_kwargs=norm_kwargs,
                 device=device,
+                continuous=spec.continuous,
+                encoder=encoders.get(name),
+                group=name,
             )
+            if spec.continuous:
+                low, high = spec.bounds()
+                params_module = TensorDictModule(
+                    net, in_keys=[spec.obs_key], out_keys=[spec.logits_key, spec.scale_key]
+                )
+                actors.append(
+                    ProbabilisticActor(
+                        params_module,
+                        in_keys={"loc": spec.logits_key, "scale": spec.scale_key},
+                        out_keys=[spec.action_key],
+                        spec=action_specs.get(name, spec.action_spec()),
+                        distribution_class=TanhNormal,
+                        distribution_kwargs={"low": low.to(device), "high": high.to(device)},
+                        return_log_prob=True,
+                        log_prob_key=spec.log_prob_key,
+                    )
+                )
+                continue
             logits_module = TensorDictModule(
                 net, in_keys=[spec.obs_key], out_keys=[spec.logits_key]
             )
@@ -263,11 +341,13 @@ class MAACActor(TensorDictSequential):
     ) -> MAACActor:
         """Builds the actor from a TorchRL multi-agent env's specs.
 
-        Groups come from ``env.group_map``; the action layout (indices or one-hot) and spec
-        from each group's ``(g, action_key)`` action spec.
+        Groups come from ``env.group_map``; the action layout (indices or one-hot, or a
+        continuous group's bounds from a ``Bounded`` spec) and spec from each group's
+        ``(g, action_key)`` action spec.
 
         Args:
-            env (EnvBase): a TorchRL env with a ``group_map`` and discrete actions.
+            env (EnvBase): a TorchRL env with a ``group_map`` and discrete or bounded
+                continuous actions.
 
         Keyword Args:
             groups (sequence of str, optional): a subset of the env's groups. Defaults to all.
@@ -288,6 +368,9 @@ class MAACActor(TensorDictSequential):
         specs, action_specs = {}, {}
         for g, cs in critic_specs.items():
             a_spec = action_spec_tree[g, action_key]
+            bounds = {}
+            if cs.continuous:
+                bounds = {"action_low": a_spec.space.low, "action_high": a_spec.space.high}
             specs[g] = MAACActorGroupSpec(
                 n_agents=cs.n_agents,
                 obs_dim=cs.obs_dim,
@@ -295,6 +378,9 @@ class MAACActor(TensorDictSequential):
                 obs_key=cs.obs_key,
                 action_key=cs.action_key,
                 one_hot=isinstance(a_spec, OneHot),
+                continuous=cs.continuous,
+                obs_shape=cs.obs_shape,
+                **bounds,
             ).resolve(g)
             action_specs[g] = a_spec.clone()
         return cls(specs, action_specs=action_specs, **kwargs)

@@ -13,6 +13,7 @@ References:
 
 from __future__ import annotations
 
+import contextlib
 import math
 from collections.abc import Callable, Mapping, Sequence
 
@@ -26,6 +27,8 @@ from torchrl_sparse_attn.layers import (
     StackedLinear,
     action_one_hot,
     append_agent_id,
+    encode_observations,
+    encoder_features,
     make_input_norm,
     per_group_flags,
 )
@@ -67,6 +70,19 @@ def _check_obs(obs: torch.Tensor, group: str, n_agents: int, obs_dim: int) -> No
         raise ValueError(f"Group {group!r}: observations must be floating point, got {obs.dtype}")
 
 
+def _continuous_action(
+    action: torch.Tensor, obs: torch.Tensor, group: str, dims: int
+) -> torch.Tensor:
+    """A continuous group's actions ``[*B, n, dims]`` as floats in ``obs``'s dtype."""
+    if tuple(action.shape) != (*obs.shape[:-1], dims) or not action.is_floating_point():
+        raise ValueError(
+            f"Group {group!r}: expected continuous actions of shape [*B, n_agents, dims] = "
+            f"{(*obs.shape[:-1], dims)} (floating point), got {tuple(action.shape)} "
+            f"{action.dtype}"
+        )
+    return action.to(obs.dtype)
+
+
 def _check_mask(mask: torch.Tensor, obs: torch.Tensor, group: str) -> torch.Tensor:
     if mask.shape == (*obs.shape[:-1], 1):
         mask = mask.squeeze(-1)
@@ -79,7 +95,11 @@ def _check_mask(mask: torch.Tensor, obs: torch.Tensor, group: str) -> torch.Tens
 
 
 class _GroupCriticNet(nn.Module):
-    """The per-agent parts of MAAC's critic for one group: input norms, encoders and Q head."""
+    """The per-agent parts of MAAC's critic for one group: input norms, encoders and Q head.
+
+    A continuous group's Q head reads the agent's own state-action encoding instead of its
+    state encoding and outputs one value, ``Q_i(o, a)``.
+    """
 
     def __init__(
         self,
@@ -90,13 +110,18 @@ class _GroupCriticNet(nn.Module):
         input_norm: bool,
         norm_kwargs: dict,
         device: torch.device | str | None,
+        encoder: nn.Module | None = None,
+        group: str = "",
     ) -> None:
         super().__init__()
-        n, d, a = spec.n_agents, spec.obs_dim, spec.n_actions
+        n, a = spec.n_agents, spec.n_actions
+        d = encoder_features(encoder, spec.obs_dim, group)
         self.n_agents = n
         self.obs_dim = d
         self.n_actions = a
         self.shared = shared
+        self.continuous = bool(spec.continuous)
+        self.encoder = encoder.to(device) if encoder is not None else None
         # A shared network needs to know which agent it is computing for: the agent's one-hot
         # index is appended to its (normalized) inputs.
         id_dim = n if shared else 0
@@ -105,7 +130,9 @@ class _GroupCriticNet(nn.Module):
         self.s_norm = make_input_norm(input_norm, n, d, device=device, **norm_kwargs)
         self.s_encoder = StackedLinear(n, d + id_dim, hidden_dim, shared=shared, device=device)
         self.q_hidden = StackedLinear(n, 2 * hidden_dim, hidden_dim, shared=shared, device=device)
-        self.q_out = StackedLinear(n, hidden_dim, a, shared=shared, device=device)
+        self.q_out = StackedLinear(
+            n, hidden_dim, 1 if self.continuous else a, shared=shared, device=device
+        )
 
     def _with_agent_id(self, x: torch.Tensor) -> torch.Tensor:
         return append_agent_id(x) if self.shared else x
@@ -117,17 +144,42 @@ class _GroupCriticNet(nn.Module):
         present: torch.Tensor | None,
         slope: float,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Agent-major ``obs [n, M, d]``, ``action [n, M, A]`` -> ``(e, s)``, each ``[n, M, h]``."""
+        """Agent-major ``obs [n, M, d]``, ``action [n, M, A]`` -> ``(e, s)``, each ``[n, M, h]``.
+
+        ``e`` feeds the keys and values (and a continuous group's Q head), ``s`` the query.
+        """
+        e, s, _ = self.encode_split(obs, action, present, slope, split_own=False)
+        return e, s
+
+    def encode_split(
+        self,
+        obs: torch.Tensor,
+        action: torch.Tensor,
+        present: torch.Tensor | None,
+        slope: float,
+        split_own: bool = False,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(e, s, e_own)``: :meth:`encode`'s, and a continuous group's Q head input.
+
+        ``e_own`` is ``e`` itself, or with ``split_own`` a second pass of the same encoder
+        whose input keeps its graph while ``e``'s is detached: the actions then reach an
+        agent's own Q only, not the other agents' through their attention.
+        """
+        obs = encode_observations(self.encoder, obs)
         sa = self._with_agent_id(self.sa_norm(torch.cat([obs, action], dim=-1), present))
         s = self._with_agent_id(self.s_norm(obs, present))
         # In place: a matmul's backward does not need its output, only the activation does.
-        e = F.leaky_relu_(self.sa_encoder(sa), slope)
+        e = F.leaky_relu_(self.sa_encoder(sa.detach() if split_own else sa), slope)
         s = F.leaky_relu_(self.s_encoder(s), slope)
-        return e, s
+        e_own = F.leaky_relu_(self.sa_encoder(sa), slope) if split_own else e
+        return e, s, e_own
 
-    def q_values(self, s: torch.Tensor, x: torch.Tensor, slope: float) -> torch.Tensor:
-        # q_hidden(s ‖ x) without materializing the concatenation
-        h = F.leaky_relu_(self.q_hidden(s, x), slope)
+    def q_values(
+        self, s: torch.Tensor, x: torch.Tensor, slope: float, own: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        # q_hidden(s ‖ x) without materializing the concatenation; a continuous group's
+        # Q_i(o, a) reads its own state-action encoding
+        h = F.leaky_relu_(self.q_hidden(own if self.continuous else s, x), slope)
         return self.q_out(h)
 
 
@@ -153,6 +205,7 @@ class _AttentionCriticNet(nn.Module):
         norm_kwargs: dict,
         device: torch.device | str | None,
         learned_gamma: LearnedGamma | None = None,
+        obs_encoders: Mapping[str, nn.Module] | None = None,
     ) -> None:
         super().__init__()
         self.group_names = list(group_specs)
@@ -171,6 +224,9 @@ class _AttentionCriticNet(nn.Module):
         # trainer (a plain attribute: online and target critic use the current value).
         self.learned_gamma = learned_gamma
         self.scheduled_gamma: float | None = None
+        # set by SparseAttentionCritic.own_action_gradients(): actions reach their own Q only
+        self.own_action_grad = False
+        encoders = dict(obs_encoders or {})
         self.groups = nn.ModuleList(
             _GroupCriticNet(
                 spec,
@@ -179,8 +235,10 @@ class _AttentionCriticNet(nn.Module):
                 input_norm=input_norm,
                 norm_kwargs=norm_kwargs,
                 device=device,
+                encoder=encoders.get(name),
+                group=name,
             )
-            for spec, shared in zip(self.specs, share_params)
+            for name, spec, shared in zip(self.group_names, self.specs, share_params)
         )
         # All heads side by side in one layer each: MAAC's per-head extractors are independent
         # linear maps of the same input, so concatenating their outputs is the same function.
@@ -262,12 +320,13 @@ class _AttentionCriticNet(nn.Module):
 
         Args:
             observations: per group, ``[*B, n_g, obs_dim_g]``.
-            actions: per group, categorical ``[*B, n_g]`` or one-hot ``[*B, n_g, A_g]``.
+            actions: per group, categorical ``[*B, n_g]`` or one-hot ``[*B, n_g, A_g]``; a
+                continuous group's ``[*B, n_g, A_g]`` real vectors.
             masks: per group, ``None`` or boolean ``[*B, n_g]`` (``True`` = present).
 
         Returns:
-            ``(values, attentions, regs)``: per group ``[*B, n_g, A_g]``,
-            ``[*B, n_g, n_heads, N]`` and ``[*B, n_g]``.
+            ``(values, attentions, regs)``: per group ``[*B, n_g, A_g]`` (a continuous
+            group: ``[*B, n_g, 1]``), ``[*B, n_g, n_heads, N]`` and ``[*B, n_g]``.
         """
         if masks is None:
             masks = [None] * len(self.specs)
@@ -277,7 +336,8 @@ class _AttentionCriticNet(nn.Module):
                 f"{len(self.specs)} groups {self.group_names}"
             )
         batch_shape = None
-        enc_e, enc_s, presence = [], [], []
+        enc_e, enc_s, enc_own, presence = [], [], [], []
+        split = self.own_action_grad and torch.is_grad_enabled()
         for name, spec, net, obs, action, mask in zip(
             self.group_names, self.specs, self.groups, observations, actions, masks
         ):
@@ -289,7 +349,10 @@ class _AttentionCriticNet(nn.Module):
                     f"Group {name!r}: batch shape {tuple(obs.shape[:-2])} differs from the "
                     f"first group's {tuple(batch_shape)}"
                 )
-            one_hot = action_one_hot(action, obs, name, spec.n_actions)
+            if spec.continuous:
+                one_hot = _continuous_action(action, obs, name, spec.n_actions)
+            else:
+                one_hot = action_one_hot(action, obs, name, spec.n_actions)
             # Agent-major [n, M, d] so that every per-agent layer is one bmm over agents.
             obs_am = obs.reshape(-1, spec.n_agents, spec.obs_dim).transpose(0, 1)
             act_am = one_hot.reshape(-1, spec.n_agents, spec.n_actions).transpose(0, 1)
@@ -297,11 +360,16 @@ class _AttentionCriticNet(nn.Module):
             if mask is not None:
                 present = _check_mask(mask, obs, name).reshape(-1, spec.n_agents)
             presence.append(present)
-            e, s = net.encode(
-                obs_am, act_am, None if present is None else present.T, self.negative_slope
+            e, s, e_own = net.encode_split(
+                obs_am,
+                act_am,
+                None if present is None else present.T,
+                self.negative_slope,
+                split_own=split and spec.continuous,
             )
             enc_e.append(e)
             enc_s.append(s)
+            enc_own.append(e_own)
 
         e_all = enc_e[0] if len(enc_e) == 1 else torch.cat(enc_e, dim=0)  # [N, M, hidden]
         s_all = enc_s[0] if len(enc_s) == 1 else torch.cat(enc_s, dim=0)
@@ -328,10 +396,12 @@ class _AttentionCriticNet(nn.Module):
         # split rather than slicing: the backward of a slice zero-fills a full-size gradient
         # per group, split's backward is one cat.
         x_groups = x.split(self.n_agents, dim=0)
-        for net, s_g, x_g, lo, hi in zip(self.groups, enc_s, x_groups, offsets[:-1], offsets[1:]):
+        for net, s_g, x_g, own_g, lo, hi in zip(
+            self.groups, enc_s, x_groups, enc_own, offsets[:-1], offsets[1:]
+        ):
             n = hi - lo
-            qv = net.q_values(s_g, x_g, self.negative_slope)  # [n, M, A]
-            values.append(qv.transpose(0, 1).reshape(*lead, n, net.n_actions))
+            qv = net.q_values(s_g, x_g, self.negative_slope, own_g)  # [n, M, A] (or [n, M, 1])
+            values.append(qv.transpose(0, 1).reshape(*lead, n, qv.shape[-1]))
             attentions.append(attn_all[:, lo:hi].reshape(*lead, n, self.n_heads, self.n_total))
             regs.append(reg_all[:, lo:hi].reshape(*lead, n))
         return values, attentions, regs
@@ -355,6 +425,24 @@ class SparseAttentionCritic(TensorDictModule):
 
     over all ``N`` agents of all groups except ``i`` itself and absent (masked) agents.
     ``normalize`` is softmax for MAAC and γ-sparsemax for SparseMAAC.
+
+    **Action-input mode** (groups with ``continuous=True``, e.g. an env's ``Bounded`` action
+    specs): the action ``a_i`` is a real vector and the critic writes one value per agent,
+
+    .. math:: Q_i(o, a) = \mathrm{head}_i(e_i \Vert x_i),
+
+    the Q head reading agent ``i``'s own state-action encoding ``e_i`` (the same encoder as its
+    keys and values) with the attended ``x_i`` of the others' ``(o_j, a_j)``; the query stays
+    the state encoding ``s_i``. ``Q_i`` depends on ``a_i`` through ``e_i`` and on each ``a_j``
+    only through the attention, with the same normalizers, γ schedules and learned γ. Inside
+    :meth:`own_action_gradients` the keys and values are computed from detached inputs and
+    ``e_i`` from attached ones (two encoder passes): the gradient of ``Σ_i Q_i`` with respect
+    to ``a_i`` then comes from ``Q_i`` alone, as a reparameterized policy gradient needs.
+
+    **Observation encoders**: ``obs_encoders={group: module}`` runs each agent's (flat)
+    observation through the group's module (shared by its agents, e.g. a convolution over an
+    image, :class:`~torchrl_sparse_attn.encoders.ConvEncoder`) before the input norms; the
+    module maps ``[M, obs_dim]`` to ``[M, module.out_features]``.
 
     The forward pass has no Python loop over agents or heads: per-agent layers are one batched
     matmul per group and the attention is one batched matmul over all agents. It is safe under
@@ -392,6 +480,9 @@ class SparseAttentionCritic(TensorDictModule):
             ``torch.func.replace_all_batch_norm_modules_``). Defaults to ``True``.
         learn_gamma (bool): learn one γ per head (as ``log γ``, starting at ``gamma``) through
             the critic loss; needs a normalizer with a ``gamma``. Defaults to ``False``.
+        obs_encoders (Mapping[str, nn.Module], optional): group -> observation encoder (see
+            above); groups without one read their observations as they are. Defaults to
+            ``None``.
         gamma_min (float): the smallest learned γ. Defaults to ``1e-3``.
         gamma_max (float): the largest learned γ. Defaults to ``10.0``.
         device (torch.device, optional): where the parameters are created. Defaults to ``None``.
@@ -402,10 +493,12 @@ class SparseAttentionCritic(TensorDictModule):
         Writes ``value_key`` ``[*B, n_g, A_g]`` and, with ``return_attention=True``,
         ``attention_key`` ``[*B, n_g, n_heads, N]`` (rows sum to 1 over the attended agents,
         exactly 0 on the agent itself and on absent agents; columns in group order) and
-        ``attention_reg_key`` ``[*B, n_g]``: for each agent, the sum over heads of the mean over
-        its attended agents of the squared unscaled logit ``q_i · k_j``. MAAC's critic loss adds
-        ``1e-3`` times it, averaged over the batch and summed over agents. The rows of absent
-        agents are computed like any other (from their own inputs); the loss should mask them.
+        ``attention_reg_key`` ``[*B, n_g]`` (a continuous group writes ``Q_i(o, a)``
+        ``[*B, n_g, 1]`` under its ``value_key``): for each agent, the sum over heads of the
+        mean over its attended agents of the squared unscaled logit ``q_i · k_j``. MAAC's critic
+        loss adds ``1e-3`` times it, averaged over the batch and summed over agents. The rows of
+        absent agents are computed like any other (from their own inputs); the loss should mask
+        them.
 
     .. note::
         Batch normalization follows ``nn.BatchNorm1d``: batch statistics (and running-statistics
@@ -457,6 +550,15 @@ class SparseAttentionCritic(TensorDictModule):
         True
         >>> td["rover", "attention_reg"].shape
         torch.Size([32, 4])
+
+        The action-input mode, for continuous actions:
+
+        >>> cont = SparseAttentionCritic(
+        ...     {"agents": AttentionCriticGroupSpec(3, 6, 2, continuous=True)}, hidden_dim=16)
+        >>> td = TensorDict({"agents": {"observation": torch.randn(8, 3, 6),
+        ...                             "action": torch.rand(8, 3, 2)}}, batch_size=[8])
+        >>> cont(td)["agents", "state_action_value"].shape
+        torch.Size([8, 3, 1])
     """
 
     def __init__(
@@ -477,10 +579,16 @@ class SparseAttentionCritic(TensorDictModule):
         learn_gamma: bool = False,
         gamma_min: float = 1e-3,
         gamma_max: float = 10.0,
+        obs_encoders: Mapping[str, nn.Module] | None = None,
         device: torch.device | str | None = None,
     ) -> None:
         if not isinstance(group_specs, Mapping) or not group_specs:
             raise ValueError("group_specs must be a non-empty mapping of group name -> spec")
+        unknown = sorted(set(obs_encoders or {}) - set(group_specs))
+        if unknown:
+            raise ValueError(
+                f"obs_encoders names unknown group(s) {unknown}; the groups are {list(group_specs)}"
+            )
         resolved = {}
         for name, spec in group_specs.items():
             if not isinstance(spec, AttentionCriticGroupSpec):
@@ -518,6 +626,7 @@ class SparseAttentionCritic(TensorDictModule):
             },
             device=device,
             learned_gamma=learned,
+            obs_encoders=obs_encoders,
         )
         self._takes_gamma = takes_gamma
         in_keys = []
@@ -534,6 +643,38 @@ class SparseAttentionCritic(TensorDictModule):
         self.normalizer_name = normalizer if isinstance(normalizer, str) else "custom"
         self.gamma = float(gamma)
         self.return_attention = return_attention
+
+    @property
+    def continuous(self) -> bool:
+        """Whether the critic is in action-input mode (its groups' actions are continuous)."""
+        return any(spec.continuous for spec in self._group_specs.values())
+
+    @contextlib.contextmanager
+    def own_action_gradients(self):
+        """Within it, each agent's action reaches only its own ``Q_i`` through the graph.
+
+        The keys and values are computed from detached state-action inputs and each agent's
+        own encoding ``e_i`` from attached ones, so ``∂(Σ_j Q_j) / ∂a_i = ∂Q_i / ∂a_i``: the
+        reparameterized policy update of continuous groups. Values are unchanged.
+
+        Examples:
+            >>> import torch
+            >>> spec = AttentionCriticGroupSpec(3, 4, 2, continuous=True)
+            >>> critic = SparseAttentionCritic({"a": spec}, hidden_dim=8, input_norm=False)
+            >>> obs, act = torch.randn(5, 3, 4), torch.rand(5, 3, 2, requires_grad=True)
+            >>> with critic.own_action_gradients():
+            ...     (q,), _, _ = critic.module.compute([obs], [act])
+            >>> q[:, 0].sum().backward()  # agent 0's Q only
+            >>> bool((act.grad[:, 1:] == 0).all()), bool((act.grad[:, 0] != 0).any())
+            (True, True)
+        """
+        net = self.module
+        before = net.own_action_grad
+        net.own_action_grad = True
+        try:
+            yield self
+        finally:
+            net.own_action_grad = before
 
     @property
     def learns_gamma(self) -> bool:
@@ -617,7 +758,8 @@ class SparseAttentionCritic(TensorDictModule):
 
         The groups come from ``env.group_map``; each group's observation size from its
         ``(g, obs_key)`` spec and its number of actions from its ``(g, action_key)`` spec
-        (``Categorical`` or ``OneHot``). A ``(g, mask_key)`` entry in the observation spec (e.g.
+        (``Categorical`` or ``OneHot``; a ``Bounded`` float spec makes the group continuous,
+        the critic's action-input mode). A ``(g, mask_key)`` entry in the observation spec (e.g.
         ``PettingZooWrapper(use_mask=True)``) becomes the group's mask.
 
         Args:

@@ -27,6 +27,8 @@ __all__ = [
     "StackedLinear",
     "action_one_hot",
     "append_agent_id",
+    "encode_observations",
+    "encoder_features",
     "make_input_norm",
     "per_group_flags",
 ]
@@ -280,3 +282,38 @@ def action_one_hot(
         f"{tuple(batch_agents)} or one-hot [*B, n_agents, n_actions] = "
         f"{(*batch_agents, n_actions)}, got {tuple(action.shape)}"
     )
+
+
+def encoder_features(encoder: nn.Module | None, obs_dim: int, group: str) -> int:
+    """The feature size an observation encoder outputs (``obs_dim`` without one)."""
+    if encoder is None:
+        return obs_dim
+    if not isinstance(encoder, nn.Module):
+        raise TypeError(
+            f"obs_encoders[{group!r}] must be a torch.nn.Module, got {type(encoder).__name__}"
+        )
+    out = getattr(encoder, "out_features", None)
+    if isinstance(out, bool) or not isinstance(out, int) or out < 1:
+        raise ValueError(
+            f"obs_encoders[{group!r}] ({type(encoder).__name__}) must have a positive int "
+            f"attribute out_features (the size of the features it outputs), got {out!r}"
+        )
+    return out
+
+
+def encode_observations(encoder: nn.Module | None, obs: torch.Tensor) -> torch.Tensor:
+    """Agent-major ``obs [n, M, d]`` through a per-group encoder -> ``[n, M, out_features]``.
+
+    One call for all agents of the group (the encoder is shared by them); without an encoder,
+    ``obs`` itself.
+    """
+    if encoder is None:
+        return obs
+    n, m, d = obs.shape
+    out = encoder(obs.reshape(n * m, d))
+    if out.dim() != 2 or out.shape[0] != n * m:
+        raise ValueError(
+            f"{type(encoder).__name__}: an observation encoder maps [M, {d}] to "
+            f"[M, out_features], got {tuple(out.shape)} from [{n * m}, {d}]"
+        )
+    return out.reshape(n, m, out.shape[-1])

@@ -57,7 +57,14 @@ def _per_agent(x: Tensor, batch_shape: torch.Size, n: int, what: str, group: str
 
 
 def _chosen(values: Tensor, action: Tensor, group: str) -> Tensor:
-    """``Q(a)`` from Q-values ``[*B, n, A]`` and actions (indices ``[*B, n]`` or one-hot)."""
+    """``Q(a)`` from Q-values ``[*B, n, A]`` and actions (indices ``[*B, n]`` or one-hot); a
+    continuous group's ``Q_i(o, a)`` ``[*B, n, 1]`` as it is."""
+    if (
+        action.is_floating_point()
+        and values.shape[-1] == 1
+        and action.shape[:-1] == values.shape[:-1]
+    ):
+        return values.squeeze(-1)
     if action.shape == values.shape:
         return (values * action.to(values.dtype)).sum(-1)
     if action.shape == values.shape[:-1] + (1,):
@@ -72,6 +79,22 @@ def _chosen(values: Tensor, action: Tensor, group: str) -> Tensor:
         f"Group {group!r}: actions of shape {tuple(action.shape)} match neither indices "
         f"{tuple(values.shape[:-1])} nor one-hot {tuple(values.shape)}"
     )
+
+
+def _squashed_sample(
+    loc: Tensor, scale: Tensor, low: Tensor, high: Tensor
+) -> tuple[Tensor, Tensor]:
+    """Reparameterized ``a = low + (high - low)(tanh(u) + 1)/2``, ``u ~ N(loc, scale)``.
+
+    Returns ``(a, log π(a))``, the log-density summed over the action's dimensions (change of
+    variables through tanh and the affine map; ``log(1 - tanh²u)`` in its stable form).
+    """
+    eps = torch.randn_like(loc)
+    u = loc + scale * eps
+    log_normal = -0.5 * eps.square() - scale.log() - 0.5 * math.log(2 * math.pi)
+    log_det = 2.0 * (math.log(2.0) - u - F.softplus(-2.0 * u)) + ((high - low) / 2).log()
+    action = low + (high - low) * (torch.tanh(u) + 1.0) / 2
+    return action, (log_normal - log_det).sum(-1)
 
 
 def _agent_mean(x: Tensor, mask: Tensor | None) -> Tensor:
@@ -143,6 +166,26 @@ class MAACLoss(LossModule):
       :math:`Q_i(o, \cdot, a_{-i})` for every own action (its own action does not enter it), so
       the one call gives both :math:`Q_i(o, a)` and the baseline.
 
+    **Continuous actions** (a critic in action-input mode, tanh-Gaussian policies from
+    :class:`~torchrl_sparse_attn.actor.MAACActor`): the soft actor-critic of MAAC's losses with
+    reparameterized policy gradients. The target's next actions :math:`a'_j = f_j(u'_j)`,
+    :math:`u'_j \sim N(\mu_j, \sigma_j)` squashed into each group's bounds, are sampled from
+    the (target) policies and scored by their log-density :math:`\log\bar\pi_j(a'_j|o'_j)`;
+    the critic loss is the same MSE to ``y_i`` of :math:`Q_i(o, a)`. The policy loss samples
+    every agent's action from the current policies, :math:`a_j = f_j(\mu_j + \sigma_j
+    \epsilon_j)`, and is
+
+    .. math:: L_\pi = \sum_i \mathbb{E}_B\left[\alpha\log\pi_i(a_i|o_i) - Q_i(o, a)\right]
+              + c_{\pi} \sum_i \mathbb{E}_{B}[\lVert\mu_i\rVert^2 / \dim]
+
+    with the critic's parameters detached and, inside its
+    :meth:`~torchrl_sparse_attn.critic.SparseAttentionCritic.own_action_gradients`, each
+    :math:`a_i` reaching :math:`Q_i` only (not the other agents' keys and values): agent
+    ``i``'s policy is moved by its own Q. With ``learn_alpha=True`` the temperature is
+    :math:`\exp(\log\alpha)`, tuned by :meth:`alpha_loss`,
+    :math:`-\log\alpha\,\mathbb{E}[\log\pi_i(a_i|o_i) + \bar H_i]` averaged over agents,
+    toward a target entropy :math:`\bar H_i` (``target_entropy``, SAC's ``-dims`` by default).
+
     Means run over the batch (over present agents when the critic has masks); sums run over
     the agents of all groups. The critic loss never reaches the policies (the next actions
     are sampled without gradient) and the policy loss never reaches the critic (it runs under
@@ -181,6 +224,12 @@ class MAACLoss(LossModule):
             Defaults to ``1e-3``.
         delay_actor (bool): keep target policy parameters (MAAC does). Defaults to ``True``.
         delay_critic (bool): keep target critic parameters (MAAC does). Defaults to ``True``.
+        learn_alpha (bool): tune the temperature toward ``target_entropy`` (continuous
+            actions only; :meth:`alpha_loss`, stepped by
+            :class:`~torchrl_sparse_attn.updater.MAACUpdater`), starting at ``alpha``.
+            Defaults to ``False``.
+        target_entropy (float, optional): the target entropy per agent of a learned
+            temperature; ``None`` is ``-dims`` of each agent's action. Defaults to ``None``.
         diagnostic_samples (int, optional): the attention entropy and support are estimated on
             the first ``diagnostic_samples`` samples of the batch (a replay batch is uniform,
             so this is an unbiased estimate that costs a fraction of the full one); ``None``
@@ -257,12 +306,18 @@ class MAACLoss(LossModule):
                 Defaults to ``("{group}", "logits")``.
             priority (NestedKey): where :meth:`MAACLoss.forward` writes ``|Q - y|``
                 ``[*B, n]``. Defaults to ``("{group}", "td_error")``.
+            loc (NestedKey): continuous actions: the tanh-Gaussian's mean written by the
+                actor, ``[*B, n, dims]``. Defaults to ``("{group}", "loc")``.
+            scale (NestedKey): continuous actions: its standard deviation. Defaults to
+                ``("{group}", "scale")``.
         """
 
         reward: NestedKey = (_GROUP, "reward")
         terminated: NestedKey = (_GROUP, "terminated")
         logits: NestedKey = (_GROUP, "logits")
         priority: NestedKey = (_GROUP, "td_error")
+        loc: NestedKey = (_GROUP, "loc")
+        scale: NestedKey = (_GROUP, "scale")
 
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
@@ -296,6 +351,8 @@ class MAACLoss(LossModule):
         policy_logit_reg: float = 1e-3,
         delay_actor: bool = True,
         delay_critic: bool = True,
+        learn_alpha: bool = False,
+        target_entropy: float | None = None,
         diagnostic_samples: int | None = 256,
     ) -> None:
         for name, value in (
@@ -343,9 +400,40 @@ class MAACLoss(LossModule):
                     f"The actor's groups {list(actor_groups)} differ from the critic's "
                     f"{list(specs)} (unknown group(s): {unknown}, missing: {missing})"
                 )
+        kinds = {bool(spec.continuous) for spec in specs.values()}
+        if len(kinds) > 1:
+            raise ValueError(
+                "the critic's groups mix discrete and continuous actions: MAACLoss trains one "
+                "kind at a time"
+            )
+        continuous = kinds == {True}
+        if learn_alpha and not continuous:
+            raise ValueError(
+                "learn_alpha=True tunes the temperature of continuous policies; the critic's "
+                "groups are discrete (use a fixed alpha)"
+            )
+        if target_entropy is not None and (
+            isinstance(target_entropy, bool)
+            or not isinstance(target_entropy, (int, float))
+            or not math.isfinite(target_entropy)
+        ):
+            raise ValueError(f"target_entropy must be a finite number, got {target_entropy!r}")
+        if learn_alpha and not alpha > 0:
+            raise ValueError(f"learn_alpha=True starts from alpha > 0, got alpha={alpha}")
+        bounds = {}
+        if continuous:
+            actor_specs = getattr(actor_network, "group_specs", None) or {}
+            missing = [g for g in specs if g not in actor_specs]
+            if missing:
+                raise ValueError(
+                    "continuous actions need the actor's group specs (a MAACActor) for the "
+                    f"action bounds; missing for group(s) {missing}"
+                )
+            bounds = {g: actor_specs[g].bounds() for g in specs}
         self._in_keys = None
         super().__init__()
         self._group_specs = dict(specs)
+        self._continuous = continuous
         self.delay_actor = delay_actor
         self.delay_critic = delay_critic
         self.convert_to_functional(actor_network, "actor_network", create_target_params=delay_actor)
@@ -360,6 +448,19 @@ class MAACLoss(LossModule):
         )
         self._has_attention = bool(getattr(critic_network, "return_attention", False))
         self.diagnostic_samples = diagnostic_samples
+        # continuous groups: each agent's action bounds, and the target entropy per agent
+        self._bound_names = {}
+        for i, (g, (low, high)) in enumerate(bounds.items()):
+            self.register_buffer(f"_action_low_{i}", low.to(device))
+            self.register_buffer(f"_action_high_{i}", high.to(device))
+            self._bound_names[g] = (f"_action_low_{i}", f"_action_high_{i}")
+        self._target_entropy = {
+            g: float(-spec.n_actions if target_entropy is None else target_entropy)
+            for g, spec in specs.items()
+        }
+        self.learn_alpha = bool(learn_alpha)
+        if self.learn_alpha:
+            self.log_alpha = torch.nn.Parameter(torch.tensor(math.log(alpha), device=device))
         self._set_in_keys()
         self._check_direct()
 
@@ -369,6 +470,42 @@ class MAACLoss(LossModule):
     def group_names(self) -> list[str]:
         """The groups of the loss: the critic's, in its order."""
         return list(self._group_specs)
+
+    @property
+    def continuous(self) -> bool:
+        """Whether the groups act continuously (tanh-Gaussian policies, Q_i(o, a))."""
+        return self._continuous
+
+    @property
+    def target_entropy(self) -> dict[str, float]:
+        """Per group, the target entropy of each agent's policy (a learned temperature's)."""
+        return dict(self._target_entropy)
+
+    def alpha_parameters(self) -> list[torch.nn.Parameter]:
+        """The learned ``log α`` (empty unless ``learn_alpha=True``)."""
+        return [self.log_alpha] if self.learn_alpha else []
+
+    def alpha_loss(self, actor_metadata: TensorDictBase) -> Tensor:
+        """The temperature's loss from :meth:`actor_loss`'s metadata (its per-sample
+        ``log_prob``): ``-log α · mean_i E[log π_i + target_entropy_i]``.
+
+        Raises:
+            ValueError: the temperature is not learned.
+        """
+        if not self.learn_alpha:
+            raise ValueError("alpha is fixed (learn_alpha=False): it has no loss")
+        terms = []
+        for g in self._group_specs:
+            log_pi = actor_metadata.get((g, "log_prob")).detach()
+            terms.append((log_pi + self._target_entropy[g]).reshape(-1, log_pi.shape[-1]))
+        gap = torch.cat(terms, dim=-1).mean()
+        return -self.log_alpha * gap
+
+    @torch.no_grad()
+    def sync_alpha_(self) -> None:
+        """``alpha = exp(log α)`` after a step of the learned temperature."""
+        if self.learn_alpha:
+            self.alpha.copy_(self.log_alpha.detach().exp())
 
     @property
     def n_agents(self) -> int:
@@ -413,13 +550,14 @@ class MAACLoss(LossModule):
     def _set_in_keys(self) -> None:
         actor_out = {unravel_key(k) for k in self.actor_network.out_keys}
         for g in self._group_specs:
-            logits_key = self.group_key("logits", g)
-            if logits_key not in actor_out:
-                raise ValueError(
-                    f"The actor does not write the logits of group {g!r} under {logits_key!r} "
-                    f"(it writes {sorted(map(str, actor_out))}); set the template with "
-                    "loss.set_keys(logits=...)"
-                )
+            for name in self._param_names():
+                key = self.group_key(name, g)
+                if key not in actor_out:
+                    raise ValueError(
+                        f"The actor does not write the {name} of group {g!r} under {key!r} "
+                        f"(it writes {sorted(map(str, actor_out))}); set the template with "
+                        f"loss.set_keys({name}=...)"
+                    )
         state_keys = [unravel_key(k) for k in self.actor_network.in_keys]
         state_keys += self._critic_inputs(with_actions=False)
         keys = list(state_keys)
@@ -434,6 +572,8 @@ class MAACLoss(LossModule):
         if self._has_attention:
             outs += ["attention_entropy", "attention_support", "attention_reg"]
             per_group += ["attention_entropy", "attention_support"]
+        if getattr(self, "learn_alpha", False):
+            outs.append("loss_alpha")
         self.out_keys = outs + [(g, name) for g in self._group_specs for name in per_group]
 
     @property
@@ -445,6 +585,10 @@ class MAACLoss(LossModule):
     @in_keys.setter
     def in_keys(self, values) -> None:
         self._in_keys = values
+
+    def _param_names(self) -> tuple[str, ...]:
+        """The policy outputs the loss reads: logits, or a tanh-Gaussian's loc and scale."""
+        return ("loc", "scale") if getattr(self, "_continuous", False) else ("logits",)
 
     def _check_keys(self, tensordict: TensorDictBase, keys) -> None:
         present = set(tensordict.keys(True, True))
@@ -482,7 +626,7 @@ class MAACLoss(LossModule):
         # Only the modules that produce the logits: the loss samples itself, so running the
         # actor's distribution (mode, log-prob) would be wasted work (about 1 ms per group).
         net = self.__dict__.get("_logits_net")
-        keys = {self.group_key("logits", g) for g in self._group_specs}
+        keys = {self.group_key(n, g) for g in self._group_specs for n in self._param_names()}
         if net is None or net[0] != keys:
             mods = _logits_modules(self.actor_network, keys)
             written = {unravel_key(k) for m in mods for k in m.out_keys}
@@ -494,13 +638,33 @@ class MAACLoss(LossModule):
     def _policies(
         self, state: TensorDictBase, params: TensorDictBase, live: bool
     ) -> dict[str, Tensor]:
+        """Per group, the logits, or a continuous group's ``(loc, scale)``."""
         net = self._logits_network()
         if live and self._direct["actor_network"]:
             out = net(state)
         else:
             with params.to_module(self.actor_network, preserve_module_state=False):
                 out = net(state)
+        if self._continuous:
+            return {
+                g: (
+                    _f32(out.get(self.group_key("loc", g))),
+                    _f32(out.get(self.group_key("scale", g))),
+                )
+                for g in self._group_specs
+            }
         return {g: _f32(out.get(self.group_key("logits", g))) for g in self._group_specs}
+
+    def _bounds(self, group: str) -> tuple[Tensor, Tensor]:
+        low, high = self._bound_names[group]
+        return getattr(self, low), getattr(self, high)
+
+    def _sample_group(self, group: str, params) -> tuple[Tensor, Tensor, Tensor | None]:
+        """``(a, log π(a), log π(·))`` of one group (the last is None for continuous ones)."""
+        if self._continuous:
+            action, log_pi = _squashed_sample(*params, *self._bounds(group))
+            return action, log_pi, None
+        return self._sample(params)
 
     def _critic(self, state: TensorDictBase, params: TensorDictBase, live: bool) -> TensorDictBase:
         if live and self._direct["critic_network"]:
@@ -550,7 +714,7 @@ class MAACLoss(LossModule):
             )
             log_pis = {}
             for g, spec in self._group_specs.items():
-                action, log_pi, _ = self._sample(logits[g])
+                action, log_pi, _ = self._sample_group(g, logits[g])
                 state.set(spec.action_key, action)
                 log_pis[g] = log_pi
             values = self._critic(
@@ -671,6 +835,8 @@ class MAACLoss(LossModule):
             (mean) and ``log_prob`` ``[*B, n]`` of the sampled actions (detached).
         """
         self._check_keys(tensordict, self._state_keys)
+        if self._continuous:
+            return self._continuous_actor_loss(tensordict)
         state = self._state(tensordict)
         logits = self._policies(state, self.actor_network_params, live=True)
         sampled = {}
@@ -709,6 +875,42 @@ class MAACLoss(LossModule):
         meta.set("policy_logit_reg", reg_term.detach())
         return loss, meta
 
+    def _continuous_actor_loss(self, tensordict: TensorDictBase) -> tuple[Tensor, TensorDictBase]:
+        """Reparameterized policy loss: every agent's action from the current policies, each
+        reaching its own ``Q_i`` only, through a critic whose parameters are detached."""
+        state = self._state(tensordict)
+        params = self._policies(state, self.actor_network_params, live=True)
+        sampled = {}
+        for g, spec in self._group_specs.items():
+            action, log_pi, _ = self._sample_group(g, params[g])
+            state.set(spec.action_key, action)
+            sampled[g] = log_pi
+        with self.critic_network.own_action_gradients():
+            values = self._critic(state, self._cached_detached_critic_params, live=False)
+        loss = 0.0
+        reg_total = 0.0
+        meta = TensorDict()
+        ent_sum, n_total = 0.0, 0
+        for g, spec in self._group_specs.items():
+            mask = self._mask(tensordict, g)
+            log_pi = sampled[g]
+            q = _f32(values.get(spec.value_key)).squeeze(-1)
+            loss = loss + _agent_mean(self.alpha * log_pi - q, mask).sum()
+            loc = params[g][0]
+            reg_total = reg_total + _agent_mean(loc.square().mean(-1), mask).sum()
+            with torch.no_grad():
+                group_ent = _agent_mean(-log_pi.detach(), mask).mean()  # a one-sample estimate
+            meta.set((g, "entropy"), group_ent)
+            meta.set((g, "q_value"), _agent_mean(q.detach(), mask).mean())
+            meta.set((g, "log_prob"), log_pi.detach())
+            ent_sum = ent_sum + group_ent * spec.n_agents
+            n_total += spec.n_agents
+        reg_term = self.policy_logit_reg * reg_total
+        loss = loss + reg_term
+        meta.set("entropy", ent_sum / n_total)
+        meta.set("policy_logit_reg", reg_term.detach())
+        return loss, meta
+
     # Both ----------------------------------------------------------------------------
 
     @dispatch
@@ -730,6 +932,8 @@ class MAACLoss(LossModule):
         for name in ("attention_entropy", "attention_support", "attention_reg"):
             if name in meta_q.keys():
                 out.set(name, meta_q[name])
+        if self.learn_alpha:
+            out.set("loss_alpha", self.alpha_loss(meta_pi))
         for g in self._group_specs:
             tensordict.set(self.group_key("priority", g), meta_q[g, "td_error"])
             out.set((g, "entropy"), meta_pi[g, "entropy"])
@@ -766,5 +970,8 @@ class MAACLoss(LossModule):
         return (
             f"{self.__class__.__name__}(groups={self.group_names}, alpha={float(self.alpha):g}, "
             f"attention_reg={float(self.attention_reg):g}, "
-            f"policy_logit_reg={float(self.policy_logit_reg):g})"
+            f"policy_logit_reg={float(self.policy_logit_reg):g}"
+            + (", continuous=True" if self._continuous else "")
+            + (", learn_alpha=True" if self.learn_alpha else "")
+            + ")"
         )

@@ -13,6 +13,10 @@ benchmarks and the tests. Per update, as the reference code's ``update_critic``,
    parameters stacked over agents; a network shared by a group is one policy) → Adam;
 3. targets: Polyak averaging with ``tau`` (TorchRL's ``SoftUpdate``).
 
+With a learned temperature (continuous actions, ``MAACLoss(learn_alpha=True)``), the policy
+step ends with one Adam step of ``log α`` on :meth:`~torchrl_sparse_attn.MAACLoss.alpha_loss`
+(learning rate ``alpha_lr``), as SAC's temperature update.
+
 Example:
     >>> import torch
     >>> from tensordict import TensorDict
@@ -66,6 +70,8 @@ class MAACOptimConfig:
         tau (float): Polyak factor of the targets, in ``(0, 1]``. Defaults to ``1e-3``.
         gamma_lr (float): Adam learning rate of a learned γ (``log γ`` per head; no weight
             decay, no clipping). Defaults to ``1e-3``.
+        alpha_lr (float): Adam learning rate of a learned temperature ``log α``. Defaults to
+            ``3e-4``.
 
     Examples:
         >>> MAACOptimConfig(tau=0.01).tau
@@ -84,6 +90,7 @@ class MAACOptimConfig:
     scale_shared_grads: bool = True
     tau: float = 1e-3
     gamma_lr: float = 1e-3
+    alpha_lr: float = 3e-4
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -213,6 +220,8 @@ class MAACUpdater:
             groups, lr=o.critic_lr, weight_decay=o.critic_weight_decay, **fused
         )
         self.actor_optim = torch.optim.Adam(self.actor.parameters(), lr=o.policy_lr, **fused)
+        alpha_params = list(getattr(loss, "alpha_parameters", list)())
+        self.alpha_optim = torch.optim.Adam(alpha_params, lr=o.alpha_lr) if alpha_params else None
         self.target_updater = SoftUpdate(loss, tau=o.tau)
         self.n_agents = int(loss.n_agents)
         self._shared_critic_params = list(loss.critic_shared_parameters())
@@ -265,6 +274,14 @@ class MAACUpdater:
             else:
                 torch.nn.utils.clip_grad_norm_(params, clip)
         self.actor_optim.step()
+        if self.alpha_optim is not None:
+            self.alpha_optim.zero_grad(set_to_none=True)
+            loss_alpha = self.loss.alpha_loss(meta_pi)
+            loss_alpha.backward()
+            self.alpha_optim.step()
+            self.loss.sync_alpha_()
+            meta_pi.set("loss_alpha", loss_alpha.detach())
+            meta_pi.set("alpha", self.loss.alpha.detach().clone())
         return loss_pi, meta_pi
 
     def target_step(self) -> None:
@@ -330,16 +347,21 @@ class MAACUpdater:
 
     def state_dict(self) -> dict:
         """The optimizers' and target updater's states (the networks are the loss's)."""
-        return {
+        state = {
             "critic_optim": self.critic_optim.state_dict(),
             "actor_optim": self.actor_optim.state_dict(),
             "target_updater": self.target_updater.state_dict(),
         }
+        if self.alpha_optim is not None:
+            state["alpha_optim"] = self.alpha_optim.state_dict()
+        return state
 
     def load_state_dict(self, state: Mapping) -> None:
         self.critic_optim.load_state_dict(state["critic_optim"])
         self.actor_optim.load_state_dict(state["actor_optim"])
         self.target_updater.load_state_dict(state["target_updater"])
+        if self.alpha_optim is not None:
+            self.alpha_optim.load_state_dict(state["alpha_optim"])
 
 
 def _check_capturable(critic) -> None:

@@ -28,11 +28,12 @@ from ..actor import MAACActor, make_maac_actor
 from ..critic import SparseAttentionCritic
 from ..gamma import GammaSchedule
 from ..loss import MAACLoss
-from ..specs import termination_key
+from ..specs import group_specs_from_env, termination_key
 from ..updater import MAACOptimConfig
+from .config import load_callable
 from .schedule import MAACSchedule
 
-__all__ = ["build_modules", "optim_config", "schedule_from_config"]
+__all__ = ["build_modules", "check_action_kind", "optim_config", "schedule_from_config"]
 
 
 def _plain(obj: Any) -> Any:
@@ -67,6 +68,16 @@ def build_modules(
     cfg = _as_config(cfg)
     a, attn = cfg.algo, cfg.attn
     device = device if device is not None else cfg.get("device", None) or "cpu"
+    specs = check_action_kind(env, a.get("action_kind", "auto"))
+    # One encoder per group and network, from its observation shape before flattening
+    encoder = a.get("obs_encoder", None)
+
+    def encoders():
+        if not encoder:
+            return None
+        factory = load_callable(encoder, "algo.obs_encoder")
+        return {g: factory(spec.observation_shape) for g, spec in specs.items()}
+
     # The critic is built first: the order of parameter initialization is part of a seeded run.
     critic = SparseAttentionCritic.from_env(
         env,
@@ -82,25 +93,56 @@ def build_modules(
         learn_gamma=bool(attn.get("learn_gamma", False)),
         gamma_min=float(attn.get("gamma_min", 1e-3)),
         gamma_max=float(attn.get("gamma_max", 10.0)),
+        **_if_set(obs_encoders=encoders()),
     ).to(device)
     actor = make_maac_actor(
         env,
         hidden_dim=a.policy_hidden_dim,
         share_params=a.share_policy_params,
         input_norm=a.input_norm,
+        **_if_set(obs_encoders=encoders()),
     ).to(device)
+    target_entropy = a.get("target_entropy", None)
     loss = MAACLoss(
         actor,
         critic,
         alpha=a.alpha,
         attention_reg=a.attention_reg,
         policy_logit_reg=a.policy_logit_reg,
+        **_if_set(
+            learn_alpha=bool(a.get("learn_alpha", False)) or None,
+            target_entropy=None if target_entropy is None else float(target_entropy),
+        ),
     )
     terminated = termination_key(env, critic.group_names)
     if terminated != ("{group}", "terminated"):  # not the loss's default: VMAS, root-level done
         loss.set_keys(terminated=terminated)
     loss.make_value_estimator(gamma=a.discount)
     return actor, critic, loss
+
+
+def _if_set(**kwargs) -> dict:
+    """The keyword arguments that are not None: a discrete run's calls stay as they were."""
+    return {k: v for k, v in kwargs.items() if v is not None}
+
+
+def check_action_kind(env, kind: str = "auto") -> dict:
+    """The env's group specs, checked against ``algo.action_kind``.
+
+    Raises:
+        ValueError: one line, when the env's actions are of the other kind (or MAAC cannot
+            take them: :func:`~torchrl_sparse_attn.specs.group_specs_from_env`).
+    """
+    specs = group_specs_from_env(env)
+    has = "continuous" if any(s.continuous for s in specs.values()) else "discrete"
+    if kind not in ("auto", has):
+        raise ValueError(
+            f"algo.action_kind={kind} but the env's actions are {has} "
+            f"({ {g: s.n_actions for g, s in specs.items()} } "
+            f"{'dimensions' if has == 'continuous' else 'actions'} per group): use "
+            f"algo.action_kind=auto or an env with {kind} actions"
+        )
+    return specs
 
 
 def optim_config(cfg: DictConfig | Mapping) -> MAACOptimConfig:
@@ -115,6 +157,7 @@ def optim_config(cfg: DictConfig | Mapping) -> MAACOptimConfig:
         scale_shared_grads=a.scale_shared_grads,
         tau=a.tau,
         gamma_lr=float(_as_config(cfg).attn.get("gamma_lr", 1e-3)),
+        alpha_lr=float(a.get("alpha_lr", 3e-4)),
     )
 
 

@@ -48,8 +48,12 @@ __all__ = [
     "run_identity",
     "normalizer_kwargs",
     "register_configs",
+    "load_callable",
     "validate_config",
 ]
+
+#: the values of ``algo.action_kind``
+ACTION_KINDS = ("auto", "discrete", "continuous")
 
 
 class Backend(enum.Enum):
@@ -90,6 +94,9 @@ class EnvConfig:
     scenario: Optional[str] = None
     # Where the env steps: cpu, or cuda for env.name=vmas (the other envs run on the CPU).
     device: str = "cpu"
+    # env.name=vmas: continuous actions (VMAS's forces in [-u_range, u_range]) instead of the
+    # discrete ones (9 for 2-D agents); trains with SparseMAAC's continuous actions.
+    continuous_actions: bool = False
 
 
 @dataclass
@@ -166,6 +173,21 @@ class AlgoConfig:
     share_policy_params: bool = False
     # Standardize rewards per agent over the buffer's contents at every sample, as MAAC.
     standardize_rewards: bool = True
+    # Action kind: auto (from the env's action specs: Discrete -> MAAC's categorical policies,
+    # Box -> tanh-Gaussian policies and the critic's action-input mode), discrete or continuous
+    # (refused when the env's actions are of the other kind).
+    action_kind: str = "auto"
+    # Continuous actions: tune the entropy temperature (starting at algo.alpha) toward
+    # algo.target_entropy with its own Adam learning rate algo.alpha_lr.
+    learn_alpha: bool = False
+    # Target entropy per agent of a learned temperature; null = -(action dimensions) (SAC's).
+    target_entropy: Optional[float] = None
+    # Adam learning rate of a learned temperature (log alpha).
+    alpha_lr: float = 3e-4
+    # Observation encoder of every group, in the critic and in the policies: the import path of
+    # a factory f(obs_shape) -> torch.nn.Module mapping [M, obs_dim] to [M, out_features] (a
+    # module attribute), e.g. torchrl_sparse_attn.encoders:ConvEncoder for images; null = none.
+    obs_encoder: Optional[str] = None
 
 
 @dataclass
@@ -593,6 +615,7 @@ def validate_config(
     _check_normalizer(cfg)
     _check_env_source(cfg, env_names, vmas_scenarios)
     _check_gamma_control(cfg)
+    _check_actions(cfg)
     device = str(cfg.device)
     if not (device == "cpu" or device.startswith("cuda") or device.startswith("mps")):
         raise ConfigError(
@@ -623,6 +646,61 @@ def validate_config(
         if cfg.precision in PRECISIONS and device.startswith("cuda"):
             return
         raise ConfigError(str(err)) from err
+
+
+def load_callable(path: str, key: str):
+    """The callable ``"module:attribute"`` (or ``"module.attribute"``) of config key ``key``.
+
+    Raises:
+        ConfigError: one line naming the key, the path and why it cannot be loaded.
+
+    Examples:
+        >>> load_callable("torchrl_sparse_attn.encoders:ConvEncoder", "algo.obs_encoder").__name__
+        'ConvEncoder'
+    """
+    import importlib
+
+    module_name, sep, attr = str(path).partition(":")
+    if not sep:
+        module_name, _, attr = str(path).rpartition(".")
+    if not module_name or not attr:
+        raise ConfigError(f"{key}={path!r}: expected 'module:callable' or 'module.callable'")
+    try:
+        obj = importlib.import_module(module_name)
+    except Exception as err:
+        reason = str(err).splitlines()[0] if str(err) else type(err).__name__
+        raise ConfigError(f"{key}={path!r}: cannot import module {module_name!r} ({reason})")
+    for part in attr.split("."):
+        obj = getattr(obj, part, None)
+        if obj is None:
+            raise ConfigError(f"{key}={path!r}: module {module_name!r} has no {attr!r}")
+    if not callable(obj):
+        raise ConfigError(f"{key}={path!r}: {attr!r} is not callable")
+    return obj
+
+
+def _check_actions(cfg: DictConfig) -> None:
+    """algo.action_kind, a learned temperature and the observation encoder."""
+    a = cfg.algo
+    kind = a.get("action_kind", "auto")
+    if kind not in ACTION_KINDS:
+        raise ConfigError(f"algo.action_kind={kind!r} is unknown: expected one of {ACTION_KINDS}")
+    if a.get("learn_alpha", False):
+        if kind == "discrete":
+            raise ConfigError(
+                "algo.learn_alpha=true tunes the temperature of continuous policies, not "
+                "algo.action_kind=discrete"
+            )
+        if not a.alpha > 0:
+            raise ConfigError(
+                f"algo.alpha={a.alpha!r} is invalid: a learned temperature starts at alpha > 0"
+            )
+    _positive(cfg, "algo.alpha_lr")
+    target = a.get("target_entropy", None)
+    if target is not None and not (target == target and abs(target) != float("inf")):
+        raise ConfigError(f"algo.target_entropy={target!r} is invalid: expected a finite number")
+    if a.get("obs_encoder", None):
+        load_callable(a.obs_encoder, "algo.obs_encoder")
 
 
 def _check_normalizer(cfg: DictConfig) -> None:
