@@ -90,16 +90,20 @@ def probe_env(cfg: DictConfig) -> None:
         ConfigError: one line: a factory that cannot be imported or is no callable, an env
             whose spaces MAAC cannot take, a replay buffer larger than the machine's memory.
     """
+    kind = cfg.algo.get("action_kind", "auto")
     if cfg.env.name not in (FOREIGN_PETTINGZOO, FOREIGN_VMAS):
-        return  # the registry's own scenarios: discrete, flat, small
+        # the registry's own scenarios: discrete actions, flat and small observations
+        _check_kind(cfg, "discrete")
+        return
     from torchrl_sparse_attn.specs import check_env
     from torchrl_sparse_attn.training.build import check_action_kind
 
     env = None
     try:
         env = _world_env(cfg, num_envs=1, seed=cfg.seed)
-        check_env(env, buffer_size=int(cfg.algo.buffer_size))
-        check_action_kind(env, cfg.algo.get("action_kind", "auto"))
+        specs = check_env(env, buffer_size=int(cfg.algo.buffer_size))
+        check_action_kind(env, kind)
+        _check_kind(cfg, "continuous" if any(s.continuous for s in specs.values()) else "discrete")
     except ConfigError:
         raise
     except (ValueError, TypeError, ImportError) as err:
@@ -110,6 +114,22 @@ def probe_env(cfg: DictConfig) -> None:
                 env.close()
             except Exception:  # a probe that never started has nothing to close
                 pass
+
+
+def _check_kind(cfg: DictConfig, has: str) -> None:
+    """``algo.action_kind`` and a learned temperature against the env's kind of actions."""
+    kind = cfg.algo.get("action_kind", "auto")
+    if kind not in ("auto", has):
+        raise ConfigError(
+            f"algo.action_kind={kind} but env.name={cfg.env.name} has {has} actions: use "
+            f"algo.action_kind=auto (algo=maac) or an env with {kind} actions"
+            + (" (VMAS: env.continuous_actions=true)" if cfg.env.name == FOREIGN_VMAS else "")
+        )
+    if has == "discrete" and cfg.algo.get("learn_alpha", False):
+        raise ConfigError(
+            f"algo.learn_alpha=true tunes continuous policies, and env.name={cfg.env.name} has "
+            "discrete actions: use algo=maac"
+        )
 
 
 def _world_env(cfg: DictConfig, num_envs: int, seed: int, device: str = "cpu"):

@@ -249,6 +249,50 @@ def environments_plan() -> list[PlannedRun]:
     ]
 
 
+def continuous_plan() -> list[PlannedRun]:
+    """Issue #28's learning checks: continuous VMAS navigation (3 agents) with softmax and
+    γ-sparsemax γ = 0.1 over 3 seeds (``algo=maac_continuous``: tanh-Gaussian policies, a
+    learned temperature), SISL pursuit (8 pursuers, 7 x 7 x 3 grids flattened, discrete), and
+    continuous VMAS balance, each run under 10 minutes on this project's 2-core CPU."""
+    navigation = (
+        "env=vmas",
+        "env.scenario=navigation",
+        "+env.kwargs.n_agents=3",
+        "env.episode_length=50",
+        "env.continuous_actions=true",
+        "algo=maac_continuous",
+    )
+    pursuit = (
+        "env=pettingzoo",
+        "env.factory=pettingzoo.sisl.pursuit_v5:parallel_env",
+        "+env.kwargs.max_cycles=25",
+        "env.episode_length=25",
+    )
+    balance = (
+        "env=vmas",
+        "env.scenario=balance",
+        "+env.kwargs.n_agents=3",
+        "env.episode_length=50",
+        "env.continuous_actions=true",
+        "algo=maac_continuous",
+    )
+    plan = [
+        PlannedRun("vmas_navigation_continuous", arm, seed, 384, 96, env_overrides=navigation)
+        for seed in (0, 1, 2)
+        for arm in ("softmax", "sparsemax-g0.1")
+    ]
+    plan += [
+        PlannedRun("pursuit", arm, seed, 480, 120, env_overrides=pursuit)
+        for seed in (0, 1, 2)
+        for arm in ("softmax",)
+    ]
+    plan += [
+        PlannedRun("vmas_balance_continuous", arm, 0, 384, 96, env_overrides=balance)
+        for arm in ("softmax", "sparsemax-g0.1")
+    ]
+    return plan
+
+
 def beyond_plan() -> list[PlannedRun]:
     """Issue #14's runs: Rover-Tower at 16 and 32 agents (shared parameters), and annealed and
     learned γ at 8 agents with the reproduction's budget and seeds."""
@@ -307,6 +351,7 @@ PLANS = {
     "reproduction": reproduction_plan,
     "environments": environments_plan,
     "beyond": beyond_plan,
+    "continuous": continuous_plan,
 }
 
 

@@ -54,6 +54,11 @@ def dict_observations():
     return _DictObservations()
 
 
+def big_images():
+    """Two agents observing 280 x 480 x 3 images: 6.45 MB a transition of the replay buffer."""
+    return RandomTeamsEnv({"cam": (2, (280, 480, 3), 5)})
+
+
 def unbounded():
     class _Unbounded(RandomTeamsEnv):
         def action_space(self, agent):

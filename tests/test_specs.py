@@ -101,3 +101,25 @@ def test_actor_critic_and_loss_from_a_vmas_env():
         actor.eval()
         assert all(torch.isfinite(torch.tensor(v)) for v in out.values())
     collector.shutdown()
+
+
+def test_continuous_groups_are_read_and_what_maac_cannot_take_is_refused_in_one_line():
+    from gymnasium.spaces import Box
+    from torchrl.data import MultiCategorical
+
+    from torchrl_sparse_attn.specs import action_kind, check_env
+
+    env = make_random_teams_env({"a": (2, 3, Box(0.0, 1.0, (4,)))})
+    spec = group_specs_from_env(env)["a"]
+    assert spec.continuous and spec.n_actions == 4 and spec.value_key == ("a", "state_action_value")
+    with pytest.raises(ValueError, match="MultiCategorical actions .a MultiDiscrete space."):
+        action_kind(MultiCategorical([3, 2], shape=(2, 2)), "a")
+    mixed = make_random_teams_env({"a": (2, 3, Box(0.0, 1.0, (4,))), "b": (1, 3, 5)})
+    with pytest.raises(ValueError, match="mix action kinds"):
+        group_specs_from_env(mixed)
+    # 120 B a transition (2 x (2 x 6 + 1 x 3) x 4 B): 120 MB at 10^6, refused with 1 MB
+    with pytest.raises(ValueError) as err:
+        check_env(make_random_teams_env(), buffer_size=10**6, memory_bytes=10**6)
+    message = str(err.value)
+    assert "needs 120 MB" in message and "algo.buffer_size" in message and "\n" not in message
+    assert "at most 8333" in message  # the largest buffer that fits

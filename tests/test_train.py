@@ -290,6 +290,114 @@ def test_foreign_env_config_errors(tmp_path, override, needle):
     assert proc.returncode == 2 and needle in proc.stderr, proc.stderr[-2000:]
 
 
+@pytest.mark.parametrize(
+    "overrides,needle",
+    [
+        (["env.factory=nosuch.module:make"], "cannot import module 'nosuch.module'"),
+        (
+            ["env.factory=mpe2.simple_spread_v3"],
+            "names a module, not a callable: did you mean "
+            "env.factory=mpe2.simple_spread_v3:parallel_env?",
+        ),
+        (["env.factory=tests.test_envs_external:multi_discrete"], "acts in MultiDiscrete"),
+        (["env.factory=tests.test_envs_external:mixed"], "the agents mix action kinds"),
+        (["env.factory=tests.test_envs_external:dict_observations"], "observes Dict("),
+        (
+            ["env.factory=tests.test_envs_external:big_images", "algo.buffer_size=1000000"],
+            "a replay buffer of 1000000 transitions needs 6.45 TB for its observations",
+        ),
+        (
+            ["env.factory=torchrl_sparse_attn.testing.envs:RandomTeamsEnv", "algo=maac_continuous"],
+            "algo.action_kind=continuous but the env's actions are discrete",
+        ),
+    ],
+    ids=["no-module", "a-module", "multidiscrete", "mixed", "dict", "memory", "kind"],
+)
+def test_env_errors_are_one_line_before_anything_is_written(tmp_path, overrides, needle):
+    env = ["env=pettingzoo", "env.episode_length=10", "experiment=smoke"]
+    if "algo.buffer_size=1000000" in overrides:
+        env.remove("experiment=smoke")
+    proc = _run_cli([*env, *overrides, f"hydra.run.dir={tmp_path / 'run'}"], cwd=ROOT)
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error: ") and needle in lines[0], lines
+    assert not (tmp_path / "run").exists()
+
+
+def test_every_multirun_job_is_checked_before_hydra_writes(tmp_path):
+    sweep = tmp_path / "sweep"
+    proc = _run_cli(
+        [
+            "-m",
+            "experiment=smoke",
+            "env=pettingzoo",
+            "env.episode_length=10",
+            "env.factory=nosuch.module:make,mpe2.simple_spread_v3",
+            f"hydra.sweep.dir={sweep}",
+        ],
+        cwd=tmp_path,
+    )
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert len(lines) == 2 and all(line.startswith("error: job #") for line in lines), lines
+    assert "nosuch.module" in lines[0] and "did you mean" in lines[1]
+    assert not sweep.exists() and not (tmp_path / "multirun").exists()
+
+
+def test_rover_tower_refuses_the_continuous_algo_in_one_line(tmp_path):
+    proc = _run_cli(["experiment=smoke", "algo=maac_continuous"], cwd=tmp_path)
+    assert proc.returncode == 2
+    assert proc.stderr.strip() == (
+        "error: algo.action_kind=continuous but env.name=rover_tower has discrete actions: use "
+        "algo.action_kind=auto (algo=maac) or an env with continuous actions"
+    )
+
+
+def test_sisl_pursuit_trains_on_flattened_grids_with_a_conv_encoder(train_module, tmp_path):
+    """The issue's command (8 pursuers observing 7 x 7 x 3 grids), with a convolutional encoder
+    over the grids in the critic and in the policies."""
+    pytest.importorskip("pettingzoo.sisl")
+    cfg = _compose(
+        [
+            "env=pettingzoo",
+            "env.factory=pettingzoo.sisl.pursuit_v5:parallel_env",
+            "+env.kwargs.max_cycles=25",
+            "env.episode_length=25",
+            "experiment=smoke",
+            "experiment.episodes=8",
+            "progress=false",
+            "algo.obs_encoder=torchrl_sparse_attn.encoders:ConvEncoder",
+        ]
+    )
+    trainer = train_module.run(cfg, str(tmp_path))
+    rows = _rows(tmp_path / "metrics.csv")
+    assert int(rows[-1]["episodes"]) == 8 and int(rows[-1]["updates"]) > 0
+    spec = trainer.critic.group_specs["pursuer"]
+    assert (spec.n_agents, spec.obs_dim, spec.obs_shape) == (8, 147, (7, 7, 3))
+    from torchrl_sparse_attn.encoders import ConvEncoder
+
+    for network in (trainer.critic, trainer.actor):  # each its own
+        assert sum(isinstance(m, ConvEncoder) for m in network.modules()) == 1
+
+
+@pytest.mark.parametrize("task", ["simple_tag_v3", "simple_world_comm_v3", "simple_adversary_v3"])
+def test_mpe2_tasks_nobody_here_wrote_train_as_they_are(train_module, tmp_path, task):
+    cfg = _compose(
+        [
+            "env=pettingzoo",
+            f"env.factory=mpe2.{task}:parallel_env",
+            "+env.kwargs.max_cycles=10",
+            "env.episode_length=10",
+            "experiment=smoke",
+            "experiment.episodes=8",
+            "progress=false",
+        ]
+    )
+    train_module.run(cfg, str(tmp_path))
+    rows = _rows(tmp_path / "metrics.csv")
+    assert int(rows[-1]["episodes"]) == 8 and int(rows[-1]["updates"]) > 0
+
+
 def test_progress_lines_without_a_terminal(tmp_path):
     proc = _run_cli(
         [
@@ -327,6 +435,8 @@ GAMMA_SCHEDULE = [
     "attn.gamma_anneal_episodes=40",
 ]
 VMAS_ENV = ["env=vmas", "env.scenario=navigation", "+env.kwargs.n_agents=2"]
+# continuous actions: tanh-Gaussian policies, a learned temperature (and its optimizer)
+VMAS_CONTINUOUS = [*VMAS_ENV, "env.continuous_actions=true", "algo=maac_continuous"]
 FOREIGN_ENV = [
     "env=pettingzoo",
     "env.factory=torchrl_sparse_attn.testing.envs:RandomTeamsEnv",
@@ -354,10 +464,17 @@ FOREIGN_ENV = [
                 importlib.util.find_spec("vmas") is None, reason="VMAS is not installed"
             ),
         ),
+        pytest.param(
+            "fp32",
+            VMAS_CONTINUOUS,
+            marks=pytest.mark.skipif(
+                importlib.util.find_spec("vmas") is None, reason="VMAS is not installed"
+            ),
+        ),
         # resumed mid-schedule: γ is a function of the saved episode count
         ("fp32", GAMMA_SCHEDULE),
     ],
-    ids=["fp32", "bf16", "foreign-pettingzoo", "vmas", "gamma-schedule"],
+    ids=["fp32", "bf16", "foreign-pettingzoo", "vmas", "vmas-continuous", "gamma-schedule"],
 )
 def test_kill_and_resume_is_exact(tmp_path, precision, env_args):
     args = [*RESUME_ARGS, *env_args, f"precision={precision}"]

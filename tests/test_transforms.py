@@ -8,6 +8,7 @@ import torch
 from omegaconf import OmegaConf
 from torchrl.collectors import Collector
 from torchrl.envs import TransformedEnv
+from torchrl.envs.utils import step_mdp
 
 from torchrl_sparse_attn.specs import termination_key
 from torchrl_sparse_attn.testing import EarlyTerminationEnv, make_random_teams_env
@@ -126,3 +127,76 @@ def test_a_terminal_transition_is_not_bootstrapped():
         after = loss._compute_target(td)["agent"]
     assert torch.equal(before[flagged], after[flagged])  # y = r - α log π, no bootstrap
     assert not torch.allclose(before[~flagged], after[~flagged])
+
+
+def test_the_flag_is_latched_by_the_transform_when_the_base_env_does_not_keep_it():
+    """A base env whose ``terminated`` is true at the terminating step only (not after): the
+    transform itself must keep the world ended until the round's end."""
+    base = EarlyTerminationEnv(TERMINATE_AT, latched=False)
+    td, flags = base.reset(), []
+    for _ in range(3):
+        td = base.step(td.update(base.full_action_spec.zero()))
+        flags.append(bool(td["next", "terminated"][0]))
+        td = step_mdp(td)
+    assert flags == [False, True, False]  # world 0's flag is not kept after its termination
+    base = EarlyTerminationEnv(TERMINATE_AT, latched=False)
+    rollout = TransformedEnv(base, SynchronousEpisodes(T)).rollout(T, break_when_any_done=False)
+    ended = rollout["next", EPISODE_TERMINATED].squeeze(-1)
+    for world, at in enumerate(TERMINATE_AT):
+        assert ended[world].tolist() == [at > 0 and step + 1 >= at for step in range(T)]
+    reward = rollout["next", "agent", "reward"][..., 0, 0]
+    for world, at in enumerate(TERMINATE_AT):
+        kept = at if at else T
+        assert reward[world].tolist() == [1.0] * kept + [0.0] * (T - kept)
+    assert not rollout["next", "done"][:, :-1].any() and rollout["next", "done"][:, -1].all()
+
+
+def test_pettingzoo_worlds_that_end_early_wait_for_the_round_with_group_done_entries():
+    """A batch of PettingZoo worlds whose agents all terminate at step 3 (SISL pursuit's caught
+    evaders), with per-group done entries: rounds end together, the flag is latched, later
+    steps carry no reward; the trainer stores the steps up to the termination only."""
+    from envs.external import make_pettingzoo_env
+
+    factory = "torchrl_sparse_attn.testing.envs:RandomTeamsEnv"
+    base = make_pettingzoo_env(factory, kwargs={"terminate_at": 3}, num_envs=2, seed=0)
+    with pytest.raises(ValueError, match="group_done=True"):
+        TransformedEnv(base, SynchronousEpisodes(5)).rollout(5, break_when_any_done=False)
+    env = TransformedEnv(base, SynchronousEpisodes(5, group_done=True))
+    rollout = env.rollout(5, break_when_any_done=False)
+    assert (
+        rollout["next", EPISODE_TERMINATED].squeeze(-1).tolist()
+        == [[False, False, True, True, True]] * 2
+    )
+    for group, n in (("scout", 2), ("base", 1)):
+        reward = rollout["next", group, "reward"].squeeze(-1)
+        assert reward.tolist() == [[[1.0] * n] * 3 + [[0.0] * n] * 2] * 2
+        done = rollout["next", group, "done"].squeeze(-1).any(-1)
+        assert done.tolist() == [[False] * 4 + [True]] * 2
+        assert not rollout["next", group, "terminated"].any()
+    assert termination_key(env) == EPISODE_TERMINATED
+
+
+def test_observations_of_any_shape_are_flattened_with_their_shape_kept():
+    from torchrl_sparse_attn.specs import group_specs_from_env
+    from torchrl_sparse_attn.transforms import (
+        FlattenAgentObservations,
+        flatten_agent_observations,
+    )
+
+    env = make_random_teams_env({"cam": (2, (4, 5, 3), 5), "pos": (1, 6, 2)})
+    with pytest.raises(ValueError, match="FlattenAgentObservations"):
+        group_specs_from_env(env)
+    flat = flatten_agent_observations(env)
+    assert isinstance(flat.transform, FlattenAgentObservations)
+    assert flat.transform.shapes == {("cam", "observation"): (4, 5, 3)}
+    specs = group_specs_from_env(flat)
+    assert (specs["cam"].obs_dim, specs["cam"].obs_shape) == (60, (4, 5, 3))
+    assert specs["pos"].obs_shape is None and specs["pos"].observation_shape == (6,)
+    rollout = flat.rollout(3)
+    assert rollout["cam", "observation"].shape == (3, 2, 60)
+    assert rollout["next", "cam", "observation"].shape == (3, 2, 60)
+    # row-major: the flat observation is the image's reshape
+    td = env.reset()
+    image = td["cam", "observation"].clone()
+    flat_td = flat.transform._call(td)
+    assert torch.equal(flat_td["cam", "observation"], image.reshape(2, 60))

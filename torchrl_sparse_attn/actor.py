@@ -313,14 +313,21 @@ class MAACActor(TensorDictSequential):
 
         Unshared parameters are stacked over agents (leading dimension ``n_agents``), so clipping
         "each policy's" gradient norm, as MAAC does, means one norm per slice: the trainer uses
-        ``(params, n_agents)``; a shared network is one policy, ``(params, 1)``.
+        ``(params, n_agents)``; a shared network is one policy, ``(params, 1)``, and so is a
+        group's observation encoder (shared by its agents).
         """
         out = []
         for g, spec in self._group_specs.items():
             nets = [m for m in self.group_actor(g).modules() if isinstance(m, _MAACPolicyNet)]
-            params = [p for net in nets for p in net.parameters()]
+            # an observation encoder is shared by the group's agents: clipped as one
+            encoders = {
+                id(p) for net in nets if net.encoder is not None for p in net.encoder.parameters()
+            }
+            params = [p for net in nets for p in net.parameters() if id(p) not in encoders]
             shared = all(net.shared for net in nets)
             out.append((params, 1 if shared else spec.n_agents))
+            if encoders:
+                out.append(([p for net in nets for p in net.parameters() if id(p) in encoders], 1))
         return out
 
     def group_actor(self, group: str) -> ProbabilisticActor:

@@ -29,7 +29,10 @@ class EarlyTerminationEnv(EnvBase):
     """``len(terminate_at)`` worlds of ``n_agents`` agents in one group ``"agent"``.
 
     Once a world has terminated it stays terminated (its ``terminated`` is true at every later
-    step) until it is reset, as a VMAS world whose task is done.
+    step) until it is reset, as a VMAS world whose task is done; with ``latched=False`` its
+    ``terminated`` is true at the terminating step only (an env whose flag does not stay set
+    after its world ended), which :class:`~torchrl_sparse_attn.transforms.SynchronousEpisodes`
+    must latch itself.
 
     Args:
         terminate_at (sequence of int): per world, the step at which it terminates (0: never).
@@ -37,6 +40,8 @@ class EarlyTerminationEnv(EnvBase):
         n_actions (int): discrete actions. Defaults to ``3``.
         truncate_at (int, optional): the base env's own time limit (truncation), for tests of
             envs that truncate early. Defaults to none.
+        latched (bool): ``terminated`` stays true after the terminating step. Defaults to
+            ``True``.
     """
 
     def __init__(
@@ -45,12 +50,14 @@ class EarlyTerminationEnv(EnvBase):
         n_agents: int = 2,
         n_actions: int = 3,
         truncate_at: int | None = None,
+        latched: bool = True,
     ):
         worlds = len(terminate_at)
         super().__init__(batch_size=torch.Size([worlds]))
         self.group_map = {"agent": [f"agent_{i}" for i in range(n_agents)]}
         self.terminate_at = torch.as_tensor(list(terminate_at), dtype=torch.int64)
         self.truncate_at = truncate_at
+        self.latched = bool(latched)
         self.n_agents = n_agents
         B, n = worlds, n_agents
         self.observation_spec = Composite(
@@ -96,6 +103,8 @@ class EarlyTerminationEnv(EnvBase):
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         self._steps += 1
         terminated = (self.terminate_at > 0) & (self._steps >= self.terminate_at)
+        if not self.latched:
+            terminated = (self.terminate_at > 0) & (self._steps == self.terminate_at)
         truncated = torch.zeros_like(terminated)
         if self.truncate_at is not None:
             truncated = self._steps >= self.truncate_at

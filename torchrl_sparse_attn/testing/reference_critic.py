@@ -64,7 +64,9 @@ class ReferenceLoopAttentionCritic(nn.Module):
                 agent.sa_encoder = nn.Linear(d + a + id_dim, hidden)
                 agent.s_encoder = nn.Linear(d + id_dim, hidden)
                 agent.q_hidden = nn.Linear(2 * hidden, hidden)
-                agent.q_out = nn.Linear(hidden, a)
+                # a continuous group's Q_i(o, a) is one value, from its own encoding e_i
+                agent.q_out = nn.Linear(hidden, 1 if spec.continuous else a)
+                agent.continuous = bool(spec.continuous)
                 track = self.track
                 agent.register_buffer("sa_mean", torch.zeros(d + a) if track else None)
                 agent.register_buffer("sa_var", torch.ones(d + a) if track else None)
@@ -140,7 +142,10 @@ class ReferenceLoopAttentionCritic(nn.Module):
         for spec, shared, obs, action, mask in zip(
             self.specs, self.shared, observations, actions, masks
         ):
-            one_hot = action_one_hot(action, obs, "reference", spec.n_actions)
+            if spec.continuous:
+                one_hot = action.to(obs.dtype)
+            else:
+                one_hot = action_one_hot(action, obs, "reference", spec.n_actions)
             obs2 = obs.reshape(-1, spec.n_agents, spec.obs_dim)
             act2 = one_hot.reshape(-1, spec.n_agents, spec.n_actions)
             m = obs2.shape[0]
@@ -199,7 +204,8 @@ class ReferenceLoopAttentionCritic(nn.Module):
                 full[:, others] = w
                 head_w.append(full)
             x = torch.cat(head_out, dim=-1)
-            hid = F.leaky_relu(agent.q_hidden(torch.cat([s[i], x], -1)), self.slope)
+            own = e[i] if agent.continuous else s[i]
+            hid = F.leaky_relu(agent.q_hidden(torch.cat([own, x], -1)), self.slope)
             q_rows.append(agent.q_out(hid))
             attn_rows.append(torch.stack(head_w, dim=1))
             reg_rows.append(reg)
@@ -209,7 +215,8 @@ class ReferenceLoopAttentionCritic(nn.Module):
         lead = tuple(batch_shape)
         for spec in self.specs:
             n = spec.n_agents
-            values.append(torch.stack(q_rows[i : i + n], 1).reshape(*lead, n, spec.n_actions))
+            out = 1 if spec.continuous else spec.n_actions
+            values.append(torch.stack(q_rows[i : i + n], 1).reshape(*lead, n, out))
             attentions.append(
                 torch.stack(attn_rows[i : i + n], 1).reshape(*lead, n, self.n_heads, n_total)
             )
