@@ -28,6 +28,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from torchrl_sparse_attn.training.checkpoint import CheckpointError
 from torchrl_sparse_attn.training.config import (
+    FOREIGN_PETTINGZOO,
     FOREIGN_VMAS,
     RESUME_AUTO,
     ConfigError,
@@ -43,6 +44,8 @@ from torchrl_sparse_attn.training.run_lock import RunLock, RunLockedError
 
 CONF = os.path.join(os.path.dirname(os.path.abspath(__file__)), "conf")
 register_configs()
+#: set by cli() once every job of a multirun has been checked (and its errors printed)
+_CHECKED_BEFORE_THE_SWEEP = False
 warnings.filterwarnings("ignore", message="PettingZoo in TorchRL is tested")
 
 
@@ -67,7 +70,8 @@ def _threads(cfg: DictConfig) -> int:
 
 
 def check_config(cfg: DictConfig) -> None:
-    """Plugins imported, then every constraint of the config checked (names from registries)."""
+    """Plugins imported, then every constraint of the config checked (names from registries),
+    then a foreign env probed: its factory, its spaces and its replay memory."""
     from envs import ENV_NAMES
 
     import_plugins(cfg)
@@ -81,51 +85,116 @@ def check_config(cfg: DictConfig) -> None:
             raise ConfigError(str(err)) from err
     validate_config(cfg, env_names=ENV_NAMES, vmas_scenarios=scenarios)
     check_arm(cfg, load_arms(CONF))
+    probe_env(cfg)
+
+
+def probe_env(cfg: DictConfig) -> None:
+    """Builds one world of a PettingZoo or VMAS env as the run would and checks that MAAC can
+    train on it (:func:`torchrl_sparse_attn.specs.check_env`, ``algo.action_kind``).
+
+    Raises:
+        ConfigError: one line: a factory that cannot be imported or is no callable, an env
+            whose spaces MAAC cannot take, a replay buffer larger than the machine's memory.
+    """
+    kind = cfg.algo.get("action_kind", "auto")
+    if cfg.env.name not in (FOREIGN_PETTINGZOO, FOREIGN_VMAS):
+        # the registry's own scenarios: discrete actions, flat and small observations
+        _check_kind(cfg, "discrete")
+        return
+    from torchrl_sparse_attn.specs import check_env
+    from torchrl_sparse_attn.training.build import check_action_kind
+
+    env = None
+    try:
+        env = _world_env(cfg, num_envs=1, seed=cfg.seed)
+        specs = check_env(env, buffer_size=int(cfg.algo.buffer_size))
+        check_action_kind(env, kind)
+        _check_kind(cfg, "continuous" if any(s.continuous for s in specs.values()) else "discrete")
+    except ConfigError:
+        raise
+    except (ValueError, TypeError, ImportError) as err:
+        raise ConfigError(str(err).splitlines()[0] if str(err) else repr(err)) from err
+    finally:
+        if env is not None:
+            try:
+                env.close()
+            except Exception:  # a probe that never started has nothing to close
+                pass
+
+
+def _check_kind(cfg: DictConfig, has: str) -> None:
+    """``algo.action_kind`` and a learned temperature against the env's kind of actions."""
+    kind = cfg.algo.get("action_kind", "auto")
+    if kind not in ("auto", has):
+        raise ConfigError(
+            f"algo.action_kind={kind} but env.name={cfg.env.name} has {has} actions: use "
+            f"algo.action_kind=auto (algo=maac) or an env with {kind} actions"
+            + (" (VMAS: env.continuous_actions=true)" if cfg.env.name == FOREIGN_VMAS else "")
+        )
+    if has == "discrete" and cfg.algo.get("learn_alpha", False):
+        raise ConfigError(
+            f"algo.learn_alpha=true tunes continuous policies, and env.name={cfg.env.name} has "
+            "discrete actions: use algo=maac"
+        )
+
+
+def _world_env(cfg: DictConfig, num_envs: int, seed: int, device: str = "cpu"):
+    """``num_envs`` worlds of a PettingZoo or VMAS env, observations flattened, rounds kept
+    synchronous (a world that ends early waits, SynchronousEpisodes)."""
+    from torchrl.envs import Compose, TransformedEnv
+
+    from torchrl_sparse_attn.transforms import FlattenAgentObservations, SynchronousEpisodes
+
+    e = cfg.env
+    kwargs = OmegaConf.to_container(e.kwargs, resolve=True)
+    if e.name == FOREIGN_PETTINGZOO:
+        from envs.external import make_pettingzoo_env
+
+        group_map = OmegaConf.to_container(e.group_map, resolve=True) or None
+        base = make_pettingzoo_env(
+            e.factory,
+            kwargs=kwargs,
+            group_map=group_map,
+            num_envs=num_envs,
+            seed=seed,
+            device=device,
+            # the episode length once: a factory with PettingZoo's max_cycles gets it
+            episode_length=e.episode_length,
+        )
+        # PettingZoo worlds that end before the round (SISL pursuit's caught evaders) wait
+        synchronous = SynchronousEpisodes(e.episode_length, group_done=True)
+    else:
+        from envs.vmas import make_vmas_env
+
+        base = make_vmas_env(
+            e.scenario,
+            num_envs=num_envs,
+            seed=seed,
+            device=e.device,
+            kwargs=kwargs,
+            continuous_actions=bool(e.get("continuous_actions", False)),
+        )
+        synchronous = SynchronousEpisodes(e.episode_length)
+    flatten = FlattenAgentObservations.from_env(base)
+    transforms = [synchronous] if flatten is None else [flatten, synchronous]
+    return TransformedEnv(base, Compose(*transforms))
 
 
 def make_envs(cfg: DictConfig):
     """The collection env (``env.num_envs`` worlds) and the evaluation env of a run."""
     from envs.torchrl import make_torchrl_env
 
-    if cfg.env.name == "pettingzoo":  # any PettingZoo env, by import path
-        from envs.external import make_pettingzoo_env
-
+    if cfg.env.name in (FOREIGN_PETTINGZOO, FOREIGN_VMAS):
+        # any PettingZoo env by import path, or a VMAS scenario (all worlds in one batch); its
+        # worlds end when the env says so, MAAC's rounds end together every episode_length
+        # steps and a world that ended early waits (SynchronousEpisodes); observations of any
+        # shape are flattened for the networks (FlattenAgentObservations)
         e = cfg.env
-        group_map = OmegaConf.to_container(e.group_map, resolve=True) or None
-        common = dict(
-            kwargs=OmegaConf.to_container(e.kwargs, resolve=True),
-            group_map=group_map,
-            # the episode length once: a factory with PettingZoo's max_cycles gets it
-            episode_length=e.episode_length,
-        )
-        env = make_pettingzoo_env(e.factory, num_envs=e.num_envs, seed=cfg.seed, **common)
-        eval_env = make_pettingzoo_env(
-            e.factory,
-            num_envs=cfg.experiment.eval_episodes,
-            seed=cfg.seed + 100_003,
-            device=cfg.device,
-            **common,
+        env = _world_env(cfg, e.num_envs, cfg.seed)
+        eval_env = _world_env(
+            cfg, cfg.experiment.eval_episodes, cfg.seed + 100_003, device=cfg.device
         )
         return env, eval_env
-
-    if cfg.env.name == FOREIGN_VMAS:  # VMAS scenarios: all worlds stepped as one batch
-        from torchrl.envs import TransformedEnv
-
-        from envs.vmas import make_vmas_env
-        from torchrl_sparse_attn.transforms import SynchronousEpisodes
-
-        e = cfg.env
-        common = dict(device=e.device, kwargs=OmegaConf.to_container(e.kwargs, resolve=True))
-
-        def synchronous(num_envs: int, seed: int):
-            # VMAS worlds end when VMAS says so; MAAC's rounds end together, every
-            # episode_length steps, and a world that ended early waits (SynchronousEpisodes)
-            base = make_vmas_env(e.scenario, num_envs=num_envs, seed=seed, **common)
-            return TransformedEnv(base, SynchronousEpisodes(e.episode_length))
-
-        return synchronous(e.num_envs, cfg.seed), synchronous(
-            cfg.experiment.eval_episodes, cfg.seed + 100_003
-        )
 
     options = dict(cfg.env.options)
     options["max_cycles"] = cfg.env.episode_length
@@ -374,23 +443,63 @@ def _one_line(err: Exception) -> str:
     return text
 
 
+def _sweep_jobs(overrides: list[str]) -> list[list[str]]:
+    """The overrides of every job of a multirun, as Hydra's basic sweeper expands them."""
+    from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    parsed = OverridesParser.create().parse_overrides(overrides)
+    batches = BasicSweeper.split_arguments(parsed, max_batch_size=None)
+    return [job for batch in batches for job in batch]
+
+
+def _check_jobs(overrides: list[str]) -> tuple[int, int]:
+    """Checks every job of a multirun before Hydra writes anything; one line per failing job.
+
+    Returns ``(failed, jobs)``. Under another sweeper than Hydra's basic one (which may expand
+    a sweep its own way) nothing is checked here: each job checks itself in :func:`main`.
+    """
+    if any(o.lstrip("+~").startswith("hydra/sweeper") for o in overrides):
+        return 0, 0
+    jobs = _sweep_jobs([o for o in overrides if not o.lstrip("+~").startswith("hydra")])
+    failed = 0
+    for number, job in enumerate(jobs):
+        try:
+            check_config(_compose(job))
+        except (ConfigError, CheckpointError) as err:
+            failed += 1
+            label = f"job #{number} ({' '.join(job)}): " if len(jobs) > 1 else ""
+            print(f"error: {label}{str(err).splitlines()[0]}", file=sys.stderr)
+    return failed, len(jobs)
+
+
 def cli(argv: list[str]) -> int:
     """train.py's entry point: checks first (one line per error, nothing written), then runs.
 
     ``resume=<dir>`` runs in place, with the run's own config (no new output directory);
-    anything else goes to Hydra (run or multirun directories, sweeps, launchers).
+    anything else goes to Hydra (run or multirun directories, sweeps, launchers). Every job of
+    a multirun is checked before Hydra starts: when all fail nothing is written (exit code 2);
+    otherwise the jobs that pass run, the failing ones are skipped, and the exit code is 2.
     """
+    global _CHECKED_BEFORE_THE_SWEEP
     overrides = [a for a in argv if not a.startswith("-")]
     flags = [a for a in argv if a.startswith("-")]
     resume = next((o.split("=", 1)[1] for o in overrides if o.startswith("resume=")), None)
     if resume == RESUME_AUTO:  # decided by each job in its own directory (main)
         resume = None
+    multirun = any(f in ("-m", "--multirun") for f in flags)
+    failed = 0
     try:
         if resume and not flags:
             _resume(resume, overrides)
             return 0
         if not flags:  # a single run: its config is composed and checked before Hydra writes
             check_config(_compose([o for o in overrides if not o.startswith("hydra")]))
+        elif multirun and not resume:
+            failed, jobs = _check_jobs(overrides)
+            _CHECKED_BEFORE_THE_SWEEP = jobs > 0
+            if failed and failed == jobs:
+                return 2
         # a plugin imported by the check may have loaded TorchRL's own config groups
         register_configs()
     except (ConfigError, CheckpointError, RunLockedError) as err:
@@ -403,7 +512,7 @@ def cli(argv: list[str]) -> int:
         return 2
     main()
     # a job refused in one line (a sweep's others went on) makes the command fail at its end
-    return 2 if _FAILED_JOBS else 0
+    return 2 if (_FAILED_JOBS or failed) else 0
 
 
 #: the jobs of this process that were refused (their error printed in one line)
@@ -488,7 +597,8 @@ def main(cfg: DictConfig) -> float:
                 cfg = resume_config(OmegaConf.load(os.path.join(out_dir, "config.yaml")), cfg, [])
             check_config(cfg)
         except ConfigError as err:  # this job only: the sweep's other jobs go on
-            print(f"error: {err}", file=sys.stderr)
+            if not _CHECKED_BEFORE_THE_SWEEP:  # (else reported before the sweep started)
+                print(f"error: {str(err).splitlines()[0]}", file=sys.stderr)
             _FAILED_JOBS.append(out_dir)
             return float("nan")
         if not cfg.resume:

@@ -30,14 +30,15 @@ from ..actor import MAACActor
 from ..critic import SparseAttentionCritic
 from ..gamma import GammaSchedule
 from ..loss import MAACLoss
-from ..specs import termination_key
+from ..specs import group_specs_from_env, termination_key
 from ..updater import MAACOptimConfig, MAACUpdater
-from .config import typed_run_config
+from .config import load_callable, typed_run_config
 from .schedule import MAACSchedule
 
 __all__ = [
     "build_modules",
     "build_updater",
+    "check_action_kind",
     "gamma_schedule_from_config",
     "optim_config",
     "schedule_from_config",
@@ -81,9 +82,24 @@ def build_modules(
     """
     cfg = _as_config(cfg)
     device = device if device is not None else cfg.get("device", None) or "cpu"
+    a = cfg.algo
+    specs = check_action_kind(env, a.get("action_kind", "auto"))
+    # One encoder per group and network, from its observation shape before flattening
+    encoder = a.get("obs_encoder", None)
+
+    def encoders():
+        if not encoder:
+            return None
+        factory = load_callable(encoder, "algo.obs_encoder")
+        return {g: factory(spec.observation_shape) for g, spec in specs.items()}
+
     # The critic is built first: the order of parameter initialization is part of a seeded run.
-    critic = instantiate(cfg.critic, env, _convert_="all").to(device)
-    actor = instantiate(cfg.actor, env, _convert_="all").to(device)
+    critic = instantiate(cfg.critic, env, _convert_="all", **_if_set(obs_encoders=encoders())).to(
+        device
+    )
+    actor = instantiate(cfg.actor, env, _convert_="all", **_if_set(obs_encoders=encoders())).to(
+        device
+    )
     loss = instantiate(cfg.loss, actor, critic, _convert_="all")
     terminated = termination_key(env, critic.group_names)
     if terminated != ("{group}", "terminated"):  # not the loss's default: VMAS, root-level done
@@ -95,6 +111,30 @@ def build_modules(
 def build_updater(cfg: DictConfig | Mapping, loss: MAACLoss) -> MAACUpdater:
     """The run's :class:`~torchrl_sparse_attn.MAACUpdater` (its ``updater`` node)."""
     return instantiate(_as_config(cfg).updater, loss, _convert_="all")
+
+
+def _if_set(**kwargs) -> dict:
+    """The keyword arguments that are not None: a discrete run's calls stay as they were."""
+    return {k: v for k, v in kwargs.items() if v is not None}
+
+
+def check_action_kind(env, kind: str = "auto") -> dict:
+    """The env's group specs, checked against ``algo.action_kind``.
+
+    Raises:
+        ValueError: one line, when the env's actions are of the other kind (or MAAC cannot
+            take them: :func:`~torchrl_sparse_attn.specs.group_specs_from_env`).
+    """
+    specs = group_specs_from_env(env)
+    has = "continuous" if any(s.continuous for s in specs.values()) else "discrete"
+    if kind not in ("auto", has):
+        raise ValueError(
+            f"algo.action_kind={kind} but the env's actions are {has} "
+            f"({ {g: s.n_actions for g, s in specs.items()} } "
+            f"{'dimensions' if has == 'continuous' else 'actions'} per group): use "
+            f"algo.action_kind=auto or an env with {kind} actions"
+        )
+    return specs
 
 
 def optim_config(cfg: DictConfig | Mapping) -> MAACOptimConfig:
