@@ -201,32 +201,12 @@ def build_eval_env(cfg: dict, seed: int, num_envs: int):
     worlds seeded ``seed``: the paper's envs on the vectorized backend (the same dynamics and
     streams as the PettingZoo one), external PettingZoo factories and VMAS as in training."""
     e = cfg["env"]
-    if e["name"] == "pettingzoo":
-        from envs.external import make_pettingzoo_env
+    if e["name"] in ("pettingzoo", "vmas"):
+        # train.py's own builder of these routes (flattened observations, synchronous rounds)
+        from torchrl_sparse_attn.training.config import typed_run_config
+        from train import _world_env
 
-        return make_pettingzoo_env(
-            e["factory"],
-            num_envs=num_envs,
-            seed=seed,
-            kwargs=dict(e.get("kwargs") or {}),
-            group_map=dict(e.get("group_map") or {}) or None,
-            device=cfg["device"],
-        )
-    if e["name"] == "vmas":
-        from torchrl.envs import TransformedEnv
-
-        from envs.vmas import make_vmas_env
-        from torchrl_sparse_attn.transforms import SynchronousEpisodes
-
-        base = make_vmas_env(
-            e["scenario"],
-            num_envs=num_envs,
-            seed=seed,
-            device=e["device"],
-            kwargs=dict(e.get("kwargs") or {}),
-        )
-        # MAAC's rounds: every world's episode ends at episode_length, as in training
-        return TransformedEnv(base, SynchronousEpisodes(e["episode_length"]))
+        return _world_env(typed_run_config(cfg), num_envs, seed, device=cfg["device"])
     from envs.torchrl import make_torchrl_env
 
     options = dict(e.get("options") or {})

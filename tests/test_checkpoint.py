@@ -72,7 +72,7 @@ def test_foreign_configs_old_formats_and_damage_are_refused_or_fall_back(tmp_pat
     # every one damaged: refused, saying so
     for p in fresh.checkpoints():
         next(p.glob("components/*run/state.sha256")).write_text("0" * 64)
-    with pytest.warns(UserWarning), pytest.raises(CheckpointError, match="no intact checkpoint"):
+    with pytest.raises(CheckpointError, match="no intact checkpoint"):
         _ckpt(tmp_path)[0].load()
 
 
@@ -159,7 +159,7 @@ def test_a_checkpoint_whose_pickle_runs_code_is_refused_and_runs_nothing(tmp_pat
     next(path.glob("components/*run/state.sha256")).write_text(hashlib.sha256(data).hexdigest())
     with pytest.raises(CheckpointError, match="objects other than tensors and plain data"):
         safe_load(str(payload))
-    with pytest.warns(UserWarning), pytest.raises(CheckpointError, match="no intact"):
+    with pytest.raises(CheckpointError, match="no intact"):
         _ckpt(tmp_path)[0].load()
     assert not marker.exists()
 

@@ -633,7 +633,8 @@ def test_resume_refuses_changes_foreign_or_damaged_checkpoints_and_falls_back(tm
     payload.write_bytes(data[: len(data) // 2])
     proc = _run_cli([f"resume={run}", "progress=false"], cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    assert f"checkpoint {latest} is damaged" in proc.stderr and "the one before" in proc.stderr
+    assert f"checkpoint {latest}" in proc.stderr and "is damaged" in proc.stderr
+    assert "the one before" in proc.stderr
     rows = _rows(run / "metrics.csv")
     assert int(rows[-1]["episodes"]) == 16
     # every checkpoint damaged: refused in one line, saying so

@@ -275,7 +275,8 @@ class RunCheckpoint:
         if not candidates:
             raise CheckpointError(f"no checkpoint in {self.directory}")
         names = set(self.checkpoint.components) - {"config"}
-        failures = []
+        failures: list[str] = []
+        set_aside: list[str] = []
         for path in candidates:
             metadata = self._check_manifest(path)
             try:
@@ -288,11 +289,12 @@ class RunCheckpoint:
                     n += 1
                     aside = path.with_name(f"damaged-{path.name}.{n}")
                 os.replace(path, aside)
-                warnings.warn(
-                    f"checkpoint {path} is damaged ({failures[-1]}); set aside as {aside.name}, "
-                    "trying the one before"
+                set_aside.append(
+                    f"checkpoint {path} is damaged ({failures[-1]}); set aside as {aside.name}"
                 )
                 continue
+            if set_aside:  # one warning, once an intact one is found: the resume goes on
+                warnings.warn("; ".join(set_aside) + f"; resuming from {path.name}, the one before")
             step = int(path.name.rsplit("-", 1)[1])
             return LoadedCheckpoint(path, step, dict(metadata), self._rng.state)
         raise CheckpointError(f"no intact checkpoint in {self.directory}: {'; '.join(failures)}")
