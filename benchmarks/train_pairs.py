@@ -2,15 +2,21 @@
 ``benchmarks.train`` (the paper's schedule, one thread), medians and the ratio.
 
     git worktree add ../before <commit>
-    python -m benchmarks.train_pairs --baseline ../before --pairs 5
-    python -m benchmarks.train_pairs --baseline ../before --pairs 5 --quick --envs rover_tower
+    python -m benchmarks.train_pairs --baseline ../before --pairs 6
+    python -m benchmarks.train_pairs --baseline ../before --pairs 6 --quick --envs rover_tower
 
-Each pair runs the baseline's ``benchmarks/train.py`` (as that checkout runs it: a script or a
-module) and this checkout's, one after the other, alternating which goes first, each in a fresh
-process with one torch thread; the figure of a run is its training loop's frames/s. Two-thread
-figures on 2-vCPU VMs vary by up to ±30%, so the comparison is one thread, and the verdict is
-the median of the per-pair ratios (after / before), each pair sharing whatever else the machine
-was doing at that moment.
+For each environment, each pair runs the baseline's ``benchmarks/train.py`` (as that checkout
+runs it: a script or a module) and this checkout's, one after the other, each in a fresh process
+with one torch thread; the figure of a run is its training loop's frames/s. The pairs alternate
+which side goes first and their number must be even: on these VMs the first run of a pair was
+measured 15-30% faster than the second (benchmarks/results/train_pairs.md, 5 pairs, 3 of them
+before-first, gave a median ratio of 0.835 on Rover-Tower while its before-first and after-first
+pairs gave 0.76-0.84 and 1.11-1.21), so an odd count tilts the median towards whichever side went
+first more often. One unrecorded warm-up run of each side comes first (page cache, imports).
+Two-thread figures on 2-vCPU VMs vary by up to ±30%, so the comparison is one thread, and the
+verdict is the median of the per-pair ratios (after / before), each pair sharing whatever else
+the machine was doing at that moment; the medians of the before-first and after-first pairs are
+reported beside it, so a position effect shows instead of hiding in the verdict.
 """
 
 from __future__ import annotations
@@ -25,9 +31,12 @@ import tempfile
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
+# The verdict: the after/before median ratio of frames/s may be at most 5% below 1.
+WITHIN = 0.95
 
-def _command(checkout: str, out: str, envs: list[str], quick: bool) -> list[str]:
-    args = ["--threads", "1", "--backends", "vectorized", "--envs", *envs, "--out", out]
+
+def _command(checkout: str, out: str, env_name: str, quick: bool) -> list[str]:
+    args = ["--threads", "1", "--backends", "vectorized", "--envs", env_name, "--out", out]
     if quick:
         args.append("--quick")
     if os.path.isfile(os.path.join(checkout, "benchmarks", "__init__.py")):
@@ -35,19 +44,58 @@ def _command(checkout: str, out: str, envs: list[str], quick: bool) -> list[str]
     return [sys.executable, os.path.join(checkout, "benchmarks", "train.py"), *args]
 
 
-def run_once(checkout: str, envs: list[str], quick: bool) -> dict[str, float]:
-    """frames/s of each env's training loop, in a fresh process of ``checkout``."""
+def run_once(checkout: str, env_name: str, quick: bool) -> float:
+    """frames/s of ``env_name``'s training loop, in a fresh process of ``checkout``."""
     with tempfile.TemporaryDirectory() as tmp:
         out = os.path.join(tmp, "train")
         env = {**os.environ, "OMP_NUM_THREADS": "1"}
         proc = subprocess.run(
-            _command(checkout, out, envs, quick), cwd=checkout, env=env, capture_output=True
+            _command(checkout, out, env_name, quick), cwd=checkout, env=env, capture_output=True
         )
         if proc.returncode != 0:
             raise RuntimeError(f"{checkout}: benchmarks.train failed: {proc.stderr[-2000:]!r}")
         with open(out + ".json") as f:
-            results = json.load(f)["results"]
-    return {r["env"]: float(r["frames_per_s"]) for r in results}
+            (result,) = json.load(f)["results"]
+    return float(result["frames_per_s"])
+
+
+def pair_order(k: int) -> tuple[str, str]:
+    """Which side runs first in pair ``k``: before first in even pairs, after first in odd."""
+    return ("before", "after") if k % 2 == 0 else ("after", "before")
+
+
+def summarize(pairs: list[dict]) -> dict:
+    """Medians and ratios of one environment's pairs.
+
+    Args:
+        pairs: ``{"first": side, "before": frames/s, "after": frames/s}`` per pair, an even
+            number of them, half with each side first.
+
+    Returns:
+        The frames/s lists, their medians, the median of the per-pair ratios (the verdict) and
+        the medians of the ratios of the before-first and after-first pairs.
+    """
+    firsts = [p["first"] for p in pairs]
+    if len(pairs) % 2 or firsts.count("before") != firsts.count("after"):
+        raise ValueError(f"pairs must be balanced (as many before-first as after-first): {firsts}")
+    before = [p["before"] for p in pairs]
+    after = [p["after"] for p in pairs]
+    ratios = [a / b for a, b in zip(after, before)]
+    by_first = {
+        side: statistics.median(r for r, p in zip(ratios, pairs) if p["first"] == side)
+        for side in ("before", "after")
+    }
+    return {
+        "before_frames_per_s": before,
+        "after_frames_per_s": after,
+        "ratios": ratios,
+        "median_before": statistics.median(before),
+        "median_after": statistics.median(after),
+        "median_ratio": statistics.median(ratios),
+        "median_ratio_before_first": by_first["before"],
+        "median_ratio_after_first": by_first["after"],
+        "within": statistics.median(ratios) >= WITHIN,
+    }
 
 
 def main(argv=None) -> None:
@@ -55,13 +103,17 @@ def main(argv=None) -> None:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--baseline", required=True, help="a checkout of the earlier commit")
-    parser.add_argument("--pairs", type=int, default=5)
+    parser.add_argument("--pairs", type=int, default=6, help="an even number, at least 2")
     parser.add_argument("--envs", nargs="+", default=["rover_tower", "treasure_collection"])
     parser.add_argument("--quick", action="store_true", help="benchmarks.train's --quick budget")
+    parser.add_argument("--no-warmup", action="store_true", help="skip the warm-up runs")
     parser.add_argument("--out", default=os.path.join(ROOT, "benchmarks", "results", "train_pairs"))
     args = parser.parse_args(argv)
-    if args.pairs < 1:
-        raise SystemExit(f"error: --pairs must be >= 1, got {args.pairs}")
+    if args.pairs < 2 or args.pairs % 2:
+        raise SystemExit(
+            f"error: --pairs must be an even number >= 2 (each side first equally often), "
+            f"got {args.pairs}"
+        )
     baseline = os.path.abspath(args.baseline)
     if not os.path.isfile(os.path.join(baseline, "train.py")):
         raise SystemExit(f"error: --baseline {baseline} is not a checkout of this project")
@@ -72,26 +124,21 @@ def main(argv=None) -> None:
         out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=path, capture_output=True)
         return out.stdout.decode().strip() or "unknown"
 
-    pairs = []
-    for k in range(args.pairs):
-        order = [("before", baseline), ("after", ROOT)]
-        if k % 2:
-            order.reverse()
-        pair = {side: run_once(path, args.envs, args.quick) for side, path in order}
-        pairs.append(pair)
-        print(json.dumps(pair), flush=True)
-    summary = {}
+    checkouts = {"before": baseline, "after": ROOT}
+    pairs: dict[str, list[dict]] = {}
     for env_name in args.envs:
-        before = [p["before"][env_name] for p in pairs]
-        after = [p["after"][env_name] for p in pairs]
-        ratios = [a / b for a, b in zip(after, before)]
-        summary[env_name] = {
-            "before_frames_per_s": before,
-            "after_frames_per_s": after,
-            "median_before": statistics.median(before),
-            "median_after": statistics.median(after),
-            "median_ratio": statistics.median(ratios),
-        }
+        if not args.no_warmup:
+            for side in ("before", "after"):
+                run_once(checkouts[side], env_name, args.quick)
+        pairs[env_name] = []
+        for k in range(args.pairs):
+            order = pair_order(k)
+            pair = {"first": order[0]}
+            for side in order:
+                pair[side] = run_once(checkouts[side], env_name, args.quick)
+            pairs[env_name].append(pair)
+            print(json.dumps({"env": env_name, **pair}), flush=True)
+    summary = {env_name: summarize(p) for env_name, p in pairs.items()}
     record = {
         "machine": machine_line(1),
         "command": "python -m benchmarks.train_pairs " + " ".join(sys.argv[1:]),
@@ -105,17 +152,17 @@ def main(argv=None) -> None:
     lines = [
         f"Machine: {record['machine']}. Command: `{record['command']}` (before "
         f"{record['before_commit']}, after {record['after_commit']}; one thread, vectorized "
-        "backend, the paper's schedule).",
+        "backend, the paper's schedule; pairs alternate which side runs first).",
         "",
         "| env | pairs | median frames/s before | median frames/s after | median ratio "
-        "(after / before) | within 5% |",
-        "|---|---:|---:|---:|---:|---|",
+        "(after / before) | before-first pairs | after-first pairs | within 5% |",
+        "|---|---:|---:|---:|---:|---:|---:|---|",
     ]
     for env_name, s in summary.items():
-        ok = s["median_ratio"] >= 0.95
         lines.append(
             f"| {env_name} | {args.pairs} | {s['median_before']:.0f} | {s['median_after']:.0f} "
-            f"| {s['median_ratio']:.3f} | {'yes' if ok else 'no'} |"
+            f"| {s['median_ratio']:.3f} | {s['median_ratio_before_first']:.3f} "
+            f"| {s['median_ratio_after_first']:.3f} | {'yes' if s['within'] else 'no'} |"
         )
     with open(args.out + ".md", "w") as f:
         f.write("\n".join(lines) + "\n")

@@ -97,3 +97,36 @@ def test_benchmarks_run_as_modules(argv):
     )
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert proc.stdout.startswith("usage: "), proc.stdout[:200]
+
+
+def test_train_pairs_refuses_an_odd_number_of_pairs(capsys):
+    from benchmarks import train_pairs
+
+    with pytest.raises(SystemExit, match="--pairs must be an even number >= 2.*got 5"):
+        train_pairs.main(["--baseline", str(ROOT), "--pairs", "5"])
+
+
+def test_train_pairs_alternates_the_first_side():
+    from benchmarks.train_pairs import pair_order
+
+    firsts = [pair_order(k)[0] for k in range(6)]
+    assert firsts == ["before", "after"] * 3
+
+
+def test_train_pairs_summary_separates_a_position_effect():
+    from benchmarks.train_pairs import summarize
+
+    # equal speed on both sides, the first run of every pair 20% faster than the second
+    pairs = []
+    for k in range(6):
+        first = "before" if k % 2 == 0 else "after"
+        second = "after" if first == "before" else "before"
+        pairs.append({"first": first, first: 120.0, second: 100.0})
+    s = summarize(pairs)
+    assert s["median_ratio_before_first"] == pytest.approx(100 / 120)
+    assert s["median_ratio_after_first"] == pytest.approx(120 / 100)
+    # the verdict sits between the two, at the mean of the middle ratios
+    assert s["median_ratio"] == pytest.approx((100 / 120 + 120 / 100) / 2)
+    assert s["within"]
+    with pytest.raises(ValueError, match="balanced"):
+        summarize(pairs[:3])
