@@ -119,6 +119,16 @@ def _xlogx(p: Tensor, logp: Tensor) -> Tensor:
     return torch.where(p > 0, p * logp, torch.zeros_like(p))
 
 
+@dataclass
+class _GroupTerms:
+    """One group's part of the policy objective (see ``MAACLoss._policy_objective``)."""
+
+    loss: Tensor
+    reg: Tensor
+    entropy: Tensor
+    meta: dict[str, Tensor]
+
+
 def _logits_modules(module: TensorDictModuleBase, keys: set) -> list[TensorDictModuleBase]:
     """The leaf modules of a (nested) sequence that write any of ``keys``, in order."""
     if isinstance(module, TensorDictSequential):
@@ -846,12 +856,8 @@ class MAACLoss(LossModule):
             sampled[g] = (action, log_pi, log_probs)
         with torch.no_grad():
             values = self._critic(state, self._cached_detached_critic_params, live=True)
-        loss = 0.0
-        reg_total = 0.0
-        meta = TensorDict()
-        ent_sum, n_total = 0.0, 0
-        for g, spec in self._group_specs.items():
-            mask = self._mask(tensordict, g)
+
+        def group_terms(g, spec, mask):
             action, log_pi, log_probs = sampled[g]
             all_q = _f32(values.get(spec.value_key))
             probs = log_probs.detach().exp()
@@ -859,21 +865,20 @@ class MAACLoss(LossModule):
             baseline = (probs * all_q).sum(-1)
             advantage = q - baseline
             score = (self.alpha * log_pi - advantage).detach()
-            loss = loss + _agent_mean(log_pi * score, mask).sum()
-            reg_total = reg_total + _agent_mean(logits[g].square().mean(-1), mask).sum()
             with torch.no_grad():
                 entropy = -_xlogx(probs, log_probs.detach()).sum(-1)
                 group_ent = _agent_mean(entropy, mask).mean()
-            meta.set((g, "entropy"), group_ent)
-            meta.set((g, "advantage"), _agent_mean(advantage, mask).mean())
-            meta.set((g, "log_prob"), log_pi.detach())
-            ent_sum = ent_sum + group_ent * spec.n_agents
-            n_total += spec.n_agents
-        reg_term = self.policy_logit_reg * reg_total
-        loss = loss + reg_term
-        meta.set("entropy", ent_sum / n_total)
-        meta.set("policy_logit_reg", reg_term.detach())
-        return loss, meta
+            return _GroupTerms(
+                loss=_agent_mean(log_pi * score, mask).sum(),
+                reg=_agent_mean(logits[g].square().mean(-1), mask).sum(),
+                entropy=group_ent,
+                meta={
+                    "advantage": _agent_mean(advantage, mask).mean(),
+                    "log_prob": log_pi.detach(),
+                },
+            )
+
+        return self._policy_objective(tensordict, group_terms)
 
     def _continuous_actor_loss(self, tensordict: TensorDictBase) -> tuple[Tensor, TensorDictBase]:
         """Reparameterized policy loss: every agent's action from the current policies, each
@@ -887,23 +892,41 @@ class MAACLoss(LossModule):
             sampled[g] = log_pi
         with self.critic_network.own_action_gradients():
             values = self._critic(state, self._cached_detached_critic_params, live=False)
+
+        def group_terms(g, spec, mask):
+            log_pi = sampled[g]
+            q = _f32(values.get(spec.value_key)).squeeze(-1)
+            with torch.no_grad():
+                group_ent = _agent_mean(-log_pi.detach(), mask).mean()  # a one-sample estimate
+            return _GroupTerms(
+                loss=_agent_mean(self.alpha * log_pi - q, mask).sum(),
+                reg=_agent_mean(params[g][0].square().mean(-1), mask).sum(),
+                entropy=group_ent,
+                meta={"q_value": _agent_mean(q.detach(), mask).mean(), "log_prob": log_pi.detach()},
+            )
+
+        return self._policy_objective(tensordict, group_terms)
+
+    def _policy_objective(
+        self, tensordict: TensorDictBase, group_terms
+    ) -> tuple[Tensor, TensorDictBase]:
+        """Sums each group's policy loss and regularizer, and the agent-weighted entropy.
+
+        ``group_terms(g, spec, mask)`` gives one group's :class:`_GroupTerms`; the discrete and
+        the continuous losses differ only there.
+        """
         loss = 0.0
         reg_total = 0.0
         meta = TensorDict()
         ent_sum, n_total = 0.0, 0
         for g, spec in self._group_specs.items():
-            mask = self._mask(tensordict, g)
-            log_pi = sampled[g]
-            q = _f32(values.get(spec.value_key)).squeeze(-1)
-            loss = loss + _agent_mean(self.alpha * log_pi - q, mask).sum()
-            loc = params[g][0]
-            reg_total = reg_total + _agent_mean(loc.square().mean(-1), mask).sum()
-            with torch.no_grad():
-                group_ent = _agent_mean(-log_pi.detach(), mask).mean()  # a one-sample estimate
-            meta.set((g, "entropy"), group_ent)
-            meta.set((g, "q_value"), _agent_mean(q.detach(), mask).mean())
-            meta.set((g, "log_prob"), log_pi.detach())
-            ent_sum = ent_sum + group_ent * spec.n_agents
+            terms = group_terms(g, spec, self._mask(tensordict, g))
+            loss = loss + terms.loss
+            reg_total = reg_total + terms.reg
+            meta.set((g, "entropy"), terms.entropy)
+            for name, value in terms.meta.items():
+                meta.set((g, name), value)
+            ent_sum = ent_sum + terms.entropy * spec.n_agents
             n_total += spec.n_agents
         reg_term = self.policy_logit_reg * reg_total
         loss = loss + reg_term
