@@ -23,7 +23,7 @@ from ..hardware import cpu_model
 
 CSRC = Path(__file__).resolve().parent / "csrc"
 SOURCE = CSRC / "attention_chain.cpp"
-HEADERS = (CSRC / "chain_kernels.h",)
+HEADERS = tuple(sorted(CSRC.glob("*.h")))
 # -fassociative-math (with the two flags it needs) lets g++ vectorize the row sums; no
 # -ffinite-math-only, which would fold away the NaN and +inf checks.
 CFLAGS = (

@@ -1,5 +1,6 @@
-// The attention chain of MAAC's critic fused row by row on CPU: the torch bindings of the row
-// kernels in chain_kernels.h (see ../_cpp.py, which compiles this file on first use).
+// The attention chain of MAAC's critic fused on CPU, kLanes rows at a time: the torch bindings
+// of the block kernels in block_forward.h and block_backward.h (see ../_cpp.py, which compiles
+// this file on first use).
 #include <ATen/ATen.h>
 #include <ATen/Parallel.h>
 #include <torch/python.h>
@@ -8,7 +9,9 @@
 #include <atomic>
 #include <vector>
 
-#include "chain_kernels.h"
+#include "block_backward.h"
+#include "block_forward.h"
+#include "row_backward.h"
 
 namespace {
 
@@ -38,7 +41,38 @@ bool self_mask_ok(const at::Tensor& logits, bool self_mask) {
   return self_mask;
 }
 
-int64_t grain_rows(int64_t n) { return std::max<int64_t>(1, 16384 / std::max<int64_t>(n, 1)); }
+// Blocks of kLanes rows per task: about 16384 entries.
+int64_t grain_blocks(int64_t n) {
+  return std::max<int64_t>(1, 16384 / (chain::kLanes * std::max<int64_t>(n, 1)));
+}
+
+// One task's scratch: the tiles of a block (3 of N lane vectors), the staging rows of a short
+// block, and a row's worth of entries twice (the entmax fallback's column and sort).
+template <typename T>
+struct BlockScratch {
+  explicit BlockScratch(int64_t n)
+      : tiles(3 * n), staging(chain::kLanes * n), column(n), sorted(n) {}
+  std::vector<chain::Vec<T>> tiles;
+  std::vector<T> staging, column, sorted;
+};
+
+// fn(scratch, row0, rows) over the blocks of kLanes rows of [0, n_rows) (the last one may be
+// shorter), in parallel; returns the OR of what the calls return.
+template <typename T, typename Fn>
+int for_each_block(int64_t n_rows, int64_t n, const Fn& fn) {
+  std::atomic<int> out{0};
+  const int64_t blocks = (n_rows + chain::kLanes - 1) / chain::kLanes;
+  at::parallel_for(0, blocks, grain_blocks(n), [&](int64_t begin, int64_t end) {
+    BlockScratch<T> scratch(n);
+    int acc = 0;
+    for (int64_t b = begin; b < end; ++b) {
+      const int64_t row0 = b * chain::kLanes;
+      acc |= fn(scratch, row0, static_cast<int>(std::min<int64_t>(chain::kLanes, n_rows - row0)));
+    }
+    if (acc) out.fetch_or(acc);
+  });
+  return out.load();
+}
 
 }  // namespace
 
@@ -54,22 +88,23 @@ std::vector<at::Tensor> chain_forward(at::Tensor logits, c10::optional<at::Tenso
   const int64_t M = logits.size(0), H = logits.size(1), Q = logits.size(2), N = logits.size(3);
   auto weights = at::empty_like(logits);
   auto reg = want_reg ? at::empty({M, H, Q}, logits.options()) : at::Tensor();
-  std::atomic<int> bad{0};
+  int bad = 0;
   AT_DISPATCH_FLOATING_TYPES(logits.scalar_type(), "chain_forward", [&] {
     const scalar_t* z = logits.data_ptr<scalar_t>();
     const bool* pres = present.has_value() ? present->data_ptr<bool>() : nullptr;
     const scalar_t* g = gamma.has_value() ? gamma->data_ptr<scalar_t>() : nullptr;
     scalar_t* w = weights.data_ptr<scalar_t>();
     scalar_t* r = want_reg ? reg.data_ptr<scalar_t>() : nullptr;
-    at::parallel_for(0, M * H * Q, grain_rows(N), [&](int64_t begin, int64_t end) {
-      std::vector<scalar_t> scratch(3 * chain::padded(N));
-      const int flags = chain::forward_rows<scalar_t>(begin, end, z, pres, g, w, r, H, Q, N,
-                                                      self_mask, static_cast<scalar_t>(sqrt_d),
-                                                      kind, scratch.data());
-      if (flags) bad.fetch_or(flags);
-    });
+    const chain::ChainLayout layout{H, Q, N, self_mask};
+    const scalar_t sd = static_cast<scalar_t>(sqrt_d);
+    bad = for_each_block<scalar_t>(
+        M * H * Q, N, [&](BlockScratch<scalar_t>& sc, int64_t row0, int rows) {
+          return chain::forward_block<scalar_t>(layout, row0, rows, z, pres, g, sd, kind, w, r,
+                                                sc.tiles.data(), sc.staging.data(),
+                                                sc.column.data(), sc.sorted.data());
+        });
   });
-  auto flags = at::full({1}, static_cast<int64_t>(bad.load()), at::kLong);
+  auto flags = at::full({1}, static_cast<int64_t>(bad), at::kLong);
   return {weights, reg, flags};
 }
 
@@ -97,11 +132,16 @@ std::vector<at::Tensor> chain_backward(at::Tensor logits, at::Tensor weights, at
     const scalar_t* g = gamma.has_value() ? gamma->data_ptr<scalar_t>() : nullptr;
     scalar_t* dz = grad_z.data_ptr<scalar_t>();
     scalar_t* dg = want_gamma_grad ? ggam.data_ptr<scalar_t>() : nullptr;
-    at::parallel_for(0, M * H * Q, grain_rows(N), [&](int64_t begin, int64_t end) {
-      std::vector<scalar_t> scratch(N);
-      chain::backward_rows<scalar_t>(begin, end, z, p, gw, gr, pres, g, dz, dg, H, Q, N,
-                                     self_mask, static_cast<scalar_t>(sqrt_d), kind,
-                                     scratch.data());
+    const chain::ChainLayout layout{H, Q, N, self_mask};
+    const scalar_t sd = static_cast<scalar_t>(sqrt_d);
+    for_each_block<scalar_t>(M * H * Q, N, [&](BlockScratch<scalar_t>& sc, int64_t row0, int rows) {
+      if (N >= 16)
+        chain::backward_rows<scalar_t>(layout, row0, rows, z, p, gw, gr, pres, g, sd, kind, dz,
+                                       dg, sc.column.data());
+      else
+        chain::backward_block<scalar_t>(layout, row0, rows, z, p, gw, gr, pres, g, sd, kind, dz,
+                                        dg, sc.tiles.data(), sc.staging.data());
+      return 0;
     });
   });
   return {grad_z, ggam};

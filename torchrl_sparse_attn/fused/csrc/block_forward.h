@@ -1,0 +1,194 @@
+// The forward of the attention chain for a block of kLanes rows at once, each row in its own
+// lane of the block's tile (block_tile.h): the scale and the masks, MAAC's regularizer, and
+// the normalizer, with every reduction over a row a lane-wise sum over the tile's N vectors.
+//
+// The normalizers' thresholds are found per lane by the exact iterations of the reference
+// (normalizers/_sparsemax.py, normalizers/_entmax.py), all lanes stepping together until the
+// last one is done (a finished lane keeps its threshold): γ-sparsemax by Michelot's iteration,
+// whose last step is the closed form on the final support, 1.5-entmax by closed forms that
+// alternate around the threshold until one lands on the support it came from.  Subgradients
+// are the reference's: the support of γ-sparsemax is {p > 0} (an entry exactly at the
+// threshold is out of it), and 1.5-entmax's r = sqrt(p) is 0 there.
+#pragma once
+
+#include <cstdint>
+#include <limits>
+
+#include "block_lanes.h"
+#include "block_tile.h"
+#include "entmax_sorted.h"
+#include "lanes.h"
+
+namespace chain {
+
+enum Kind : int64_t { kSoftmax = 0, kSparsemax = 1, kEntmax15 = 2 };
+constexpr int kEntmaxMaxEvals = 24;  // as the reference (normalizers/_common.py)
+
+// What the scale-and-mask pass leaves besides the scores: each lane's maximum score, whether
+// the lane has something to normalize (an allowed, finite maximum and no bad score), and the
+// flags of bad allowed scores (1: NaN, 2: +inf) over the block.
+template <typename T>
+struct Scores {
+  Vec<T> max;
+  Mask<T> live;
+  int flags;
+};
+
+// tile[j] <- z_j / sqrt(d) where allowed, -inf elsewhere; reg_rows[l] <- the mean of z_j^2 over
+// the allowed keys of lane l (0 for none) when reg_rows is not null.
+template <typename T>
+Scores<T> scale_and_mask(Vec<T>* tile, int64_t n, const BlockLanes<T>& lanes, T sqrt_d,
+                         T* reg_rows) {
+  const T inf = std::numeric_limits<T>::infinity();
+  const Vec<T> neg_inf = splat(-inf);
+  Vec<T> mx = neg_inf, squares{}, count{};
+  Mask<T> nan{}, pinf{};
+  for (int64_t j = 0; j < n; ++j) {
+    const Mask<T> a = lanes.allowed(j);
+    const Vec<T> z = tile[j];
+    const Vec<T> x = select(a, z / sqrt_d, neg_inf);  // the reference's division
+    tile[j] = x;
+    mx = lane_max(mx, x);
+    squares += select(a, z * z, Vec<T>{});
+    count += ones_where<T>(a);
+    nan |= a & (z != z);
+    pinf |= x == inf;
+  }
+  if (reg_rows != nullptr) {
+    const Vec<T> reg = squares / lane_max(count, splat<T>(1));
+    for (int l = 0; l < lanes.rows; ++l) reg_rows[l] = reg[l];
+  }
+  const Mask<T> bad = nan | pinf;
+  return {mx, (mx > -inf) & ~bad, (any<T>(nan) ? 1 : 0) | (any<T>(pinf) ? 2 : 0)};
+}
+
+// Softmax: tile[j] <- exp(x_j - max) / sum_k exp(x_k - max) on live lanes, 0 elsewhere.
+template <typename T>
+void softmax_lanes(Vec<T>* tile, int64_t n, const Scores<T>& s) {
+  const Vec<T> neg_inf = splat(-std::numeric_limits<T>::infinity());
+  const Vec<T> mx = select(s.live, s.max, Vec<T>{});
+  Vec<T> sum{};
+  for (int64_t j = 0; j < n; ++j) {
+    const Vec<T> e = lane_exp(select(s.live, tile[j], neg_inf) - mx);
+    tile[j] = e;
+    sum += e;
+  }
+  const Vec<T> inv = select(s.live, T(1) / lane_max(sum, splat<T>(1)), Vec<T>{});
+  for (int64_t j = 0; j < n; ++j) tile[j] *= inv;  // the top entry makes sum >= 1
+}
+
+// The support size and sum of u over {u > t}, lane-wise.
+template <typename T>
+inline void support_sums(const Vec<T>* u, int64_t n, Vec<T> t, Vec<T>& count, Vec<T>& sum) {
+  Vec<T> c{}, s{};
+  for (int64_t j = 0; j < n; ++j) {
+    const Mask<T> in = u[j] > t;
+    c += ones_where<T>(in);
+    s += select(in, u[j], Vec<T>{});
+  }
+  count = c, sum = s;
+}
+
+// γ-sparsemax: u_j = (x_j - max) / γ has its top entry at exactly 0, so the threshold tau of
+// sum(max(u - tau, 0)) = 1 lies in [-1, 0).  Michelot's iteration from the lower bound -1:
+// the closed form (sum_S u - 1) / |S| on the current support S is a lower bound again, with a
+// smaller support, so a step that leaves the support size unchanged has found tau exactly.  A
+// support of at most two entries is final after one step (the smaller entry of a pair above a
+// lower bound stays above the pair's closed form).  tile[j] <- max(u_j - tau, 0).
+template <typename T>
+void sparsemax_lanes(Vec<T>* tile, int64_t n, const Scores<T>& s, Vec<T> inv_gamma) {
+  const Vec<T> neg_inf = splat(-std::numeric_limits<T>::infinity());
+  const Vec<T> mx = select(s.live, s.max, Vec<T>{});
+  for (int64_t j = 0; j < n; ++j) tile[j] = select(s.live, (tile[j] - mx) * inv_gamma, neg_inf);
+  Vec<T> tau = splat<T>(-1), count, sum;
+  support_sums<T>(tile, n, tau, count, sum);
+  Mask<T> open = s.live & (count > 1);  // the top entry alone: tau = -1
+  for (int64_t step = 0; step <= n && any<T>(open); ++step) {
+    const Vec<T> t = (sum - T(1)) / lane_max(count, splat<T>(1));
+    tau = select(open, t, tau);
+    const Mask<T> pair = count <= 2;
+    Vec<T> next_count, next_sum;
+    support_sums<T>(tile, n, t, next_count, next_sum);
+    open &= ~(pair | (next_count == count));
+    count = next_count, sum = next_sum;
+  }
+  for (int64_t j = 0; j < n; ++j) tile[j] = positive_part(tile[j] - tau);
+}
+
+// 1.5-entmax's sums at shift d: the support size, sum and sum of squares of max(r0 - d, 0).
+template <typename T>
+inline void entmax_sums(const Vec<T>* r0, int64_t n, Vec<T> d, Vec<T>& count, Vec<T>& s1,
+                        Vec<T>& s2) {
+  Vec<T> c{}, a1{}, a2{};
+  for (int64_t j = 0; j < n; ++j) {
+    const Vec<T> r = positive_part(r0[j] - d);
+    c += ones_where<T>(r > 0);
+    a1 += r;
+    a2 += r * r;
+  }
+  count = c, s1 = a1, s2 = a2;
+}
+
+// 1.5-entmax: r0_j = max((x_j - max) / 2 + 1, 0) is the row relative to tau0 = -1, and p_j =
+// max(r0_j - d, 0)^2 for the shift d in [0, 1) with sum(p) = 1.  The reference's search: at
+// each point, the closed form on its support (the smaller root of c t^2 - 2 s1 t + s2 - 1,
+// written without cancellation), or Newton's step on ||r|| - 1 where that has no root; a point
+// below the threshold has a superset of the final support and its closed form lands above, a
+// point above a subset and its closed form lands below, so the search alternates, and a closed
+// form whose support has the size it came from is exact (as is one from a pair below the
+// threshold).  Lanes still open after kEntmaxMaxEvals evaluations take the sort-based
+// threshold.  tile[j] <- p_j; `column` holds n entries of scratch.
+template <typename T>
+void entmax15_lanes(Vec<T>* tile, int64_t n, const Scores<T>& s, T* column, T* sorted) {
+  const Vec<T> mx = select(s.live, s.max, Vec<T>{});
+  for (int64_t j = 0; j < n; ++j)
+    tile[j] = select(s.live, positive_part((tile[j] - mx) * T(0.5) + T(1)), Vec<T>{});
+  Vec<T> d{}, count, s1, s2;
+  entmax_sums<T>(tile, n, d, count, s1, s2);
+  Mask<T> open = s.live & (count > 1);  // the top entry alone: d = 0
+  for (int evals = 1; evals < kEntmaxMaxEvals && any<T>(open); ++evals) {
+    const Vec<T> q = s2 - T(1);
+    const Vec<T> disc = s1 * s1 - count * q;
+    const Mask<T> closed = disc >= 0;
+    const Mask<T> pair_below = (count <= 2) & (q >= 0);
+    const Vec<T> t = q / (lane_sqrt(lane_max(disc, Vec<T>{})) + s1);
+    const Vec<T> newton = (s2 - lane_sqrt(s2)) / s1;
+    d = select(open, d + select(closed, t, newton), d);
+    Vec<T> next_count;
+    entmax_sums<T>(tile, n, d, next_count, s1, s2);
+    open &= ~(closed & ((next_count == count) | pair_below));
+    count = next_count;
+  }
+  for (int l = 0; l < kLanes && any<T>(open); ++l) {
+    if (!open[l]) continue;
+    for (int64_t j = 0; j < n; ++j) column[j] = tile[j][l];
+    d[l] = entmax_sorted_shift(column, n, sorted);
+  }
+  for (int64_t j = 0; j < n; ++j) {
+    const Vec<T> r = positive_part(tile[j] - d);
+    tile[j] = r * r;
+  }
+}
+
+// The forward of rows [row0, row0 + rows) (rows <= kLanes) of [M, H, Q, N]: weights, and the
+// regularizer's rows where reg is not null.  `tile` holds N lane vectors, `staging` kLanes * N
+// entries, `column` and `sorted` N each.  Returns the flags of bad allowed scores.
+template <typename T>
+int forward_block(const ChainLayout& layout, int64_t row0, int rows, const T* logits,
+                  const bool* present, const T* gamma, T sqrt_d, int64_t kind, T* weights,
+                  T* reg, Vec<T>* tile, T* staging, T* column, T* sorted) {
+  const int64_t n = layout.keys;
+  const BlockLanes<T> lanes = block_lanes(layout, row0, rows, present, gamma);
+  load_tile(logits + row0 * n, n, rows, tile, staging);
+  const Scores<T> s = scale_and_mask(tile, n, lanes, sqrt_d, reg ? reg + row0 : nullptr);
+  if (kind == kSoftmax)
+    softmax_lanes(tile, n, s);
+  else if (kind == kSparsemax)
+    sparsemax_lanes(tile, n, s, lanes.inv_gamma);
+  else
+    entmax15_lanes(tile, n, s, column, sorted);
+  store_tile(tile, n, rows, weights + row0 * n);
+  return s.flags;
+}
+
+}  // namespace chain

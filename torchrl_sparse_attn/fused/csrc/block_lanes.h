@@ -1,0 +1,67 @@
+// Which keys each row of a block may attend, and its head's γ: the per-lane bookkeeping that
+// the forward and the backward of a block share.
+//
+// Row `row` of the [M, H, Q, N] logits is sample m = row / (H Q), head h = (row / Q) % H,
+// query agent row % Q; with the self mask it may not attend key row % Q, and never a key
+// absent from its sample (present[m * N + j] false).
+#pragma once
+
+#include <cstdint>
+
+#include "lanes.h"
+
+namespace chain {
+
+// The attention chain's shape and options, as the bindings receive them.
+struct ChainLayout {
+  int64_t heads;    // H
+  int64_t queries;  // Q
+  int64_t keys;     // N, the row length
+  bool self_mask;   // row i of each [Q, N] block may not attend key i
+};
+
+template <typename T>
+struct BlockLanes {
+  int rows;                      // the block's rows: lanes 0..rows-1, the others idle
+  Mask<T> active;                // lanes < rows
+  Mask<T> self;                  // the key each lane may not attend (-1: none)
+  const bool* present[kLanes];   // each lane's sample's presence row (null: all present)
+  bool any_present;              // whether present rows are used at all
+  Vec<T> inv_gamma;              // 1 / the lane's head's γ (1 without γ)
+  Vec<T> gamma;                  // the lane's head's γ (1 without γ)
+
+  // The lanes allowed to attend key j (a Mask lane-wise).
+  Mask<T> allowed(int64_t j) const {
+    Mask<T> m = active & (self != static_cast<Index<T>>(j));
+    if (any_present) {
+      Mask<T> p;
+      for (int l = 0; l < kLanes; ++l) p[l] = present[l][j] ? -1 : 0;
+      m &= p;
+    }
+    return m;
+  }
+};
+
+// The lanes of the block of `rows` rows from row0 (present: [M, N] or null, gamma: [H] or
+// null).
+template <typename T>
+BlockLanes<T> block_lanes(const ChainLayout& layout, int64_t row0, int rows,
+                          const bool* present, const T* gamma) {
+  BlockLanes<T> b;
+  b.rows = rows;
+  b.any_present = present != nullptr;
+  const int64_t hq = layout.heads * layout.queries;
+  for (int l = 0; l < kLanes; ++l) {
+    // Idle lanes repeat row0's bookkeeping: valid memory, masked out by `active`.
+    const int64_t row = row0 + (l < rows ? l : 0);
+    b.active[l] = l < rows ? -1 : 0;
+    b.self[l] = layout.self_mask ? row % layout.queries : -1;
+    b.present[l] = present != nullptr ? present + (row / hq) * layout.keys : nullptr;
+    const T g = gamma != nullptr ? gamma[(row / layout.queries) % layout.heads] : T(1);
+    b.gamma[l] = g;
+    b.inv_gamma[l] = T(1) / g;
+  }
+  return b;
+}
+
+}  // namespace chain

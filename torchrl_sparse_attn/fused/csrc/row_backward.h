@@ -1,0 +1,154 @@
+// The backward of the attention chain row by row, for rows of N >= 16 entries, vectorized
+// along the row: the vector-Jacobian products have one or two row sums and no iteration, so
+// they need no tile (whose transposes cost more than the sums here); block_backward.h does
+// shorter rows.
+//
+// A row is read as 16-entry chunks (block_tile.h's chunk_start: the last one ends at the row's
+// end and overlaps the one before), each sum skipping the last chunk's lanes that the one
+// before already counted (`fresh`), each store of an overlap writing the same values twice.
+#pragma once
+
+#include <cstdint>
+#include <cstring>
+
+#include "block_forward.h"
+#include "block_lanes.h"
+#include "block_tile.h"
+#include "lanes.h"
+
+namespace chain {
+
+// The 16-entry chunks of a row of n >= 16 entries.
+template <typename T>
+struct RowChunks {
+  explicit RowChunks(int64_t n)
+      : count(chunk_count(n)), fresh_last(lane_index<T>() >= static_cast<Index<T>>(16 * count - n)) {
+    static_assert(kLanes == 16, "rows are read in 16-entry chunks");
+  }
+  int64_t count;
+  Mask<T> fresh_last;  // the last chunk's lanes not in the chunk before
+  Mask<T> fresh(int64_t c) const { return c + 1 < count ? Mask<T>{} == 0 : fresh_last; }
+};
+
+// Which entries of chunk `at` of a row may be attended (self: the row's own key or -1; present:
+// the sample's presence row or null).
+template <typename T>
+inline Mask<T> allowed_chunk(int64_t at, Index<T> self, const bool* present) {
+  Mask<T> m = (lane_index<T>() + static_cast<Index<T>>(at)) != self;
+  if (present != nullptr) {
+    typedef int8_t Bytes __attribute__((vector_size(kLanes)));
+    Bytes b;
+    std::memcpy(&b, present + at, sizeof b);
+    m &= __builtin_convertvector(b, Mask<T>) != 0;
+  }
+  return m;
+}
+
+// Softmax: dz = p (g - sum(p g)) / sqrt(d).
+template <typename T>
+void softmax_row_vjp(const T* p, const T* g, T* dz, const RowChunks<T>& rc, int64_t n,
+                     T inv_sqrt_d) {
+  Vec<T> dot{};
+  for (int64_t c = 0; c < rc.count; ++c) {
+    const int64_t at = chunk_start(c, n);
+    dot += select(rc.fresh(c), load(p + at) * load(g + at), Vec<T>{});
+  }
+  const T d = lane_sum<T>(dot);
+  for (int64_t c = 0; c < rc.count; ++c) {
+    const int64_t at = chunk_start(c, n);
+    const Vec<T> pc = load(p + at);
+    store(dz + at, pc * (load(g + at) - d) * inv_sqrt_d);
+  }
+}
+
+// γ-sparsemax on the support S = {p > 0}: dz = (g - mean_S g) / (γ sqrt(d)) on S, 0 elsewhere;
+// returns γ's gradient, -(sum(g p) - mean_S g) / γ.
+template <typename T>
+T sparsemax_row_vjp(const T* p, const T* g, T* dz, const RowChunks<T>& rc, int64_t n,
+                    T inv_gamma, T inv_sqrt_d) {
+  Vec<T> count{}, gs{}, gp{};
+  for (int64_t c = 0; c < rc.count; ++c) {
+    const int64_t at = chunk_start(c, n);
+    const Vec<T> pc = load(p + at), gc = load(g + at);
+    const Mask<T> fresh = rc.fresh(c), in = fresh & (pc > 0);
+    count += ones_where<T>(in);
+    gs += select(in, gc, Vec<T>{});
+    gp += select(fresh, gc * pc, Vec<T>{});
+  }
+  const T mean = lane_sum<T>(gs) / std::max(lane_sum<T>(count), T(1));
+  const T scale = inv_gamma * inv_sqrt_d;
+  for (int64_t c = 0; c < rc.count; ++c) {
+    const int64_t at = chunk_start(c, n);
+    const Vec<T> pc = load(p + at);
+    store(dz + at, select(pc > 0, (load(g + at) - mean) * scale, Vec<T>{}));
+  }
+  return -(lane_sum<T>(gp) - mean) * inv_gamma;
+}
+
+// 1.5-entmax with r = sqrt(p): dz = (r g - r sum(r g) / sum(r)) / sqrt(d) (sum(r) >= 1 on a row
+// with weights, 0 on an empty one); `r` holds n entries of scratch (r, taken once).
+template <typename T>
+void entmax15_row_vjp(const T* p, const T* g, T* dz, const RowChunks<T>& rc, int64_t n,
+                      T inv_sqrt_d, T* r) {
+  Vec<T> rs{}, rg{};
+  for (int64_t c = 0; c < rc.count; ++c) {
+    const int64_t at = chunk_start(c, n);
+    const Vec<T> rc_at = lane_sqrt(load(p + at));
+    store(r + at, rc_at);
+    const Mask<T> fresh = rc.fresh(c);
+    rs += select(fresh, rc_at, Vec<T>{});
+    rg += select(fresh, rc_at * load(g + at), Vec<T>{});
+  }
+  const T ratio = lane_sum<T>(rg) / std::max(lane_sum<T>(rs), T(1));
+  for (int64_t c = 0; c < rc.count; ++c) {
+    const int64_t at = chunk_start(c, n);
+    const Vec<T> ra = load(r + at);
+    store(dz + at, (ra * load(g + at) - ra * ratio) * inv_sqrt_d);
+  }
+}
+
+// The regularizer's part: dz_j += 2 grad_reg / max(n_allowed, 1) z_j on the allowed keys.
+template <typename T>
+void regularizer_row_vjp(const T* z, T* dz, const RowChunks<T>& rc, int64_t n, Index<T> self,
+                         const bool* present, T grad_reg) {
+  Vec<T> count{};
+  for (int64_t c = 0; c < rc.count; ++c)
+    count += ones_where<T>(rc.fresh(c) & allowed_chunk<T>(chunk_start(c, n), self, present));
+  const T coef = T(2) * grad_reg / std::max(lane_sum<T>(count), T(1));
+  // The fresh lanes alone get the term: an overlap once, from the earlier chunk.
+  for (int64_t c = 0; c < rc.count; ++c) {
+    const int64_t at = chunk_start(c, n);
+    const Mask<T> a = allowed_chunk<T>(at, self, present) & rc.fresh(c);
+    store(dz + at, load(dz + at) + select(a, coef * load(z + at), Vec<T>{}));
+  }
+}
+
+// The backward of rows [row0, row0 + rows) (rows <= kLanes) of N >= 16 entries: as
+// backward_block (block_backward.h); `r` holds N entries of scratch.
+template <typename T>
+void backward_rows(const ChainLayout& layout, int64_t row0, int rows, const T* logits,
+                   const T* weights, const T* grad_w, const T* grad_reg, const bool* present,
+                   const T* gamma, T sqrt_d, int64_t kind, T* grad_z, T* grad_gamma_rows, T* r) {
+  const int64_t n = layout.keys;
+  const BlockLanes<T> lanes = block_lanes(layout, row0, rows, present, gamma);
+  const RowChunks<T> rc(n);
+  const T inv_sqrt_d = T(1) / sqrt_d;
+  for (int l = 0; l < rows; ++l) {
+    const int64_t at = (row0 + l) * n;
+    const T *p = weights + at, *g = grad_w + at;
+    T* dz = grad_z + at;
+    if (kind == kSoftmax) {
+      softmax_row_vjp(p, g, dz, rc, n, inv_sqrt_d);
+    } else if (kind == kSparsemax) {
+      const T dgamma = sparsemax_row_vjp(p, g, dz, rc, n, lanes.inv_gamma[l], inv_sqrt_d);
+      if (grad_gamma_rows != nullptr) grad_gamma_rows[row0 + l] = dgamma;
+    } else {
+      entmax15_row_vjp(p, g, dz, rc, n, inv_sqrt_d, r);
+    }
+    if (grad_reg != nullptr)
+      regularizer_row_vjp(logits + at, dz, rc, n, lanes.self[l], lanes.present[l],
+                          grad_reg[row0 + l]);
+  }
+}
+
+}  // namespace chain
