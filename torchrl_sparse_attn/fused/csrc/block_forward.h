@@ -11,6 +11,7 @@
 // threshold is out of it), and 1.5-entmax's r = sqrt(p) is 0 there.
 #pragma once
 
+#include <cmath>
 #include <cstdint>
 #include <limits>
 
@@ -35,58 +36,69 @@ struct Scores {
 };
 
 // tile[j] <- z_j / sqrt(d) where allowed, -inf elsewhere; reg_rows[l] <- the mean of z_j^2 over
-// the allowed keys of lane l (0 for none) when reg_rows is not null.
-template <typename T>
+// the allowed keys of lane l (0 for none) when reg_rows is not null.  kDivide: divide by
+// sqrt(d) as the reference does, or (where 1 / sqrt(d) is a power of two, as for d = 1, so that
+// the product is the same number) multiply by inv_sqrt_d.
+template <bool kDivide, typename T>
 Scores<T> scale_and_mask(Vec<T>* tile, int64_t n, const BlockLanes<T>& lanes, T sqrt_d,
-                         T* reg_rows) {
+                         T inv_sqrt_d, T* reg_rows) {
   const T inf = std::numeric_limits<T>::infinity();
   const Vec<T> neg_inf = splat(-inf);
-  Vec<T> mx = neg_inf, squares{}, count{};
-  Mask<T> nan{}, pinf{};
+  Vec<T> mx = neg_inf, squares{};
+  Mask<T> count{}, nan{}, pinf{};
   for (int64_t j = 0; j < n; ++j) {
     const Mask<T> a = lanes.allowed(j);
     const Vec<T> z = tile[j];
-    const Vec<T> x = select(a, z / sqrt_d, neg_inf);  // the reference's division
+    const Vec<T> x = select(a, kDivide ? z / sqrt_d : z * inv_sqrt_d, neg_inf);
     tile[j] = x;
     mx = lane_max(mx, x);
     squares += select(a, z * z, Vec<T>{});
-    count += ones_where<T>(a);
+    count -= a;
     nan |= a & (z != z);
     pinf |= x == inf;
   }
   if (reg_rows != nullptr) {
-    const Vec<T> reg = squares / lane_max(count, splat<T>(1));
+    const Vec<T> reg = squares / lane_max(as_values<T>(count), splat<T>(1));
     for (int l = 0; l < lanes.rows; ++l) reg_rows[l] = reg[l];
   }
   const Mask<T> bad = nan | pinf;
   return {mx, (mx > -inf) & ~bad, (any<T>(nan) ? 1 : 0) | (any<T>(pinf) ? 2 : 0)};
 }
 
-// Softmax: tile[j] <- exp(x_j - max) / sum_k exp(x_k - max) on live lanes, 0 elsewhere.
+// Softmax: tile[j] <- exp(x_j - max) on live lanes, 0 elsewhere; returns the factor that
+// normalizes them, 1 / sum_j exp(x_j - max) (0 on the lanes that are not live).
 template <typename T>
-void softmax_lanes(Vec<T>* tile, int64_t n, const Scores<T>& s) {
+Vec<T> softmax_lanes(Vec<T>* tile, int64_t n, const Scores<T>& s) {
   const Vec<T> neg_inf = splat(-std::numeric_limits<T>::infinity());
   const Vec<T> mx = select(s.live, s.max, Vec<T>{});
-  Vec<T> sum{};
+  Vec<T> sum0{}, sum1{};  // two sums, so that each add waits on one of every two before it
   for (int64_t j = 0; j < n; ++j) {
     const Vec<T> e = lane_exp(select(s.live, tile[j], neg_inf) - mx);
     tile[j] = e;
-    sum += e;
+    (j % 2 ? sum1 : sum0) += e;
   }
-  const Vec<T> inv = select(s.live, T(1) / lane_max(sum, splat<T>(1)), Vec<T>{});
-  for (int64_t j = 0; j < n; ++j) tile[j] *= inv;  // the top entry makes sum >= 1
+  return select(s.live, T(1) / lane_max(sum0 + sum1, splat<T>(1)), Vec<T>{});  // the top: 1
 }
 
-// The support size and sum of u over {u > t}, lane-wise.
+// The support size and sum of u over {u > t}, lane-wise, in two sets of sums (even and odd
+// entries), so that each add waits on one of every two before it.
 template <typename T>
 inline void support_sums(const Vec<T>* u, int64_t n, Vec<T> t, Vec<T>& count, Vec<T>& sum) {
-  Vec<T> c{}, s{};
-  for (int64_t j = 0; j < n; ++j) {
-    const Mask<T> in = u[j] > t;
-    c += ones_where<T>(in);
-    s += select(in, u[j], Vec<T>{});
+  Mask<T> c0{}, c1{};
+  Vec<T> s0{}, s1{};
+  int64_t j = 0;
+  for (; j + 2 <= n; j += 2) {
+    const Mask<T> in0 = u[j] > t, in1 = u[j + 1] > t;
+    c0 -= in0, c1 -= in1;
+    s0 += select(in0, u[j], Vec<T>{});
+    s1 += select(in1, u[j + 1], Vec<T>{});
   }
-  count = c, sum = s;
+  if (j < n) {
+    const Mask<T> in = u[j] > t;
+    c0 -= in;
+    s0 += select(in, u[j], Vec<T>{});
+  }
+  count = as_values<T>(c0 + c1), sum = s0 + s1;
 }
 
 // γ-sparsemax: u_j = (x_j - max) / γ has its top entry at exactly 0, so the threshold tau of
@@ -94,11 +106,13 @@ inline void support_sums(const Vec<T>* u, int64_t n, Vec<T> t, Vec<T>& count, Ve
 // the closed form (sum_S u - 1) / |S| on the current support S is a lower bound again, with a
 // smaller support, so a step that leaves the support size unchanged has found tau exactly.  A
 // support of at most two entries is final after one step (the smaller entry of a pair above a
-// lower bound stays above the pair's closed form).  tile[j] <- max(u_j - tau, 0).
+// lower bound stays above the pair's closed form).  tile[j] <- u_j; returns tau (p = max(u -
+// tau, 0)).
 template <typename T>
-void sparsemax_lanes(Vec<T>* tile, int64_t n, const Scores<T>& s, Vec<T> inv_gamma) {
+Vec<T> sparsemax_lanes(Vec<T>* tile, int64_t n, const Scores<T>& s, Vec<T> inv_gamma) {
   const Vec<T> neg_inf = splat(-std::numeric_limits<T>::infinity());
   const Vec<T> mx = select(s.live, s.max, Vec<T>{});
+  // (x - max) / γ as a product with 1 / γ, as the reference.
   for (int64_t j = 0; j < n; ++j) tile[j] = select(s.live, (tile[j] - mx) * inv_gamma, neg_inf);
   Vec<T> tau = splat<T>(-1), count, sum;
   support_sums<T>(tile, n, tau, count, sum);
@@ -112,21 +126,22 @@ void sparsemax_lanes(Vec<T>* tile, int64_t n, const Scores<T>& s, Vec<T> inv_gam
     open &= ~(pair | (next_count == count));
     count = next_count, sum = next_sum;
   }
-  for (int64_t j = 0; j < n; ++j) tile[j] = positive_part(tile[j] - tau);
+  return tau;
 }
 
 // 1.5-entmax's sums at shift d: the support size, sum and sum of squares of max(r0 - d, 0).
 template <typename T>
 inline void entmax_sums(const Vec<T>* r0, int64_t n, Vec<T> d, Vec<T>& count, Vec<T>& s1,
                         Vec<T>& s2) {
-  Vec<T> c{}, a1{}, a2{};
+  Mask<T> c{};
+  Vec<T> a1{}, a2{}, b1{}, b2{};  // two sets of sums, as in support_sums
   for (int64_t j = 0; j < n; ++j) {
     const Vec<T> r = positive_part(r0[j] - d);
-    c += ones_where<T>(r > 0);
-    a1 += r;
-    a2 += r * r;
+    c -= r > 0;
+    (j % 2 ? b1 : a1) += r;
+    (j % 2 ? b2 : a2) += r * r;
   }
-  count = c, s1 = a1, s2 = a2;
+  count = as_values<T>(c), s1 = a1 + b1, s2 = a2 + b2;
 }
 
 // 1.5-entmax: r0_j = max((x_j - max) / 2 + 1, 0) is the row relative to tau0 = -1, and p_j =
@@ -137,9 +152,9 @@ inline void entmax_sums(const Vec<T>* r0, int64_t n, Vec<T> d, Vec<T>& count, Ve
 // point above a subset and its closed form lands below, so the search alternates, and a closed
 // form whose support has the size it came from is exact (as is one from a pair below the
 // threshold).  Lanes still open after kEntmaxMaxEvals evaluations take the sort-based
-// threshold.  tile[j] <- p_j; `column` holds n entries of scratch.
+// threshold (`column` and `sorted`: n entries of scratch each).  tile[j] <- r0_j; returns d.
 template <typename T>
-void entmax15_lanes(Vec<T>* tile, int64_t n, const Scores<T>& s, T* column, T* sorted) {
+Vec<T> entmax15_lanes(Vec<T>* tile, int64_t n, const Scores<T>& s, T* column, T* sorted) {
   const Vec<T> mx = select(s.live, s.max, Vec<T>{});
   for (int64_t j = 0; j < n; ++j)
     tile[j] = select(s.live, positive_part((tile[j] - mx) * T(0.5) + T(1)), Vec<T>{});
@@ -164,10 +179,14 @@ void entmax15_lanes(Vec<T>* tile, int64_t n, const Scores<T>& s, T* column, T* s
     for (int64_t j = 0; j < n; ++j) column[j] = tile[j][l];
     d[l] = entmax_sorted_shift(column, n, sorted);
   }
-  for (int64_t j = 0; j < n; ++j) {
-    const Vec<T> r = positive_part(tile[j] - d);
-    tile[j] = r * r;
-  }
+  return d;
+}
+
+// Whether x * (1 / y) is x / y for every x: 1 / y a power of two, as y is.
+template <typename T>
+inline bool exact_inverse(T y) {
+  int e;
+  return std::frexp(y, &e) == T(0.5);
 }
 
 // The forward of rows [row0, row0 + rows) (rows <= kLanes) of [M, H, Q, N]: weights, and the
@@ -180,14 +199,25 @@ int forward_block(const ChainLayout& layout, int64_t row0, int rows, const T* lo
   const int64_t n = layout.keys;
   const BlockLanes<T> lanes = block_lanes(layout, row0, rows, present, gamma);
   load_tile(logits + row0 * n, n, rows, tile, staging);
-  const Scores<T> s = scale_and_mask(tile, n, lanes, sqrt_d, reg ? reg + row0 : nullptr);
-  if (kind == kSoftmax)
-    softmax_lanes(tile, n, s);
-  else if (kind == kSparsemax)
-    sparsemax_lanes(tile, n, s, lanes.inv_gamma);
-  else
-    entmax15_lanes(tile, n, s, column, sorted);
-  store_tile(tile, n, rows, weights + row0 * n);
+  T* reg_rows = reg ? reg + row0 : nullptr;
+  const T inv_sqrt_d = T(1) / sqrt_d;
+  const Scores<T> s = exact_inverse(sqrt_d)
+                          ? scale_and_mask<false>(tile, n, lanes, sqrt_d, inv_sqrt_d, reg_rows)
+                          : scale_and_mask<true>(tile, n, lanes, sqrt_d, inv_sqrt_d, reg_rows);
+  T* out = weights + row0 * n;
+  if (kind == kSoftmax) {
+    const Vec<T> inv = softmax_lanes(tile, n, s);
+    store_tile(tile, n, rows, out, [&](Vec<T> e) { return e * inv; });
+  } else if (kind == kSparsemax) {
+    const Vec<T> tau = sparsemax_lanes(tile, n, s, lanes.inv_gamma);
+    store_tile(tile, n, rows, out, [&](Vec<T> u) { return positive_part(u - tau); });
+  } else {
+    const Vec<T> d = entmax15_lanes(tile, n, s, column, sorted);
+    store_tile(tile, n, rows, out, [&](Vec<T> r0) {
+      const Vec<T> r = positive_part(r0 - d);
+      return r * r;
+    });
+  }
   return s.flags;
 }
 

@@ -72,21 +72,29 @@ inline void load_tile(const T* src, int64_t n, int rows, Vec<T>* tile, T* stagin
   }
 }
 
-// The first `rows` rows of n entries at dst <- tile[0..n).
-template <typename T>
-inline void store_tile(const Vec<T>* tile, int64_t n, int rows, T* dst) {
+// The first `rows` rows of n entries at dst <- out(tile[0..n)), out applied to each vector
+// (a last lane-wise step of the caller's, taken here rather than in a pass of its own).
+template <typename T, typename Out>
+inline void store_tile(const Vec<T>* tile, int64_t n, int rows, T* dst, const Out& out) {
   if (n < 16) {
-    for (int l = 0; l < rows; ++l)
-      for (int64_t j = 0; j < n; ++j) dst[l * n + j] = tile[j][l];
+    for (int64_t j = 0; j < n; ++j) {
+      const Vec<T> v = out(tile[j]);
+      for (int l = 0; l < rows; ++l) dst[l * n + j] = v[l];
+    }
     return;
   }
   for (int64_t c = 0; c < chunk_count(n); ++c) {
     const int64_t at = chunk_start(c, n);
     Vec<T> v[kLanes];
-    for (int k = 0; k < kLanes; ++k) v[k] = tile[at + k];
+    for (int k = 0; k < kLanes; ++k) v[k] = out(tile[at + k]);
     transpose16<T>(v);
     for (int l = 0; l < rows; ++l) store(dst + l * n + at, v[l]);
   }
+}
+
+template <typename T>
+inline void store_tile(const Vec<T>* tile, int64_t n, int rows, T* dst) {
+  store_tile(tile, n, rows, dst, [](Vec<T> v) { return v; });
 }
 
 }  // namespace chain

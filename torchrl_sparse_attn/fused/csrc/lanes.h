@@ -78,20 +78,6 @@ inline Mask<T> lane_index() {
   return idx;
 }
 
-template <typename T>
-inline bool any(Mask<T> m) {
-  for (int l = 0; l < kLanes; ++l)
-    if (m[l]) return true;
-  return false;
-}
-
-template <typename T>
-inline bool all(Mask<T> m) {
-  for (int l = 0; l < kLanes; ++l)
-    if (!m[l]) return false;
-  return true;
-}
-
 // Two-source lane shuffles with constant indices (0..15: a's lanes, 16..31: b's): the two
 // compilers spell them differently.
 #if defined(__clang__)
@@ -105,22 +91,36 @@ inline bool all(Mask<T> m) {
                             F(11), F(12), F(13), F(14), F(15)})
 #endif
 
-// The sum of the lanes of v: each step adds the vector rotated by half the lanes still summed.
-template <typename T>
-inline T lane_sum(Vec<T> v) {
+// Rotations of the lanes by 8, 4, 2 and 1 (lane c takes lane c + k, wrapping around).
 #define CHAIN_ROT8(c) (((c) + 8) % kLanes)
 #define CHAIN_ROT4(c) (((c) + 4) % kLanes)
 #define CHAIN_ROT2(c) (((c) + 2) % kLanes)
 #define CHAIN_ROT1(c) (((c) + 1) % kLanes)
+
+// The sum of the lanes of v: each step adds the vector rotated by half the lanes still summed.
+template <typename T>
+inline T lane_sum(Vec<T> v) {
   v += CHAIN_SHUFFLE16(T, v, v, CHAIN_ROT8);
   v += CHAIN_SHUFFLE16(T, v, v, CHAIN_ROT4);
   v += CHAIN_SHUFFLE16(T, v, v, CHAIN_ROT2);
   v += CHAIN_SHUFFLE16(T, v, v, CHAIN_ROT1);
-#undef CHAIN_ROT8
-#undef CHAIN_ROT4
-#undef CHAIN_ROT2
-#undef CHAIN_ROT1
   return v[0];
+}
+
+// Whether any lane of m is set (the same folding, with or).
+template <typename T>
+inline bool any(Mask<T> m) {
+  m |= CHAIN_SHUFFLE16(T, m, m, CHAIN_ROT8);
+  m |= CHAIN_SHUFFLE16(T, m, m, CHAIN_ROT4);
+  m |= CHAIN_SHUFFLE16(T, m, m, CHAIN_ROT2);
+  m |= CHAIN_SHUFFLE16(T, m, m, CHAIN_ROT1);
+  return m[0] != 0;
+}
+
+// A set Mask lane is -1: subtracting masks counts lanes, as exact integers.
+template <typename T>
+inline Vec<T> as_values(Mask<T> counts) {
+  return __builtin_convertvector(counts, Vec<T>);
 }
 
 template <typename T>
