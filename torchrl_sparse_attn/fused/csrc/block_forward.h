@@ -36,10 +36,10 @@ struct Scores {
 };
 
 // tile[j] <- z_j / sqrt(d) where allowed, -inf elsewhere; reg_rows[l] <- the mean of z_j^2 over
-// the allowed keys of lane l (0 for none) when reg_rows is not null.  kDivide: divide by
-// sqrt(d) as the reference does, or (where 1 / sqrt(d) is a power of two, as for d = 1, so that
-// the product is the same number) multiply by inv_sqrt_d.
-template <bool kDivide, typename T>
+// the allowed keys of lane l (0 for none) when kReg.  kDivide: divide by sqrt(d) as the
+// reference does, or (where 1 / sqrt(d) is a power of two, as for d = 1, so that the product is
+// the same number) multiply by inv_sqrt_d.
+template <bool kDivide, bool kReg, typename T>
 Scores<T> scale_and_mask(Vec<T>* tile, int64_t n, const BlockLanes<T>& lanes, T sqrt_d,
                          T inv_sqrt_d, T* reg_rows) {
   const T inf = std::numeric_limits<T>::infinity();
@@ -52,12 +52,14 @@ Scores<T> scale_and_mask(Vec<T>* tile, int64_t n, const BlockLanes<T>& lanes, T 
     const Vec<T> x = select(a, kDivide ? z / sqrt_d : z * inv_sqrt_d, neg_inf);
     tile[j] = x;
     mx = lane_max(mx, x);
-    squares += select(a, z * z, Vec<T>{});
-    count -= a;
+    if (kReg) {
+      squares += select(a, z * z, Vec<T>{});
+      count -= a;
+    }
     nan |= a & (z != z);
     pinf |= x == inf;
   }
-  if (reg_rows != nullptr) {
+  if (kReg) {
     const Vec<T> reg = squares / lane_max(as_values<T>(count), splat<T>(1));
     for (int l = 0; l < lanes.rows; ++l) reg_rows[l] = reg[l];
   }
@@ -87,16 +89,17 @@ inline void support_sums(const Vec<T>* u, int64_t n, Vec<T> t, Vec<T>& count, Ve
   Mask<T> c0{}, c1{};
   Vec<T> s0{}, s1{};
   int64_t j = 0;
+  // Written as merges (x = in ? x + y : x): AVX-512 then adds under the comparison's mask.
   for (; j + 2 <= n; j += 2) {
-    const Mask<T> in0 = u[j] > t, in1 = u[j + 1] > t;
-    c0 -= in0, c1 -= in1;
-    s0 += select(in0, u[j], Vec<T>{});
-    s1 += select(in1, u[j + 1], Vec<T>{});
+    const Vec<T> u0 = u[j], u1 = u[j + 1];
+    const Mask<T> in0 = u0 > t, in1 = u1 > t;
+    c0 = select(in0, c0 + 1, c0), c1 = select(in1, c1 + 1, c1);
+    s0 = select(in0, s0 + u0, s0), s1 = select(in1, s1 + u1, s1);
   }
   if (j < n) {
     const Mask<T> in = u[j] > t;
-    c0 -= in;
-    s0 += select(in, u[j], Vec<T>{});
+    c0 = select(in, c0 + 1, c0);
+    s0 = select(in, s0 + u[j], s0);
   }
   count = as_values<T>(c0 + c1), sum = s0 + s1;
 }
@@ -129,19 +132,29 @@ Vec<T> sparsemax_lanes(Vec<T>* tile, int64_t n, const Scores<T>& s, Vec<T> inv_g
   return tau;
 }
 
-// 1.5-entmax's sums at shift d: the support size, sum and sum of squares of max(r0 - d, 0).
+// 1.5-entmax's sums at shift d: the support size, sum and sum of squares of max(r0 - d, 0),
+// as merges under the support's mask (see support_sums), in two sets of sums.
 template <typename T>
 inline void entmax_sums(const Vec<T>* r0, int64_t n, Vec<T> d, Vec<T>& count, Vec<T>& s1,
                         Vec<T>& s2) {
-  Mask<T> c{};
-  Vec<T> a1{}, a2{}, b1{}, b2{};  // two sets of sums, as in support_sums
-  for (int64_t j = 0; j < n; ++j) {
-    const Vec<T> r = positive_part(r0[j] - d);
-    c -= r > 0;
-    (j % 2 ? b1 : a1) += r;
-    (j % 2 ? b2 : a2) += r * r;
+  Mask<T> c0{}, c1{};
+  Vec<T> a0{}, a1{}, q0{}, q1{};
+  int64_t j = 0;
+  for (; j + 2 <= n; j += 2) {
+    const Vec<T> t0 = r0[j] - d, t1 = r0[j + 1] - d;
+    const Mask<T> in0 = t0 > 0, in1 = t1 > 0;
+    c0 = select(in0, c0 + 1, c0), c1 = select(in1, c1 + 1, c1);
+    a0 = select(in0, a0 + t0, a0), a1 = select(in1, a1 + t1, a1);
+    q0 = select(in0, q0 + t0 * t0, q0), q1 = select(in1, q1 + t1 * t1, q1);
   }
-  count = as_values<T>(c), s1 = a1 + b1, s2 = a2 + b2;
+  if (j < n) {
+    const Vec<T> t = r0[j] - d;
+    const Mask<T> in = t > 0;
+    c0 = select(in, c0 + 1, c0);
+    a0 = select(in, a0 + t, a0);
+    q0 = select(in, q0 + t * t, q0);
+  }
+  count = as_values<T>(c0 + c1), s1 = a0 + a1, s2 = q0 + q1;
 }
 
 // 1.5-entmax: r0_j = max((x_j - max) / 2 + 1, 0) is the row relative to tau0 = -1, and p_j =
@@ -189,6 +202,18 @@ inline bool exact_inverse(T y) {
   return std::frexp(y, &e) == T(0.5);
 }
 
+// scale_and_mask with a product where it is exact, and the regularizer only where wanted.
+template <typename T>
+Scores<T> scale_and_mask_as_needed(Vec<T>* tile, int64_t n, const BlockLanes<T>& lanes, T sqrt_d,
+                                   T* reg_rows) {
+  const T inv = T(1) / sqrt_d;
+  if (!exact_inverse(sqrt_d))
+    return reg_rows ? scale_and_mask<true, true>(tile, n, lanes, sqrt_d, inv, reg_rows)
+                    : scale_and_mask<true, false>(tile, n, lanes, sqrt_d, inv, reg_rows);
+  return reg_rows ? scale_and_mask<false, true>(tile, n, lanes, sqrt_d, inv, reg_rows)
+                  : scale_and_mask<false, false>(tile, n, lanes, sqrt_d, inv, reg_rows);
+}
+
 // The forward of rows [row0, row0 + rows) (rows <= kLanes) of [M, H, Q, N]: weights, and the
 // regularizer's rows where reg is not null.  `tile` holds N lane vectors, `staging` kLanes * N
 // entries, `column` and `sorted` N each.  Returns the flags of bad allowed scores.
@@ -200,10 +225,7 @@ int forward_block(const ChainLayout& layout, int64_t row0, int rows, const T* lo
   const BlockLanes<T> lanes = block_lanes(layout, row0, rows, present, gamma);
   load_tile(logits + row0 * n, n, rows, tile, staging);
   T* reg_rows = reg ? reg + row0 : nullptr;
-  const T inv_sqrt_d = T(1) / sqrt_d;
-  const Scores<T> s = exact_inverse(sqrt_d)
-                          ? scale_and_mask<false>(tile, n, lanes, sqrt_d, inv_sqrt_d, reg_rows)
-                          : scale_and_mask<true>(tile, n, lanes, sqrt_d, inv_sqrt_d, reg_rows);
+  const Scores<T> s = scale_and_mask_as_needed(tile, n, lanes, sqrt_d, reg_rows);
   T* out = weights + row0 * n;
   if (kind == kSoftmax) {
     const Vec<T> inv = softmax_lanes(tile, n, s);

@@ -50,16 +50,21 @@ BlockLanes<T> block_lanes(const ChainLayout& layout, int64_t row0, int rows,
   BlockLanes<T> b;
   b.rows = rows;
   b.any_present = present != nullptr;
-  const int64_t hq = layout.heads * layout.queries;
+  // Sample, head and query of row0, then stepped lane by lane (no division per lane).
+  int64_t query = row0 % layout.queries, rest = row0 / layout.queries;
+  int64_t head = rest % layout.heads, sample = rest / layout.heads;
   for (int l = 0; l < kLanes; ++l) {
-    // Idle lanes repeat row0's bookkeeping: valid memory, masked out by `active`.
-    const int64_t row = row0 + (l < rows ? l : 0);
+    // Idle lanes keep the last row's bookkeeping: valid memory, masked out by `active`.
     b.active[l] = l < rows ? -1 : 0;
-    b.self[l] = layout.self_mask ? row % layout.queries : -1;
-    b.present[l] = present != nullptr ? present + (row / hq) * layout.keys : nullptr;
-    const T g = gamma != nullptr ? gamma[(row / layout.queries) % layout.heads] : T(1);
+    b.self[l] = layout.self_mask ? query : -1;
+    b.present[l] = present != nullptr ? present + sample * layout.keys : nullptr;
+    const T g = gamma != nullptr ? gamma[head] : T(1);
     b.gamma[l] = g;
     b.inv_gamma[l] = T(1) / g;
+    if (l + 1 < rows && ++query == layout.queries) {
+      query = 0;
+      if (++head == layout.heads) head = 0, ++sample;
+    }
   }
   return b;
 }
