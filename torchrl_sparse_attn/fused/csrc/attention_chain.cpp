@@ -77,14 +77,17 @@ int for_each_block(int64_t n_rows, int64_t n, const Fn& fn) {
 }  // namespace
 
 // (weights [M, H, Q, N], reg [M, H, Q], flags [1]): flags 1 = NaN, 2 = +inf among the allowed
-// scores (the caller raises).
+// scores (the caller raises).  entmax_evals: the evaluations of 1.5-entmax's sort-free search
+// before the sort takes over (fewer only in tests, to run the sort).
 std::vector<at::Tensor> chain_forward(at::Tensor logits, c10::optional<at::Tensor> present,
                                       c10::optional<at::Tensor> gamma, double sqrt_d,
-                                      int64_t kind, bool want_reg, bool self_mask) {
+                                      int64_t kind, bool want_reg, bool self_mask,
+                                      int64_t entmax_evals) {
   check_inputs(logits, present, gamma);
   self_mask_ok(logits, self_mask);
   TORCH_CHECK(kind != chain::kSparsemax || gamma.has_value(),
               "attention_chain: sparsemax needs gamma");
+  TORCH_CHECK(entmax_evals >= 1, "attention_chain: entmax_evals must be at least 1");
   const int64_t M = logits.size(0), H = logits.size(1), Q = logits.size(2), N = logits.size(3);
   auto weights = at::empty_like(logits);
   auto reg = want_reg ? at::empty({M, H, Q}, logits.options()) : at::Tensor();
@@ -97,10 +100,11 @@ std::vector<at::Tensor> chain_forward(at::Tensor logits, c10::optional<at::Tenso
     scalar_t* r = want_reg ? reg.data_ptr<scalar_t>() : nullptr;
     const chain::ChainLayout layout{H, Q, N, self_mask};
     const scalar_t sd = static_cast<scalar_t>(sqrt_d);
+    const int evals = static_cast<int>(std::min<int64_t>(entmax_evals, chain::kEntmaxMaxEvals));
     bad = for_each_block<scalar_t>(
         M * H * Q, N, [&](BlockScratch<scalar_t>& sc, int64_t row0, int rows) {
-          return chain::forward_block<scalar_t>(layout, row0, rows, z, pres, g, sd, kind, w, r,
-                                                sc.tiles.data(), sc.staging.data(),
+          return chain::forward_block<scalar_t>(layout, row0, rows, z, pres, g, sd, kind, evals,
+                                                w, r, sc.tiles.data(), sc.staging.data(),
                                                 sc.column.data(), sc.sorted.data());
         });
   });
@@ -148,6 +152,9 @@ std::vector<at::Tensor> chain_backward(at::Tensor logits, at::Tensor weights, at
 }
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
-  m.def("chain_forward", &chain_forward, "fused attention chain, forward");
+  m.def("chain_forward", &chain_forward, "fused attention chain, forward", pybind11::arg("logits"),
+        pybind11::arg("present"), pybind11::arg("gamma"), pybind11::arg("sqrt_d"),
+        pybind11::arg("kind"), pybind11::arg("want_reg"), pybind11::arg("self_mask"),
+        pybind11::arg("entmax_evals") = static_cast<int64_t>(chain::kEntmaxMaxEvals));
   m.def("chain_backward", &chain_backward, "fused attention chain, backward");
 }

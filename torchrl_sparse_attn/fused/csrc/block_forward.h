@@ -164,17 +164,19 @@ inline void entmax_sums(const Vec<T>* r0, int64_t n, Vec<T> d, Vec<T>& count, Ve
 // below the threshold has a superset of the final support and its closed form lands above, a
 // point above a subset and its closed form lands below, so the search alternates, and a closed
 // form whose support has the size it came from is exact (as is one from a pair below the
-// threshold).  Lanes still open after kEntmaxMaxEvals evaluations take the sort-based
-// threshold (`column` and `sorted`: n entries of scratch each).  tile[j] <- r0_j; returns d.
+// threshold).  Lanes still open after max_evals evaluations (kEntmaxMaxEvals but in tests)
+// take the sort-based threshold (`column` and `sorted`: n entries of scratch each).  tile[j] <-
+// r0_j; returns d.
 template <typename T>
-Vec<T> entmax15_lanes(Vec<T>* tile, int64_t n, const Scores<T>& s, T* column, T* sorted) {
+Vec<T> entmax15_lanes(Vec<T>* tile, int64_t n, const Scores<T>& s, int max_evals, T* column,
+                      T* sorted) {
   const Vec<T> mx = select(s.live, s.max, Vec<T>{});
   for (int64_t j = 0; j < n; ++j)
     tile[j] = select(s.live, positive_part((tile[j] - mx) * T(0.5) + T(1)), Vec<T>{});
   Vec<T> d{}, count, s1, s2;
   entmax_sums<T>(tile, n, d, count, s1, s2);
   Mask<T> open = s.live & (count > 1);  // the top entry alone: d = 0
-  for (int evals = 1; evals < kEntmaxMaxEvals && any<T>(open); ++evals) {
+  for (int evals = 1; evals < max_evals && any<T>(open); ++evals) {
     const Vec<T> q = s2 - T(1);
     const Vec<T> disc = s1 * s1 - count * q;
     const Mask<T> closed = disc >= 0;
@@ -215,12 +217,13 @@ Scores<T> scale_and_mask_as_needed(Vec<T>* tile, int64_t n, const BlockLanes<T>&
 }
 
 // The forward of rows [row0, row0 + rows) (rows <= kLanes) of [M, H, Q, N]: weights, and the
-// regularizer's rows where reg is not null.  `tile` holds N lane vectors, `staging` kLanes * N
-// entries, `column` and `sorted` N each.  Returns the flags of bad allowed scores.
+// regularizer's rows where reg is not null (entmax_evals: 1.5-entmax's max_evals).  `tile`
+// holds N lane vectors, `staging` kLanes * N entries, `column` and `sorted` N each.  Returns the
+// flags of bad allowed scores.
 template <typename T>
 int forward_block(const ChainLayout& layout, int64_t row0, int rows, const T* logits,
-                  const bool* present, const T* gamma, T sqrt_d, int64_t kind, T* weights,
-                  T* reg, Vec<T>* tile, T* staging, T* column, T* sorted) {
+                  const bool* present, const T* gamma, T sqrt_d, int64_t kind, int entmax_evals,
+                  T* weights, T* reg, Vec<T>* tile, T* staging, T* column, T* sorted) {
   const int64_t n = layout.keys;
   const BlockLanes<T> lanes = block_lanes(layout, row0, rows, present, gamma);
   load_tile(logits + row0 * n, n, rows, tile, staging);
@@ -234,7 +237,7 @@ int forward_block(const ChainLayout& layout, int64_t row0, int rows, const T* lo
     const Vec<T> tau = sparsemax_lanes(tile, n, s, lanes.inv_gamma);
     store_tile(tile, n, rows, out, [&](Vec<T> u) { return positive_part(u - tau); });
   } else {
-    const Vec<T> d = entmax15_lanes(tile, n, s, column, sorted);
+    const Vec<T> d = entmax15_lanes(tile, n, s, entmax_evals, column, sorted);
     store_tile(tile, n, rows, out, [&](Vec<T> r0) {
       const Vec<T> r = positive_part(r0 - d);
       return r * r;

@@ -22,7 +22,8 @@ namespace chain {
 template <typename T>
 struct RowChunks {
   explicit RowChunks(int64_t n)
-      : count(chunk_count(n)), fresh_last(lane_index<T>() >= static_cast<Index<T>>(16 * count - n)) {
+      : count(chunk_count(n)),
+        fresh_last(lane_index<T>() >= static_cast<Index<T>>(16 * count - n)) {
     static_assert(kLanes == 16, "rows are read in 16-entry chunks");
   }
   int64_t count;
