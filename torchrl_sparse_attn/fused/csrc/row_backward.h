@@ -52,7 +52,7 @@ void softmax_row_vjp(const T* p, const T* g, T* dz, const RowChunks<T>& rc, int6
   Vec<T> dot{};
   for (int64_t c = 0; c < rc.count; ++c) {
     const int64_t at = chunk_start(c, n);
-    dot += select(rc.fresh(c), load(p + at) * load(g + at), Vec<T>{});
+    dot = select(rc.fresh(c), dot + load(p + at) * load(g + at), dot);
   }
   const T d = lane_sum<T>(dot);
   for (int64_t c = 0; c < rc.count; ++c) {
@@ -63,27 +63,28 @@ void softmax_row_vjp(const T* p, const T* g, T* dz, const RowChunks<T>& rc, int6
 }
 
 // γ-sparsemax on the support S = {p > 0}: dz = (g - mean_S g) / (γ sqrt(d)) on S, 0 elsewhere;
-// returns γ's gradient, -(sum(g p) - mean_S g) / γ.
-template <typename T>
+// returns γ's gradient, -(sum(g p) - mean_S g) / γ, where kGammaGrad (else 0).
+template <bool kGammaGrad, typename T>
 T sparsemax_row_vjp(const T* p, const T* g, T* dz, const RowChunks<T>& rc, int64_t n,
                     T inv_gamma, T inv_sqrt_d) {
-  Vec<T> count{}, gs{}, gp{};
+  Mask<T> count{};
+  Vec<T> gs{}, gp{};
   for (int64_t c = 0; c < rc.count; ++c) {
     const int64_t at = chunk_start(c, n);
     const Vec<T> pc = load(p + at), gc = load(g + at);
     const Mask<T> fresh = rc.fresh(c), in = fresh & (pc > 0);
-    count += ones_where<T>(in);
-    gs += select(in, gc, Vec<T>{});
-    gp += select(fresh, gc * pc, Vec<T>{});
+    count -= in;
+    gs = select(in, gs + gc, gs);
+    if (kGammaGrad) gp = select(fresh, gp + gc * pc, gp);
   }
-  const T mean = lane_sum<T>(gs) / std::max(lane_sum<T>(count), T(1));
+  const T mean = lane_sum<T>(gs) / std::max(lane_sum<T>(as_values<T>(count)), T(1));
   const T scale = inv_gamma * inv_sqrt_d;
   for (int64_t c = 0; c < rc.count; ++c) {
     const int64_t at = chunk_start(c, n);
     const Vec<T> pc = load(p + at);
     store(dz + at, select(pc > 0, (load(g + at) - mean) * scale, Vec<T>{}));
   }
-  return -(lane_sum<T>(gp) - mean) * inv_gamma;
+  return kGammaGrad ? -(lane_sum<T>(gp) - mean) * inv_gamma : T(0);
 }
 
 // 1.5-entmax with r = sqrt(p): dz = (r g - r sum(r g) / sum(r)) / sqrt(d) (sum(r) >= 1 on a row
@@ -97,8 +98,8 @@ void entmax15_row_vjp(const T* p, const T* g, T* dz, const RowChunks<T>& rc, int
     const Vec<T> rc_at = lane_sqrt(load(p + at));
     store(r + at, rc_at);
     const Mask<T> fresh = rc.fresh(c);
-    rs += select(fresh, rc_at, Vec<T>{});
-    rg += select(fresh, rc_at * load(g + at), Vec<T>{});
+    rs = select(fresh, rs + rc_at, rs);
+    rg = select(fresh, rg + rc_at * load(g + at), rg);
   }
   const T ratio = lane_sum<T>(rg) / std::max(lane_sum<T>(rs), T(1));
   for (int64_t c = 0; c < rc.count; ++c) {
@@ -141,8 +142,11 @@ void backward_rows(const ChainLayout& layout, int64_t row0, int rows, const T* l
     if (kind == kSoftmax) {
       softmax_row_vjp(p, g, dz, rc, n, inv_sqrt_d);
     } else if (kind == kSparsemax) {
-      const T dgamma = sparsemax_row_vjp(p, g, dz, rc, n, lanes.inv_gamma[l], inv_sqrt_d);
-      if (grad_gamma_rows != nullptr) grad_gamma_rows[row0 + l] = dgamma;
+      if (grad_gamma_rows != nullptr)
+        grad_gamma_rows[row0 + l] =
+            sparsemax_row_vjp<true>(p, g, dz, rc, n, lanes.inv_gamma[l], inv_sqrt_d);
+      else
+        sparsemax_row_vjp<false>(p, g, dz, rc, n, lanes.inv_gamma[l], inv_sqrt_d);
     } else {
       entmax15_row_vjp(p, g, dz, rc, n, inv_sqrt_d, r);
     }
