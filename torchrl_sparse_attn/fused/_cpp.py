@@ -24,8 +24,11 @@ from ..hardware import cpu_model
 CSRC = Path(__file__).resolve().parent / "csrc"
 SOURCE = CSRC / "attention_chain.cpp"
 HEADERS = tuple(sorted(CSRC.glob("*.h")))
+# -march=native: the kernels' lane vectors are the target's widest registers (csrc/lanes.h).
 # -fassociative-math (with the two flags it needs) lets g++ vectorize the row sums; no
-# -ffinite-math-only, which would fold away the NaN and +inf checks.
+# -ffinite-math-only, which would fold away the NaN and +inf checks.  -Wno-psabi: g++ notes
+# that passing vectors wider than SSE by value changes the ABI; every such call stays inside
+# the one translation unit.
 CFLAGS = (
     "-O3",
     "-march=native",
@@ -34,6 +37,7 @@ CFLAGS = (
     "-fno-signed-zeros",
     "-fno-trapping-math",
     "-std=c++20",
+    "-Wno-psabi",
 )
 # Set to any value to refuse the build (as on a machine without a compiler): tests, benchmarks.
 DISABLE_ENV = "TORCHRL_SPARSE_ATTN_NO_CPP"

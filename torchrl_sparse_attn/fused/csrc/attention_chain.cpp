@@ -1,6 +1,6 @@
-// The attention chain of MAAC's critic fused on CPU, kLanes rows at a time: the torch bindings
-// of the block kernels in block_forward.h and block_backward.h (see ../_cpp.py, which compiles
-// this file on first use).
+// The attention chain of MAAC's critic fused on CPU, a vector register's lanes of rows at a
+// time: the torch bindings of the block kernels in block_forward.h, block_backward.h and
+// row_backward.h (see ../_cpp.py, which compiles this file on first use).
 #include <ATen/ATen.h>
 #include <ATen/Parallel.h>
 #include <torch/python.h>
@@ -41,9 +41,10 @@ bool self_mask_ok(const at::Tensor& logits, bool self_mask) {
   return self_mask;
 }
 
-// Blocks of kLanes rows per task: about 16384 entries.
+// Blocks of kLanes<T> rows per task: about 16384 entries.
+template <typename T>
 int64_t grain_blocks(int64_t n) {
-  return std::max<int64_t>(1, 16384 / (chain::kLanes * std::max<int64_t>(n, 1)));
+  return std::max<int64_t>(1, 16384 / (chain::kLanes<T> * std::max<int64_t>(n, 1)));
 }
 
 // One task's scratch: the tiles of a block (3 of N lane vectors), the staging rows of a short
@@ -51,23 +52,24 @@ int64_t grain_blocks(int64_t n) {
 template <typename T>
 struct BlockScratch {
   explicit BlockScratch(int64_t n)
-      : tiles(3 * n), staging(chain::kLanes * n), column(n), sorted(n) {}
+      : tiles(3 * n), staging(chain::kLanes<T> * n), column(n), sorted(n) {}
   std::vector<chain::Vec<T>> tiles;
   std::vector<T> staging, column, sorted;
 };
 
-// fn(scratch, row0, rows) over the blocks of kLanes rows of [0, n_rows) (the last one may be
+// fn(scratch, row0, rows) over the blocks of kLanes<T> rows of [0, n_rows) (the last one may be
 // shorter), in parallel; returns the OR of what the calls return.
 template <typename T, typename Fn>
 int for_each_block(int64_t n_rows, int64_t n, const Fn& fn) {
   std::atomic<int> out{0};
-  const int64_t blocks = (n_rows + chain::kLanes - 1) / chain::kLanes;
-  at::parallel_for(0, blocks, grain_blocks(n), [&](int64_t begin, int64_t end) {
+  constexpr int L = chain::kLanes<T>;
+  const int64_t blocks = (n_rows + L - 1) / L;
+  at::parallel_for(0, blocks, grain_blocks<T>(n), [&](int64_t begin, int64_t end) {
     BlockScratch<T> scratch(n);
     int acc = 0;
     for (int64_t b = begin; b < end; ++b) {
-      const int64_t row0 = b * chain::kLanes;
-      acc |= fn(scratch, row0, static_cast<int>(std::min<int64_t>(chain::kLanes, n_rows - row0)));
+      const int64_t row0 = b * L;
+      acc |= fn(scratch, row0, static_cast<int>(std::min<int64_t>(L, n_rows - row0)));
     }
     if (acc) out.fetch_or(acc);
   });
@@ -139,7 +141,7 @@ std::vector<at::Tensor> chain_backward(at::Tensor logits, at::Tensor weights, at
     const chain::ChainLayout layout{H, Q, N, self_mask};
     const scalar_t sd = static_cast<scalar_t>(sqrt_d);
     for_each_block<scalar_t>(M * H * Q, N, [&](BlockScratch<scalar_t>& sc, int64_t row0, int rows) {
-      if (N >= 16)
+      if (N >= chain::kLanes<scalar_t>)
         chain::backward_rows<scalar_t>(layout, row0, rows, z, p, gw, gr, pres, g, sd, kind, dz,
                                        dg, sc.column.data());
       else

@@ -1,4 +1,4 @@
-// The backward of the attention chain for a block of kLanes rows at once (see block_forward.h):
+// The backward of the attention chain for a block of kLanes<T> rows at once (see block_forward.h):
 // the normalizer's closed-form vector-Jacobian product, the 1/sqrt(d), the regularizer's
 // 2 z_j / n_allowed, and γ's gradient per row, every row sum a lane-wise sum over the tiles.
 #pragma once
@@ -47,13 +47,13 @@ template <typename T>
 void entmax15_vjp(const Vec<T>* p, Vec<T>* g, int64_t n, T inv_sqrt_d) {
   Vec<T> rs{}, rg{};
   for (int64_t j = 0; j < n; ++j) {
-    const Vec<T> r = lane_sqrt(p[j]);
+    const Vec<T> r = lane_sqrt<T>(p[j]);
     rs += r;
     rg += r * g[j];
   }
   const Vec<T> ratio = rg / lane_max(rs, splat<T>(1));
   for (int64_t j = 0; j < n; ++j) {
-    const Vec<T> r = lane_sqrt(p[j]);
+    const Vec<T> r = lane_sqrt<T>(p[j]);
     g[j] = (r * g[j] - r * ratio) * inv_sqrt_d;
   }
 }
@@ -70,9 +70,9 @@ void regularizer_vjp(const Vec<T>* z, Vec<T>* dz, int64_t n, const BlockLanes<T>
     dz[j] += select(lanes.allowed(j), coef * z[j], Vec<T>{});
 }
 
-// The backward of rows [row0, row0 + rows) (rows <= kLanes); grad_reg and grad_gamma_rows may
+// The backward of rows [row0, row0 + rows) (rows <= kLanes<T>); grad_reg and grad_gamma_rows may
 // be null (no regularizer gradient; no γ gradient wanted).  `tiles` holds 3 N lane vectors,
-// `staging` kLanes * N entries.
+// `staging` kLanes<T> * N entries.
 template <typename T>
 void backward_block(const ChainLayout& layout, int64_t row0, int rows, const T* logits,
                     const T* weights, const T* grad_w, const T* grad_reg, const bool* present,

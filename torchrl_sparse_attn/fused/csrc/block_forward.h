@@ -1,4 +1,4 @@
-// The forward of the attention chain for a block of kLanes rows at once, each row in its own
+// The forward of the attention chain for a block of kLanes<T> rows at once, each row in its own
 // lane of the block's tile (block_tile.h): the scale and the masks, MAAC's regularizer, and
 // the normalizer, with every reduction over a row a lane-wise sum over the tile's N vectors.
 //
@@ -181,15 +181,15 @@ Vec<T> entmax15_lanes(Vec<T>* tile, int64_t n, const Scores<T>& s, int max_evals
     const Vec<T> disc = s1 * s1 - count * q;
     const Mask<T> closed = disc >= 0;
     const Mask<T> pair_below = (count <= 2) & (q >= 0);
-    const Vec<T> t = q / (lane_sqrt(lane_max(disc, Vec<T>{})) + s1);
-    const Vec<T> newton = (s2 - lane_sqrt(s2)) / s1;
+    const Vec<T> t = q / (lane_sqrt<T>(lane_max(disc, Vec<T>{})) + s1);
+    const Vec<T> newton = (s2 - lane_sqrt<T>(s2)) / s1;
     d = select(open, d + select(closed, t, newton), d);
     Vec<T> next_count;
     entmax_sums<T>(tile, n, d, next_count, s1, s2);
     open &= ~(closed & ((next_count == count) | pair_below));
     count = next_count;
   }
-  for (int l = 0; l < kLanes && any<T>(open); ++l) {
+  for (int l = 0; l < kLanes<T> && any<T>(open); ++l) {
     if (!open[l]) continue;
     for (int64_t j = 0; j < n; ++j) column[j] = tile[j][l];
     d[l] = entmax_sorted_shift(column, n, sorted);
@@ -216,9 +216,9 @@ Scores<T> scale_and_mask_as_needed(Vec<T>* tile, int64_t n, const BlockLanes<T>&
                   : scale_and_mask<false, false>(tile, n, lanes, sqrt_d, inv, reg_rows);
 }
 
-// The forward of rows [row0, row0 + rows) (rows <= kLanes) of [M, H, Q, N]: weights, and the
+// The forward of rows [row0, row0 + rows) (rows <= kLanes<T>) of [M, H, Q, N]: weights, and the
 // regularizer's rows where reg is not null (entmax_evals: 1.5-entmax's max_evals).  `tile`
-// holds N lane vectors, `staging` kLanes * N entries, `column` and `sorted` N each.  Returns the
+// holds N lane vectors, `staging` kLanes<T> * N entries, `column` and `sorted` N each.  Returns the
 // flags of bad allowed scores.
 template <typename T>
 int forward_block(const ChainLayout& layout, int64_t row0, int rows, const T* logits,

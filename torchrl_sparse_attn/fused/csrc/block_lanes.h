@@ -25,7 +25,7 @@ struct BlockLanes {
   int rows;                      // the block's rows: lanes 0..rows-1, the others idle
   Mask<T> active;                // lanes < rows
   Mask<T> self;                  // the key each lane may not attend (-1: none)
-  const bool* present[kLanes];   // each lane's sample's presence row (null: all present)
+  const bool* present[kLanes<T>];  // each lane's sample's presence row (null: all present)
   bool any_present;              // whether present rows are used at all
   Vec<T> inv_gamma;              // 1 / the lane's head's γ (1 without γ)
   Vec<T> gamma;                  // the lane's head's γ (1 without γ)
@@ -35,7 +35,7 @@ struct BlockLanes {
     Mask<T> m = active & (self != static_cast<Index<T>>(j));
     if (any_present) {
       Mask<T> p;
-      for (int l = 0; l < kLanes; ++l) p[l] = present[l][j] ? -1 : 0;
+      for (int l = 0; l < kLanes<T>; ++l) p[l] = present[l][j] ? -1 : 0;
       m &= p;
     }
     return m;
@@ -53,7 +53,7 @@ BlockLanes<T> block_lanes(const ChainLayout& layout, int64_t row0, int rows,
   // Sample, head and query of row0, then stepped lane by lane (no division per lane).
   int64_t query = row0 % layout.queries, rest = row0 / layout.queries;
   int64_t head = rest % layout.heads, sample = rest / layout.heads;
-  for (int l = 0; l < kLanes; ++l) {
+  for (int l = 0; l < kLanes<T>; ++l) {
     // Idle lanes keep the last row's bookkeeping: valid memory, masked out by `active`.
     b.active[l] = l < rows ? -1 : 0;
     b.self[l] = layout.self_mask ? query : -1;

@@ -1,38 +1,51 @@
-// Lane vectors: one value per row of a block of kLanes rows, so that the row kernels of
-// block_forward.h and block_backward.h work on kLanes rows at once, each row in its own lane.
+// Lane vectors: one value per row of a block of kLanes<T> rows, so that the row kernels of
+// block_forward.h and block_backward.h work on that many rows at once, each row in its own lane.
 //
-// They are GCC / Clang vector extensions, not intrinsics: the compiler lowers a 16-lane vector
-// to what the target has (one AVX-512 register of floats, two AVX2 ones, four SSE or NEON
-// ones), so the same source builds on any machine that g++ or clang++ targets.  Every
-// operation here is lane-wise; nothing mixes the lanes but transpose() and the few reductions
-// over lanes (any / all), which run once per block step, not once per entry.
+// They are GCC / Clang vector extensions, not intrinsics, one register of the widest vectors
+// the build's target has (-march=native: AVX-512, AVX2, SSE2, NEON), so the same source builds
+// on any machine that g++ or clang++ targets.  Not wider: comparisons (and the selects on
+// them) of vectors wider than the target's are split lane by lane.  Every operation here is
+// lane-wise but the shuffles (transposes and the folds over the lanes of one vector).
 #pragma once
 
 #include <cmath>
 #include <cstdint>
 #include <cstring>
 #include <limits>
+#include <utility>
 
 namespace chain {
 
-// Rows per block: 16 floats fill one AVX-512 register.
-constexpr int kLanes = 16;
+// The bytes of the target's widest vector register.
+#if defined(__AVX512F__)
+constexpr int kVectorBytes = 64;
+#elif defined(__AVX__)
+constexpr int kVectorBytes = 32;
+#else
+constexpr int kVectorBytes = 16;
+#endif
+
+// Rows per block: the lanes of one register of T (16 floats or 8 doubles with AVX-512).
+template <typename T>
+constexpr int kLanes = kVectorBytes / sizeof(T);
 
 template <typename T>
 struct LaneTypes;
 template <>
 struct LaneTypes<float> {
-  typedef float vec __attribute__((vector_size(kLanes * sizeof(float))));
+  typedef float vec __attribute__((vector_size(kVectorBytes)));
   typedef int32_t index;
-  typedef index mask __attribute__((vector_size(kLanes * sizeof(float))));
+  typedef index mask __attribute__((vector_size(kVectorBytes)));
+  typedef int8_t bytes __attribute__((vector_size(kVectorBytes / 4)));
 };
 template <>
 struct LaneTypes<double> {
-  typedef double vec __attribute__((vector_size(kLanes * sizeof(double))));
+  typedef double vec __attribute__((vector_size(kVectorBytes)));
   typedef int64_t index;
-  typedef index mask __attribute__((vector_size(kLanes * sizeof(double))));
+  typedef index mask __attribute__((vector_size(kVectorBytes)));
+  typedef int8_t bytes __attribute__((vector_size(kVectorBytes / 8)));
 };
-// kLanes values of T; a comparison of two gives a Mask (all ones where true, 0 where false).
+// kLanes<T> values of T; a comparison of two gives a Mask (all ones where true, 0 where false).
 template <typename T>
 using Vec = typename LaneTypes<T>::vec;
 template <typename T>
@@ -40,6 +53,9 @@ using Mask = typename LaneTypes<T>::mask;
 // The integer of a Mask lane (as wide as T).
 template <typename T>
 using Index = typename LaneTypes<T>::index;
+// kLanes<T> bytes (bools, as torch stores them).
+template <typename T>
+using Bytes = typename LaneTypes<T>::bytes;
 
 template <typename T>
 inline Vec<T> splat(T x) {
@@ -70,51 +86,55 @@ inline Vec<T> ones_where(Mask<T> m) {
   return select(m, splat<T>(1), Vec<T>{});
 }
 
-// The lane indices 0, 1, ..., kLanes - 1 as a Mask-typed (integer) vector.
+// The lane indices 0, 1, ..., kLanes<T> - 1 as a Mask-typed (integer) vector.
 template <typename T>
 inline Mask<T> lane_index() {
   Mask<T> idx;
-  for (int l = 0; l < kLanes; ++l) idx[l] = l;
+  for (int l = 0; l < kLanes<T>; ++l) idx[l] = l;
   return idx;
 }
 
-// Two-source lane shuffles with constant indices (0..15: a's lanes, 16..31: b's): the two
-// compilers spell them differently.
+// out[c] = (a, b)[Pick::at(c)]: lane at(c) of a, or of b from kLanes<T> on, for a Pick whose
+// constexpr at() gives the indices.  The two compilers spell constant shuffles differently.
+template <typename Pick, typename V, typename M, std::size_t... C>
+inline V shuffle_lanes(V a, V b, std::index_sequence<C...>) {
 #if defined(__clang__)
-#define CHAIN_SHUFFLE16(T, a, b, F)                                                         \
-  __builtin_shufflevector(a, b, F(0), F(1), F(2), F(3), F(4), F(5), F(6), F(7), F(8), F(9), \
-                          F(10), F(11), F(12), F(13), F(14), F(15))
+  return __builtin_shufflevector(a, b, Pick::at(C)...);
 #else
-#define CHAIN_SHUFFLE16(T, a, b, F)                                                          \
-  __builtin_shuffle(a, b,                                                                    \
-                    Mask<T>{F(0), F(1), F(2), F(3), F(4), F(5), F(6), F(7), F(8), F(9), F(10), \
-                            F(11), F(12), F(13), F(14), F(15)})
+  return __builtin_shuffle(a, b, M{Pick::at(C)...});
 #endif
-
-// Rotations of the lanes by 8, 4, 2 and 1 (lane c takes lane c + k, wrapping around).
-#define CHAIN_ROT8(c) (((c) + 8) % kLanes)
-#define CHAIN_ROT4(c) (((c) + 4) % kLanes)
-#define CHAIN_ROT2(c) (((c) + 2) % kLanes)
-#define CHAIN_ROT1(c) (((c) + 1) % kLanes)
-
-// The sum of the lanes of v: each step adds the vector rotated by half the lanes still summed.
-template <typename T>
-inline T lane_sum(Vec<T> v) {
-  v += CHAIN_SHUFFLE16(T, v, v, CHAIN_ROT8);
-  v += CHAIN_SHUFFLE16(T, v, v, CHAIN_ROT4);
-  v += CHAIN_SHUFFLE16(T, v, v, CHAIN_ROT2);
-  v += CHAIN_SHUFFLE16(T, v, v, CHAIN_ROT1);
-  return v[0];
 }
 
-// Whether any lane of m is set (the same folding, with or).
+template <typename T, typename Pick, typename V>
+inline V shuffle(V a, V b) {
+  return shuffle_lanes<Pick, V, Mask<T>>(a, b, std::make_index_sequence<kLanes<T>>{});
+}
+
+// Lane c takes lane c + K, wrapping around.
+template <int L, int K>
+struct Rotate {
+  static constexpr int at(int c) { return (c + K) % L; }
+};
+
+// The lanes of v folded with op by halves (v op v rotated by L/2, then by L/4, ..., then 1):
+// lane 0 holds the fold of all of them.
+template <typename T, int K = kLanes<T> / 2, typename V, typename Op>
+inline V fold_lanes(V v, const Op& op) {
+  v = op(v, shuffle<T, Rotate<kLanes<T>, K>>(v, v));
+  if constexpr (K > 1) v = fold_lanes<T, K / 2>(v, op);
+  return v;
+}
+
+// The sum of the lanes of v.
+template <typename T>
+inline T lane_sum(Vec<T> v) {
+  return fold_lanes<T>(v, [](Vec<T> a, Vec<T> b) { return a + b; })[0];
+}
+
+// Whether any lane of m is set.
 template <typename T>
 inline bool any(Mask<T> m) {
-  m |= CHAIN_SHUFFLE16(T, m, m, CHAIN_ROT8);
-  m |= CHAIN_SHUFFLE16(T, m, m, CHAIN_ROT4);
-  m |= CHAIN_SHUFFLE16(T, m, m, CHAIN_ROT2);
-  m |= CHAIN_SHUFFLE16(T, m, m, CHAIN_ROT1);
-  return m[0] != 0;
+  return fold_lanes<T>(m, [](Mask<T> a, Mask<T> b) { return a | b; })[0] != 0;
 }
 
 // A set Mask lane is -1: subtracting masks counts lanes, as exact integers.
@@ -135,10 +155,10 @@ inline void store(T* p, Vec<T> v) {
   std::memcpy(p, &v, sizeof v);
 }
 
-template <typename V>
-inline V lane_sqrt(V a) {
-  V out;
-  for (int l = 0; l < kLanes; ++l) out[l] = std::sqrt(a[l]);  // vectorized: sqrtps / sqrtpd
+template <typename T>
+inline Vec<T> lane_sqrt(Vec<T> a) {
+  Vec<T> out;
+  for (int l = 0; l < kLanes<T>; ++l) out[l] = std::sqrt(a[l]);  // vectorized: sqrtps / sqrtpd
   return out;
 }
 
@@ -173,7 +193,7 @@ inline Vec<float> lane_exp(Vec<float> x) {
 // not the fast one).
 inline Vec<double> lane_exp(Vec<double> x) {
   Vec<double> out;
-  for (int l = 0; l < kLanes; ++l) out[l] = std::exp(x[l]);
+  for (int l = 0; l < kLanes<double>; ++l) out[l] = std::exp(x[l]);
   return out;
 }
 

@@ -1,9 +1,9 @@
-// The backward of the attention chain row by row, for rows of N >= 16 entries, vectorized
+// The backward of the attention chain row by row, for rows of N >= kLanes<T> entries, vectorized
 // along the row: the vector-Jacobian products have one or two row sums and no iteration, so
 // they need no tile (whose transposes cost more than the sums here); block_backward.h does
 // shorter rows.
 //
-// A row is read as 16-entry chunks (block_tile.h's chunk_start: the last one ends at the row's
+// A row is read as one-vector chunks (block_tile.h's chunk_start: the last one ends at the row's
 // end and overlaps the one before), each sum skipping the last chunk's lanes that the one
 // before already counted (`fresh`), each store of an overlap writing the same values twice.
 #pragma once
@@ -18,14 +18,12 @@
 
 namespace chain {
 
-// The 16-entry chunks of a row of n >= 16 entries.
+// The one-vector chunks of a row of n >= kLanes<T> entries.
 template <typename T>
 struct RowChunks {
   explicit RowChunks(int64_t n)
-      : count(chunk_count(n)),
-        fresh_last(lane_index<T>() >= static_cast<Index<T>>(16 * count - n)) {
-    static_assert(kLanes == 16, "rows are read in 16-entry chunks");
-  }
+      : count(chunk_count<T>(n)),
+        fresh_last(lane_index<T>() >= static_cast<Index<T>>(kLanes<T> * count - n)) {}
   int64_t count;
   Mask<T> fresh_last;  // the last chunk's lanes not in the chunk before
   Mask<T> fresh(int64_t c) const { return c + 1 < count ? Mask<T>{} == 0 : fresh_last; }
@@ -37,8 +35,7 @@ template <typename T>
 inline Mask<T> allowed_chunk(int64_t at, Index<T> self, const bool* present) {
   Mask<T> m = (lane_index<T>() + static_cast<Index<T>>(at)) != self;
   if (present != nullptr) {
-    typedef int8_t Bytes __attribute__((vector_size(kLanes)));
-    Bytes b;
+    Bytes<T> b;
     std::memcpy(&b, present + at, sizeof b);
     m &= __builtin_convertvector(b, Mask<T>) != 0;
   }
@@ -51,12 +48,12 @@ void softmax_row_vjp(const T* p, const T* g, T* dz, const RowChunks<T>& rc, int6
                      T inv_sqrt_d) {
   Vec<T> dot{};
   for (int64_t c = 0; c < rc.count; ++c) {
-    const int64_t at = chunk_start(c, n);
+    const int64_t at = chunk_start<T>(c, n);
     dot = select(rc.fresh(c), dot + load(p + at) * load(g + at), dot);
   }
   const T d = lane_sum<T>(dot);
   for (int64_t c = 0; c < rc.count; ++c) {
-    const int64_t at = chunk_start(c, n);
+    const int64_t at = chunk_start<T>(c, n);
     const Vec<T> pc = load(p + at);
     store(dz + at, pc * (load(g + at) - d) * inv_sqrt_d);
   }
@@ -70,7 +67,7 @@ T sparsemax_row_vjp(const T* p, const T* g, T* dz, const RowChunks<T>& rc, int64
   Mask<T> count{};
   Vec<T> gs{}, gp{};
   for (int64_t c = 0; c < rc.count; ++c) {
-    const int64_t at = chunk_start(c, n);
+    const int64_t at = chunk_start<T>(c, n);
     const Vec<T> pc = load(p + at), gc = load(g + at);
     const Mask<T> fresh = rc.fresh(c), in = fresh & (pc > 0);
     count -= in;
@@ -80,7 +77,7 @@ T sparsemax_row_vjp(const T* p, const T* g, T* dz, const RowChunks<T>& rc, int64
   const T mean = lane_sum<T>(gs) / std::max(lane_sum<T>(as_values<T>(count)), T(1));
   const T scale = inv_gamma * inv_sqrt_d;
   for (int64_t c = 0; c < rc.count; ++c) {
-    const int64_t at = chunk_start(c, n);
+    const int64_t at = chunk_start<T>(c, n);
     const Vec<T> pc = load(p + at);
     store(dz + at, select(pc > 0, (load(g + at) - mean) * scale, Vec<T>{}));
   }
@@ -94,8 +91,8 @@ void entmax15_row_vjp(const T* p, const T* g, T* dz, const RowChunks<T>& rc, int
                       T inv_sqrt_d, T* r) {
   Vec<T> rs{}, rg{};
   for (int64_t c = 0; c < rc.count; ++c) {
-    const int64_t at = chunk_start(c, n);
-    const Vec<T> rc_at = lane_sqrt(load(p + at));
+    const int64_t at = chunk_start<T>(c, n);
+    const Vec<T> rc_at = lane_sqrt<T>(load(p + at));
     store(r + at, rc_at);
     const Mask<T> fresh = rc.fresh(c);
     rs = select(fresh, rs + rc_at, rs);
@@ -103,7 +100,7 @@ void entmax15_row_vjp(const T* p, const T* g, T* dz, const RowChunks<T>& rc, int
   }
   const T ratio = lane_sum<T>(rg) / std::max(lane_sum<T>(rs), T(1));
   for (int64_t c = 0; c < rc.count; ++c) {
-    const int64_t at = chunk_start(c, n);
+    const int64_t at = chunk_start<T>(c, n);
     const Vec<T> ra = load(r + at);
     store(dz + at, (ra * load(g + at) - ra * ratio) * inv_sqrt_d);
   }
@@ -115,17 +112,17 @@ void regularizer_row_vjp(const T* z, T* dz, const RowChunks<T>& rc, int64_t n, I
                          const bool* present, T grad_reg) {
   Vec<T> count{};
   for (int64_t c = 0; c < rc.count; ++c)
-    count += ones_where<T>(rc.fresh(c) & allowed_chunk<T>(chunk_start(c, n), self, present));
+    count += ones_where<T>(rc.fresh(c) & allowed_chunk<T>(chunk_start<T>(c, n), self, present));
   const T coef = T(2) * grad_reg / std::max(lane_sum<T>(count), T(1));
   // The fresh lanes alone get the term: an overlap once, from the earlier chunk.
   for (int64_t c = 0; c < rc.count; ++c) {
-    const int64_t at = chunk_start(c, n);
+    const int64_t at = chunk_start<T>(c, n);
     const Mask<T> a = allowed_chunk<T>(at, self, present) & rc.fresh(c);
     store(dz + at, load(dz + at) + select(a, coef * load(z + at), Vec<T>{}));
   }
 }
 
-// The backward of rows [row0, row0 + rows) (rows <= kLanes) of N >= 16 entries: as
+// The backward of rows [row0, row0 + rows) (rows <= kLanes<T>) of N >= kLanes<T> entries: as
 // backward_block (block_backward.h); `r` holds N entries of scratch.
 template <typename T>
 void backward_rows(const ChainLayout& layout, int64_t row0, int rows, const T* logits,
