@@ -1,11 +1,12 @@
 """Tests of the C++ route's block kernels (torchrl_sparse_attn/fused/csrc): the forward takes
-rows 16 at a time, one per SIMD lane, and the backward reads rows of 16 keys or more in 16-entry
-chunks, so the cases here are those that layout makes special: row counts that are not a
-multiple of 16 (a short last block), rows of 2 to 256 keys (entry-by-entry copies below 16,
-chunks that overlap at the row's end above), masked, single-key and empty rows, γ from 0.01 to
-10 per head with its gradient (learned, as exp(log γ)), ties at the threshold in chunked rows,
-and 1.5-entmax's sort-based fallback. Values and gradients against the reference normalizers,
-within the tolerances of tests/test_attention_chain.py."""
+as many rows at a time as a vector register has lanes (L: 16 floats or 8 doubles with AVX-512,
+8 or 4 with AVX2), one per lane, and the backward reads rows of L keys or more in L-entry chunks,
+so the cases here are those that layout makes special: row counts that are not a multiple of L
+(a short last block), rows of 2 to 256 keys (entry-by-entry copies below L, chunks that overlap
+at the row's end above), masked, single-key and empty rows, γ from 0.01 to 10 per head with
+its gradient (learned, as exp(log γ)), ties at the threshold in chunked rows, and 1.5-entmax's
+sort-based fallback. Values and gradients against the reference normalizers, within the
+tolerances of tests/test_attention_chain.py."""
 
 from __future__ import annotations
 
@@ -21,8 +22,9 @@ pytestmark = pytest.mark.skipif(not _cpp.available(), reason="no C++ compiler he
 NORMS = ["softmax", "sparsemax", "entmax15"]
 KIND = {"softmax": 0, "sparsemax": 1, "entmax15": 2}
 REFERENCE = {"softmax": masked_softmax, "sparsemax": gamma_sparsemax, "entmax15": entmax15}
-# keys per row: the tile's entry-by-entry copy (< 16), one chunk (16), two overlapping chunks
-# (17..31), whole chunks (32, 64, 256) and overlapping ones past them (33, 100, 255)
+# keys per row, for L = 16 (8): the tile's entry-by-entry copy (< 16; < 8), one chunk (16; 8),
+# overlapping chunks (17..31; 15, 17, ...), whole chunks (32, 64, 256) and overlapping ones
+# past them (33, 100, 255)
 KEYS = [2, 3, 7, 15, 16, 17, 31, 32, 33, 64, 100, 255, 256]
 
 
@@ -32,11 +34,11 @@ def close(got, want, dtype, what):
     assert err <= TOL[dtype] * scale, f"{what}: {err:.3g} (scale {scale:.3g})"
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 @pytest.mark.parametrize("normalizer", NORMS)
 @pytest.mark.parametrize("k", KEYS)
-@pytest.mark.parametrize("rows", [1, 15, 17, 40])
-def test_rows_of_any_length_and_count_equal_the_reference(normalizer, k, rows):
-    dtype = torch.float64
+@pytest.mark.parametrize("rows", [1, 7, 15, 17, 40])
+def test_rows_of_any_length_and_count_equal_the_reference(normalizer, k, rows, dtype):
     gen = torch.Generator().manual_seed(1000 * k + rows)
     z = 3 * torch.randn(rows, k, generator=gen, dtype=dtype)
     cot = torch.randn(rows, k, generator=gen, dtype=dtype)
