@@ -9,8 +9,11 @@ learned, 1.5-entmax) and the regularizer's squares, with the backward of all of 
 Routes (``route=``), all exact against the op-by-op path (tests/test_attention_chain.py):
 
 - ``"reference"``: today's path, op by op (:mod:`._reference`).
-- ``"cpp"``: a C++ extension, one pass per row (:mod:`._cpp`), compiled on first use;
-  ``"reference"`` where no compiler is found.
+- ``"cpp"``: a C++ extension (:mod:`._cpp`), compiled on first use for the machine's widest
+  vector registers; ``"reference"`` where no compiler is found. Its forward takes as many
+  rows at once as a register has lanes (16 floats with AVX-512), one row per lane, and finds
+  the sparse thresholds by the reference's exact iterations in all lanes together; its
+  backward reads each row in one-register chunks.
 - ``"compile"``: the chain as plain torch functions compiled by ``torch.compile``
   (:mod:`._compiled`).
 - ``"triton"``: Triton kernels (:mod:`._triton`, the ``triton`` extra), on CUDA tensors, or on
