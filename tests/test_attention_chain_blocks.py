@@ -143,3 +143,32 @@ def test_entmax_rows_left_to_the_sort_equal_the_reference(dtype, n, evals):
     assert int(flags) == 0
     close(weights, want_w, dtype, f"weights evals={evals}")
     close(reg, want_reg, dtype, "regularizer")
+
+
+@pytest.mark.parametrize("n", [5, 33])
+def test_results_do_not_depend_on_the_thread_count(n):
+    # Blocks are fixed runs of rows whatever the threads' shares (each thread its own scratch),
+    # so two threads give the very bits of one.
+    logits, present, log_gamma = chain_case(n, torch.float32, seed=7)
+    logits = logits.repeat(8, 1, 1, 1)  # enough rows for several tasks
+    present = present.repeat(8, 1)
+    outs = []
+    threads = torch.get_num_threads()
+    try:
+        for t in (1, 2):
+            torch.set_num_threads(t)
+            for normalizer in NORMS:
+                outs.append(
+                    run_learned_gamma(
+                        lambda z, g, nm=normalizer: attention_chain(
+                            z, present, normalizer=nm, gamma=g, head_dim=32, route="cpp"
+                        ),
+                        logits,
+                        log_gamma,
+                    )
+                )
+    finally:
+        torch.set_num_threads(threads)
+    for one, two in zip(outs[: len(NORMS)], outs[len(NORMS) :]):
+        for a, b in zip(one, two):
+            assert (a is None and b is None) or torch.equal(a, b)
