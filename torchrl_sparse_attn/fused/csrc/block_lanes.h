@@ -22,23 +22,23 @@ struct ChainLayout {
 
 template <typename T>
 struct BlockLanes {
-  int rows;                      // the block's rows: lanes 0..rows-1, the others idle
-  Mask<T> active;                // lanes < rows
-  Mask<T> self;                  // the key each lane may not attend (-1: none)
+  int rows;                        // the block's rows: lanes 0..rows-1, the others idle
+  Mask<T> active;                  // lanes < rows
+  Mask<T> self;                    // the key each lane may not attend (-1: none)
   const bool* present[kLanes<T>];  // each lane's sample's presence row (null: all present)
-  bool any_present;              // whether present rows are used at all
-  Vec<T> inv_gamma;              // 1 / the lane's head's γ (1 without γ)
-  Vec<T> gamma;                  // the lane's head's γ (1 without γ)
+  bool any_present;                // whether present rows are used at all
+  bool one_sample;                 // whether all lanes are rows of one sample
+  Vec<T> inv_gamma;                // 1 / the lane's head's γ (1 without γ)
+  Vec<T> gamma;                    // the lane's head's γ (1 without γ)
 
   // The lanes allowed to attend key j (a Mask lane-wise).
   Mask<T> allowed(int64_t j) const {
     Mask<T> m = active & (self != static_cast<Index<T>>(j));
-    if (any_present) {
-      Mask<T> p;
-      for (int l = 0; l < kLanes<T>; ++l) p[l] = present[l][j] ? -1 : 0;
-      m &= p;
-    }
-    return m;
+    if (!any_present) return m;
+    if (one_sample) return present[0][j] ? m : Mask<T>{};  // most blocks: one row to read
+    Mask<T> p;
+    for (int l = 0; l < kLanes<T>; ++l) p[l] = present[l][j] ? -1 : 0;
+    return m & p;
   }
 };
 
@@ -66,6 +66,7 @@ BlockLanes<T> block_lanes(const ChainLayout& layout, int64_t row0, int rows,
       if (++head == layout.heads) head = 0, ++sample;
     }
   }
+  b.one_sample = b.present[0] == b.present[kLanes<T> - 1];  // consecutive rows: all between
   return b;
 }
 
