@@ -172,3 +172,21 @@ def test_results_do_not_depend_on_the_thread_count(n):
     for one, two in zip(outs[: len(NORMS)], outs[len(NORMS) :]):
         for a, b in zip(one, two):
             assert (a is None and b is None) or torch.equal(a, b)
+
+
+@pytest.mark.parametrize("normalizer", NORMS)
+def test_bad_huge_and_infinite_scores_in_chunked_rows(normalizer):
+    for bad, message in ((float("nan"), "NaN"), (float("inf"), r"\+inf")):
+        logits = torch.randn(1, 1, 20, 20)
+        logits[0, 0, 3, 11] = bad
+        with pytest.raises(ValueError, match=message):
+            attention_chain(logits, None, normalizer=normalizer, gamma=1.0, head_dim=4, route="cpp")
+    z = 1e15 * torch.randn(40, 33, generator=torch.Generator().manual_seed(3))
+    z[3, 5] = -float("inf")
+    z[7] = 1e30
+    z[7, 3] = 1e30 + 1e24
+    gamma = 0.5 if normalizer == "sparsemax" else None
+    p = normalize_rows(z, normalizer, gamma)
+    kw = {"gamma": gamma} if gamma else {}
+    torch.testing.assert_close(p, REFERENCE[normalizer](z, **kw), rtol=0, atol=TOL[torch.float32])
+    assert p[3, 5] == 0
