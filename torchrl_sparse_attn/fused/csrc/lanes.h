@@ -19,7 +19,7 @@ namespace chain {
 // The bytes of the target's widest vector register.
 #if defined(__AVX512F__)
 constexpr int kVectorBytes = 64;
-#elif defined(__AVX__)
+#elif defined(__AVX2__)  // AVX alone has no 256-bit integer operations for the masks
 constexpr int kVectorBytes = 32;
 #else
 constexpr int kVectorBytes = 16;
