@@ -4,8 +4,10 @@
 // shorter rows.
 //
 // A row is read as one-vector chunks (block_tile.h's chunk_start: the last one ends at the row's
-// end and overlaps the one before), each sum skipping the last chunk's lanes that the one
-// before already counted (`fresh`), each store of an overlap writing the same values twice.
+// end and overlaps the one before), the sums taking the last chunk's lanes that the one before
+// already has as zeros (fresh_only), each store of an overlap writing the same values twice.
+// (The overlap is zeroed in the values, not kept as a mask to combine with the comparisons:
+// g++ built such combined masks bit by bit.)
 #pragma once
 
 #include <cstdint>
@@ -22,11 +24,14 @@ namespace chain {
 template <typename T>
 struct RowChunks {
   explicit RowChunks(int64_t n)
-      : count(chunk_count<T>(n)),
-        fresh_last(lane_index<T>() >= static_cast<Index<T>>(kLanes<T> * count - n)) {}
+      : count(chunk_count<T>(n)), overlap(static_cast<Index<T>>(kLanes<T> * count - n)) {}
   int64_t count;
-  Mask<T> fresh_last;  // the last chunk's lanes not in the chunk before
-  Mask<T> fresh(int64_t c) const { return c + 1 < count ? Mask<T>{} == 0 : fresh_last; }
+  Index<T> overlap;  // the last chunk's first lanes, which the chunk before holds too
+
+  // v (chunk c of a row) with the lanes that an earlier chunk holds too set to 0.
+  Vec<T> fresh_only(Vec<T> v, int64_t c) const {
+    return c + 1 < count ? v : select(lane_index<T>() >= overlap, v, Vec<T>{});
+  }
 };
 
 // Which entries of chunk `at` of a row may be attended (self: the row's own key or -1; present:
@@ -49,7 +54,7 @@ void softmax_row_vjp(const T* p, const T* g, T* dz, const RowChunks<T>& rc, int6
   Vec<T> dot{};
   for (int64_t c = 0; c < rc.count; ++c) {
     const int64_t at = chunk_start<T>(c, n);
-    dot = select(rc.fresh(c), dot + load(p + at) * load(g + at), dot);
+    dot += rc.fresh_only(load(p + at), c) * load(g + at);
   }
   const T d = lane_sum<T>(dot);
   for (int64_t c = 0; c < rc.count; ++c) {
@@ -68,11 +73,11 @@ T sparsemax_row_vjp(const T* p, const T* g, T* dz, const RowChunks<T>& rc, int64
   Vec<T> gs{}, gp{};
   for (int64_t c = 0; c < rc.count; ++c) {
     const int64_t at = chunk_start<T>(c, n);
-    const Vec<T> pc = load(p + at), gc = load(g + at);
-    const Mask<T> fresh = rc.fresh(c), in = fresh & (pc > 0);
-    count -= in;
+    const Vec<T> pc = rc.fresh_only(load(p + at), c), gc = load(g + at);
+    const Mask<T> in = pc > 0;
+    count = select(in, count + 1, count);
     gs = select(in, gs + gc, gs);
-    if (kGammaGrad) gp = select(fresh, gp + gc * pc, gp);
+    if (kGammaGrad) gp += gc * pc;
   }
   const T mean = lane_sum<T>(gs) / std::max(lane_sum<T>(as_values<T>(count)), T(1));
   const T scale = inv_gamma * inv_sqrt_d;
@@ -92,11 +97,11 @@ void entmax15_row_vjp(const T* p, const T* g, T* dz, const RowChunks<T>& rc, int
   Vec<T> rs{}, rg{};
   for (int64_t c = 0; c < rc.count; ++c) {
     const int64_t at = chunk_start<T>(c, n);
-    const Vec<T> rc_at = lane_sqrt<T>(load(p + at));
-    store(r + at, rc_at);
-    const Mask<T> fresh = rc.fresh(c);
-    rs = select(fresh, rs + rc_at, rs);
-    rg = select(fresh, rg + rc_at * load(g + at), rg);
+    const Vec<T> r_at = lane_sqrt<T>(load(p + at));
+    store(r + at, r_at);
+    const Vec<T> fresh = rc.fresh_only(r_at, c);
+    rs += fresh;
+    rg += fresh * load(g + at);
   }
   const T ratio = lane_sum<T>(rg) / std::max(lane_sum<T>(rs), T(1));
   for (int64_t c = 0; c < rc.count; ++c) {
@@ -106,19 +111,19 @@ void entmax15_row_vjp(const T* p, const T* g, T* dz, const RowChunks<T>& rc, int
   }
 }
 
-// The regularizer's part: dz_j += 2 grad_reg / max(n_allowed, 1) z_j on the allowed keys.
+// The regularizer's part: dz_j += 2 grad_reg / max(n_allowed, 1) z_j on the allowed keys (an
+// overlap once: the last chunk's term is 0 there).
 template <typename T>
 void regularizer_row_vjp(const T* z, T* dz, const RowChunks<T>& rc, int64_t n, Index<T> self,
                          const bool* present, T grad_reg) {
   Vec<T> count{};
   for (int64_t c = 0; c < rc.count; ++c)
-    count += ones_where<T>(rc.fresh(c) & allowed_chunk<T>(chunk_start<T>(c, n), self, present));
+    count += rc.fresh_only(ones_where<T>(allowed_chunk<T>(chunk_start<T>(c, n), self, present)), c);
   const T coef = T(2) * grad_reg / std::max(lane_sum<T>(count), T(1));
-  // The fresh lanes alone get the term: an overlap once, from the earlier chunk.
   for (int64_t c = 0; c < rc.count; ++c) {
     const int64_t at = chunk_start<T>(c, n);
-    const Mask<T> a = allowed_chunk<T>(at, self, present) & rc.fresh(c);
-    store(dz + at, load(dz + at) + select(a, coef * load(z + at), Vec<T>{}));
+    const Vec<T> term = select(allowed_chunk<T>(at, self, present), coef * load(z + at), Vec<T>{});
+    store(dz + at, load(dz + at) + rc.fresh_only(term, c));
   }
 }
 
