@@ -58,15 +58,14 @@ BlockLanes<T> block_lanes(const ChainLayout& layout, int64_t row0, int rows,
     b.active[l] = l < rows ? -1 : 0;
     b.self[l] = layout.self_mask ? query : -1;
     b.present[l] = present != nullptr ? present + sample * layout.keys : nullptr;
-    const T g = gamma != nullptr ? gamma[head] : T(1);
-    b.gamma[l] = g;
-    b.inv_gamma[l] = T(1) / g;
+    b.gamma[l] = gamma != nullptr ? gamma[head] : T(1);
     if (l + 1 < rows && ++query == layout.queries) {
       query = 0;
       if (++head == layout.heads) head = 0, ++sample;
     }
   }
   b.one_sample = b.present[0] == b.present[kLanes<T> - 1];  // consecutive rows: all between
+  b.inv_gamma = splat<T>(1) / b.gamma;  // one vector division, not one per lane
   return b;
 }
 
