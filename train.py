@@ -37,6 +37,7 @@ from torchrl_sparse_attn.training.config import (
     load_arms,
     register_configs,
     resume_config,
+    run_changes,
     run_identity,
     validate_config,
 )
@@ -525,7 +526,6 @@ def _decide_auto(cfg: DictConfig, out_dir: str) -> DictConfig | None:
     changed run), or the config of a fresh start (stale outputs of a run that left no
     checkpoint removed)."""
     from torchrl_sparse_attn.training.build import schedule_from_config
-    from torchrl_sparse_attn.training.config import typed_run_config
     from torchrl_sparse_attn.training.run_dir import (
         clear_stale_outputs,
         finished_episodes,
@@ -544,18 +544,8 @@ def _decide_auto(cfg: DictConfig, out_dir: str) -> DictConfig | None:
             print(f"{out_dir}: no checkpoint, starting again ({', '.join(removed)} removed)")
         cfg.resume = None
         return cfg
-    saved = typed_run_config(OmegaConf.load(os.path.join(out_dir, "config.yaml")))
-    old, new = run_identity(saved), run_identity(cfg)
-    differ = [
-        f"{k}: {old.get(k, '<absent>')!r} (run) vs {new.get(k, '<absent>')!r} (now)"
-        for k in sorted(set(old) | set(new))
-        if old.get(k, "<absent>") != new.get(k, "<absent>")
-    ]
-    if cfg.experiment.episodes < saved.experiment.episodes:
-        differ.append(
-            f"experiment.episodes: {saved.experiment.episodes} (run) vs "
-            f"{cfg.experiment.episodes} (now): a run's budget can only grow"
-        )
+    # the run's own settings against the job's: the comparison resume=<dir> makes too
+    differ, _ = run_changes(OmegaConf.load(os.path.join(out_dir, "config.yaml")), cfg)
     if differ:
         raise ConfigError(
             f"resume=auto: {out_dir} holds another run (" + "; ".join(differ) + "); give the "

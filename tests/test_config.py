@@ -315,6 +315,39 @@ def test_a_resume_keeps_the_runs_thread_count_unless_the_command_sets_one():
         resume_config(saved, _compose(["resume=/runs/a", "seed=5"]), ["seed"])
 
 
+def test_resume_and_resume_auto_compare_a_run_with_the_command_by_one_rule(tmp_path):
+    """``resume=<dir>`` (the keys typed) and ``resume=auto`` (the whole identity) report the
+    same differences, from :func:`run_changes`: a changed key with both values, a shrinking
+    budget, and a growing budget as an extension."""
+    from omegaconf import OmegaConf
+
+    import train
+    from torchrl_sparse_attn.training.config import resume_config, run_changes
+
+    saved = _compose(["seed=4", "algo.tau=0.01", "experiment.episodes=48", "num_threads=1"])
+    now = _compose(["seed=5", "algo.tau=0.01", "experiment.episodes=24", "num_threads=2"])
+    changed = [
+        "experiment.episodes: 48 (run) vs 24 (now): a run's budget can only grow",
+        "seed: 4 (run) vs 5 (now)",
+    ]
+    assert run_changes(saved, now) == (changed, {})
+    # the keys a command line typed: only those are compared (num_threads never is)
+    typed = ["seed", "experiment.episodes", "num_threads"]
+    assert run_changes(saved, now, typed) == (changed, {})
+    assert run_changes(saved, now, ["algo.tau"]) == ([], {})
+    longer = _compose(["seed=4", "algo.tau=0.01", "experiment.episodes=96"])
+    assert run_changes(saved, longer) == ([], {"experiment.episodes": 96})
+    with pytest.raises(ConfigError) as typed_error:
+        resume_config(saved, now, typed)
+    run = tmp_path / "run"
+    (run / "checkpoints" / "checkpoint-000000000012").mkdir(parents=True)
+    (run / "config.yaml").write_text(OmegaConf.to_yaml(saved, resolve=True))
+    with pytest.raises(ConfigError) as auto_error:
+        train._decide_auto(now, str(run))
+    for error in (typed_error, auto_error):
+        assert "; ".join(changed) in str(error.value)
+
+
 def test_a_learned_gamma_starts_at_attn_gamma_and_gamma_is_given_once():
     """γ has one source, ``attn.gamma``: the normalizer, a learned γ's start and the critic's
     own γ all read it; ``attn.options.gamma`` is refused naming both."""

@@ -50,6 +50,7 @@ __all__ = [
     "import_plugins",
     "leaf_values",
     "resume_config",
+    "run_changes",
     "typed_run_config",
     "run_identity",
     "normalizer_kwargs",
@@ -522,6 +523,51 @@ def typed_run_config(saved: DictConfig | Mapping) -> DictConfig:
     return OmegaConf.merge(OmegaConf.structured(TrainConfig), own)
 
 
+def run_changes(
+    saved: DictConfig | Mapping, current: DictConfig, keys: Collection[str] | None = None
+) -> tuple[list[str], dict[str, Any]]:
+    """How ``current`` differs from the run whose config is ``saved``: the one comparison of a
+    run's own settings with a command's, for ``resume=<dir>`` and ``resume=auto`` alike.
+
+    Args:
+        saved: the run's ``config.yaml`` (or any saved config of it).
+        current: the config composed from the command now.
+        keys: the dotted keys to compare (those a command line set, directly or through a
+            preset); None: every key of either run's identity (:func:`run_identity`) and the
+            budget.
+
+    Returns:
+        ``(differences, extension)``: one line per compared key whose values differ,
+        ``"<key>: <run's> (run) vs <now> (now)"`` (a budget that shrinks among them), and the
+        budget keys (:data:`BUDGET_KEYS`) that grow, with their new values. The
+        :data:`RUN_INDEPENDENT_KEYS`, the derived ``_target_`` nodes and ``hydra.*`` are never
+        compared.
+    """
+    base = typed_run_config(saved)
+    old, new = leaf_values(base), leaf_values(current)
+    if keys is None:
+        keys = {*run_identity(base), *run_identity(current), *BUDGET_KEYS}
+    differences: list[str] = []
+    extension: dict[str, Any] = {}
+    for key in sorted(set(keys)):
+        top = key.split(".")[0]
+        if top in RUN_INDEPENDENT_KEYS or top in TARGETS or key.startswith("hydra"):
+            continue
+        before, now = old.get(key, "<absent>"), new.get(key, "<absent>")
+        if before == now:
+            continue
+        if key in BUDGET_KEYS and key in old and key in new:
+            if now > before:
+                extension[key] = now
+                continue
+            differences.append(
+                f"{key}: {before!r} (run) vs {now!r} (now): a run's budget can only grow"
+            )
+            continue
+        differences.append(f"{key}: {before!r} (run) vs {now!r} (now)")
+    return differences, extension
+
+
 def resume_config(saved: DictConfig, current: DictConfig, touched: Sequence[str]) -> DictConfig:
     """The config a resumed run continues with: its own, checked against what was typed now.
 
@@ -539,38 +585,20 @@ def resume_config(saved: DictConfig, current: DictConfig, touched: Sequence[str]
 
     Raises:
         ConfigError: naming every touched key whose value differs from the run's, with both
-            (a budget that shrinks among them).
+            (a budget that shrinks among them; :func:`run_changes`).
     """
-    base = typed_run_config(saved)
-    old, new = leaf_values(base), leaf_values(current)
-    differ = []
-    extend = {}
-    for key in sorted(set(touched)):
-        top = key.split(".")[0]
-        if top in RUN_INDEPENDENT_KEYS or top in TARGETS or key.startswith("hydra"):
-            continue
-        if key in BUDGET_KEYS and key in old and key in new and new[key] != old[key]:
-            if new[key] > old[key]:
-                extend[key] = new[key]
-                continue
-            differ.append(
-                f"{key}: {old[key]!r} (run) vs {new[key]!r} (now): a run's budget can only grow"
-            )
-            continue
-        if old.get(key, "<absent>") != new.get(key, "<absent>"):
-            differ.append(
-                f"{key}: {old.get(key, '<absent>')!r} (run) vs {new.get(key, '<absent>')!r} (now)"
-            )
-    if differ:
+    differences, extension = run_changes(saved, current, touched)
+    if differences:
         raise ConfigError(
-            "resume: the overrides change the run (" + "; ".join(differ) + "); resume with "
-            "the run's own settings (resume=<dir> alone) or start a new run"
+            "resume: the overrides change the run (" + "; ".join(differences) + "); resume "
+            "with the run's own settings (resume=<dir> alone) or start a new run"
         )
+    base = typed_run_config(saved)
     set_now = {key.split(".")[0] for key in touched}
     for key in RUN_INDEPENDENT_KEYS:
         if key == "resume" or key in set_now:
             base[key] = current[key]
-    for key, value in extend.items():
+    for key, value in extension.items():
         OmegaConf.update(base, key, value)
     return base
 
