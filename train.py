@@ -11,7 +11,8 @@ This script only composes library pieces: the environments (``envs``), the modul
 optimizer settings and schedule built from the config (:mod:`torchrl_sparse_attn.training.build`),
 and :class:`~torchrl_sparse_attn.training.trainer.MAACTrainer`, which runs MAAC's schedule.
 Outputs go to Hydra's run directory: ``config.yaml`` (resolved), ``metrics.csv``, TorchRL logger
-files, ``attention/``, ``checkpoint.pt`` and ``final_model.pt``.
+files, ``attention/``, ``checkpoints/``, ``final_model.pt`` and ``commits.txt`` (the commit of
+the code, per start or resume).
 """
 
 from __future__ import annotations
@@ -222,6 +223,10 @@ def make_envs(cfg: DictConfig):
 def run(cfg: DictConfig, out_dir: str):
     """Builds everything from ``cfg`` and trains; returns the finished trainer."""
     check_config(cfg)
+    from torchrl_sparse_attn.training.run_commits import record_commit
+
+    # the code that trains the run, one line per start or resume: evidence of what ran
+    record_commit(out_dir, repo=os.path.dirname(os.path.abspath(__file__)))
     import numpy as np
     import torch
     from hydra.utils import instantiate
@@ -389,12 +394,12 @@ def _warn_about_the_budget(cfg: DictConfig, schedule) -> None:
         )
 
 
-def _compose(overrides: list[str]) -> DictConfig:
+def _compose(overrides: list[str], hydra_node: bool = False) -> DictConfig:
     from hydra import compose, initialize_config_dir
 
     register_configs()
     with initialize_config_dir(CONF, version_base="1.3"):
-        return compose("config", overrides=overrides)
+        return compose("config", overrides=overrides, return_hydra_config=hydra_node)
 
 
 def _touched_keys(overrides: list[str]) -> list[str]:
@@ -444,25 +449,49 @@ def _one_line(err: Exception) -> str:
     return text
 
 
-def _sweep_jobs(overrides: list[str]) -> list[list[str]]:
-    """The overrides of every job of a multirun, as Hydra's basic sweeper expands them."""
+#: the sweepers whose jobs train.py expands to check them before a multirun starts
+_BASIC_SWEEPER = "hydra._internal.core_plugins.basic_sweeper.BasicSweeper"
+_GRIDS_SWEEPER = "hydra_plugins.maac_grids_sweeper.grids_sweeper.GridsSweeper"
+
+
+def _sweep_jobs(overrides: list[str]) -> list[list[str]] | None:
+    """The overrides of every job of a multirun, as its sweeper expands them: Hydra's basic
+    sweeper or the grids of ``hydra/sweeper=grids`` (a sweep config's ``hydra.sweeper.params``
+    and the command line's overrides). None under another sweeper, which may expand a sweep
+    its own way."""
     from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
     from hydra.core.override_parser.overrides_parser import OverridesParser
 
-    parsed = OverridesParser.create().parse_overrides(overrides)
-    batches = BasicSweeper.split_arguments(parsed, max_batch_size=None)
+    parser = OverridesParser.create()
+    parsed = parser.parse_overrides(overrides)
+    # the sweeper and its params, from the config the sweep's fixed overrides compose
+    primary = _compose([o.input_line for o in parsed if not o.is_sweep_override()], True)
+    sweeper = primary.hydra.sweeper
+    arguments = [o for o in parsed if not o.is_hydra_override()]
+    target = sweeper.get("_target_")
+    if target == _GRIDS_SWEEPER:
+        from hydra_plugins.maac_grids_sweeper.grids_sweeper import grid_jobs, grids_of
+
+        return grid_jobs(grids_of(sweeper.params), arguments, parser)
+    if target != _BASIC_SWEEPER:
+        return None
+    params = [f"{k}={v}" for k, v in (sweeper.get("params") or {}).items()]
+    batches = BasicSweeper.split_arguments(
+        parser.parse_overrides(params) + arguments, max_batch_size=None
+    )
     return [job for batch in batches for job in batch]
 
 
 def _check_jobs(overrides: list[str]) -> tuple[int, int]:
     """Checks every job of a multirun before Hydra writes anything; one line per failing job.
 
-    Returns ``(failed, jobs)``. Under another sweeper than Hydra's basic one (which may expand
-    a sweep its own way) nothing is checked here: each job checks itself in :func:`main`.
+    Returns ``(failed, jobs)``. Under another sweeper than Hydra's basic one or the grids
+    (which may expand a sweep their own way) nothing is checked here: each job checks itself
+    in :func:`main`.
     """
-    if any(o.lstrip("+~").startswith("hydra/sweeper") for o in overrides):
+    jobs = _sweep_jobs(overrides)
+    if jobs is None:
         return 0, 0
-    jobs = _sweep_jobs([o for o in overrides if not o.lstrip("+~").startswith("hydra")])
     failed = 0
     for number, job in enumerate(jobs):
         try:

@@ -10,6 +10,8 @@ defaults:
   - experiment: paper
   # an arm of a comparison (conf/arm/): arm=sparsemax-g0.1; none by default
   - arm: null
+  # a task of a comparison (conf/task/): an env with its settings and budget; none by default
+  - task: null
   - override hydra/job_logging: default
 
 # The top-level keys (seed, device, num_threads, resume, loggers, progress, precision,
@@ -21,9 +23,10 @@ hydra:
     dir: outputs/${hydra:runtime.choices.env}/${hydra:runtime.choices.attn}-g${attn.gamma}/seed${seed}/${now:%Y-%m-%d_%H-%M-%S}
   sweep:
     dir: multirun/${now:%Y-%m-%d_%H-%M-%S}
-    # one fixed directory per job: <env>/<arm>/seed<k>, the other swept overrides after the seed
-    # (no time, no job number), so that re-running a sweep with resume=auto finishes it
-    subdir: ${hydra:runtime.choices.env}/${maac_arm_label:${arm},${hydra:runtime.choices.attn},${attn.gamma}}/seed${seed}${maac_dir_suffix:${hydra.job.override_dirname}}
+    # one fixed directory per job: <env>/<arm>/seed<k> (<env>: the task where one is given), the
+    # other swept overrides after the seed (no time, no job number), so that re-running a sweep
+    # with resume=auto finishes it
+    subdir: ${maac_task_label:${task},${hydra:runtime.choices.env}}/${maac_arm_label:${arm},${hydra:runtime.choices.attn},${attn.gamma}}/seed${seed}${maac_dir_suffix:${hydra.job.override_dirname}}
   job:
     chdir: false
     config:
@@ -32,8 +35,13 @@ hydra:
           - seed
           - env
           - arm
+          - task
+          - sweep
           - attn
           - attn.gamma
+          # the annealed arm's length: like attn.gamma, a run's config holds it, and resume=auto
+          # refuses a directory whose run anneals over another length
+          - attn.gamma_anneal_episodes
           - resume
           # the budget: a larger one extends the same runs (resume=auto)
           - experiment

@@ -415,6 +415,10 @@ class TrainConfig:
     # The arm of a comparison (conf/arm/<name>.yaml: its attention settings, and this name,
     # which names the run's directory in sweeps); null: no arm, the attn.* keys as they are.
     arm: Optional[str] = None
+    # The task of a comparison (conf/task/<name>.yaml: an environment with the settings and the
+    # budget its runs share, and this name, which names the runs' directory in place of the
+    # env's in sweeps); null: none.
+    task: Optional[str] = None
     # Loggers besides the always-written metrics.csv: any of csv, tensorboard, wandb.
     loggers: List[str] = field(default_factory=lambda: ["csv"])
     # Report progress on stderr: a bar on a terminal, a line every 30 s otherwise (a log file).
@@ -633,13 +637,23 @@ def arm_label(arm: Optional[str], attn_choice: str, gamma: float) -> str:
     return str(arm) if arm else f"{attn_choice}-g{gamma}"
 
 
+def task_label(task: Optional[str], env_choice: str) -> str:
+    """The env part of a sweep job's directory: the task's name, else the env preset's."""
+    return str(task) if task else env_choice
+
+
 def dir_suffix(override_dirname: str) -> str:
     """The other swept overrides of a job, after its seed (``seed0,algo.tau=0.01``)."""
     return f",{override_dirname}" if override_dirname else ""
 
 
 def _register_resolvers() -> None:
-    for name, fn in (("maac_arm_label", arm_label), ("maac_dir_suffix", dir_suffix)):
+    resolvers = (
+        ("maac_arm_label", arm_label),
+        ("maac_task_label", task_label),
+        ("maac_dir_suffix", dir_suffix),
+    )
+    for name, fn in resolvers:
         if not OmegaConf.has_resolver(name):
             OmegaConf.register_new_resolver(name, fn)
 

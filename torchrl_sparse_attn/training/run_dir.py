@@ -21,7 +21,15 @@ from .run_checkpoint import CHECKPOINT_DIR
 __all__ = ["STALE_OUTPUTS", "clear_stale_outputs", "finished_episodes", "run_state"]
 
 #: what a started run writes before its first checkpoint (restarting, it writes them anew)
-STALE_OUTPUTS = ("metrics.csv", "attention", "buffer", "logs", "config.yaml", "final_model.pt")
+STALE_OUTPUTS = (
+    "metrics.csv",
+    "attention",
+    "buffer",
+    "logs",
+    "config.yaml",
+    "final_model.pt",
+    "commits.txt",
+)
 
 
 def finished_episodes(run_dir: str) -> int | None:

@@ -1,0 +1,19 @@
+# @package _global_
+# Rover-Tower at 16 agents (8 pairs, issue #14), critic and policies shared over agents,
+# 3,000 episodes, evaluated (48 episodes) and snapshotted every 300.
+defaults:
+  - override /env: rover_tower
+
+task: rover_tower_n_pairs8
+env:
+  backend: vectorized
+  options:
+    n_pairs: 8
+algo:
+  share_critic_params: true
+  share_policy_params: true
+experiment:
+  episodes: 3000
+  eval_every_episodes: 300
+  eval_episodes: 48
+  attention_every_episodes: 300
