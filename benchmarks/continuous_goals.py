@@ -3,14 +3,14 @@ pursuit, each arm's final greedy return against the uniform random policy measur
 
     python -m benchmarks.continuous_goals   # reads results/runs and results/random_policy.json
 
-The runs are the run queue's ``continuous`` plan (``python -m benchmarks.run_queue --plan
-continuous run --workers 1``), the random policy ``python -m benchmarks.random_policy`` on each
-run's evaluation env (48 episodes per seed, seeds 0-2). Per seed the final greedy return is the
-mean of the run's last three greedy evaluations (48 episodes each); per arm: the seeds' mean ±
-std, a one-sided Welch test of the seeds against the random policy's per-seed returns, and
-"clearly above": every seed above the random policy's mean by more than three of its standard
-deviations over seeds, and Welch's p < 0.05. Writes ``benchmarks/results/continuous_goals.md``
-and ``.json``.
+The runs are the ``continuous`` sweep's (``python train.py -m +sweep=continuous``; trained by
+its forerunner, the run queue's plan of the same runs), the random policy ``python -m
+benchmarks.random_policy`` on each run's evaluation env (48 episodes per seed, seeds 0-2). Per
+seed the final greedy return is the mean of the run's last three greedy evaluations (48
+episodes each); per arm: the seeds' mean ± std, a one-sided Welch test of the seeds against the
+random policy's per-seed returns, and "clearly above": every seed above the random policy's
+mean by more than three of its standard deviations over seeds, and Welch's p < 0.05. Writes
+``benchmarks/results/continuous_goals.md`` and ``.json``.
 """
 
 from __future__ import annotations
@@ -73,7 +73,8 @@ def main(argv=None) -> None:
         f"Machine: {cpu_model()}, one torch thread per run, one run at a time on 2 cores shared "
         "with another issue's two training runs (so about 1 core each). Command: "
         "`python -m benchmarks.continuous_goals` (reads the committed `results/runs/`); the "
-        "runs: `python -m benchmarks.run_queue --plan continuous run --workers 1`; the random "
+        "runs: the `continuous` sweep, `python train.py -m +sweep=continuous` (trained by its "
+        "forerunner, the run queue's plan of the same runs); the random "
         "policy: `python -m benchmarks.random_policy` (`results/random_policy.json`). Final "
         f"greedy return: the mean of each seed's last {LAST_EVALUATIONS} greedy evaluations "
         "(48 episodes each).",

@@ -72,7 +72,9 @@ def main(argv=None) -> None:
         "",
         f"Machine: {cpu_model()}, one torch thread per run, two runs at a time on 2 cores. "
         "Command: `python -m benchmarks.env_goals` (reads the committed `results/runs/`); the "
-        "runs: `python -m benchmarks.run_queue --plan environments run --workers 2`; the random "
+        "runs: the `environments` sweep, `python train.py -m +sweep=environments "
+        "hydra/launcher=joblib hydra.launcher.n_jobs=2` (trained by its forerunner, the run "
+        "queue's plan of the same runs); the random "
         "policy: `python -m benchmarks.random_policy` (see `results/random_policy.json`).",
         "",
         "| env | arm | seeds | episodes | final greedy return per seed (last 3 evaluations) "

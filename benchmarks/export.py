@@ -18,8 +18,13 @@ commits of the code that trained the run (its ``commits.txt``). The sweep direct
 read, unless ``--drop-replay`` removes the replay chunks of the finished runs (5.5-6.6 GiB a
 run at the paper's buffer; they serve only to resume or extend a run).
 
-The sweep configs (``conf/sweep/``) run the same export when each job ends
-(:mod:`benchmarks.export_callback`).
+The sweep configs (``conf/sweep/``) run the same export when each job ends: their
+``hydra/callbacks=export_evidence`` is :class:`ExportEvidence`, which a plain run or sweep can
+use too (``python train.py -m env=rover_tower seed=0,1 hydra/callbacks=export_evidence``). It
+exports a job's run into ``<out>/<its hydra.sweep.subdir>``, the name of its directory in a
+sweep: finished, with its binaries; stopped before its budget, as text marked partial; skipped
+because it had finished, again, changing nothing committed. An export that fails there is one
+warning line, and the sweep's other jobs go on (this command redoes it).
 """
 
 from __future__ import annotations
@@ -32,6 +37,10 @@ import re
 import shutil
 import subprocess
 import sys
+from typing import Any
+
+from hydra.experimental.callback import Callback
+from omegaconf import DictConfig, OmegaConf
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 #: where the evidence is committed
@@ -271,6 +280,34 @@ def main(argv: list[str] | None = None) -> int:
             state = json.load(f)["state"]
         print(f"{name}: {state} -> {dst}")
     return 0
+
+
+class ExportEvidence(Callback):
+    """A Hydra callback (``hydra.callbacks``) that exports a job's run when the job ends.
+
+    Args:
+        out: where the evidence goes (relative: to the directory the sweep was started in).
+        drop_replay: remove a finished run's replay chunks after its export (:func:`export_run`).
+    """
+
+    def __init__(self, out: str = "results/runs", drop_replay: bool = False) -> None:
+        self.out = out
+        self.drop_replay = drop_replay
+
+    def on_job_end(self, config: DictConfig, job_return: Any, **kwargs: Any) -> None:
+        hydra = config.hydra
+        run_dir = hydra.runtime.output_dir
+        # a sweep's job directory, and the name a sweep would give a plain run
+        name = str(OmegaConf.select(config, "hydra.sweep.subdir"))
+        out = os.path.join(hydra.runtime.cwd, self.out)
+        try:
+            dst = export_run(run_dir, os.path.join(out, name), name, self.drop_replay)
+        except Exception as err:  # the evidence can be exported later; the sweep goes on
+            first = str(err).splitlines()[0] if str(err) else repr(err)
+            print(f"warning: {name}: evidence not exported: {first}", file=sys.stderr)
+            return
+        if dst is not None:
+            print(f"{name}: evidence exported to {dst}", flush=True)
 
 
 if __name__ == "__main__":

@@ -8,8 +8,6 @@ import json
 import math
 import os
 import statistics
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -83,35 +81,20 @@ def test_ground_truth_matches_the_scenarios():
 
 @pytest.fixture(scope="module")
 def smoke_runs(tmp_path_factory):
+    """The paper's comparison at smoke size, as a sweep runs it: softmax and γ = 0.1, two
+    seeds, in <sweep>/rover_tower/<arm>/seed<k>."""
     out = tmp_path_factory.mktemp("repro")
-    proc = subprocess.run(
+    proc = run_train(
         [
-            sys.executable,
             "-m",
-            "benchmarks.reproduce",
-            "run",
-            "--env",
-            "rover_tower",
-            "--episodes",
-            "8",
-            "--seeds",
-            "0",
-            "1",
-            "--gammas",
-            "0.1",
-            "--workers",
-            "2",
-            "--out",
-            str(out),
-            "--extra",
+            "env=rover_tower",
+            "arm=softmax,sparsemax-g0.1",
+            "seed=0,1",
             "experiment=smoke",
-            "env.backend=vectorized",
-            "experiment.attention_every_episodes=4",
+            "progress=false",
+            "resume=auto",
+            f"hydra.sweep.dir={out}",
         ],
-        cwd=ROOT,
-        env={**os.environ, "OMP_NUM_THREADS": "1"},
-        capture_output=True,
-        text=True,
         timeout=600,
     )
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
@@ -194,7 +177,7 @@ EVIDENCE = os.path.join(ROOT, "tests", "data", "evidence")
 
 
 def test_analysis_rebuilds_from_committed_evidence_alone(tmp_path):
-    # tests/data/evidence is what `python -m benchmarks.run_queue export` commits of a run (the last
+    # tests/data/evidence is what `python -m benchmarks.export` commits of a run (the last
     # attention snapshot only, every snapshot's statistics in attention_stats.json)
     table, figures = analyse([EVIDENCE], str(tmp_path))
     per_env = [

@@ -1,64 +1,76 @@
-"""What ``benchmarks.run_queue export`` commits of a run: text for a partial run, the binaries
-(final model, one compact attention snapshot) once it has finished; the analysis and the
-figures read the compact evidence as they read a run directory."""
+"""What ``python -m benchmarks.export`` commits of a sweep's runs: text for a run short of its
+budget, the binaries (final model, one compact attention snapshot) once it has reached it; the
+analysis and the figures read the compact evidence as they read a run directory."""
 
 from __future__ import annotations
 
 import json
 import os
+import shutil
 
 import pytest
 import torch
 from train_cli import run_train
 
-from benchmarks import run_queue
+from benchmarks import export
 from benchmarks.run_analysis import analyse
 from torchrl_sparse_attn.analysis import load_attention_snapshots, snapshot_record
 
+NAME = "rover_tower/sparsemax-g0.1/seed0"
+
 
 @pytest.fixture(scope="module")
-def trained(tmp_path_factory):
-    """A finished smoke run of the queue's, whose snapshots hold 48 samples (one for the
-    module: the tests export it again and again, as the queue does)."""
-    tmp_path = tmp_path_factory.mktemp("queue")
-    patch = pytest.MonkeyPatch()
-    patch.setattr(run_queue, "RUNS_ROOT", str(tmp_path / "runs"))
-    patch.setattr(run_queue, "EVIDENCE_ROOT", str(tmp_path / "evidence"))
-    run = run_queue.PlannedRun("rover_tower", "sparsemax-g0.1", 0, 16, 8)
-    args = [a for a in run_queue.command(run)[2:] if not a.startswith("experiment.")]
+def sweep(tmp_path_factory):
+    """A sweep directory holding one finished smoke run whose snapshots hold 48 samples (one
+    for the module: the tests export it again and again, as a sweep's jobs do)."""
+    root = tmp_path_factory.mktemp("sweep")
     proc = run_train(
         [
-            *args,
+            "env=rover_tower",
+            "env.backend=vectorized",
+            "arm=sparsemax-g0.1",
+            "seed=0",
             "experiment=smoke",
             "experiment.attention_every_episodes=8",
             "experiment.attention_samples=48",
             "progress=false",
+            f"hydra.run.dir={root / NAME}",
         ]
     )
     assert proc.returncode == 0, proc.stderr[-2000:]
-    yield run
-    patch.undo()
+    return root
 
 
-def test_partial_exports_are_text_and_finished_ones_add_one_compact_snapshot(trained):
-    run = trained
-    model = os.path.join(run.run_dir, "final_model.pt")
-    os.rename(model, model + ".away")  # the run as it was before its end: resumable
-    out = run_queue.export_run(run)
-    files = {os.path.relpath(os.path.join(d, f), out) for d, _, fs in os.walk(out) for f in fs}
+def _files(path):
+    return {
+        os.path.relpath(os.path.join(d, f), path): os.path.getsize(os.path.join(d, f))
+        for d, _, fs in os.walk(path)
+        for f in fs
+    }
+
+
+def test_partial_exports_are_text_and_finished_ones_add_one_compact_snapshot(sweep, tmp_path):
+    run, out = sweep / NAME, str(tmp_path / "evidence" / NAME)
+    model = run / "final_model.pt"
+    os.rename(model, str(model) + ".away")  # the run as it was before its end: resumable
+    try:
+        assert export.export_run(str(run), out, NAME) == out
+    finally:
+        os.rename(str(model) + ".away", model)
+    files = set(_files(out))
     assert files == {"config.yaml", "metrics.csv", "attention_stats.json", "evidence.json"}
     evidence = json.load(open(os.path.join(out, "evidence.json")))
     assert evidence["state"] == "partial" and evidence["compact_snapshot"] is None
+    assert evidence["run"] == NAME and len(evidence["commits"]) == 1
     assert set(evidence["bytes"]) == files - {"evidence.json"}
     # the run finishes: its binaries, once
-    os.rename(model + ".away", model)
-    out = run_queue.export_run(run)
+    out = export.export_run(str(run), out, NAME)
     (snap_name,) = os.listdir(os.path.join(out, "attention"))
     evidence = json.load(open(os.path.join(out, "evidence.json")))
-    assert evidence["state"] == "finished"
+    assert evidence["state"] == "finished" and evidence["planned_episodes"] == 16
     assert evidence["compact_snapshot"] == {"samples": 32, "of": 48}
     assert evidence["bytes"]["final_model.pt"] == os.path.getsize(model)
-    full_path = os.path.join(run.run_dir, "attention", snap_name)
+    full_path = os.path.join(run, "attention", snap_name)
     compact_path = os.path.join(out, "attention", snap_name)
     assert os.path.getsize(compact_path) < 0.8 * os.path.getsize(full_path)
     full = torch.load(full_path, weights_only=True)
@@ -76,8 +88,8 @@ def test_partial_exports_are_text_and_finished_ones_add_one_compact_snapshot(tra
     from envs.ground_truth import run_ground_truth
 
     records = json.load(open(os.path.join(out, "attention_stats.json")))
-    snaps = load_attention_snapshots(run.run_dir)
-    cfg_env = read_config(run.run_dir)["env"]
+    snaps = load_attention_snapshots(str(run))
+    cfg_env = read_config(str(run))["env"]
     expected = snapshot_record(
         snaps[-1], run_ground_truth(cfg_env, snaps[-1]["observation"], snaps[-1]["groups"])
     )
@@ -87,15 +99,28 @@ def test_partial_exports_are_text_and_finished_ones_add_one_compact_snapshot(tra
     assert records[-1]["agent0_weights"]["n"] == expected["agent0_weights"]["n"]
     # a second export of the finished run keeps the committed snapshot as it is
     before = open(compact_path, "rb").read()
-    out = run_queue.export_run(run)
+    out = export.export_run(str(run), out, NAME)
     assert open(compact_path, "rb").read() == before
     assert json.load(open(os.path.join(out, "evidence.json")))["compact_snapshot"].startswith(
         "kept"
     )
 
 
-def test_the_analysis_reads_compact_evidence(trained, tmp_path):
-    out = run_queue.export_run(trained)
+def test_a_final_model_short_of_the_runs_budget_is_partial(sweep, tmp_path):
+    """Finished means the final model reached the budget of the run's own config (a budget
+    extended by resume=auto and not trained yet is not)."""
+    copy = tmp_path / "copy" / NAME
+    shutil.copytree(sweep / NAME, copy)
+    config = copy / "config.yaml"
+    config.write_text(config.read_text().replace("episodes: 16", "episodes: 32", 1))
+    out = export.export_run(str(copy), str(tmp_path / "evidence"), NAME)
+    evidence = json.load(open(os.path.join(out, "evidence.json")))
+    assert evidence["state"] == "partial" and evidence["planned_episodes"] == 32
+    assert "final_model.pt" not in os.listdir(out)
+
+
+def test_the_analysis_reads_compact_evidence(sweep, tmp_path):
+    out = export.export_run(str(sweep / NAME), str(tmp_path / "evidence" / NAME), NAME)
     table, figures = analyse([os.path.dirname(os.path.dirname(out))], str(tmp_path / "an"))
     names = {os.path.basename(f) for f in figures}
     assert "fig4_heatmaps_rover_tower.png" in names
@@ -105,30 +130,59 @@ def test_the_analysis_reads_compact_evidence(trained, tmp_path):
     assert snap["attention"]["rover"].shape[0] == 32
 
 
-def test_an_untracked_full_snapshot_is_compacted_a_committed_one_kept(trained, tmp_path):
-    import shutil
+def test_an_untracked_full_snapshot_is_compacted_a_committed_one_kept(sweep, tmp_path):
     import subprocess
 
     repo = tmp_path / "repo"
     repo.mkdir()
     git = ["git", "-c", "user.name=t", "-c", "user.email=t@t", "-C", str(repo)]
     subprocess.run([*git, "init", "-q"], check=True)
-    patch = pytest.MonkeyPatch()
-    patch.setattr(run_queue, "EVIDENCE_ROOT", str(repo))
-    try:
-        out = run_queue.export_run(trained)
-        (name,) = os.listdir(os.path.join(out, "attention"))
-        snap = os.path.join(out, "attention", name)
-        full = os.path.join(trained.run_dir, "attention", name)
-        # an export by older code (the full snapshot), not committed yet: compacted again
-        shutil.copy2(full, snap)
-        run_queue.export_run(trained)
-        assert torch.load(snap, weights_only=True)["rover"].shape[0] == 32
-        # the same, committed: kept as it is
-        shutil.copy2(full, snap)
-        subprocess.run([*git, "add", "."], check=True)
-        subprocess.run([*git, "commit", "-q", "-m", "evidence"], check=True)
-        run_queue.export_run(trained)
-        assert torch.load(snap, weights_only=True)["rover"].shape[0] == 48
-    finally:
-        patch.undo()
+    run, dst = str(sweep / NAME), str(repo / NAME)
+    out = export.export_run(run, dst, NAME)
+    (name,) = os.listdir(os.path.join(out, "attention"))
+    snap = os.path.join(out, "attention", name)
+    full = os.path.join(run, "attention", name)
+    # an export by older code (the full snapshot), not committed yet: compacted again
+    shutil.copy2(full, snap)
+    export.export_run(run, dst, NAME)
+    assert torch.load(snap, weights_only=True)["rover"].shape[0] == 32
+    # the same, committed: kept as it is
+    shutil.copy2(full, snap)
+    subprocess.run([*git, "add", "."], check=True)
+    subprocess.run([*git, "commit", "-q", "-m", "evidence"], check=True)
+    export.export_run(run, dst, NAME)
+    assert torch.load(snap, weights_only=True)["rover"].shape[0] == 48
+
+
+def test_the_command_exports_a_sweep_directory_and_reads_it_only(sweep, tmp_path, capsys):
+    root = tmp_path / "sweep"
+    shutil.copytree(sweep, root)
+    # a run the sweep started that has logged nothing yet, and a folder that holds no run
+    for folder in ("seed1", "seed1.lost-1"):
+        (root / "rover_tower" / "softmax" / folder).mkdir(parents=True)
+        (root / "rover_tower" / "softmax" / folder / "config.yaml").write_text("seed: 1\n")
+    assert [n for n, _ in export.sweep_runs(str(root))] == ["rover_tower/softmax/seed1", NAME]
+    before = _files(root)
+    out = tmp_path / "evidence"
+    assert export.main([str(root), "--out", str(out)]) == 0
+    assert capsys.readouterr().out.splitlines() == [
+        "rover_tower/softmax/seed1: nothing logged yet, not exported",
+        f"{NAME}: finished -> {out / NAME}",
+    ]
+    assert _files(root) == before  # nothing written into the sweep
+    assert json.load(open(out / NAME / "evidence.json"))["state"] == "finished"
+    # --only names run prefixes; one that names none is one line
+    assert export.main([str(root), "--out", str(out), "--only", "rover_tower/sp"]) == 0
+    assert capsys.readouterr().out.splitlines() == [f"{NAME}: finished -> {out / NAME}"]
+    assert export.main([str(root), "--only", "treasure"]) == 2
+    assert capsys.readouterr().err.splitlines() == [
+        f"error: --only treasure matches no run; the runs: rover_tower/softmax/seed1 {NAME}"
+    ]
+    assert export.main([str(tmp_path / "absent")]) == 2
+    assert "is not a directory" in capsys.readouterr().err
+    assert export.main([str(out / "rover_tower")]) == 2
+    assert "holds no run: expected <env>/<arm>/seed<k>" in capsys.readouterr().err
+    # the replay chunks of a finished run go only when asked
+    assert (root / NAME / "buffer").is_dir()
+    assert export.main([str(root), "--out", str(out), "--drop-replay"]) == 0
+    assert not (root / NAME / "buffer").exists()

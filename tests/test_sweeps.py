@@ -191,7 +191,7 @@ def test_each_sweep_runs_its_plan_exactly(sweep):
         assert cfg.arm == name.split("/")[1] and cfg.task == name.split("/")[0]
         assert cfg.resume == "auto" and cfg.hydra.sweep.dir == f"runs/{sweep}"
         callback = cfg.hydra.callbacks.export_evidence
-        assert callback._target_ == "benchmarks.export_callback.ExportEvidence"
+        assert callback._target_ == "benchmarks.export.ExportEvidence"
         # the job passes train.py's checks (a foreign env is probed: VMAS, PettingZoo)
         train.check_config(cfg)
 

@@ -182,7 +182,7 @@ def collect(runs: list[str], fresh_dirs=(FRESH_EVAL_DIR,)) -> dict:
         label = run_label(cfg)
         evidence_path = os.path.join(run_dir, "evidence.json")
         finished = os.path.isfile(os.path.join(run_dir, "final_model.pt"))
-        if os.path.exists(evidence_path):  # committed evidence (benchmarks/run_queue.py)
+        if os.path.exists(evidence_path):  # committed evidence (benchmarks/export.py)
             with open(evidence_path) as f:
                 evidence = json.load(f)
             if evidence["state"] != "finished":

@@ -1,5 +1,5 @@
 # @package _global_
-# The learning checks of other envs (issue #20): MPE2 simple_spread (N = 3) and VMAS navigation
+# The learning checks of other envs (issue #13): MPE2 simple_spread (N = 3) and VMAS navigation
 # (3 agents), softmax and γ-sparsemax γ = 0.1, 3 seeds, each run under 10 minutes; and
 # simple_spread with MAAC's own batches (seed 0), which did not learn within that budget.
 #   python train.py -m +sweep=environments hydra/launcher=joblib hydra.launcher.n_jobs=2
