@@ -507,9 +507,7 @@ def env_report(data: dict) -> str:
         "greedy | replayed | fresh − last logged | last 3 logged | seconds |",
         "|---|---:|---|---|---:|---:|---:|---:|---:|",
     ]
-    from benchmarks.run_analysis.runs import label_order
-
-    for r in sorted(data["runs"], key=lambda r: (label_order(r["arm"]), r["seed"])):
+    for r in sorted(data["runs"], key=lambda r: (_arm_order(r), r["seed"])):
         it = r["in_training"]
         g, s = r["greedy"], r["sampled"]
         check = "" if it["replay_matches"] else " (differs)"
@@ -532,12 +530,17 @@ def env_report(data: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _arm_order(record: dict) -> tuple:
+    """Where a record's arm goes in the tables: read from its run's own config."""
+    from benchmarks.run_analysis.runs import read_config, run_arm
+
+    return run_arm(read_config(os.path.join(ROOT, record["run"]))).order
+
+
 def arm_table(runs: list[dict]) -> list[str]:
     """Per arm: the seeds' fresh greedy means against their last logged evaluations."""
-    from benchmarks.run_analysis.runs import label_order
-
     by_arm: dict[str, list[dict]] = {}
-    for r in sorted(runs, key=lambda r: (label_order(r["arm"]), r["seed"])):
+    for r in sorted(runs, key=lambda r: (_arm_order(r), r["seed"])):
         by_arm.setdefault(r["arm"], []).append(r)
     lines = [
         "| arm | seeds | fresh greedy (mean ± sd over seeds) | last logged greedy | fresh − "

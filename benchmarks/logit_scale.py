@@ -123,6 +123,7 @@ def _gamma_per_head(gamma, n_heads: int) -> list[float] | None:
 
 def run_logit_scale(run_dir: str, episodes: int, gammas: list[float]) -> dict:
     """The logit spread and exact zeros of one finished run's critic, per head (see module)."""
+    from benchmarks.run_analysis.runs import run_arm, run_env_name
     from torchrl_sparse_attn.analysis import load_trained_modules, rollout_attention
     from torchrl_sparse_attn.training.config import typed_run_config
     from train import make_envs
@@ -153,6 +154,8 @@ def run_logit_scale(run_dir: str, episodes: int, gammas: list[float]) -> dict:
     departure = departure_from_uniform(weights, mask)
     out = {
         "run": run_dir,
+        # the run's environment and arm, as its own config names them
+        "arm": f"{run_env_name(run_dir, saved_cfg)} / {run_arm(saved_cfg).base}",
         "normalizer": saved_cfg["attn"]["normalizer"],
         "gamma": _gamma_per_head(gamma, z.shape[1]),
         "samples": int(z.shape[0]),
@@ -185,17 +188,11 @@ def find_finished_runs(roots: list[str]) -> list[str]:
     return found
 
 
-def _arm(run_dir: str) -> str:
-    """``<env>/<arm>`` from ``.../<env>/<arm>/seed<k>``."""
-    parts = os.path.normpath(run_dir).split(os.sep)
-    return "/".join(parts[-3:-1])
-
-
 def report(results: list[dict], gammas: list[float]) -> str:
     """A Markdown table per arm: seeds' means of every per-head statistic, heads pooled."""
     by_arm = defaultdict(list)
     for r in results:
-        by_arm[_arm(r["run"])].append(r)
+        by_arm[r["arm"]].append(r)
 
     def pooled(rs, key, sub=None):
         vals = [statistics.fmean(r[key][sub] if sub else r[key]) for r in rs]

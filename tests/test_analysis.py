@@ -3,6 +3,7 @@ analysis (every figure and the table) on tiny smoke runs (two normalizers x two 
 
 from __future__ import annotations
 
+import dataclasses
 import glob
 import json
 import math
@@ -16,7 +17,7 @@ from train_cli import run_train
 
 from benchmarks.run_analysis import analyse
 from benchmarks.run_analysis.claims import adaptive_vs_fixed_gamma, paper_claims
-from benchmarks.run_analysis.runs import label_order, run_label
+from benchmarks.run_analysis.runs import collect, find_runs, run_arm, run_label
 from envs.ground_truth import attention_ground_truth
 from torchrl_sparse_attn.analysis import (
     attention_mass_on,
@@ -300,28 +301,34 @@ def test_learned_gamma_table_and_gap_vs_agents_from_committed_evidence(tmp_path)
     assert math.isnan(vs_soft["welch_p"])
 
 
+def _sparsemax(**attn):
+    """A run config's attn node: γ-sparsemax, γ = 1 unless given."""
+    return {"attn": {"normalizer": "sparsemax", "gamma": 1.0, "gamma_schedule": "constant", **attn}}
+
+
+SOFT = run_arm({"attn": {"normalizer": "softmax", "gamma": 1.0}})
+G1, G01, G001 = (run_arm(_sparsemax(gamma=g)) for g in (1.0, 0.1, 0.01))
+LEARNED = run_arm(_sparsemax(learn_gamma=True))
+ANNEALED = run_arm(_sparsemax(gamma_schedule="exponential", gamma_final=0.01))
+
+
 def test_arm_labels_keep_scheduled_and_learned_gamma_apart():
-
-    def cfg(**attn):
-        base = {"normalizer": "sparsemax", "gamma": 1.0, "gamma_schedule": "constant"}
-        return {"attn": {**base, **attn}}
-
-    labels = [
-        run_label(cfg(learn_gamma=True)),
-        run_label(cfg(gamma_schedule="exponential", gamma_final=0.01)),
-        run_label(cfg(gamma=0.1)),
-        run_label({"attn": {"normalizer": "softmax", "gamma": 1.0}}),
-        run_label(cfg()),
-    ]
-    assert labels == [
+    arms = [LEARNED, ANNEALED, G01, SOFT, G1]
+    assert [a.label for a in arms] == [
         "γ-sparsemax γ learned (from 1)",
         "γ-sparsemax γ 1→0.01 (exponential)",
         "γ-sparsemax γ=0.1",
         "softmax (MAAC)",
         "γ-sparsemax γ=1",
     ]
-    ordered = sorted(labels + ["γ-sparsemax γ=1 [partial: 12 episodes]"], key=label_order)
-    assert ordered == [
+    assert run_label(_sparsemax(learn_gamma=True)) == LEARNED.label
+    # γ and how it is set come from the config, not from the label
+    assert (G01.gamma_control, G01.gamma) == ("fixed", 0.1)
+    assert (LEARNED.gamma_control, LEARNED.gamma, SOFT.gamma_control) == ("learned", None, "none")
+    partial = run_arm(_sparsemax(), partial_episodes=12)
+    assert partial.label == "γ-sparsemax γ=1 [partial: 12 episodes]"
+    ordered = sorted([*arms, partial], key=lambda a: a.order)
+    assert [a.label for a in ordered] == [
         "softmax (MAAC)",
         "γ-sparsemax γ=1",
         "γ-sparsemax γ=1 [partial: 12 episodes]",
@@ -331,10 +338,41 @@ def test_arm_labels_keep_scheduled_and_learned_gamma_apart():
     ]
 
 
-def _row(env, label, finals, zeros=(), masses=(), to80=(), aucs=()):
+def test_a_runs_arm_and_env_come_from_its_own_config(smoke_runs, tmp_path):
+    """A directory named after another arm and task changes nothing: the run's config names
+    its arm and its task; committed evidence from before runs carried their task (issue #26)
+    is named by its evidence.json, the one fallback."""
+    import shutil
+
+    from omegaconf import OmegaConf
+
+    misnamed = tmp_path / "runs" / "treasure_collection" / "softmax" / "seed0"
+    shutil.copytree(os.path.join(smoke_runs, "rover_tower", "sparsemax-g0.1", "seed0"), misnamed)
+    config = OmegaConf.load(misnamed / "config.yaml")
+    config.task = "rover_tower_short"
+    OmegaConf.save(config, misnamed / "config.yaml")
+    data = collect(find_runs(str(tmp_path / "runs")), fresh_dirs=())
+    ((env, by_label),) = data.items()
+    ((label, (run,)),) = by_label.items()
+    assert (env, label) == ("rover_tower_short", "γ-sparsemax γ=0.1")
+    assert (run["arm"].gamma_control, run["arm"].gamma) == ("fixed", 0.1)
+    old = collect(find_runs(os.path.join(EVIDENCE, "rover_tower_n_pairs2")), fresh_dirs=())
+    assert set(old) == {"rover_tower_n_pairs2"}
+    assert "task" not in read_config_of(os.path.join(EVIDENCE, "rover_tower_n_pairs2"))
+
+
+def read_config_of(root):
+    """The config of the first run under ``root``."""
+    from benchmarks.run_analysis.runs import read_config
+
+    return read_config(find_runs(root)[0])
+
+
+def _row(env, arm, finals, zeros=(), masses=(), to80=(), aucs=()):
     return {
         "env": env,
-        "normalizer": label,
+        "normalizer": arm.label,
+        "arm": dataclasses.asdict(arm),
         "final_returns": list(finals),
         "zero_fractions": list(zeros),
         "masses_on_ground_truth": list(masses),
@@ -346,20 +384,20 @@ def _row(env, label, finals, zeros=(), masses=(), to80=(), aucs=()):
 def test_paper_claims_read_each_test_in_the_claims_direction():
     from torchrl_sparse_attn.analysis.stats import seeds_for_power, welch_ci, welch_t_test
 
-    soft, g1, g01 = "softmax (MAAC)", "γ-sparsemax γ=1", "γ-sparsemax γ=0.1"
+    g1, g01 = G1.label, G01.label
     rows = [
-        _row("rover_tower", soft, [10, 11, 12], [0, 0, 0], [0.14, 0.15, 0.16], [900, 1000, 1100]),
+        _row("rover_tower", SOFT, [10, 11, 12], [0, 0, 0], [0.14, 0.15, 0.16], [900, 1000, 1100]),
         # far above softmax on returns, slower to converge
         _row(
-            "rover_tower", g1, [30, 31, 32], [0.1, 0.12, 0.11], [0.2, 0.3, 0.4], [2000, 2100, 2200]
+            "rover_tower", G1, [30, 31, 32], [0.1, 0.12, 0.11], [0.2, 0.3, 0.4], [2000, 2100, 2200]
         ),
         # within noise of softmax on returns
         _row(
-            "rover_tower", g01, [9, 12, 15], [0.4, 0.42, 0.41], [0.5, 0.6, 0.4], [800, 1000, 1200]
+            "rover_tower", G01, [9, 12, 15], [0.4, 0.42, 0.41], [0.5, 0.6, 0.4], [800, 1000, 1200]
         ),
-        _row("rover_tower", "γ-sparsemax γ=0.01 [partial: 10 episodes]", [0, 0], [0.9, 0.9]),
-        _row("grouped_treasure_collection", soft, [5, 6], [], [], [300, 400]),
-        _row("grouped_treasure_collection", g01, [5.5, 6.5], [], [], [200]),
+        _row("rover_tower", dataclasses.replace(G001, partial_episodes=10), [0, 0], [0.9, 0.9]),
+        _row("grouped_treasure_collection", SOFT, [5, 6], [], [], [300, 400]),
+        _row("grouped_treasure_collection", G01, [5.5, 6.5], [], [], [200]),
     ]
     claims, text = paper_claims(rows)
     got = {(c["claim"], c["env"], c["arm"]): c for c in claims}
@@ -394,15 +432,15 @@ def test_paper_claims_read_each_test_in_the_claims_direction():
 def test_adaptive_gamma_is_compared_with_softmax_and_every_fixed_gamma():
     from torchrl_sparse_attn.analysis.stats import seeds_for_power, welch_t_test
 
-    soft, g1, g01 = "softmax (MAAC)", "γ-sparsemax γ=1", "γ-sparsemax γ=0.1"
-    learned, annealed = "γ-sparsemax γ learned (from 1)", "γ-sparsemax γ 1→0.01 (exponential)"
+    soft, g1, g01 = SOFT.label, G1.label, G01.label
+    learned, annealed = LEARNED.label, ANNEALED.label
     rows = [
-        _row("rover_tower", soft, [10, 11, 12], [0, 0, 0], [0.14, 0.15, 0.16], aucs=[5, 6, 7]),
-        _row("rover_tower", g1, [20, 22, 24], [0.1, 0.12, 0.11], [0.2, 0.3, 0.4], aucs=[9, 9, 9]),
-        _row("rover_tower", g01, [90, 95, 100], [0.4, 0.42, 0.41], [0.4, 0.5, 0.6]),
-        _row("rover_tower", learned, [88, 96, 98], [0.5, 0.52, 0.51], [0.45, 0.5, 0.55]),
-        _row("rover_tower", f"{annealed} [partial: 10 episodes]", [0, 0], [0.9, 0.9]),
-        _row("rover_tower", annealed, [80], [0.6], [0.5]),
+        _row("rover_tower", SOFT, [10, 11, 12], [0, 0, 0], [0.14, 0.15, 0.16], aucs=[5, 6, 7]),
+        _row("rover_tower", G1, [20, 22, 24], [0.1, 0.12, 0.11], [0.2, 0.3, 0.4], aucs=[9, 9, 9]),
+        _row("rover_tower", G01, [90, 95, 100], [0.4, 0.42, 0.41], [0.4, 0.5, 0.6]),
+        _row("rover_tower", LEARNED, [88, 96, 98], [0.5, 0.52, 0.51], [0.45, 0.5, 0.55]),
+        _row("rover_tower", dataclasses.replace(ANNEALED, partial_episodes=10), [0, 0], [0.9, 0.9]),
+        _row("rover_tower", ANNEALED, [80], [0.6], [0.5]),
     ]
     found, text = adaptive_vs_fixed_gamma(rows)
     got = {(r["arm"], r["reference"], r["statistic"]): r for r in found}
@@ -431,7 +469,8 @@ def test_fidelity_compares_each_window_and_the_mean_over_them():
 
     def run(offsets, windows=10):
         curve = [(FIDELITY_WINDOW * (k + 1), o + d) for k, (o, d) in enumerate(offsets)]
-        return {"train_curve": curve[:windows] + [(5000, 99.0)]}  # a row past the windows
+        # a row past the windows
+        return {"train_curve": curve[:windows] + [(5000, 99.0)], "arm": SOFT}
 
     orig = ORIGINAL_MAAC_RT_WINDOWS
     # three seeds: the original inside their range exactly in the even windows; seed means
@@ -497,6 +536,8 @@ def test_logit_scale_reads_the_critic_the_run_trained(smoke_runs, tmp_path):
     for r in results:
         sparse = r["normalizer"] == "sparsemax"
         assert r["gamma"] == ([0.1] * 4 if sparse else None)
+        # grouped by the arm the run's config states, not by its directory's name
+        assert r["arm"] == "rover_tower / " + ("γ-sparsemax γ=0.1" if sparse else "softmax (MAAC)")
         length = OmegaConf.load(os.path.join(r["run"], "config.yaml")).env.episode_length
         assert r["samples"] == 2 * length  # two greedy episodes, every step
         assert all(s > 0 for s in r["logit_std"]) and all(g >= 0 for g in r["top_gap"])
@@ -510,6 +551,7 @@ def test_logit_scale_reads_the_critic_the_run_trained(smoke_runs, tmp_path):
             assert r["zero_share"] == [0.0] * 4
     text = (tmp_path / "logit_scale.md").read_text()
     assert text.count("\n| ") == 1 + 2 and "Machine: " in text
+    assert "| rover_tower / γ-sparsemax γ=0.1 | 2 |" in text
 
 
 FRESH = os.path.join(ROOT, "tests", "data", "fresh_eval")

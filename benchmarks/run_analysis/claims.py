@@ -13,7 +13,7 @@ from typing import NamedTuple
 
 from torchrl_sparse_attn.analysis.stats import seeds_for_power, welch_ci, welch_t_test
 
-from .runs import FINAL_EVALS, finite, fixed_gamma, label_order, mean_std
+from .runs import FINAL_EVALS, finite, mean_std, row_arm
 from .tables import CONVERGENCE_SHARE, IN_TRAINING, fmt
 
 
@@ -154,6 +154,15 @@ def _return_field(field: str, arm: dict, ref: dict) -> tuple[str, str]:
     return "in_training_returns", IN_TRAINING
 
 
+def _finished_by_env(rows: list[dict]) -> dict:
+    """``{env: {label: row}}`` of the rows of finished runs (partial ones never decide)."""
+    by_env: dict = defaultdict(dict)
+    for r in rows:
+        if row_arm(r).partial_episodes is None:
+            by_env[r["env"]][r["normalizer"]] = r
+    return by_env
+
+
 def paper_claims(rows: list[dict]) -> tuple[list[dict], str]:
     """Each of the paper's claims per environment and arm, with Welch's test and a verdict.
 
@@ -163,24 +172,24 @@ def paper_claims(rows: list[dict]) -> tuple[list[dict], str]:
     (:func:`~torchrl_sparse_attn.analysis.stats.seeds_for_power`). Runs exported before they
     finished are left out.
     """
-    finished = [r for r in rows if "[partial" not in r["normalizer"]]
-    by_env: dict = defaultdict(dict)
-    for r in finished:
-        by_env[r["env"]][r["normalizer"]] = r
+    by_env = _finished_by_env(rows)
     out = []
     for claim in CLAIMS:
         for env, arms in sorted(by_env.items()):
             if claim.envs is not None and env not in claim.envs:
                 continue
+            arm = {lab: row_arm(row) for lab, row in arms.items()}
+            soft = next((lab for lab in arms if arm[lab].is_softmax), None)
             pairs = []
-            if claim.reference == "softmax" and "softmax (MAAC)" in arms:
-                pairs = [(lab, "softmax (MAAC)") for lab in arms if lab.startswith("γ-sparsemax")]
+            if claim.reference == "softmax" and soft is not None:
+                pairs = [(lab, soft) for lab in arms if arm[lab].normalizer == "sparsemax"]
             elif claim.reference == "next_gamma":
                 fixed = sorted(
-                    (lab for lab in arms if fixed_gamma(lab) is not None), key=fixed_gamma
+                    (lab for lab in arms if arm[lab].gamma_control == "fixed"),
+                    key=lambda lab: arm[lab].gamma,
                 )
                 pairs = list(zip(fixed[:-1], fixed[1:]))
-            for lab, ref in sorted(pairs, key=lambda p: label_order(p[0])):
+            for lab, ref in sorted(pairs, key=lambda p: arm[p[0]].order):
                 field, source = _return_field(claim.field, arms[lab], arms[ref])
                 a, b = finite(arms[lab][field]), finite(arms[ref][field])
                 if not a and not b:
@@ -271,16 +280,13 @@ def adaptive_vs_fixed_gamma(rows: list[dict]) -> tuple[list[dict], str]:
     significant at ``ALPHA``, the seeds per arm that would see that difference with 80% power.
     Finished runs only.
     """
-    by_env: dict = defaultdict(dict)
-    for r in rows:
-        if "[partial" not in r["normalizer"]:
-            by_env[r["env"]][r["normalizer"]] = r
     out = []
-    for env, arms in sorted(by_env.items()):
-        ordered = sorted(arms, key=label_order)
-        adaptive = [lab for lab in ordered if "→" in lab or "learned" in lab]
+    for env, arms in sorted(_finished_by_env(rows).items()):
+        arm = {lab: row_arm(row) for lab, row in arms.items()}
+        ordered = sorted(arms, key=lambda lab: arm[lab].order)
+        adaptive = [lab for lab in ordered if arm[lab].gamma_control in ("scheduled", "learned")]
         references = [
-            lab for lab in ordered if lab.startswith("softmax") or fixed_gamma(lab) is not None
+            lab for lab in ordered if arm[lab].is_softmax or arm[lab].gamma_control == "fixed"
         ]
         for lab in adaptive:
             for ref in references:

@@ -7,7 +7,7 @@ from __future__ import annotations
 import os
 from collections import defaultdict
 
-from .runs import group_mean, label_order
+from .runs import group_mean, labels_in_order, row_arm
 
 
 def _plot_band(ax, curves: list, label: str, color) -> None:
@@ -70,7 +70,7 @@ def make_figures(data: dict, out: str) -> list[str]:
 
     written = []
     for env, by_label in sorted(data.items()):
-        labels = sorted(by_label, key=label_order)
+        labels = labels_in_order(by_label)
         colors = {lab: plt.cm.tab10(i) for i, lab in enumerate(labels)}
 
         # Fig. 3: return vs episodes, mean ± std over seeds (greedy evaluation; training episodes)
@@ -254,7 +254,8 @@ def gap_figures(rows: list[dict], out: str) -> list[str]:
     written = []
     for name in sorted({r["env"] for r in rows}):
         mine = [r for r in rows if r["env"] == name]
-        labels = sorted({r["normalizer"] for r in mine}, key=label_order)
+        arms = {r["normalizer"]: row_arm(r) for r in mine}
+        labels = sorted(arms, key=lambda lab: arms[lab].order)
         fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
         for i, lab in enumerate(labels):
             pts = sorted(

@@ -2,12 +2,14 @@
 
 A run is a directory holding ``metrics.csv`` and ``config.yaml`` (a live ``runs/`` directory or
 committed evidence under ``results/runs/``). :func:`collect` groups the runs by environment and
-arm (:func:`env_label`, :func:`run_label`) and reads each one's greedy and training return
-curves, γ per head, and the statistics of every attention snapshot.
+arm (:func:`run_env_name`, :func:`run_arm`) and reads each one's greedy and training return
+curves, γ per head, and the statistics of every attention snapshot. A run's arm (its label, γ,
+how γ is set) is read from its own config, never from a directory's or a label's name.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -24,23 +26,88 @@ def find_runs(root: str) -> list[str]:
     return sorted(runs)
 
 
-def run_label(cfg: dict) -> str:
-    """The arm of a run: its normalizer, and γ fixed, scheduled or learned.
+#: how an arm sets γ: the normalizer has none, fixed, scheduled over training, learned per head
+GAMMA_CONTROLS = ("none", "fixed", "scheduled", "learned")
 
-    ``softmax (MAAC)``, ``γ-sparsemax γ=0.1``, ``γ-sparsemax γ 1→0.01 (exponential)``,
+
+@dataclasses.dataclass(frozen=True)
+class Arm:
+    """An arm of a comparison as a run's own config states it (:func:`run_arm`).
+
+    Rows of the tables carry it as a dict (``dataclasses.asdict``; :func:`row_arm` reads it
+    back), so that every table and claim orders and pairs arms by these fields.
+    """
+
+    #: the tables' label: ``softmax (MAAC)``, ``γ-sparsemax γ=0.1``, ...
+    base: str
+    normalizer: str
+    #: one of :data:`GAMMA_CONTROLS`
+    gamma_control: str
+    #: the γ of a fixed-γ arm (None for the others)
+    gamma: float | None = None
+    #: the episodes a run exported before its end had logged (None: finished)
+    partial_episodes: int | None = None
+
+    @property
+    def label(self) -> str:
+        """The label of the table row: partial runs apart, with their episodes."""
+        if self.partial_episodes is None:
+            return self.base
+        return f"{self.base} [partial: {self.partial_episodes} episodes]"
+
+    @property
+    def is_softmax(self) -> bool:
+        """MAAC's arm, the reference of every comparison."""
+        return self.normalizer == "softmax" and self.gamma_control == "none"
+
+    @property
+    def order(self) -> tuple:
+        """softmax, fixed γ from the largest, scheduled γ, learned γ, the rest; partial last."""
+        if self.is_softmax:
+            rank = 0
+        else:
+            rank = {"fixed": 1, "scheduled": 2, "learned": 3}.get(self.gamma_control, 4)
+        gamma = -self.gamma if self.gamma is not None else 0.0
+        return (rank, gamma, self.base, self.partial_episodes is not None)
+
+
+def run_arm(cfg: dict, partial_episodes: int | None = None) -> Arm:
+    """The arm of a run, from its config's ``attn``: its normalizer, and γ fixed, scheduled or
+    learned.
+
+    Labels: ``softmax (MAAC)``, ``γ-sparsemax γ=0.1``, ``γ-sparsemax γ 1→0.01 (exponential)``,
     ``γ-sparsemax γ learned (from 1)``: a scheduled or learned γ never shares a label (and so a
     row of the table) with the fixed γ it starts from.
     """
     attn = cfg["attn"]
     normalizer = attn["normalizer"]
     if attn.get("learn_gamma"):
-        return f"γ-{normalizer} γ learned (from {attn['gamma']:g})"
+        base = f"γ-{normalizer} γ learned (from {attn['gamma']:g})"
+        return Arm(base, normalizer, "learned", partial_episodes=partial_episodes)
     schedule = attn.get("gamma_schedule", "constant")
     if schedule != "constant":
-        return f"γ-{normalizer} γ {attn['gamma']:g}→{attn['gamma_final']:g} ({schedule})"
+        base = f"γ-{normalizer} γ {attn['gamma']:g}→{attn['gamma_final']:g} ({schedule})"
+        return Arm(base, normalizer, "scheduled", partial_episodes=partial_episodes)
     if normalizer == "sparsemax":
-        return f"γ-sparsemax γ={attn['gamma']:g}"
-    return {"softmax": "softmax (MAAC)", "entmax15": "1.5-entmax"}.get(normalizer, normalizer)
+        gamma = float(attn["gamma"])
+        return Arm(f"γ-sparsemax γ={gamma:g}", normalizer, "fixed", gamma, partial_episodes)
+    base = {"softmax": "softmax (MAAC)", "entmax15": "1.5-entmax"}.get(normalizer, normalizer)
+    return Arm(base, normalizer, "none", partial_episodes=partial_episodes)
+
+
+def run_label(cfg: dict) -> str:
+    """The arm's label of a finished run (:func:`run_arm`)."""
+    return run_arm(cfg).base
+
+
+def row_arm(row: dict) -> Arm:
+    """The :class:`Arm` a table row carries (its ``arm``)."""
+    return Arm(**row["arm"])
+
+
+def labels_in_order(by_label: dict) -> list[str]:
+    """The labels of ``{label: [run, ...]}`` in the arms' order (:attr:`Arm.order`)."""
+    return sorted(by_label, key=lambda label: by_label[label][0]["arm"].order)
 
 
 def env_label(cfg: dict) -> str:
@@ -59,9 +126,13 @@ def env_label(cfg: dict) -> str:
 
 
 def run_env_name(run_dir: str, cfg: dict) -> str:
-    """The environment a run is reported under: for committed evidence the plan's name (the
-    first part of ``evidence.json``'s run, which tells settings beyond the env's apart, e.g.
-    ``grouped_treasure_collection_6000``), else :func:`env_label`."""
+    """The environment a run is reported under: its config's ``task`` (a plan's name for an
+    env with its settings and budget, e.g. ``grouped_treasure_collection_6000``), else
+    :func:`env_label`."""
+    if cfg.get("task"):
+        return cfg["task"]
+    # The one fallback for evidence exported before runs carried their task (issue #26): the
+    # run queue named the task only in the run's name, <task>/<arm>/seed<k> in evidence.json.
     path = os.path.join(run_dir, "evidence.json")
     if os.path.exists(path):
         with open(path) as f:
@@ -75,30 +146,6 @@ def read_config(run_dir: str) -> dict:
     return OmegaConf.to_container(
         OmegaConf.load(os.path.join(run_dir, "config.yaml")), resolve=True
     )
-
-
-def label_order(label: str) -> tuple:
-    """softmax, fixed γ from the largest, scheduled γ, learned γ, the rest; partial runs last."""
-    partial = "[partial" in label
-    base = base_label(label)
-    if base.startswith("softmax"):
-        return (0, 0.0, base, partial)
-    if base.startswith("γ-sparsemax γ="):
-        return (1, -float(base.split("=")[1]), base, partial)
-    if "→" in base:
-        return (2, 0.0, base, partial)
-    if "learned" in base:
-        return (3, 0.0, base, partial)
-    return (4, 0.0, base, partial)
-
-
-def base_label(label: str) -> str:
-    """The arm of a table label, without its ``[partial: ...]`` note."""
-    return label.split(" [partial")[0]
-
-
-def fixed_gamma(label: str) -> float | None:
-    return float(label.split("=")[1]) if label.startswith("γ-sparsemax γ=") else None
 
 
 def finite(xs):
@@ -179,15 +226,17 @@ def collect(runs: list[str], fresh_dirs=(FRESH_EVAL_DIR,)) -> dict:
     for run_dir in runs:
         cfg = read_config(run_dir)
         env = run_env_name(run_dir, cfg)
-        label = run_label(cfg)
         evidence_path = os.path.join(run_dir, "evidence.json")
         finished = os.path.isfile(os.path.join(run_dir, "final_model.pt"))
+        partial = None
         if os.path.exists(evidence_path):  # committed evidence (benchmarks/export.py)
             with open(evidence_path) as f:
                 evidence = json.load(f)
             if evidence["state"] != "finished":
                 finished = False
-                label += f" [partial: {evidence['last_logged_episode']} episodes]"
+                partial = evidence["last_logged_episode"]
+        arm = run_arm(cfg, partial)
+        label = arm.label
         metrics = load_metrics(run_dir)
         key = "eval_greedy_return" if "eval_greedy_return" in metrics else "train_return"
         pairs = [(e, r) for e, r in zip(metrics["episodes"], metrics[key]) if r == r]
@@ -209,6 +258,7 @@ def collect(runs: list[str], fresh_dirs=(FRESH_EVAL_DIR,)) -> dict:
         data[env][label].append(
             {
                 "run_dir": run_dir,
+                "arm": arm,
                 "seed": cfg["seed"],
                 "curve": pairs,
                 "train_curve": train,

@@ -8,6 +8,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -23,10 +24,9 @@ from torchrl_sparse_attn.analysis.stats import (
 
 from .runs import (
     FINAL_EVALS,
-    base_label,
     finite,
     group_mean,
-    label_order,
+    labels_in_order,
     mean_before,
     mean_std,
     tail_mean,
@@ -90,7 +90,7 @@ def results_table(data: dict) -> list[dict]:
             else logged[label]
             for label, runs in by_label.items()
         }
-        for label in sorted(by_label, key=label_order):
+        for label in labels_in_order(by_label):
             runs = by_label[label]
             fresh_runs = [r for r in runs if r.get("fresh")]
             source = sources[label]
@@ -110,7 +110,14 @@ def results_table(data: dict) -> list[dict]:
             )
             finals_l = finite(finals[label])
             logged_l = finite(logged[label])
-            soft = "softmax (MAAC)" if "softmax (MAAC)" in by_label else None
+            soft = next(
+                (
+                    lab
+                    for lab, rs in by_label.items()
+                    if rs[0]["arm"].is_softmax and rs[0]["arm"].partial_episodes is None
+                ),
+                None,
+            )
             welch_p = welch_p_logged = math.nan
             if soft is not None and label != soft:
                 # headlines of one kind only (a row of unfinished runs stays in-training)
@@ -123,6 +130,8 @@ def results_table(data: dict) -> list[dict]:
                 {
                     "env": env,
                     "normalizer": label,
+                    # what the claims pair and order arms by: read from the runs' configs
+                    "arm": dataclasses.asdict(runs[0]["arm"]),
                     "return_source": source,
                     "final_returns": finals_l,
                     "final_return_ci95": list(bootstrap_ci(finals_l)),
@@ -269,7 +278,7 @@ def learned_gamma_table(data: dict) -> tuple[list[dict], str]:
     """
     rows = []
     for env, by_label in sorted(data.items()):
-        for label in sorted(by_label, key=label_order):
+        for label in labels_in_order(by_label):
             for r in sorted(by_label[label], key=lambda r: r["seed"]):
                 finals = [c[-1][1] for c in r["gamma_curves"] if c]
                 if not finals:
@@ -326,7 +335,7 @@ def gap_vs_agents(data: dict) -> tuple[list[dict], str]:
             for r in runs:
                 if r["n_agents"] is not None:
                     name = r["config"]["env"]["name"]
-                    by_env[name][r["n_agents"]][base_label(label)].append(r)
+                    by_env[name][r["n_agents"]][r["arm"].base].append(r)
     rows = []
     for name, by_n in sorted(by_env.items()):
         if len(by_n) < 2:
@@ -344,8 +353,13 @@ def gap_vs_agents(data: dict) -> tuple[list[dict], str]:
                 lab: [v for _, v in pairs if not math.isnan(v)] for lab, pairs in reached.items()
             }
             arms = {lab: rs for lab, rs in arms.items() if rs}
-            soft = next((lab for lab in arms if lab.startswith("softmax")), None)
-            for lab in sorted(arms, key=label_order):
+            # the arm of each label, finished or not (partial runs pool with their arm here)
+            arm_of = {
+                lab: dataclasses.replace(rs[0]["arm"], partial_episodes=None)
+                for lab, rs in arms.items()
+            }
+            soft = next((lab for lab in arms if arm_of[lab].is_softmax), None)
+            for lab in sorted(arms, key=lambda lab: arm_of[lab].order):
                 rs = arms[lab]
                 m, sd = mean_std(returns[lab])
                 gap, p = math.nan, math.nan
@@ -364,6 +378,7 @@ def gap_vs_agents(data: dict) -> tuple[list[dict], str]:
                         "env": name,
                         "n_agents": n,
                         "normalizer": lab,
+                        "arm": dataclasses.asdict(arm_of[lab]),
                         "budget": budget,
                         "seeds": len(returns[lab]),
                         "return_mean": m,
@@ -430,7 +445,7 @@ def fidelity(data: dict) -> tuple[list[dict], str]:
     """
     # partial runs count here: the windows are their first 1,200 episodes
     by_label = data.get("rover_tower", {})
-    runs = [r for lab, rs in by_label.items() if lab.startswith("softmax") for r in rs]
+    runs = [r for rs in by_label.values() for r in rs if r["arm"].is_softmax]
     rows = []
     for k, original in enumerate(ORIGINAL_MAAC_RT_WINDOWS, start=1):
         at = FIDELITY_WINDOW * k

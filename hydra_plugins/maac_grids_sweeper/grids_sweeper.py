@@ -44,7 +44,7 @@ class GridsSweeperConf:
     """Schema of ``hydra.sweeper`` for ``hydra/sweeper=grids``."""
 
     _target_: str = "hydra_plugins.maac_grids_sweeper.grids_sweeper.GridsSweeper"
-    # Jobs handed to the launcher at once; null: all of them.
+    # Jobs handed to the launcher at once; null (or -1): all of them.
     max_batch_size: Optional[int] = None
     # One grid (key -> value or sweep, as Hydra's basic sweeper takes), or a list of them.
     params: Any = None
@@ -165,5 +165,6 @@ class GridsSweeper(BasicSweeper):
         assert self.hydra_context is not None
         parser = OverridesParser.create(config_loader=self.hydra_context.config_loader)
         jobs = grid_jobs(self.grids, overrides, parser)
-        size = max_batch_size or len(jobs)
+        # as the basic sweeper: None or -1 hands every job to the launcher at once
+        size = len(jobs) if max_batch_size in (None, -1) else max_batch_size
         return [jobs[i : i + size] for i in range(0, len(jobs), size)]

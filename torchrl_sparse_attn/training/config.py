@@ -620,7 +620,11 @@ def register_configs() -> None:
 
     Each group's YAML files name their schema in their defaults list (``env_schema``,
     ``attn_schema``, ``algo_schema``, ``experiment_schema``), and ``config.yaml`` names
-    ``train_schema``.
+    ``train_schema``. The ``arm``, ``task`` and ``sweep`` groups have no schema of their own:
+    they are ``_global_`` presets, and every key they set lands in a node typed already
+    (:class:`TrainConfig` and its groups, Hydra's ``HydraConf``, the grids sweeper's
+    ``GridsSweeperConf`` under ``hydra/sweeper``), so a wrong key or type in them fails at
+    compose time as anywhere else.
     """
     from hydra.core.config_store import ConfigStore
 
