@@ -49,6 +49,7 @@ def record_commit(run_dir: str, repo: str | None = None, commit: str | None = No
     returns it."""
     if commit is None:
         commit = code_commit(os.path.abspath(repo or os.getcwd()))
+    os.makedirs(run_dir, exist_ok=True)  # the run's first line may come before its other files
     with open(os.path.join(run_dir, COMMITS_FILE), "a") as f:
         f.write(f"{time.strftime('%Y-%m-%dT%H:%M:%S')} {commit}\n")
     return commit
