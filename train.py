@@ -138,9 +138,12 @@ def _check_kind(cfg: DictConfig, has: str) -> None:
         )
 
 
-def _world_env(cfg: DictConfig, num_envs: int, seed: int, device: str = "cpu"):
+def _world_env(
+    cfg: DictConfig, num_envs: int, seed: int, device: str = "cpu", workers: bool = False
+):
     """``num_envs`` worlds of a PettingZoo or VMAS env, observations flattened, rounds kept
-    synchronous (a world that ends early waits, SynchronousEpisodes)."""
+    synchronous (a world that ends early waits, SynchronousEpisodes); with ``workers``, the
+    PettingZoo worlds in ``env.workers`` processes."""
     from torchrl.envs import Compose, TransformedEnv
 
     from torchrl_sparse_attn.transforms import FlattenAgentObservations, SynchronousEpisodes
@@ -160,6 +163,7 @@ def _world_env(cfg: DictConfig, num_envs: int, seed: int, device: str = "cpu"):
             device=device,
             # the episode length once: a factory with PettingZoo's max_cycles gets it
             episode_length=e.episode_length,
+            **(_worker_options(cfg) if workers else {}),
         )
         # PettingZoo worlds that end before the round (SISL pursuit's caught evaders) wait
         synchronous = SynchronousEpisodes(e.episode_length, group_done=True)
@@ -177,7 +181,14 @@ def _world_env(cfg: DictConfig, num_envs: int, seed: int, device: str = "cpu"):
         synchronous = SynchronousEpisodes(e.episode_length)
     flatten = FlattenAgentObservations.from_env(base)
     transforms = [synchronous] if flatten is None else [flatten, synchronous]
-    return TransformedEnv(base, Compose(*transforms))
+    # worlds in worker processes are an env of their own (their batch merged by a transform
+    # that the transforms here must not join: they read the merged batch)
+    return TransformedEnv(base, Compose(*transforms), auto_unwrap=False)
+
+
+def _worker_options(cfg: DictConfig) -> dict:
+    """``env.workers`` and ``env.mp_start_method`` as the env builders take them."""
+    return {"workers": int(cfg.env.workers), "mp_start_method": cfg.env.mp_start_method}
 
 
 def make_envs(cfg: DictConfig):
@@ -190,7 +201,7 @@ def make_envs(cfg: DictConfig):
         # steps and a world that ended early waits (SynchronousEpisodes); observations of any
         # shape are flattened for the networks (FlattenAgentObservations)
         e = cfg.env
-        env = _world_env(cfg, e.num_envs, cfg.seed)
+        env = _world_env(cfg, e.num_envs, cfg.seed, workers=True)
         eval_env = _world_env(
             cfg, cfg.experiment.eval_episodes, cfg.seed + 100_003, device=cfg.device
         )
@@ -203,6 +214,7 @@ def make_envs(cfg: DictConfig):
         num_envs=cfg.env.num_envs,
         backend=cfg.env.backend.value,
         seed=cfg.seed,
+        **(_worker_options(cfg) if cfg.env.backend.value == "pettingzoo" else {}),
         **options,
     )
     # Evaluation always uses the vectorized backend: identical dynamics, no effect on training

@@ -39,6 +39,8 @@ hydra:
           - experiment
           - experiment.episodes
           - num_threads
+          - env.workers
+          - env.mp_start_method
           - progress
           - loggers
           - hydra.sweep.dir

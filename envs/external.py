@@ -2,9 +2,10 @@
 
 :func:`make_pettingzoo_env` loads a factory by import path (``"mypkg.envs:make_env"`` or a
 dotted path), checks what it returns (a PettingZoo ``ParallelEnv`` with discrete action spaces)
-and runs ``num_envs`` worlds in a ``SerialEnv`` of :class:`envs.torchrl.MAACPettingZooWrapper`,
-world ``k`` seeded ``seed + 1000 k``. Agents are grouped by their name before a trailing
-``_<int>`` (``scout_0``, ``scout_1`` → ``scout``) unless a ``group_map`` is given.
+and runs ``num_envs`` worlds in a ``SerialEnv`` of :class:`envs.torchrl.MAACPettingZooWrapper`
+(or in ``workers`` processes, :mod:`envs.workers`), world ``k`` seeded ``seed + 1000 k``.
+Agents are grouped by their name before a trailing ``_<int>`` (``scout_0``, ``scout_1`` →
+``scout``) unless a ``group_map`` is given.
 
 Each world's env is wrapped in :class:`EpisodeSeeded`: every episode after the first starts
 with ``reset(seed=base + 1_000_003 · episode)``, so the worlds' random streams are a counter
@@ -344,6 +345,8 @@ def make_pettingzoo_env(
     group_map: Optional[Mapping[str, Sequence[str]]] = None,
     device: str = "cpu",
     episode_length: Optional[int] = None,
+    workers: int = 1,
+    mp_start_method: Optional[str] = None,
 ):
     """``num_envs`` worlds of the PettingZoo env ``factory(**kwargs)`` as one TorchRL env.
 
@@ -359,18 +362,23 @@ def make_pettingzoo_env(
         device (str): device of the returned tensors. Defaults to ``"cpu"``.
         episode_length (int, optional): steps per episode; a factory that takes PettingZoo's
             ``max_cycles`` gets it (:func:`with_step_limit`). Defaults to ``None``.
+        workers (int): worker processes stepping the worlds (TorchRL ``ParallelEnv``,
+            ``num_envs / workers`` worlds each; :func:`envs.workers.batched_worlds`); ``1``
+            steps them in this process (``SerialEnv``). Defaults to ``1``.
+        mp_start_method (str, optional): the workers' start method. Defaults to ``None``
+            (TorchRL's, ``"spawn"``).
 
     Raises:
         ValueError / TypeError: see :func:`load_factory` and :func:`check_parallel_env`; a
             ``group_map`` that does not cover every agent exactly once.
     """
-    from torchrl.envs import SerialEnv
-
     from envs.torchrl import _check_num_envs, _check_seed, world_seeds
+    from envs.workers import batched_worlds, check_workers
 
     kwargs = dict(kwargs or {})
     num_envs = _check_num_envs(num_envs)
     seed = _check_seed(seed)
+    workers = check_workers(workers, num_envs)
     make = load_factory(factory)
     if episode_length is not None:
         kwargs = with_step_limit(make, kwargs, episode_length, factory)
@@ -386,14 +394,15 @@ def make_pettingzoo_env(
             raise ValueError(
                 f"env.group_map={group_map} must name each of the env's agents {agents} once"
             )
-    env = SerialEnv(
-        num_envs,
+    env = batched_worlds(
         _make_world,
-        create_env_kwargs=[
+        [
             dict(factory=factory, kwargs=kwargs, seed=s, group_map=group_map, device=device)
             for s in world_seeds(seed, num_envs)
         ],
+        workers=workers,
         device=device,
+        mp_start_method=mp_start_method,
     )
     env.group_map = dict(group_map)
     return env

@@ -33,12 +33,19 @@ import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Categorical, Composite, Unbounded
-from torchrl.envs import EnvBase, ParallelEnv, SerialEnv, TransformedEnv
+from torchrl.envs import EnvBase, SerialEnv, TransformedEnv
 from torchrl.envs.libs.pettingzoo import PettingZooWrapper
 
 from .parallel_env import ScenarioParallelEnv, make_env
 from .registry import scenario_class
 from .streams import RandomStreams
+from .workers import (
+    batched_worlds,
+    check_workers,
+    repeat_world_resets,
+    workers_of,
+    world_rng_states,
+)
 
 __all__ = [
     "BACKENDS",
@@ -207,6 +214,18 @@ class MAACPettingZooWrapper(PettingZooWrapper):
             kwargs["seed"] = self._pending_seed
         self._pending_seed = None
         return super()._reset(tensordict, **kwargs)
+
+    def reset_rng_state(self) -> Optional[dict]:
+        """The world's random state before its latest reset (``None`` before the first)."""
+        return self.__dict__.get("_pre_reset_rng")
+
+    def repeat_reset(self, state: dict) -> None:
+        """Make the next reset repeat the one recorded in ``state`` (:meth:`reset_rng_state`)."""
+        if state["streams"] is not None:
+            if self._env._streams is None:
+                self._env._streams = RandomStreams([None])
+            self._env._streams.load_state_dict(state["streams"])
+        self._pending_seed = state["pending"]
 
 
 def _make_world(
@@ -481,6 +500,7 @@ def make_torchrl_env(
     device="cpu",
     *,
     parallel: bool = False,
+    workers: int = 1,
     mp_start_method: Optional[str] = None,
     observation_dtype: torch.dtype = torch.float32,
     **kwargs,
@@ -503,11 +523,15 @@ def make_torchrl_env(
         device: device of the returned tensors. Defaults to ``"cpu"``.
 
     Keyword Args:
-        parallel: ``"pettingzoo"`` backend only: one worker process per world (TorchRL
-            ``ParallelEnv``) instead of ``SerialEnv``. Defaults to ``False``.
-        mp_start_method: with ``parallel=True``, the multiprocessing start method of the
-            workers (``"fork"`` starts in a fraction of the time of TorchRL's default,
-            ``"spawn"``). Defaults to ``None`` (TorchRL's choice).
+        parallel: ``"pettingzoo"`` backend only: one worker process per world, the same as
+            ``workers=num_envs``. Defaults to ``False``.
+        workers: ``"pettingzoo"`` backend only: worker processes stepping the worlds (TorchRL
+            ``ParallelEnv``, ``num_envs / workers`` worlds each,
+            :func:`envs.workers.batched_worlds`); ``1`` steps them all in this process
+            (``SerialEnv``). Defaults to ``1``.
+        mp_start_method: with worker processes, their multiprocessing start method
+            (``"fork"`` starts in a fraction of the time of TorchRL's default, ``"spawn"``).
+            Defaults to ``None`` (TorchRL's choice).
         observation_dtype: ``torch.float32`` or ``torch.float64``. Defaults to
             ``torch.float32``.
         **kwargs: the PettingZoo env's options, as for ``envs.make_env`` (``max_cycles``;
@@ -539,21 +563,27 @@ def make_torchrl_env(
             "envs.render.render_frame(env.name, env.world_state(k))"
         )
     if backend == "vectorized":
-        if parallel or mp_start_method is not None:
-            raise ValueError("parallel and mp_start_method apply to backend='pettingzoo' only")
+        if parallel or workers != 1 or mp_start_method is not None:
+            raise ValueError(
+                "parallel, workers and mp_start_method apply to backend='pettingzoo' only"
+            )
         return VectorizedParticleEnv(
             name, num_envs, seed=seed, device=device, observation_dtype=observation_dtype, **kwargs
         )
     # Validate the options once, here, with make_env's message, rather than in every worker.
     shell = make_env(name, **kwargs)
-    if mp_start_method is not None and not parallel:
-        raise ValueError("mp_start_method needs parallel=True")
-    extra = {"mp_start_method": mp_start_method} if parallel else {}
-    batched = ParallelEnv if parallel else SerialEnv
-    env = batched(
-        num_envs,
+    if parallel:
+        if workers not in (1, num_envs):
+            raise ValueError(
+                f"parallel=True runs one worker per world: workers={workers} contradicts it"
+            )
+        workers = num_envs
+    workers = check_workers(workers, num_envs)
+    if mp_start_method is not None and workers == 1:
+        raise ValueError("mp_start_method needs worker processes (parallel=True or workers > 1)")
+    env = batched_worlds(
         _make_world,
-        create_env_kwargs=[
+        [
             dict(
                 name=name,
                 seed=s,
@@ -563,8 +593,9 @@ def make_torchrl_env(
             )
             for s in world_seeds(seed, num_envs)
         ],
+        workers=workers,
         device=device,
-        **extra,
+        mp_start_method=mp_start_method,
     )
     # The same descriptive attributes as VectorizedParticleEnv; set here because a batched
     # env would otherwise forward these look-ups to workers that have not started yet.
@@ -576,8 +607,11 @@ def make_torchrl_env(
 
 def _worlds(env: EnvBase) -> list:
     """The per-world envs (or the one vectorized env) under ``env``, through transforms."""
-    base = env.base_env if isinstance(env, TransformedEnv) else env
-    # the vectorized env, and batched envs that record their own pre-reset random state (VMAS)
+    base = env
+    while isinstance(base, TransformedEnv):
+        base = base.base_env
+    # the vectorized env, one world, and batched envs that record their own pre-reset random
+    # state (VMAS)
     if isinstance(base, VectorizedParticleEnv) or hasattr(type(base), "repeat_reset"):
         return [base]
     if isinstance(base, SerialEnv):
@@ -587,9 +621,9 @@ def _worlds(env: EnvBase) -> list:
         if worlds and all(isinstance(w, MAACPettingZooWrapper) for w in worlds):
             return list(worlds)
     raise ValueError(
-        f"random-stream state is available for VectorizedParticleEnv, VMAS (envs.vmas) and for "
-        f"SerialEnv of MAACPettingZooWrapper, not for {type(base).__name__} (a ParallelEnv "
-        "keeps its worlds in worker processes)"
+        f"random-stream state is available for VectorizedParticleEnv, VMAS (envs.vmas), for "
+        f"SerialEnv of MAACPettingZooWrapper and for their worker processes "
+        f"(envs.workers.batched_worlds), not for {type(base).__name__}"
     )
 
 
@@ -602,14 +636,14 @@ def env_rng_state(env: EnvBase) -> list:
 
     Args:
         env: a :class:`VectorizedParticleEnv`, or a ``SerialEnv`` of
-            :class:`MAACPettingZooWrapper` (as :func:`make_torchrl_env` builds), possibly
-            inside a ``TransformedEnv``.
+            :class:`MAACPettingZooWrapper` in this process or in worker processes (as
+            :func:`make_torchrl_env` builds), possibly inside a ``TransformedEnv``.
 
     Returns:
         a picklable list, one entry per backend world object.
 
     Raises:
-        ValueError: for a multi-process ``ParallelEnv``, or an env never reset.
+        ValueError: for another kind of env, or an env never reset.
 
     Examples:
         >>> env = make_torchrl_env("rover_tower", num_envs=2, backend="vectorized", seed=1)
@@ -620,6 +654,12 @@ def env_rng_state(env: EnvBase) -> list:
         >>> bool((again.reset()["rover", "observation"] == first["rover", "observation"]).all())
         True
     """
+    processes = workers_of(env)
+    if processes is not None:
+        worlds = world_rng_states(processes)
+        if any(snap is None for snap in worlds):
+            raise ValueError("the env has not been reset yet: there is no reset to repeat")
+        return worlds
     out = []
     for world in _worlds(env):
         snap = getattr(world, "_pre_reset_rng", None)
@@ -631,18 +671,20 @@ def env_rng_state(env: EnvBase) -> list:
 
 def set_env_rng_state(env: EnvBase, state: list) -> None:
     """Make the next reset of ``env`` repeat the reset that :func:`env_rng_state` recorded."""
+    processes = workers_of(env)
+    if processes is not None:
+        if len(state) != processes.batch_size.numel():
+            raise ValueError(
+                f"state holds {len(state)} worlds, the env has {processes.batch_size.numel()}"
+            )
+        repeat_world_resets(processes, state)
+        return
     worlds = _worlds(env)
     if len(state) != len(worlds):
         raise ValueError(f"state holds {len(state)} worlds, the env has {len(worlds)}")
     for world, snap in zip(worlds, state):
         if hasattr(type(world), "repeat_reset"):
             world.repeat_reset(snap)
-        elif isinstance(world, VectorizedParticleEnv):
+        else:  # the vectorized env
             world._streams.load_state_dict(snap["streams"])
             world._pending = None if snap["pending"] is None else list(snap["pending"])
-        else:
-            if snap["streams"] is not None:
-                if world._env._streams is None:
-                    world._env._streams = RandomStreams([None])
-                world._env._streams.load_state_dict(snap["streams"])
-            world._pending_seed = snap["pending"]

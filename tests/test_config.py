@@ -425,3 +425,42 @@ def test_every_arm_names_itself_and_sets_only_attention(tmp_path):
     (bad / "mine.yaml").write_text("arm: yours\nattn:\n  normalizer: softmax\n")
     with pytest.raises(ConfigError, match="arm='yours', expected its file's name 'mine'"):
         load_arms(str(tmp_path))
+
+
+@pytest.mark.parametrize(
+    "overrides,needle",
+    [
+        (
+            ["env.workers=5"],
+            r"env.workers=5 must divide env.num_envs=12 into equal shares: expected one of "
+            r"\[1, 2, 3, 4, 6, 12\]",
+        ),
+        (["env.workers=0"], "env.workers=0 must divide"),
+        (["env.backend=vectorized", "env.workers=2"], "env.backend=vectorized steps all worlds"),
+        (
+            ["env.workers=2", "env.mp_start_method=thread"],
+            "env.mp_start_method='thread' is unknown",
+        ),
+        (["env.mp_start_method=fork"], r"needs worker processes \(env.workers > 1\)"),
+        (["collector.backend=mpi"], "collector.backend='mpi' is unknown: expected one of"),
+        (["collector.backend=ray", "collector.workers=5"], "collector.workers=5 must divide"),
+        (["collector.backend=ray", "env.workers=2"], "the Ray workers step the worlds"),
+    ],
+)
+def test_the_collection_keys_are_validated_in_one_line(overrides, needle):
+    with pytest.raises(ConfigError, match=needle):
+        validate_config(_compose(overrides))
+
+
+def test_worker_processes_leave_the_run_identity_and_may_change_on_resume():
+    from torchrl_sparse_attn.training.config import resume_config, run_identity
+
+    saved = _compose(["env=simple_spread", "env.workers=2", "env.mp_start_method=fork"])
+    assert run_identity(saved) == run_identity(_compose(["env=simple_spread"]))
+    current = _compose(["resume=/runs/a", "env.workers=4"])
+    cfg = resume_config(saved, current, touched=["resume", "env.workers"])
+    assert cfg.env.workers == 4 and cfg.env.mp_start_method == "fork"
+    kept = resume_config(saved, _compose(["resume=/runs/a"]), touched=["resume"])
+    assert kept.env.workers == 2
+    # Ray collection draws the actions in its workers: another run
+    assert run_identity(_compose(["collector.backend=ray"]))["collector.backend"] == "ray"

@@ -21,6 +21,7 @@ Example:
 from __future__ import annotations
 
 import enum
+import importlib.util
 from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Dict, List, Optional
@@ -35,6 +36,7 @@ __all__ = [
     "AlgoConfig",
     "AttentionConfig",
     "Backend",
+    "CollectorConfig",
     "ConfigError",
     "EnvConfig",
     "ExperimentConfig",
@@ -82,6 +84,14 @@ class EnvConfig:
     backend: Backend = Backend.pettingzoo
     # Number of parallel worlds used for collection (MAAC: 12).
     num_envs: int = 12
+    # Worker processes stepping the env.num_envs worlds (TorchRL ParallelEnv, num_envs / workers
+    # worlds each; it must divide num_envs); the policies stay in this process and the
+    # transitions are the serial ones. 1: every world in this process (SerialEnv). PettingZoo
+    # worlds only: env=pettingzoo, the MPE2 presets, the scenarios' env.backend=pettingzoo.
+    workers: int = 1
+    # The workers' multiprocessing start method: fork (starts in a fraction of spawn's time) or
+    # spawn; null: TorchRL's (spawn).
+    mp_start_method: Optional[str] = None
     # Steps per episode; every episode is truncated here (Rover-Tower 25, CTC and GCTC 100).
     episode_length: int = 25
     # Group whose mean return is "the" return (the paper averages over rovers / collectors);
@@ -246,6 +256,21 @@ HOOK_STAGES = (
 
 
 @dataclass
+class CollectorConfig:
+    """``collector``: where the actions are drawn and the worlds are stepped."""
+
+    # local: TorchRL's Collector in this process, the policies here (env.workers may step the
+    # worlds in worker processes, with the serial transitions); ray: TorchRL's
+    # Collector(backend="ray"), collector.workers Ray actors each stepping
+    # env.num_envs / collector.workers worlds with its own copy of the policies, whose weights
+    # follow every update round: the workers draw the actions (the trajectories differ from the
+    # local ones, and a resume is not exact).
+    backend: str = "local"
+    # Ray actors of collector.backend=ray (one CPU each; it must divide env.num_envs).
+    workers: int = 2
+
+
+@dataclass
 class HookConfig:
     """One entry of ``hooks``: ``fn`` (``module:function``) is called with the trainer and
     returns the callable registered at ``stage`` (``trainer.register_op(stage, ...)``)."""
@@ -402,6 +427,7 @@ class TrainConfig:
     attn: AttentionConfig = MISSING
     algo: AlgoConfig = MISSING
     experiment: ExperimentConfig = field(default_factory=ExperimentConfig)
+    collector: CollectorConfig = field(default_factory=CollectorConfig)
     # Run seed: torch and numpy get it, world k of the collection env gets seed + 1000 k.
     seed: int = 0
     # Device of the learner (networks, losses, replay storage); environments always run on the CPU.
@@ -452,7 +478,15 @@ class ConfigError(ValueError):
 #: Keys that do not change what a run computes: they may differ when a run is resumed and stay
 #: out of its fingerprint. (Thread counts may change the last bits of float sums, so a resumed
 #: run is bit-exact only with the thread count it was started with.)
-RUN_INDEPENDENT_KEYS = ("resume", "progress", "loggers", "num_threads")
+RUN_INDEPENDENT_KEYS = (
+    "resume",
+    "progress",
+    "loggers",
+    "num_threads",
+    # the worlds' worker processes: the same transitions as the serial env (tested)
+    "env.workers",
+    "env.mp_start_method",
+)
 #: The budget: a resumed run may raise it (``resume=<dir> experiment.episodes=<more>`` extends a
 #: finished run), so it stays out of the fingerprint too; nothing before the end depends on it.
 BUDGET_KEYS = ("experiment.episodes",)
@@ -470,6 +504,7 @@ def run_identity(cfg: DictConfig) -> dict[str, Any]:
         k: v
         for k, v in sorted(leaf_values(cfg).items())
         if k.split(".")[0] not in RUN_INDEPENDENT_KEYS
+        and k not in RUN_INDEPENDENT_KEYS
         and k.split(".")[0] not in TARGETS  # derived from the keys that are counted
         and k not in BUDGET_KEYS
         and defaults.get(k, _ABSENT) != v
@@ -547,7 +582,8 @@ def resume_config(saved: DictConfig, current: DictConfig, touched: Sequence[str]
     extend = {}
     for key in sorted(set(touched)):
         top = key.split(".")[0]
-        if top in RUN_INDEPENDENT_KEYS or top in TARGETS or key.startswith("hydra"):
+        independent = top in RUN_INDEPENDENT_KEYS or key in RUN_INDEPENDENT_KEYS
+        if independent or top in TARGETS or key.startswith("hydra"):
             continue
         if key in BUDGET_KEYS and key in old and key in new and new[key] != old[key]:
             if new[key] > old[key]:
@@ -568,7 +604,10 @@ def resume_config(saved: DictConfig, current: DictConfig, touched: Sequence[str]
         )
     set_now = {key.split(".")[0] for key in touched}
     for key in RUN_INDEPENDENT_KEYS:
-        if key == "resume" or key in set_now:
+        if "." in key:  # a key inside a group: taken only when set now
+            if key in touched:
+                OmegaConf.update(base, key, OmegaConf.select(current, key), merge=False)
+        elif key == "resume" or key in set_now:
             base[key] = current[key]
     for key, value in extend.items():
         OmegaConf.update(base, key, value)
@@ -803,6 +842,64 @@ def _check_env_source(
         )
 
 
+#: the values of ``collector.backend``
+COLLECTOR_BACKENDS = ("local", "ray")
+#: the values of ``env.mp_start_method`` besides null
+START_METHODS = ("fork", "spawn", "forkserver")
+
+
+def _check_collection(cfg: DictConfig) -> None:
+    """env.workers, env.mp_start_method, collector.backend and collector.workers."""
+    e, c = cfg.env, cfg.collector
+    for key, workers in (("env.workers", e.workers), ("collector.workers", c.workers)):
+        if workers < 1 or e.num_envs % workers:
+            divisors = [d for d in range(1, e.num_envs + 1) if e.num_envs % d == 0]
+            raise ConfigError(
+                f"{key}={workers} must divide env.num_envs={e.num_envs} into equal shares: "
+                f"expected one of {divisors}"
+            )
+    if e.workers > 1:
+        vectorized = e.name not in (FOREIGN_PETTINGZOO, FOREIGN_VMAS) and (
+            e.backend == Backend.vectorized
+        )
+        if e.name == FOREIGN_VMAS or vectorized:
+            what = "env.name=vmas" if e.name == FOREIGN_VMAS else "env.backend=vectorized"
+            raise ConfigError(
+                f"env.workers={e.workers}: {what} steps all worlds as one batch in this "
+                "process; worker processes step PettingZoo worlds (env.workers=1 here)"
+            )
+    if e.mp_start_method is not None:
+        if e.mp_start_method not in START_METHODS:
+            raise ConfigError(
+                f"env.mp_start_method={e.mp_start_method!r} is unknown: expected one of "
+                f"{list(START_METHODS)} or null"
+            )
+        if e.workers == 1:
+            raise ConfigError(
+                f"env.mp_start_method={e.mp_start_method} needs worker processes (env.workers > 1)"
+            )
+    if c.backend not in COLLECTOR_BACKENDS:
+        raise ConfigError(
+            f"collector.backend={c.backend!r} is unknown: expected one of "
+            f"{list(COLLECTOR_BACKENDS)}"
+        )
+    if c.backend == "ray":
+        if e.workers > 1:
+            raise ConfigError(
+                f"collector.backend=ray with env.workers={e.workers}: the Ray workers step the "
+                "worlds (collector.workers); use env.workers=1"
+            )
+        if e.name == FOREIGN_VMAS:
+            raise ConfigError(
+                "collector.backend=ray with env.name=vmas: VMAS steps all worlds as one batch; "
+                "use collector.backend=local"
+            )
+        if importlib.util.find_spec("ray") is None:
+            raise ConfigError(
+                "collector.backend=ray needs the ray package: pip install -e '.[ray]'"
+            )
+
+
 #: ``resume`` of a sweep's job: skip it when finished, resume it when checkpointed, else start
 RESUME_AUTO = "auto"
 
@@ -977,6 +1074,7 @@ def validate_config(
     _check_normalizer(cfg)
     _check_fused(cfg)
     _check_env_source(cfg, env_names, vmas_scenarios)
+    _check_collection(cfg)
     _check_gamma_control(cfg)
     _check_actions(cfg)
     device = str(cfg.device)

@@ -1,0 +1,63 @@
+"""train.py's collection across processes, end to end: ``env.workers`` (the worlds in worker
+processes, the policies here: the serial run's transitions, log and networks) and
+``collector.backend=ray`` (Ray workers that draw the actions themselves)."""
+
+from __future__ import annotations
+
+import csv
+import os
+
+import torch
+from train_cli import run_train
+
+SPREAD = ["env=simple_spread", "experiment=smoke", "progress=false", "seed=2"]
+TIMING = {"wall_time", "frames_per_s", "collect_share"}
+
+
+def _rows(run) -> list[dict]:
+    with open(os.path.join(run, "metrics.csv"), newline="") as f:
+        return [{k: v for k, v in row.items() if k not in TIMING} for row in csv.DictReader(f)]
+
+
+def _params(run) -> dict:
+    saved = torch.load(os.path.join(run, "final_model.pt"), weights_only=True)
+    return {f"{part}.{k}": v for part in ("actor", "critic") for k, v in saved[part].items()}
+
+
+def _train(*args):
+    proc = run_train([*SPREAD, *args])
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return proc
+
+
+def _same_runs(a, b):
+    assert _rows(a) == _rows(b)
+    pa, pb = _params(a), _params(b)
+    assert pa.keys() == pb.keys()
+    for key in pa:
+        assert torch.equal(pa[key], pb[key]), key
+
+
+def test_two_worker_processes_train_the_serial_run(tmp_path):
+    serial, workers = tmp_path / "serial", tmp_path / "workers"
+    _train(f"hydra.run.dir={serial}")
+    _train("env.workers=2", "env.mp_start_method=fork", f"hydra.run.dir={workers}")
+    _same_runs(serial, workers)
+
+
+def test_a_checkpoint_of_worker_processes_resumes_serially_as_the_serial_run(tmp_path):
+    """The worlds' random streams cross the processes: a run with 2 workers extended without
+    them continues as a serial run extended serially."""
+    serial, workers = tmp_path / "serial", tmp_path / "workers"
+    _train("experiment.episodes=8", f"hydra.run.dir={serial}")
+    _train(
+        "experiment.episodes=8",
+        "env.workers=2",
+        "env.mp_start_method=fork",
+        f"hydra.run.dir={workers}",
+    )
+    for run, extra in ((serial, []), (workers, ["env.workers=1", "env.mp_start_method=null"])):
+        proc = run_train([f"resume={run}", "experiment.episodes=16", *extra], cwd=tmp_path)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+    _same_runs(serial, workers)
+    assert _rows(serial)[-1]["episodes"] == "16"
