@@ -15,7 +15,7 @@ $(STAMP): setup.cfg pyproject.toml Makefile
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet "$(TORCH)"
-	$(PY) -m pip install --quiet -e '.[test,lint,bench,vmas,sweep,triton]'
+	$(PY) -m pip install --quiet -e '.[test,lint,bench,vmas,sweep,triton,ray,ray-launcher]'
 	touch $(STAMP)
 
 train: setup

@@ -61,9 +61,13 @@ def _threads(cfg: DictConfig) -> int:
     try:
         from hydra.core.hydra_config import HydraConfig
 
-        n_jobs = HydraConfig.get().launcher.get("n_jobs", None)
+        launcher = HydraConfig.get().launcher
+        n_jobs = launcher.get("n_jobs", None)
         if n_jobs is not None:
             jobs = cores if int(n_jobs) < 0 else int(n_jobs)
+        ray = launcher.get("ray", None)
+        if ray is not None:  # Hydra's Ray launcher: the CPUs Ray gives each job (1 unless set)
+            return max(1, int(ray.get("remote", {}).get("num_cpus", 1)))
     except ValueError:  # not running under Hydra
         pass
     return max(1, cores // max(1, jobs))
@@ -191,8 +195,9 @@ def _worker_options(cfg: DictConfig) -> dict:
     return {"workers": int(cfg.env.workers), "mp_start_method": cfg.env.mp_start_method}
 
 
-def make_envs(cfg: DictConfig):
-    """The collection env (``env.num_envs`` worlds) and the evaluation env of a run."""
+def collection_env(cfg: DictConfig, num_envs: int, seed: int, workers: bool = True):
+    """``num_envs`` worlds of the run's env as the trainer collects from them, world ``k``
+    seeded ``seed + 1000 k`` (with ``workers``, in ``env.workers`` processes)."""
     from envs.torchrl import make_torchrl_env
 
     if cfg.env.name in (FOREIGN_PETTINGZOO, FOREIGN_VMAS):
@@ -200,8 +205,47 @@ def make_envs(cfg: DictConfig):
         # worlds end when the env says so, MAAC's rounds end together every episode_length
         # steps and a world that ended early waits (SynchronousEpisodes); observations of any
         # shape are flattened for the networks (FlattenAgentObservations)
-        e = cfg.env
-        env = _world_env(cfg, e.num_envs, cfg.seed, workers=True)
+        return _world_env(cfg, num_envs, seed, workers=workers)
+    options = dict(cfg.env.options)
+    options["max_cycles"] = cfg.env.episode_length
+    processes = workers and cfg.env.backend.value == "pettingzoo"
+    return make_torchrl_env(
+        cfg.env.name,
+        num_envs=num_envs,
+        backend=cfg.env.backend.value,
+        seed=seed,
+        **(_worker_options(cfg) if processes else {}),
+        **options,
+    )
+
+
+def ray_share(cfg: DictConfig, share: int):
+    """The ``share``-th Ray worker's worlds (``collector.backend=ray``): worlds
+    ``share · m .. (share + 1) · m - 1`` of the run's ``m · collector.workers``, seeded as
+    in the one-process env."""
+    worlds = cfg.env.num_envs // cfg.collector.workers
+    return collection_env(cfg, worlds, cfg.seed + 1000 * worlds * share, workers=False)
+
+
+def ray_collection(cfg: DictConfig):
+    """``collector.backend=ray``: the trainer's :class:`RayCollection`; else ``None``."""
+    if cfg.collector.backend != "ray":
+        return None
+    import functools
+
+    from torchrl_sparse_attn.training.collection import RayCollection
+
+    return RayCollection(
+        functools.partial(ray_share, cfg), workers=int(cfg.collector.workers), seed=cfg.seed
+    )
+
+
+def make_envs(cfg: DictConfig):
+    """The collection env (``env.num_envs`` worlds) and the evaluation env of a run."""
+    from envs.torchrl import make_torchrl_env
+
+    env = collection_env(cfg, cfg.env.num_envs, cfg.seed)
+    if cfg.env.name in (FOREIGN_PETTINGZOO, FOREIGN_VMAS):
         eval_env = _world_env(
             cfg, cfg.experiment.eval_episodes, cfg.seed + 100_003, device=cfg.device
         )
@@ -209,14 +253,6 @@ def make_envs(cfg: DictConfig):
 
     options = dict(cfg.env.options)
     options["max_cycles"] = cfg.env.episode_length
-    env = make_torchrl_env(
-        cfg.env.name,
-        num_envs=cfg.env.num_envs,
-        backend=cfg.env.backend.value,
-        seed=cfg.seed,
-        **(_worker_options(cfg) if cfg.env.backend.value == "pettingzoo" else {}),
-        **options,
-    )
     # Evaluation always uses the vectorized backend: identical dynamics, no effect on training
     # streams; its tensors live on the learner's device since env.rollout moves nothing.
     eval_env = make_torchrl_env(
@@ -265,6 +301,7 @@ def run(cfg: DictConfig, out_dir: str):
     identity = run_identity(cfg)
     # partial: the runtime objects below are passed as they are, not instantiated again
     make_trainer = instantiate(cfg.trainer, _partial_=True, _convert_="all")
+    collection = ray_collection(cfg)
     trainer = make_trainer(
         env=env,
         loss=loss,
@@ -274,8 +311,10 @@ def run(cfg: DictConfig, out_dir: str):
         loggers=make_loggers(cfg.loggers, out_dir),
         fingerprint=config_fingerprint(json.dumps(identity, sort_keys=True, default=str)),
         run_config=OmegaConf.to_container(cfg, resolve=True, enum_to_str=True),
-        env_streams=(env_rng_state, set_env_rng_state),
+        # Ray workers keep their worlds' streams: a checkpoint cannot hold them
+        env_streams=None if collection is not None else (env_rng_state, set_env_rng_state),
         gamma_schedule=gamma_schedule_from_config(cfg),
+        collection=collection,
     )
     for hook in cfg.hooks:
         trainer.register_op(hook.stage, _import_hook(hook.fn)(trainer))

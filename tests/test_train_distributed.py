@@ -5,8 +5,10 @@ processes, the policies here: the serial run's transitions, log and networks) an
 from __future__ import annotations
 
 import csv
+import importlib.util
 import os
 
+import pytest
 import torch
 from train_cli import run_train
 
@@ -61,3 +63,45 @@ def test_a_checkpoint_of_worker_processes_resumes_serially_as_the_serial_run(tmp
         assert proc.returncode == 0, proc.stderr[-3000:]
     _same_runs(serial, workers)
     assert _rows(serial)[-1]["episodes"] == "16"
+
+
+@pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="ray is not installed")
+def test_ray_workers_collect_a_run_from_the_config(tmp_path):
+    """collector.backend=ray: two Ray workers step two worlds each and draw the actions; the
+    run keeps MAAC's schedule (every transition stored, the same updates) but not the local
+    run's trajectories."""
+    local, ray = tmp_path / "local", tmp_path / "ray"
+    _train(f"hydra.run.dir={local}")
+    proc = _train("collector.backend=ray", "collector.workers=2", f"hydra.run.dir={ray}")
+    assert "done: 16 episodes, 160 frames, 28 updates" in proc.stdout
+    assert "before weight synchronization" not in proc.stderr
+    a, b = _rows(local), _rows(ray)
+    assert [(r["episodes"], r["frames"], r["updates"]) for r in a] == [
+        (r["episodes"], r["frames"], r["updates"]) for r in b
+    ]
+    assert [r["loss_qvalue"] for r in a] != [r["loss_qvalue"] for r in b]
+
+
+@pytest.mark.skipif(
+    importlib.util.find_spec("hydra_plugins.hydra_ray_launcher") is None,
+    reason="hydra-ray-launcher is not installed (the ray-launcher extra)",
+)
+def test_the_ray_launcher_runs_a_two_job_sweep(tmp_path):
+    sweep = tmp_path / "sweep"
+    proc = run_train(
+        [
+            "-m",
+            "env=rover_tower",
+            "arm=softmax,sparsemax-g0.1",
+            "seed=0",
+            "experiment=smoke",
+            "progress=false",
+            "hydra/launcher=ray",
+            "+hydra.launcher.ray.init.num_cpus=1",
+            "+hydra.launcher.ray.init.include_dashboard=false",
+            f"hydra.sweep.dir={sweep}",
+        ]
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    for arm in ("softmax", "sparsemax-g0.1"):
+        assert (sweep / "rover_tower" / arm / "seed0" / "final_model.pt").is_file(), arm

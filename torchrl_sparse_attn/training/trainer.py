@@ -21,7 +21,10 @@ Where TorchRL's ``Trainer`` defaults would break MAAC, the trainer decides (each
   after a checkpoint, and :attr:`finished` stays ``False``;
 * the collector resets its env when it is built, and ``Trainer(seed=...)`` reseeds it: the
   collector is built when training starts, after a resume restored the env's streams, and no
-  seed is given to ``Trainer``.
+  seed is given to ``Trainer``;
+* a remote collector (``collection=RayCollection(...)``, TorchRL's ``Collector(backend="ray")``)
+  would keep the policies it was built with: the new weights, BatchNorm statistics included,
+  are sent to its workers after every round of updates.
 
 It holds no algorithm and no key of its own: what it stores is what the loss reads
 (``loss.in_keys``), and the attention and observations it saves are the critic's group specs'
@@ -71,6 +74,7 @@ from ..gamma import GammaSchedule
 from ..replay import make_standardized_replay_buffer
 from ..transforms import EPISODE_TERMINATED
 from ..updater import MAACOptimConfig, MAACUpdater, clip_grad_norm_per_agent
+from .collection import RayCollection
 from .hooks import AttentionSnapshots, EnvStreams, Evaluator, MAACStepper, ReplayComponent, next_key
 from .logger import ProgressReporter, RunLogger
 from .replay_store import ReplayCheckpointer
@@ -142,6 +146,10 @@ class MAACTrainer(Trainer):
         progress (bool): progress on stderr (a bar on a terminal, else a line every
             ``progress_every_s`` seconds). Defaults to ``False``.
         progress_every_s (float): Defaults to ``30``.
+        collection (RayCollection, optional): collect through Ray workers, each stepping its
+            share of the worlds with its own copy of the policies (:mod:`.collection`); ``env``
+            then only describes the worlds (batch size, specs) and is never stepped. Defaults to
+            ``None``: TorchRL's ``Collector`` over ``env`` in this process.
     """
 
     def __init__(
@@ -168,6 +176,7 @@ class MAACTrainer(Trainer):
         seed: int = 0,
         progress: bool = False,
         progress_every_s: float = 30.0,
+        collection: RayCollection | None = None,
     ) -> None:
         self.env = env
         self.loss = loss
@@ -198,6 +207,7 @@ class MAACTrainer(Trainer):
             self.critic.set_gamma(gamma_schedule(0))  # refuses a critic without a settable gamma
         self.progress = progress
         self.progress_every_s = progress_every_s
+        self.collection = collection
 
         # What the loss reads is what a transition must keep; rewards under the loss's keys.
         self._stored_keys = [unravel_key(k) for k in loss.in_keys]
@@ -312,7 +322,12 @@ class MAACTrainer(Trainer):
             storage=storage,
         )
 
-    def _make_collector(self) -> Collector:
+    def make_collector(self):
+        """The collector :meth:`train` iterates: one step of every world a batch, the actions
+        sampled (``ExplorationType.RANDOM``) from :attr:`actor` in this process, or from the
+        Ray workers' copies of it (``collection``). It resets the env."""
+        if self.collection is not None:
+            return self.collection.collector(self.actor, frames_per_batch=self.schedule.num_envs)
         return Collector(
             self.env,
             self.actor,
@@ -369,6 +384,8 @@ class MAACTrainer(Trainer):
             super().optim_steps(batch, **kwargs)
             c["update_rounds"] += 1
             self.actor.eval()
+            if self.collection is not None:  # the workers' copies of the policies follow
+                self.collector.update_policy_weights_(self.actor)
 
     def _sample(self, batch: TensorDictBase) -> TensorDictBase:
         """``process_optim_batch``: every update samples its own batch from the buffer."""
@@ -519,7 +536,7 @@ class MAACTrainer(Trainer):
         if self.finished:
             return self.last_row
         self.actor.eval()
-        self.collector = self._make_collector()  # resets the env: after a resume's streams
+        self.collector = self.make_collector()  # resets the env: after a resume's streams
         if self._loaded is not None:
             self._loaded.apply_rng()  # after the collector's reset, as the run it continues
             self._loaded = None
