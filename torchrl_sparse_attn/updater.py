@@ -41,7 +41,7 @@ Example:
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, fields
 from typing import Any
 
@@ -176,6 +176,11 @@ class MAACUpdater:
             capture needs runs on a copy of the state that is put back, so the updates are
             those of the uncaptured updater. Not yet run on a GPU by this project's tests (no
             GPU there); CPU devices refuse it. Defaults to ``False``.
+        grad_sync (callable, optional): called with the parameters of each backward pass (the
+            critic's, the policies', a learned temperature's) right after it, before the
+            ``1/N`` scaling and the clips: data-parallel learners average their gradients
+            there (:class:`torchrl_sparse_attn.data_parallel.GradientAverage`). Not with
+            ``cuda_graph``. Defaults to ``None``.
     """
 
     def __init__(
@@ -186,6 +191,7 @@ class MAACUpdater:
         device: Any = None,
         precision: str = "fp32",
         cuda_graph: bool = False,
+        grad_sync: Callable[[list[torch.Tensor]], None] | None = None,
     ) -> None:
         self.loss = loss
         self.optim_cfg = optim or MAACOptimConfig()
@@ -206,6 +212,12 @@ class MAACUpdater:
             )
         if cuda_graph:
             _check_capturable(self.critic)
+        if cuda_graph and grad_sync is not None:
+            raise ValueError(
+                "grad_sync with cuda_graph=True: a collective cannot run inside the captured "
+                "update; use cuda_graph=False for data-parallel learners"
+            )
+        self.grad_sync = grad_sync
         self.cuda_graph = bool(cuda_graph)
         self._graph = None
         o = self.optim_cfg
@@ -249,6 +261,7 @@ class MAACUpdater:
         with self._autocast():
             loss_q, meta_q = self.loss.qvalue_loss(batch)
         loss_q.backward()
+        self._sync([p for group in self.critic_optim.param_groups for p in group["params"]])
         if self.optim_cfg.scale_shared_grads:
             for p in self._shared_critic_params:
                 if p.grad is not None:
@@ -267,6 +280,7 @@ class MAACUpdater:
         with self._autocast():
             loss_pi, meta_pi = self.loss.actor_loss(batch)
         loss_pi.backward()
+        self._sync(self.actor_optim.param_groups[0]["params"])
         clip = self.optim_cfg.policy_grad_clip
         for params, n in self.policy_clip_groups:
             if n > 1:
@@ -278,11 +292,16 @@ class MAACUpdater:
             self.alpha_optim.zero_grad(set_to_none=True)
             loss_alpha = self.loss.alpha_loss(meta_pi)
             loss_alpha.backward()
+            self._sync(self.alpha_optim.param_groups[0]["params"])
             self.alpha_optim.step()
             self.loss.sync_alpha_()
             meta_pi.set("loss_alpha", loss_alpha.detach())
             meta_pi.set("alpha", self.loss.alpha.detach().clone())
         return loss_pi, meta_pi
+
+    def _sync(self, params: list[torch.Tensor]) -> None:
+        if self.grad_sync is not None:
+            self.grad_sync(params)
 
     def target_step(self) -> None:
         """Polyak averaging of the target networks."""
