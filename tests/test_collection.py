@@ -68,3 +68,19 @@ def test_ray_workers_collect_every_world_with_the_trainers_policies():
             mine = actor(batch.select(*[(g, "observation") for g in groups]).clone())
         for group in groups:
             assert torch.allclose(mine[group, "logits"], batch[group, "logits"], atol=1e-6)
+
+
+def test_env_streams_and_ray_workers_are_refused_together():
+    probe = make_random_teams_env()
+    critic = SparseAttentionCritic.from_env(probe, hidden_dim=8, n_heads=2, return_attention=True)
+    loss = MAACLoss(make_maac_actor(probe, hidden_dim=8), critic)
+    schedule = MAACSchedule(episodes=2, episode_length=LENGTH, num_envs=2, batch_size=4)
+    with pytest.raises(ValueError, match="the Ray workers hold the worlds' random streams"):
+        MAACTrainer(
+            SerialEnv(2, functools.partial(make_random_teams_env, max_cycles=LENGTH)),
+            loss,
+            schedule,
+            buffer_size=10,
+            env_streams=(lambda env: [], lambda env, state: None),
+            collection=RayCollection(share_env, workers=2),
+        )

@@ -131,5 +131,11 @@ class RayCollection:
             storing_device="cpu",
             backend_options=self.ray_options(),
         )
-        collector.update_policy_weights_(policy)  # connects the workers' weight receivers
+        # The first weight update connects the workers' receivers, and gives up after 60 s:
+        # on a loaded machine a worker may still be importing torch by then. Wait for every
+        # worker to be built first.
+        import ray
+
+        ray.get([worker.__ray_ready__.remote() for worker in collector.remote_collectors])
+        collector.update_policy_weights_(policy)
         return collector

@@ -207,6 +207,11 @@ class MAACTrainer(Trainer):
             self.critic.set_gamma(gamma_schedule(0))  # refuses a critic without a settable gamma
         self.progress = progress
         self.progress_every_s = progress_every_s
+        if collection is not None and env_streams is not None:
+            raise ValueError(
+                "env_streams with collection=RayCollection: the Ray workers hold the worlds' "
+                "random streams, a checkpoint cannot; pass env_streams=None"
+            )
         self.collection = collection
 
         # What the loss reads is what a transition must keep; rewards under the loss's keys.
