@@ -63,9 +63,13 @@ def _threads(cfg: DictConfig) -> int:
     try:
         from hydra.core.hydra_config import HydraConfig
 
-        n_jobs = HydraConfig.get().launcher.get("n_jobs", None)
+        launcher = HydraConfig.get().launcher
+        n_jobs = launcher.get("n_jobs", None)
         if n_jobs is not None:
             jobs = cores if int(n_jobs) < 0 else int(n_jobs)
+        ray = launcher.get("ray", None)
+        if ray is not None:  # Hydra's Ray launcher: the CPUs Ray gives each job (1 unless set)
+            return max(1, int(ray.get("remote", {}).get("num_cpus", 1)))
     except ValueError:  # not running under Hydra
         pass
     return max(1, cores // max(1, jobs))
@@ -140,9 +144,12 @@ def _check_kind(cfg: DictConfig, has: str) -> None:
         )
 
 
-def _world_env(cfg: DictConfig, num_envs: int, seed: int, device: str = "cpu"):
+def _world_env(
+    cfg: DictConfig, num_envs: int, seed: int, device: str = "cpu", workers: bool = False
+):
     """``num_envs`` worlds of a PettingZoo or VMAS env, observations flattened, rounds kept
-    synchronous (a world that ends early waits, SynchronousEpisodes)."""
+    synchronous (a world that ends early waits, SynchronousEpisodes); with ``workers``, the
+    PettingZoo worlds in ``env.workers`` processes."""
     from torchrl.envs import Compose, TransformedEnv
 
     from torchrl_sparse_attn.transforms import FlattenAgentObservations, SynchronousEpisodes
@@ -162,6 +169,7 @@ def _world_env(cfg: DictConfig, num_envs: int, seed: int, device: str = "cpu"):
             device=device,
             # the episode length once: a factory with PettingZoo's max_cycles gets it
             episode_length=e.episode_length,
+            **(_worker_options(cfg) if workers else {}),
         )
         # PettingZoo worlds that end before the round (SISL pursuit's caught evaders) wait
         synchronous = SynchronousEpisodes(e.episode_length, group_done=True)
@@ -179,11 +187,19 @@ def _world_env(cfg: DictConfig, num_envs: int, seed: int, device: str = "cpu"):
         synchronous = SynchronousEpisodes(e.episode_length)
     flatten = FlattenAgentObservations.from_env(base)
     transforms = [synchronous] if flatten is None else [flatten, synchronous]
-    return TransformedEnv(base, Compose(*transforms))
+    # worlds in worker processes are an env of their own (their batch merged by a transform
+    # that the transforms here must not join: they read the merged batch)
+    return TransformedEnv(base, Compose(*transforms), auto_unwrap=False)
 
 
-def make_envs(cfg: DictConfig):
-    """The collection env (``env.num_envs`` worlds) and the evaluation env of a run."""
+def _worker_options(cfg: DictConfig) -> dict:
+    """``env.workers`` and ``env.mp_start_method`` as the env builders take them."""
+    return {"workers": int(cfg.env.workers), "mp_start_method": cfg.env.mp_start_method}
+
+
+def collection_env(cfg: DictConfig, num_envs: int, seed: int, workers: bool = True):
+    """``num_envs`` worlds of the run's env as the trainer collects from them, world ``k``
+    seeded ``seed + 1000 k`` (with ``workers``, in ``env.workers`` processes)."""
     from envs.torchrl import make_torchrl_env
 
     if cfg.env.name in (FOREIGN_PETTINGZOO, FOREIGN_VMAS):
@@ -191,8 +207,47 @@ def make_envs(cfg: DictConfig):
         # worlds end when the env says so, MAAC's rounds end together every episode_length
         # steps and a world that ended early waits (SynchronousEpisodes); observations of any
         # shape are flattened for the networks (FlattenAgentObservations)
-        e = cfg.env
-        env = _world_env(cfg, e.num_envs, cfg.seed)
+        return _world_env(cfg, num_envs, seed, workers=workers)
+    options = dict(cfg.env.options)
+    options["max_cycles"] = cfg.env.episode_length
+    processes = workers and cfg.env.backend.value == "pettingzoo"
+    return make_torchrl_env(
+        cfg.env.name,
+        num_envs=num_envs,
+        backend=cfg.env.backend.value,
+        seed=seed,
+        **(_worker_options(cfg) if processes else {}),
+        **options,
+    )
+
+
+def ray_share(cfg: DictConfig, share: int):
+    """The ``share``-th Ray worker's worlds (``collector.backend=ray``): worlds
+    ``share · m .. (share + 1) · m - 1`` of the run's ``m · collector.workers``, seeded as
+    in the one-process env."""
+    worlds = cfg.env.num_envs // cfg.collector.workers
+    return collection_env(cfg, worlds, cfg.seed + 1000 * worlds * share, workers=False)
+
+
+def ray_collection(cfg: DictConfig):
+    """``collector.backend=ray``: the trainer's :class:`RayCollection`; else ``None``."""
+    if cfg.collector.backend != "ray":
+        return None
+    import functools
+
+    from torchrl_sparse_attn.training.collection import RayCollection
+
+    return RayCollection(
+        functools.partial(ray_share, cfg), workers=int(cfg.collector.workers), seed=cfg.seed
+    )
+
+
+def make_envs(cfg: DictConfig):
+    """The collection env (``env.num_envs`` worlds) and the evaluation env of a run."""
+    from envs.torchrl import make_torchrl_env
+
+    env = collection_env(cfg, cfg.env.num_envs, cfg.seed)
+    if cfg.env.name in (FOREIGN_PETTINGZOO, FOREIGN_VMAS):
         eval_env = _world_env(
             cfg, cfg.experiment.eval_episodes, cfg.seed + 100_003, device=cfg.device
         )
@@ -200,13 +255,6 @@ def make_envs(cfg: DictConfig):
 
     options = dict(cfg.env.options)
     options["max_cycles"] = cfg.env.episode_length
-    env = make_torchrl_env(
-        cfg.env.name,
-        num_envs=cfg.env.num_envs,
-        backend=cfg.env.backend.value,
-        seed=cfg.seed,
-        **options,
-    )
     # Evaluation always uses the vectorized backend: identical dynamics, no effect on training
     # streams; its tensors live on the learner's device since env.rollout moves nothing.
     eval_env = make_torchrl_env(
@@ -259,6 +307,7 @@ def run(cfg: DictConfig, out_dir: str):
     identity = run_identity(cfg)
     # partial: the runtime objects below are passed as they are, not instantiated again
     make_trainer = instantiate(cfg.trainer, _partial_=True, _convert_="all")
+    collection = ray_collection(cfg)
     trainer = make_trainer(
         env=env,
         loss=loss,
@@ -268,8 +317,10 @@ def run(cfg: DictConfig, out_dir: str):
         loggers=make_loggers(cfg.loggers, out_dir),
         fingerprint=config_fingerprint(json.dumps(identity, sort_keys=True, default=str)),
         run_config=OmegaConf.to_container(cfg, resolve=True, enum_to_str=True),
-        env_streams=(env_rng_state, set_env_rng_state),
+        # Ray workers keep their worlds' streams: a checkpoint cannot hold them
+        env_streams=None if collection is not None else (env_rng_state, set_env_rng_state),
         gamma_schedule=gamma_schedule_from_config(cfg),
+        collection=collection,
     )
     for hook in cfg.hooks:
         trainer.register_op(hook.stage, _import_hook(hook.fn)(trainer))
