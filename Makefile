@@ -21,8 +21,11 @@ $(STAMP): setup.cfg pyproject.toml Makefile
 train: setup
 	OMP_NUM_THREADS=$${OMP_NUM_THREADS:-2} $(PY) train.py $(ARGS)
 
+# One pytest-xdist worker per core (tests that share a trained run or a Ray cluster are grouped
+# onto one worker: `xdist_group`); `make test WORKERS=0` runs them in this process.
+WORKERS ?= auto
 test: setup
-	OMP_NUM_THREADS=1 $(PY) -m pytest -q $(ARGS)
+	OMP_NUM_THREADS=1 $(PY) -m pytest -q -n $(WORKERS) --dist loadgroup $(ARGS)
 
 # ruff: pyflakes/pycodestyle rules, imports sorted, 100 columns, and the formatting (pyproject.toml).
 lint: setup

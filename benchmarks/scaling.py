@@ -78,7 +78,13 @@ def profile_update(upd, data, n_agents: int, top: int = 6) -> dict:
 
 
 def measure_one(
-    n_agents: int, shared: bool, normalizer: str, batch: int, repeats: int, profiled=False
+    n_agents: int,
+    shared: bool,
+    normalizer: str,
+    batch: int,
+    repeats: int,
+    profiled=False,
+    fused: str = "off",
 ) -> dict:
     """In this process: median update, critic and policy step ms, and the peak RSS; with
     ``profiled``, one more update under torch.profiler (:func:`profile_update`)."""
@@ -88,7 +94,7 @@ def measure_one(
 
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
     groups = groups_for(n_agents)
-    upd = Update(groups, normalizer, share_params=shared)
+    upd = Update(groups, normalizer, share_params=shared, fused=fused)
     data = make_batch(groups, batch, torch.Generator().manual_seed(1))
     upd(data)  # warm-up
     times = [upd(data) for _ in range(repeats)]
@@ -96,6 +102,7 @@ def measure_one(
         "agents": n_agents,
         "shared": shared,
         "normalizer": normalizer,
+        "fused": fused,
         "batch": batch,
         "update_ms": round(statistics.median(t[3] for t in times) * 1e3, 1),
         "critic_step_ms": round(statistics.median(t[0] for t in times) * 1e3, 1),
@@ -131,36 +138,36 @@ def flop_ratio(n_agents: int, batch: int, base: int = 8) -> float:
 def _profile_lines(rows: list[dict]) -> list[str]:
     """Where the time of the smallest and largest profiled team goes, kind by kind."""
     lines = []
-    for norm in dict.fromkeys(r["normalizer"] for r in rows):
-        for shared in (True, False):
-            sel = sorted(
-                (
-                    r
-                    for r in rows
-                    if "profile" in r and (r["normalizer"], r["shared"]) == (norm, shared)
-                ),
-                key=lambda r: r["agents"],
-            )
-            if len(sel) < 2:
-                continue
-            lo, hi = sel[0], sel[-1]
-            n0, n1 = lo["agents"], hi["agents"]
-            lines += [
-                "",
-                f"### {norm}, {'shared' if shared else 'unshared'}, {n0} vs {n1} agents",
-                "",
-                f"| kind of work | {n0} agents ms | {n1} agents ms | growth | share at {n1} |",
-                "|---|---:|---:|---:|---:|",
-            ]
-            for kind in KINDS:
-                a, b = lo["profile"]["kinds_ms"][kind], hi["profile"]["kinds_ms"][kind]
-                share = b / hi["profile"]["total_ms"]
-                growth = f"{b / a:.1f}x" if a else "n/a"
-                lines.append(f"| {kind} | {a:,.1f} | {b:,.1f} | {growth} | {share:.0%} |")
-            a, b = lo["profile"]["total_ms"], hi["profile"]["total_ms"]
-            lines.append(f"| total | {a:,.1f} | {b:,.1f} | {b / a:.1f}x | 100% |")
-            tops = ", ".join(f"`{k}` {v:,.0f}" for k, v in hi["profile"]["top_ops_ms"].items())
-            lines += ["", f"Top operators at {n1} agents (self ms): {tops}."]
+
+    def setting(r):
+        return r["normalizer"], r["shared"], r.get("fused", "off")
+
+    for norm, shared, fused in dict.fromkeys(setting(r) for r in rows):
+        sel = sorted(
+            (r for r in rows if "profile" in r and setting(r) == (norm, shared, fused)),
+            key=lambda r: r["agents"],
+        )
+        if len(sel) < 2:
+            continue
+        lo, hi = sel[0], sel[-1]
+        n0, n1 = lo["agents"], hi["agents"]
+        params = "shared" if shared else "unshared"
+        lines += [
+            "",
+            f"### {norm}, {params}, fused={fused}, {n0} vs {n1} agents",
+            "",
+            f"| kind of work | {n0} agents ms | {n1} agents ms | growth | share at {n1} |",
+            "|---|---:|---:|---:|---:|",
+        ]
+        for kind in KINDS:
+            a, b = lo["profile"]["kinds_ms"][kind], hi["profile"]["kinds_ms"][kind]
+            share = b / hi["profile"]["total_ms"]
+            growth = f"{b / a:.1f}x" if a else "n/a"
+            lines.append(f"| {kind} | {a:,.1f} | {b:,.1f} | {growth} | {share:.0%} |")
+        a, b = lo["profile"]["total_ms"], hi["profile"]["total_ms"]
+        lines.append(f"| total | {a:,.1f} | {b:,.1f} | {b / a:.1f}x | 100% |")
+        tops = ", ".join(f"`{k}` {v:,.0f}" for k, v in hi["profile"]["top_ops_ms"].items())
+        lines += ["", f"Top operators at {n1} agents (self ms): {tops}."]
     if not lines:
         return []
     return [
@@ -173,6 +180,33 @@ def _profile_lines(rows: list[dict]) -> list[str]:
     ]
 
 
+#: #27's goals for the shared-parameter update: (agents, the most it may be of the 8-agent
+#: update, as a factor of the FLOP floor's ratio or as a plain ratio)
+GOALS = {64: ("ratio", 11.0), 128: ("of floor", 1.3), 256: ("of floor", 1.3)}
+
+
+def _goals(name: str, base: dict, rows: list[dict], batch: int) -> list[str]:
+    """The goal lines for one setting's shared-parameter rows (8 agents the base)."""
+    out = []
+    for r in rows:
+        if r["agents"] not in GOALS:
+            continue
+        kind, limit = GOALS[r["agents"]]
+        floor = flop_ratio(r["agents"], batch)
+        ratio = r["update_ms"] / base["update_ms"]
+        if kind == "ratio":
+            met, want = ratio <= limit, f"≤ {limit:g}× the 8-agent one"
+        else:
+            met, want = ratio <= limit * floor, f"within {limit:g}× of the FLOP floor's ratio"
+        out.append(
+            f"{name}: the {r['agents']}-agent update {want}: {ratio:.2f}× "
+            f"({r['update_ms']:,.0f} vs {base['update_ms']:,.0f} ms; FLOP floor {floor:.2f}×, "
+            f"{ratio / floor:.2f}× of it; peak RSS {r['peak_rss_mib']:,.0f} MiB): "
+            f"{'met' if met else 'missed'}"
+        )
+    return out
+
+
 def markdown(result: dict) -> str:
     lines = [
         "# Critic and update cost vs the number of agents",
@@ -181,14 +215,15 @@ def markdown(result: dict) -> str:
         f"- Command: `{result['command']}`",
         f"- Load average before / after: {result['load_before']} / {result['load_after']}.",
         "",
-        "| agents | params | normalizer | update ms | critic step ms | policy step ms "
+        "| agents | params | normalizer | fused | update ms | critic step ms | policy step ms "
         "| peak RSS MiB | update / 8-agent | matmul FLOPs / 8-agent |",
-        "|---:|---|---|---:|---:|---:|---:|---:|---:|",
+        "|---:|---|---|---|---:|---:|---:|---:|---:|---:|",
     ]
     for r in result["rows"]:
         lines.append(
             f"| {r['agents']} | {'shared' if r['shared'] else 'unshared'} | {r['normalizer']} "
-            f"| {r['update_ms']:,.1f} | {r['critic_step_ms']:,.1f} | {r['policy_step_ms']:,.1f} "
+            f"| {r.get('fused', 'off')} | {r['update_ms']:,.1f} | {r['critic_step_ms']:,.1f} "
+            f"| {r['policy_step_ms']:,.1f} "
             f"| {r['peak_rss_mib']:,.0f} | {r['ratio_to_8']:.2f}x "
             f"| {flop_ratio(r['agents'], r['batch']):.2f}x |"
         )
@@ -211,6 +246,10 @@ def main(argv=None) -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--out", default=str(HERE / "results" / "scaling"))
     parser.add_argument("--note", default="")
+    parser.add_argument("--params", nargs="+", default=["shared", "unshared"],
+                        choices=["shared", "unshared"])  # fmt: skip
+    parser.add_argument("--fused", nargs="+", default=["off"], choices=["off", "cpp"],
+                        help="the attention chain's route (attn.fused)")  # fmt: skip
     parser.add_argument("--one", nargs=3, metavar=("AGENTS", "SHARED", "NORMALIZER"))
     parser.add_argument(
         "--profile",
@@ -227,62 +266,67 @@ def main(argv=None) -> None:
         return
     if args.one:
         n, shared, norm = int(args.one[0]), args.one[1] == "shared", args.one[2]
-        print(json.dumps(measure_one(n, shared, norm, args.batch, args.repeats, args.profile)))
+        row = measure_one(n, shared, norm, args.batch, args.repeats, args.profile, args.fused[0])
+        print(json.dumps(row))
         return
     from torchrl_sparse_attn.hardware import machine_line
 
     load_before = [round(x, 2) for x in os.getloadavg()]
     rows = []
-    for norm in args.normalizers:
-        for shared in (True, False):
-            for n in args.agents:
-                cmd = [
-                    sys.executable,
-                    "-m",
-                    "benchmarks.scaling",
-                    "--one",
-                    str(n),
-                    "shared" if shared else "unshared",
-                    norm,
-                    "--batch",
-                    str(args.batch),
-                    "--repeats",
-                    str(args.repeats),
-                ]
-                if args.profile and n in (min(args.agents), max(args.agents)):
-                    cmd.append("--profile")
-                out = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, check=True)
-                rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
-                r = rows[-1]
-                print(
-                    f"N={n:3d} {'shared' if shared else 'unshared':8s} {norm:9s} "
-                    f"update {r['update_ms']:9.1f} ms  critic {r['critic_step_ms']:9.1f} ms  "
-                    f"peak {r['peak_rss_mib']:7.0f} MiB",
-                    flush=True,
-                )
+    settings = [
+        (norm, params == "shared", fused)
+        for norm in args.normalizers
+        for params in args.params
+        for fused in args.fused
+    ]
+    for norm, shared, fused in settings:
+        for n in args.agents:
+            cmd = [
+                sys.executable,
+                "-m",
+                "benchmarks.scaling",
+                "--one",
+                str(n),
+                "shared" if shared else "unshared",
+                norm,
+                "--batch",
+                str(args.batch),
+                "--repeats",
+                str(args.repeats),
+                "--fused",
+                fused,
+            ]
+            if args.profile and n in (min(args.agents), max(args.agents)):
+                cmd.append("--profile")
+            out = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True)
+            if out.returncode != 0:
+                raise SystemExit(f"error: N={n} {norm} fused={fused} failed: {out.stderr[-2000:]}")
+            rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
+            r = rows[-1]
+            print(
+                f"N={n:3d} {'shared' if shared else 'unshared':8s} {norm:9s} fused={fused:3s} "
+                f"update {r['update_ms']:9.1f} ms  critic {r['critic_step_ms']:9.1f} ms  "
+                f"peak {r['peak_rss_mib']:7.0f} MiB",
+                flush=True,
+            )
     fits, goals = {}, []
-    for norm in args.normalizers:
-        for shared in (True, False):
-            sel = [r for r in rows if r["normalizer"] == norm and r["shared"] == shared]
-            base = next((r for r in sel if r["agents"] == 8), sel[0])
-            for r in sel:
-                r["ratio_to_8"] = r["update_ms"] / base["update_ms"]
-            name = f"{norm}, {'shared' if shared else 'unshared'}"
-            if len(sel) > 1:
-                fits[name] = {
-                    "update": fit_exponent([(r["agents"], r["update_ms"]) for r in sel]),
-                    "critic_step": fit_exponent([(r["agents"], r["critic_step_ms"]) for r in sel]),
-                }
-            top = max(sel, key=lambda r: r["agents"])
-            if shared and base["agents"] == 8 and top["agents"] == 64:
-                met = top["ratio_to_8"] <= 8
-                goals.append(
-                    f"{norm}: a shared-parameter update at 64 agents ≤ 8× the 8-agent one: "
-                    f"{top['ratio_to_8']:.2f}× ({top['update_ms']:,.0f} vs "
-                    f"{base['update_ms']:,.0f} ms): {'met' if met else 'missed'}; the matmul "
-                    f"FLOPs alone grow {flop_ratio(64, args.batch):.2f}× (attention's q·k and "
-                    "weights·values are N² per sample)"
-                )
+    for norm, shared, fused in settings:
+        sel = [
+            r
+            for r in rows
+            if r["normalizer"] == norm and r["shared"] == shared and r.get("fused", "off") == fused
+        ]
+        base = next((r for r in sel if r["agents"] == 8), sel[0])
+        for r in sel:
+            r["ratio_to_8"] = r["update_ms"] / base["update_ms"]
+        name = f"{norm}, {'shared' if shared else 'unshared'}, fused={fused}"
+        if len(sel) > 1:
+            fits[name] = {
+                "update": fit_exponent([(r["agents"], r["update_ms"]) for r in sel]),
+                "critic_step": fit_exponent([(r["agents"], r["critic_step_ms"]) for r in sel]),
+            }
+        if shared and base["agents"] == 8:
+            goals += _goals(name, base, sel, args.batch)
     result = {
         "machine": machine_line(int(os.environ.get("OMP_NUM_THREADS", "1"))),
         "command": "OMP_NUM_THREADS=1 .venv/bin/python -m benchmarks.scaling "

@@ -27,6 +27,9 @@ from torchrl_sparse_attn.analysis.metrics import attention_statistics
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
+# under pytest-xdist: one worker for the module (its smoke runs are trained once)
+pytestmark = pytest.mark.xdist_group("analysis")
+
 
 def test_attention_statistics_hand_computed():
     # 2 samples, 2 agents, 2 heads, N = 3 agents; agent i's own column is i.

@@ -17,9 +17,13 @@ from torchrl_sparse_attn.training.collection import RayCollection
 from torchrl_sparse_attn.training.schedule import MAACSchedule
 from torchrl_sparse_attn.training.trainer import Intervals, MAACTrainer
 
-pytestmark = pytest.mark.skipif(
-    importlib.util.find_spec("ray") is None, reason="ray is not installed (the ray extra)"
-)
+pytestmark = [
+    pytest.mark.skipif(
+        importlib.util.find_spec("ray") is None, reason="ray is not installed (the ray extra)"
+    ),
+    # under pytest-xdist the Ray tests share one worker: one Ray cluster at a time
+    pytest.mark.xdist_group("ray"),
+]
 LENGTH = 5
 
 

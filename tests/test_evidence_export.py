@@ -16,6 +16,9 @@ from benchmarks import export
 from benchmarks.run_analysis import analyse
 from torchrl_sparse_attn.analysis import load_attention_snapshots, snapshot_record
 
+# under pytest-xdist: one worker for the module (its runs are trained once)
+pytestmark = pytest.mark.xdist_group("evidence")
+
 NAME = "rover_tower/sparsemax-g0.1/seed0"
 
 

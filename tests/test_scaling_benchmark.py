@@ -36,8 +36,32 @@ def test_a_profiled_update_splits_all_its_time_and_renders(scaling):
         assert sum(prof["kinds_ms"].values()) == pytest.approx(prof["total_ms"], abs=0.5)
         assert max(prof["top_ops_ms"].values()) <= prof["total_ms"]
     text = "\n".join(scaling._profile_lines(rows))
-    assert "## Where the time goes" in text and "### sparsemax, shared, 4 vs 8 agents" in text
+    assert (
+        "## Where the time goes" in text
+        and "### sparsemax, shared, fused=off, 4 vs 8 agents" in text
+    )
     for kind in scaling.KINDS:
         assert kind in text
     # a configuration profiled at one size only has nothing to compare
     assert scaling._profile_lines(rows[:1]) == []
+
+
+def test_the_goals_compare_each_size_with_its_own_flop_floor(scaling):
+    """64 agents: a plain ratio (≤ 11×); 128 and 256: within 1.3× of the FLOP floor's ratio;
+    sizes without a goal say nothing; every line names the figures it was decided on."""
+    floor = {n: scaling.flop_ratio(n, 1024) for n in (64, 128, 256)}
+    base = {"agents": 8, "update_ms": 100.0, "peak_rss_mib": 400.0}
+    rows = [
+        base,
+        {"agents": 32, "update_ms": 400.0, "peak_rss_mib": 800.0},
+        {"agents": 64, "update_ms": 1100.0, "peak_rss_mib": 1200.0},  # 11.00×: met
+        {"agents": 128, "update_ms": 100.0 * floor[128] * 1.31, "peak_rss_mib": 3000.0},
+        {"agents": 256, "update_ms": 100.0 * floor[256] * 1.29, "peak_rss_mib": 9000.0},
+    ]
+    lines = scaling._goals("sparsemax, shared, fused=cpp", base, rows, 1024)
+    assert len(lines) == 3
+    assert lines[0].startswith("sparsemax, shared, fused=cpp: the 64-agent update ≤ 11× the ")
+    assert "11.00×" in lines[0] and lines[0].endswith(": met")
+    assert "1.31× of it" in lines[1] and lines[1].endswith(": missed")
+    assert "1.29× of it" in lines[2] and "peak RSS 9,000 MiB" in lines[2]
+    assert lines[2].endswith(": met")

@@ -14,7 +14,7 @@ from concurrent.futures import ThreadPoolExecutor
 import pytest
 import torch
 from hydra import compose, initialize_config_dir
-from train_cli import ENV, TRAIN, run_train
+from train_cli import ENV, TRAIN, run_train, run_train_fresh, start_train
 
 from torchrl_sparse_attn.hardware import bf16_matmul_native
 from torchrl_sparse_attn.training.config import register_configs
@@ -50,7 +50,11 @@ def _rows(path):
         return list(csv.DictReader(f))
 
 
-def _run_cli(args, timeout=300, cwd=None):
+def _run_cli(args, timeout=300, cwd=None, fresh=False):
+    """train.py forked from the preloaded server; ``fresh``: a new interpreter (a launcher that
+    starts processes of its own, such as joblib's loky workers, needs one)."""
+    if fresh:
+        return run_train_fresh(args, cwd=cwd, timeout=timeout)
     return run_train(args, cwd=cwd, timeout=timeout)
 
 
@@ -148,7 +152,8 @@ def test_smoke_every_env_and_normalizer(train_module, tmp_path, env_name, attn):
 
 def test_cli_smoke_writes_config_log_checkpoint(tmp_path):
     run_dir = tmp_path / "run"
-    proc = _run_cli(["experiment=smoke", "progress=false", f"hydra.run.dir={run_dir}"])
+    # `python train.py` in a fresh interpreter, as a user types it (the others fork one)
+    proc = run_train_fresh(["experiment=smoke", "progress=false", f"hydra.run.dir={run_dir}"])
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "done: 16 episodes" in proc.stdout
     for name in ("config.yaml", "metrics.csv", "checkpoints", "final_model.pt"):
@@ -176,7 +181,10 @@ def test_multirun_two_seeds(tmp_path):
         rows = _rows(sweep / f"seed{seed}" / "metrics.csv")
         finals.append(rows[-1]["loss_qvalue"])
         assert "seed: %d" % seed in (sweep / f"seed{seed}" / "config.yaml").read_text()
-        # each job is the run its seed alone gives: nothing leaks from one job to the next
+        if seed == 0:
+            continue
+        # the second job is the run its seed alone gives: nothing leaks from the first job
+        # into the next (the first job has no job before it to compare)
         single = tmp_path / f"single{seed}"
         alone = _run_cli(
             [
@@ -243,14 +251,7 @@ def test_budget_warnings_say_the_numbers(train_module, tmp_path, capsys):
 
 def test_ctrl_c_ends_in_one_line_naming_the_checkpoint_and_the_resume_command(tmp_path):
     run = tmp_path / "run"
-    p = subprocess.Popen(
-        [sys.executable, TRAIN, *RESUME_ARGS, "experiment.episodes=4000", f"hydra.run.dir={run}"],
-        cwd=ROOT,
-        env=ENV,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+    p = start_train([*RESUME_ARGS, "experiment.episodes=4000", f"hydra.run.dir={run}"])
     deadline = time.time() + 120
     while time.time() < deadline and not _checkpoints(run):
         time.sleep(0.05)
@@ -417,7 +418,7 @@ RESUME_ARGS = [
     "experiment=smoke",
     "env.backend=vectorized",
     "progress=false",
-    "experiment.episodes=48",
+    "experiment.episodes=16",
     "experiment.checkpoint_every_updates=8",
     "seed=5",
 ]
@@ -432,7 +433,7 @@ GAMMA_SCHEDULE = [
     "attn=sparsemax",
     "attn.gamma_schedule=exponential",
     "attn.gamma_final=0.01",
-    "attn.gamma_anneal_episodes=40",
+    "attn.gamma_anneal_episodes=12",
 ]
 VMAS_ENV = ["env=vmas", "env.scenario=navigation", "+env.kwargs.n_agents=2"]
 # continuous actions: tanh-Gaussian policies, a learned temperature (and its optimizer)
@@ -483,17 +484,11 @@ def test_kill_and_resume_is_exact(tmp_path, precision, env_args):
     # the uninterrupted run and the one to kill go side by side (one torch thread each)
     with ThreadPoolExecutor(1) as pool:
         full_run = pool.submit(_run_cli, [*args, f"hydra.run.dir={full}"])
-        p = subprocess.Popen(
-            [sys.executable, TRAIN, *args, f"hydra.run.dir={killed}"],
-            cwd=ROOT,
-            env=ENV,
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL,
-        )
+        p = start_train([*args, f"hydra.run.dir={killed}"])
         deadline = time.time() + 240
         while time.time() < deadline and p.poll() is None:
             found = _checkpoints(killed)
-            if found and 0 < int(found[-1].name.split("-")[1]) < 40:
+            if found and 0 < int(found[-1].name.split("-")[1]) < 12:
                 break
             time.sleep(0.05)
         assert p.poll() is None, "the run finished before it could be killed; raise its budget"
@@ -515,22 +510,22 @@ def test_kill_and_resume_is_exact(tmp_path, precision, env_args):
     assert [r["episodes"] for r in full_rows] == [r["episodes"] for r in resumed_rows]
     assert full_rows[-1]["loss_qvalue"] == resumed_rows[-1]["loss_qvalue"]
     if env_args is GAMMA_SCHEDULE:
-        # a reloaded model uses the γ it ended with (0.01 after the 40 annealed episodes)
+        # a reloaded model uses the γ it ended with (0.01 after the 12 annealed episodes)
         from torchrl_sparse_attn.analysis import load_trained_modules
 
-        assert a["episodes"] == b["episodes"] == 48
+        assert a["episodes"] == b["episodes"] == 16
         from torchrl_sparse_attn.training.config import typed_run_config
 
         cfg = typed_run_config(torch.load(full / "final_model.pt", weights_only=True)["config"])
         env = _load_train_module().make_envs(cfg)[1]
         _, critic, _ = load_trained_modules(str(full), env)
         assert torch.allclose(critic.current_gamma(), torch.full((4,), 0.01))
-        # the saved count is what sets it: a model saved at episode 20 of the 40 annealed
-        # ones has γ = 0.01 ** (20 / 40) = 0.1
+        # the saved count is what sets it: a model saved at episode 6 of the 12 annealed
+        # ones has γ = 0.01 ** (6 / 12) = 0.1
         mid = tmp_path / "mid"
         mid.mkdir()
         saved = torch.load(full / "final_model.pt", weights_only=True)
-        torch.save({**saved, "episodes": 20}, mid / "final_model.pt")
+        torch.save({**saved, "episodes": 6}, mid / "final_model.pt")
         _, critic, _ = load_trained_modules(str(mid), env)
         assert torch.allclose(critic.current_gamma(), torch.full((4,), 0.1))
 
@@ -647,29 +642,6 @@ def test_resume_refuses_changes_foreign_or_damaged_checkpoints_and_falls_back(tm
     assert not (tmp_path / "outputs").exists()  # resuming makes no new run directory
 
 
-def test_joblib_launcher_runs_seeds_in_parallel(tmp_path):
-    pytest.importorskip(
-        "hydra_plugins.hydra_joblib_launcher", reason="the `sweep` extra is not installed"
-    )
-    sweep = tmp_path / "sweep"
-    proc = _run_cli(
-        [
-            "-m",
-            "hydra/launcher=joblib",
-            "hydra.launcher.n_jobs=2",
-            "experiment=smoke",
-            "env.backend=vectorized",
-            "progress=false",
-            "seed=0,1",
-            f"hydra.sweep.dir={sweep}",
-            "hydra.sweep.subdir=seed${seed}",
-        ]
-    )
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    for seed in (0, 1):
-        assert (sweep / f"seed{seed}" / "final_model.pt").exists()
-
-
 def test_threads_follow_the_number_of_parallel_jobs(train_module, monkeypatch):
     cfg = _compose(["experiment=smoke"])
     monkeypatch.setattr(os, "sched_getaffinity", lambda _pid: {0, 1, 2, 3}, raising=False)
@@ -754,13 +726,7 @@ def test_two_processes_on_one_run_the_second_refuses_and_touches_nothing(tmp_pat
     refuses in one line naming the holder (pid@host) and writes nothing; once the holder is
     killed, the kernel has released its lock and the run resumes."""
     run = tmp_path / "run"
-    first = subprocess.Popen(
-        [sys.executable, TRAIN, *RESUME_ARGS, "experiment.episodes=4000", f"hydra.run.dir={run}"],
-        cwd=ROOT,
-        env=ENV,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
+    first = start_train([*RESUME_ARGS, "experiment.episodes=4000", f"hydra.run.dir={run}"])
     try:
         deadline = time.time() + 180
         while time.time() < deadline and not _checkpoints(run):
@@ -813,11 +779,13 @@ def _run_files(run):
     reason="the `sweep` extra is not installed",
 )
 def test_a_sweep_with_resume_auto_is_idempotent_in_fixed_run_directories(tmp_path):
-    """Jobs live in <sweep>/<env>/<arm>/seed<k>; run again, the sweep trains nothing, says each
-    run is finished and leaves every file of theirs as it was."""
+    """Jobs live in <sweep>/<env>/<arm>/seed<k>, run two at a time by the joblib launcher; run
+    again (by Hydra's basic launcher, one after the other: what skips a finished run is the
+    job, not the launcher), the sweep trains nothing, says each run is finished and leaves
+    every file of theirs as it was."""
     sweep = tmp_path / "sweep"
-    args = _sweep_args(sweep, "hydra/launcher=joblib", "hydra.launcher.n_jobs=2")
-    proc = _run_cli(args)
+    args = _sweep_args(sweep)
+    proc = _run_cli([*args, "hydra/launcher=joblib", "hydra.launcher.n_jobs=2"], fresh=True)
     assert proc.returncode == 0, proc.stderr[-3000:]
     runs = [sweep / "rover_tower" / arm / "seed0" for arm in ("softmax", "sparsemax-g0.1")]
     assert all((r / "final_model.pt").exists() for r in runs)
@@ -836,23 +804,17 @@ def test_a_killed_sweep_job_resumes_when_the_sweep_runs_again(tmp_path):
     checkpoint and its metrics.csv equals an uninterrupted run's; the finished one is skipped."""
     sweep = tmp_path / "sweep"
     args = _sweep_args(
-        sweep, "experiment.episodes=48", "experiment.checkpoint_every_updates=8", "seed=5"
+        sweep, "experiment.episodes=16", "experiment.checkpoint_every_updates=8", "seed=5"
     )
     args.remove("seed=0")
-    p = subprocess.Popen(
-        [sys.executable, TRAIN, *args],
-        cwd=ROOT,
-        env=ENV,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
+    p = start_train(args)
     # the other overrides name the run after its seed: <sweep>/<env>/<arm>/seed5,<overrides>
     suffix = "seed5,experiment.checkpoint_every_updates=8"
     second = sweep / "rover_tower" / "sparsemax-g0.1" / suffix
     deadline = time.time() + 300
     while time.time() < deadline and p.poll() is None:
         found = _checkpoints(second)
-        if found and 0 < int(found[-1].name.split("-")[1]) < 48:
+        if found and 0 < int(found[-1].name.split("-")[1]) < 16:
             break
         time.sleep(0.05)
     assert p.poll() is None, "the sweep finished before it could be killed; raise its budget"
@@ -863,7 +825,7 @@ def test_a_killed_sweep_job_resumes_when_the_sweep_runs_again(tmp_path):
     proc = _run_cli(args)
     assert proc.returncode == 0, proc.stderr[-3000:]
     out = proc.stdout + proc.stderr
-    assert f"softmax/{suffix}: finished (48 episodes), skipped" in out
+    assert f"softmax/{suffix}: finished (16 episodes), skipped" in out
     assert f"{second}: resuming from its checkpoint" in out
     full = tmp_path / "full"
     alone = _run_cli(
@@ -873,7 +835,7 @@ def test_a_killed_sweep_job_resumes_when_the_sweep_runs_again(tmp_path):
             "seed=5",
             "experiment=smoke",
             "progress=false",
-            "experiment.episodes=48",
+            "experiment.episodes=16",
             "experiment.checkpoint_every_updates=8",
             f"hydra.run.dir={full}",
         ]
@@ -938,7 +900,7 @@ def test_a_preempted_job_checkpoints_at_the_boundary_hands_over_and_resumes_exac
     assert "preempted (SIGUSR2): checkpoint written" in err
     stopped = [ln for ln in err.splitlines() if ln.startswith("interrupted at episode ")][0]
     episode = int(stopped.split()[3].rstrip(":"))
-    assert _checkpoints(run)[-1].name == f"checkpoint-{episode:012d}" and episode < 48
+    assert _checkpoints(run)[-1].name == f"checkpoint-{episode:012d}" and episode < 16
     assert not (run / "final_model.pt").exists()
     proc = _run_cli([f"resume={run}"], cwd=tmp_path)  # the requeued job
     assert proc.returncode == 0, proc.stderr[-3000:]

@@ -10,8 +10,10 @@ import os
 
 import pytest
 import torch
-from train_cli import run_train
+from train_cli import run_train, run_train_fresh
 
+# under pytest-xdist: one worker for these (one Ray cluster at a time; the serial run trained once)
+pytestmark = pytest.mark.xdist_group("ray")
 SPREAD = ["env=simple_spread", "experiment=smoke", "progress=false", "seed=2"]
 TIMING = {"wall_time", "frames_per_s", "collect_share"}
 
@@ -26,10 +28,18 @@ def _params(run) -> dict:
     return {f"{part}.{k}": v for part in ("actor", "critic") for k, v in saved[part].items()}
 
 
-def _train(*args):
-    proc = run_train([*SPREAD, *args])
+def _train(*args, fresh=False):
+    proc = (run_train_fresh if fresh else run_train)([*SPREAD, *args])
     assert proc.returncode == 0, proc.stderr[-3000:]
     return proc
+
+
+@pytest.fixture(scope="module")
+def serial_run(tmp_path_factory):
+    """The serial smoke run the runs across processes are compared with (trained once)."""
+    run = tmp_path_factory.mktemp("serial") / "run"
+    _train(f"hydra.run.dir={run}")
+    return run
 
 
 def _same_runs(a, b):
@@ -40,11 +50,10 @@ def _same_runs(a, b):
         assert torch.equal(pa[key], pb[key]), key
 
 
-def test_two_worker_processes_train_the_serial_run(tmp_path):
-    serial, workers = tmp_path / "serial", tmp_path / "workers"
-    _train(f"hydra.run.dir={serial}")
+def test_two_worker_processes_train_the_serial_run(tmp_path, serial_run):
+    workers = tmp_path / "workers"
     _train("env.workers=2", "env.mp_start_method=fork", f"hydra.run.dir={workers}")
-    _same_runs(serial, workers)
+    _same_runs(serial_run, workers)
 
 
 def test_a_checkpoint_of_worker_processes_resumes_serially_as_the_serial_run(tmp_path):
@@ -66,13 +75,15 @@ def test_a_checkpoint_of_worker_processes_resumes_serially_as_the_serial_run(tmp
 
 
 @pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="ray is not installed")
-def test_ray_workers_collect_a_run_from_the_config(tmp_path):
+def test_ray_workers_collect_a_run_from_the_config(tmp_path, serial_run):
     """collector.backend=ray: two Ray workers step two worlds each and draw the actions; the
     run keeps MAAC's schedule (every transition stored, the same updates) but not the local
     run's trajectories."""
-    local, ray = tmp_path / "local", tmp_path / "ray"
-    _train(f"hydra.run.dir={local}")
-    proc = _train("collector.backend=ray", "collector.workers=2", f"hydra.run.dir={ray}")
+    local, ray = serial_run, tmp_path / "ray"
+    # Ray starts its own processes: from a fresh interpreter, as a user's run does
+    proc = _train(
+        "collector.backend=ray", "collector.workers=2", f"hydra.run.dir={ray}", fresh=True
+    )
     assert "done: 16 episodes, 160 frames, 28 updates" in proc.stdout
     assert "before weight synchronization" not in proc.stderr
     a, b = _rows(local), _rows(ray)
@@ -88,7 +99,7 @@ def test_ray_workers_collect_a_run_from_the_config(tmp_path):
 )
 def test_the_ray_launcher_runs_a_two_job_sweep(tmp_path):
     sweep = tmp_path / "sweep"
-    proc = run_train(
+    proc = run_train_fresh(
         [
             "-m",
             "env=rover_tower",
