@@ -7,7 +7,9 @@
 
 For each environment, each pair runs the baseline's ``benchmarks/train.py`` (as that checkout
 runs it: a script or a module) and this checkout's, one after the other, each in a fresh process
-with one torch thread; the figure of a run is its training loop's frames/s. The pairs alternate
+with one torch thread; the figure of a run is its training loop's frames/s (``--part update``:
+the updates/s of the MAAC update alone, ``benchmarks.update``, a run of seconds, so that a
+pair's two runs sit closer in time than two training runs can). The pairs alternate
 which side goes first and their number must be even: on these VMs the first run of a pair was
 measured 15-30% faster than the second (benchmarks/results/train_pairs.md, 5 pairs, 3 of them
 before-first, gave a median ratio of 0.835 on Rover-Tower while its before-first and after-first
@@ -35,27 +37,44 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 WITHIN = 0.95
 
 
-def _command(checkout: str, out: str, env_name: str, quick: bool) -> list[str]:
+#: the update benchmark's configuration of each environment (``--part update``)
+UPDATE_CONFIGS = {"rover_tower": "rover_tower", "treasure_collection": "ctc"}
+
+
+def _module(checkout: str, name: str) -> list[str]:
+    """How ``checkout`` runs its ``benchmarks/<name>.py``: a module, or (older) a script."""
+    if os.path.isfile(os.path.join(checkout, "benchmarks", "__init__.py")):
+        return [sys.executable, "-m", f"benchmarks.{name}"]
+    return [sys.executable, os.path.join(checkout, "benchmarks", f"{name}.py")]
+
+
+def _command(checkout: str, out: str, env_name: str, quick: bool, part: str = "loop") -> list[str]:
+    if part == "update":
+        args = ["--configs", UPDATE_CONFIGS[env_name], "--normalizers", "softmax",
+                "--threads", "1", "--precision", "fp32", "--repeats", "12", "--no-explain",
+                "--out", out]  # fmt: skip
+        return [*_module(checkout, "update"), *args]
     args = ["--threads", "1", "--backends", "vectorized", "--envs", env_name, "--out", out]
     if quick:
         args.append("--quick")
-    if os.path.isfile(os.path.join(checkout, "benchmarks", "__init__.py")):
-        return [sys.executable, "-m", "benchmarks.train", *args]
-    return [sys.executable, os.path.join(checkout, "benchmarks", "train.py"), *args]
+    return [*_module(checkout, "train"), *args]
 
 
-def run_once(checkout: str, env_name: str, quick: bool) -> float:
-    """frames/s of ``env_name``'s training loop, in a fresh process of ``checkout``."""
+def run_once(checkout: str, env_name: str, quick: bool, part: str = "loop") -> float:
+    """The figure of one run in a fresh process of ``checkout``: frames/s of ``env_name``'s
+    training loop (``part="loop"``), or updates/s of its MAAC update alone (``"update"``:
+    1000 / the fastest of 12 timed updates, batch 1024, softmax, float32)."""
     with tempfile.TemporaryDirectory() as tmp:
-        out = os.path.join(tmp, "train")
+        out = os.path.join(tmp, part)
         env = {**os.environ, "OMP_NUM_THREADS": "1"}
-        proc = subprocess.run(
-            _command(checkout, out, env_name, quick), cwd=checkout, env=env, capture_output=True
-        )
+        cmd = _command(checkout, out, env_name, quick, part)
+        proc = subprocess.run(cmd, cwd=checkout, env=env, capture_output=True)
         if proc.returncode != 0:
-            raise RuntimeError(f"{checkout}: benchmarks.train failed: {proc.stderr[-2000:]!r}")
+            raise RuntimeError(f"{checkout}: {' '.join(cmd[1:3])} failed: {proc.stderr[-2000:]!r}")
         with open(out + ".json") as f:
             (result,) = json.load(f)["results"]
+    if part == "update":
+        return 1e3 / float(result["ms_min"])
     return float(result["frames_per_s"])
 
 
@@ -107,8 +126,15 @@ def main(argv=None) -> None:
     parser.add_argument("--envs", nargs="+", default=["rover_tower", "treasure_collection"])
     parser.add_argument("--quick", action="store_true", help="benchmarks.train's --quick budget")
     parser.add_argument("--no-warmup", action="store_true", help="skip the warm-up runs")
-    parser.add_argument("--out", default=os.path.join(ROOT, "benchmarks", "results", "train_pairs"))
+    parser.add_argument("--part", choices=["loop", "update"], default="loop",
+                        help="the training loop end to end (frames/s), or the update alone "
+                        "(updates/s, benchmarks.update): a run of seconds, so that the pairs "
+                        "sit closer in time")  # fmt: skip
+    parser.add_argument("--out", default=None, help="default: results/train_pairs[_update]")
     args = parser.parse_args(argv)
+    if args.out is None:
+        name = "train_pairs_update" if args.part == "update" else "train_pairs"
+        args.out = os.path.join(ROOT, "benchmarks", "results", name)
     if args.pairs < 2 or args.pairs % 2:
         raise SystemExit(
             f"error: --pairs must be an even number >= 2 (each side first equally often), "
@@ -129,13 +155,13 @@ def main(argv=None) -> None:
     for env_name in args.envs:
         if not args.no_warmup:
             for side in ("before", "after"):
-                run_once(checkouts[side], env_name, args.quick)
+                run_once(checkouts[side], env_name, args.quick, args.part)
         pairs[env_name] = []
         for k in range(args.pairs):
             order = pair_order(k)
             pair = {"first": order[0]}
             for side in order:
-                pair[side] = run_once(checkouts[side], env_name, args.quick)
+                pair[side] = run_once(checkouts[side], env_name, args.quick, args.part)
             pairs[env_name].append(pair)
             print(json.dumps({"env": env_name, **pair}), flush=True)
     summary = {env_name: summarize(p) for env_name, p in pairs.items()}
@@ -149,18 +175,23 @@ def main(argv=None) -> None:
     }
     with open(args.out + ".json", "w") as f:
         json.dump(record, f, indent=2)
+    if args.part == "update":
+        what, unit, digits = "the MAAC update alone (benchmarks.update, batch 1024)", "updates/s", 2
+    else:
+        what, unit, digits = "vectorized backend, the paper's schedule", "frames/s", 0
     lines = [
         f"Machine: {record['machine']}. Command: `{record['command']}` (before "
-        f"{record['before_commit']}, after {record['after_commit']}; one thread, vectorized "
-        "backend, the paper's schedule; pairs alternate which side runs first).",
+        f"{record['before_commit']}, after {record['after_commit']}; one thread, {what}; pairs "
+        "alternate which side runs first).",
         "",
-        "| env | pairs | median frames/s before | median frames/s after | median ratio "
+        f"| env | pairs | median {unit} before | median {unit} after | median ratio "
         "(after / before) | before-first pairs | after-first pairs | within 5% |",
         "|---|---:|---:|---:|---:|---:|---:|---|",
     ]
     for env_name, s in summary.items():
         lines.append(
-            f"| {env_name} | {args.pairs} | {s['median_before']:.0f} | {s['median_after']:.0f} "
+            f"| {env_name} | {args.pairs} | {s['median_before']:.{digits}f} "
+            f"| {s['median_after']:.{digits}f} "
             f"| {s['median_ratio']:.3f} | {s['median_ratio_before_first']:.3f} "
             f"| {s['median_ratio_after_first']:.3f} | {'yes' if s['within'] else 'no'} |"
         )

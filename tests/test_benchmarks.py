@@ -130,3 +130,30 @@ def test_train_pairs_summary_separates_a_position_effect():
     assert s["within"]
     with pytest.raises(ValueError, match="balanced"):
         summarize(pairs[:3])
+
+
+def test_train_pairs_times_the_update_alone_as_each_checkout_runs_it(tmp_path):
+    """``--part update``: the baseline's benchmarks/update.py (a script in an older checkout,
+    a module in a newer one) with the environment's update config; the figure is updates/s,
+    1000 over the fastest timed update that the run wrote to its JSON."""
+    from benchmarks import train_pairs
+
+    old = tmp_path / "old"
+    (old / "benchmarks").mkdir(parents=True)
+    (old / "benchmarks" / "update.py").write_text(
+        "import json, sys\n"
+        "args = sys.argv[1:]\n"
+        "assert args[args.index('--configs') + 1] == 'ctc', args\n"
+        "out = args[args.index('--out') + 1]\n"
+        "json.dump({'results': [{'ms_min': 250.0}]}, open(out + '.json', 'w'))\n"
+    )
+    cmd = train_pairs._command(str(old), "/x/update", "treasure_collection", False, "update")
+    assert cmd[1] == str(old / "benchmarks" / "update.py")
+    assert cmd[cmd.index("--normalizers") + 1] == "softmax" and "--no-explain" in cmd
+    assert train_pairs.run_once(str(old), "treasure_collection", False, "update") == 4.0
+    # a checkout whose benchmarks are a package runs them as modules
+    new = train_pairs._command(str(ROOT), "/x/update", "rover_tower", False, "update")
+    assert new[1:3] == ["-m", "benchmarks.update"]
+    assert new[new.index("--configs") + 1] == "rover_tower"
+    loop = train_pairs._command(str(ROOT), "/x/train", "rover_tower", True)
+    assert loop[1:3] == ["-m", "benchmarks.train"] and "--quick" in loop
