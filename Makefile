@@ -21,11 +21,14 @@ $(STAMP): setup.cfg pyproject.toml Makefile
 train: setup
 	OMP_NUM_THREADS=$${OMP_NUM_THREADS:-2} $(PY) train.py $(ARGS)
 
-# One pytest-xdist worker per core (tests that share a trained run or a Ray cluster are grouped
-# onto one worker: `xdist_group`); `make test WORKERS=0` runs them in this process.
+# One pytest-xdist worker per core (tests that share a trained run are grouped onto one worker:
+# `xdist_group`), then the `solo` tests alone: a Ray cluster's workers starved by the other
+# worker's training missed TorchRL's 60 s gloo rendezvous (a CI run under load). `make test
+# WORKERS=0` runs the first part in this process; exit code 5 (ARGS selected none) passes.
 WORKERS ?= auto
 test: setup
-	OMP_NUM_THREADS=1 $(PY) -m pytest -q -n $(WORKERS) --dist loadgroup $(ARGS)
+	OMP_NUM_THREADS=1 $(PY) -m pytest -q -n $(WORKERS) --dist loadgroup -m "not benchmark and not solo" $(ARGS) || [ $$? -eq 5 ]
+	OMP_NUM_THREADS=1 $(PY) -m pytest -q -m solo $(ARGS) || [ $$? -eq 5 ]
 
 # ruff: pyflakes/pycodestyle rules, imports sorted, 100 columns, and the formatting (pyproject.toml).
 lint: setup

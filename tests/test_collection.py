@@ -21,8 +21,8 @@ pytestmark = [
     pytest.mark.skipif(
         importlib.util.find_spec("ray") is None, reason="ray is not installed (the ray extra)"
     ),
-    # under pytest-xdist the Ray tests share one worker: one Ray cluster at a time
-    pytest.mark.xdist_group("ray"),
+    # a Ray cluster's workers must not starve: run alone, after the parallel part
+    pytest.mark.solo,
 ]
 LENGTH = 5
 

@@ -12,8 +12,9 @@ import pytest
 import torch
 from train_cli import run_train, run_train_fresh
 
-# under pytest-xdist: one worker for these (one Ray cluster at a time; the serial run trained once)
-pytestmark = pytest.mark.xdist_group("ray")
+# under pytest-xdist: one worker for these (the serial run is trained once); the Ray tests are
+# `solo` (run alone after the others: a Ray cluster's workers must not starve)
+pytestmark = pytest.mark.xdist_group("distributed")
 SPREAD = ["env=simple_spread", "experiment=smoke", "progress=false", "seed=2"]
 TIMING = {"wall_time", "frames_per_s", "collect_share"}
 
@@ -74,6 +75,7 @@ def test_a_checkpoint_of_worker_processes_resumes_serially_as_the_serial_run(tmp
     assert _rows(serial)[-1]["episodes"] == "16"
 
 
+@pytest.mark.solo
 @pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="ray is not installed")
 def test_ray_workers_collect_a_run_from_the_config(tmp_path, serial_run):
     """collector.backend=ray: two Ray workers step two worlds each and draw the actions; the
@@ -93,6 +95,7 @@ def test_ray_workers_collect_a_run_from_the_config(tmp_path, serial_run):
     assert [r["loss_qvalue"] for r in a] != [r["loss_qvalue"] for r in b]
 
 
+@pytest.mark.solo
 @pytest.mark.skipif(
     importlib.util.find_spec("hydra_plugins.hydra_ray_launcher") is None,
     reason="hydra-ray-launcher is not installed (the ray-launcher extra)",
