@@ -22,6 +22,7 @@ import subprocess
 import sys
 import tempfile
 import threading
+import weakref
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TRAIN = os.path.join(ROOT, "train.py")
@@ -116,6 +117,8 @@ class TrainProcess:
     def __init__(self, args, cwd=None, env=None):
         self.args = [sys.executable, TRAIN, *args]
         self._dir = tempfile.mkdtemp(prefix="train-cli-")
+        # a process killed and only waited for (never communicated with) leaves no folder
+        weakref.finalize(self, shutil.rmtree, self._dir, True)
         self._out = os.path.join(self._dir, "stdout")
         self._err = os.path.join(self._dir, "stderr")
         self._process = _forkserver().Process(
@@ -152,11 +155,8 @@ class TrainProcess:
             self.kill()
             self.wait()
             raise
-        try:
-            with open(self._out) as out, open(self._err) as err:
-                return out.read(), err.read()
-        finally:
-            shutil.rmtree(self._dir, ignore_errors=True)
+        with open(self._out) as out, open(self._err) as err:
+            return out.read(), err.read()
 
 
 def start_train(args, cwd=None, env=None) -> TrainProcess:
