@@ -60,22 +60,61 @@ def _command(checkout: str, out: str, env_name: str, quick: bool, part: str = "l
     return [*_module(checkout, "train"), *args]
 
 
-def run_once(checkout: str, env_name: str, quick: bool, part: str = "loop") -> float:
-    """The figure of one run in a fresh process of ``checkout``: frames/s of ``env_name``'s
-    training loop (``part="loop"``), or updates/s of its MAAC update alone (``"update"``:
-    1000 / the fastest of 12 timed updates, batch 1024, softmax, float32)."""
+def _start(checkout: str, env_name: str, quick: bool, part: str, out: str, cpu: int | None):
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    cmd = _command(checkout, out, env_name, quick, part)
+    # Pinning is what makes two runs of a pair simultaneous without sharing one CPU's time.
+    preexec = None if cpu is None else (lambda: os.sched_setaffinity(0, {cpu}))
+    proc = subprocess.Popen(
+        cmd, cwd=checkout, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+        preexec_fn=preexec,
+    )  # fmt: skip
+    return proc, cmd
+
+
+def _finish(checkout: str, proc, cmd, out: str, part: str) -> dict:
+    _, stderr = proc.communicate()
+    if proc.returncode != 0:
+        raise RuntimeError(f"{checkout}: {' '.join(cmd[1:3])} failed: {stderr[-2000:]!r}")
+    with open(out + ".json") as f:
+        (result,) = json.load(f)["results"]
+    if part == "update":
+        return {"figure": 1e3 / float(result["ms_min"])}
+    return {
+        "figure": float(result["frames_per_s"]),
+        "collect_share": result.get("collect_share"),
+        "ms_per_update": result.get("ms_per_update"),
+    }
+
+
+def run_once(checkout: str, env_name: str, quick: bool, part: str = "loop",
+             cpu: int | None = None) -> dict:  # fmt: skip
+    """One run in a fresh process of ``checkout`` (pinned to ``cpu`` when given).
+
+    Returns:
+        ``figure``: frames/s of ``env_name``'s training loop (``part="loop"``, with its
+        ``collect_share`` and ``ms_per_update`` beside it), or updates/s of its MAAC update alone
+        (``"update"``: 1000 / the fastest of 12 timed updates, batch 1024, softmax, float32).
+    """
     with tempfile.TemporaryDirectory() as tmp:
         out = os.path.join(tmp, part)
-        env = {**os.environ, "OMP_NUM_THREADS": "1"}
-        cmd = _command(checkout, out, env_name, quick, part)
-        proc = subprocess.run(cmd, cwd=checkout, env=env, capture_output=True)
-        if proc.returncode != 0:
-            raise RuntimeError(f"{checkout}: {' '.join(cmd[1:3])} failed: {proc.stderr[-2000:]!r}")
-        with open(out + ".json") as f:
-            (result,) = json.load(f)["results"]
-    if part == "update":
-        return 1e3 / float(result["ms_min"])
-    return float(result["frames_per_s"])
+        proc, cmd = _start(checkout, env_name, quick, part, out, cpu)
+        return _finish(checkout, proc, cmd, out, part)
+
+
+def run_together(checkouts: dict, order: tuple[str, str], env_name: str, quick: bool,
+                 part: str) -> dict:  # fmt: skip
+    """Both sides of a pair at once, ``order[0]`` pinned to CPU 0 and ``order[1]`` to CPU 1:
+    whatever the VM's speed does over minutes, it does to both runs of the pair."""
+    with tempfile.TemporaryDirectory() as tmp:
+        started = {}
+        for cpu, side in enumerate(order):
+            out = os.path.join(tmp, side)
+            started[side] = (*_start(checkouts[side], env_name, quick, part, out, cpu), out)
+        return {
+            side: _finish(checkouts[side], proc, cmd, out, part)
+            for side, (proc, cmd, out) in started.items()
+        }
 
 
 def pair_order(k: int) -> tuple[str, str]:
@@ -117,6 +156,11 @@ def summarize(pairs: list[dict]) -> dict:
     }
 
 
+def _median_of(pairs: list[dict], side: str, key: str) -> str:
+    values = [p["split"][side][key] for p in pairs if p["split"][side].get(key) is not None]
+    return f"{statistics.median(values):.3g}" if values else "n/a"
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -130,10 +174,17 @@ def main(argv=None) -> None:
                         help="the training loop end to end (frames/s), or the update alone "
                         "(updates/s, benchmarks.update): a run of seconds, so that the pairs "
                         "sit closer in time")  # fmt: skip
+    parser.add_argument("--concurrent", action="store_true",
+                        help="run each pair's two sides at once, one per CPU (CPUs swapped "
+                        "between pairs), instead of one after the other")  # fmt: skip
     parser.add_argument("--out", default=None, help="default: results/train_pairs[_update]")
     args = parser.parse_args(argv)
+    if args.concurrent and len(os.sched_getaffinity(0)) < 2:
+        raise SystemExit("error: --concurrent needs two CPUs, this process may use "
+                         f"{sorted(os.sched_getaffinity(0))}")  # fmt: skip
     if args.out is None:
         name = "train_pairs_update" if args.part == "update" else "train_pairs"
+        name += "_concurrent" if args.concurrent else ""
         args.out = os.path.join(ROOT, "benchmarks", "results", name)
     if args.pairs < 2 or args.pairs % 2:
         raise SystemExit(
@@ -153,15 +204,25 @@ def main(argv=None) -> None:
     checkouts = {"before": baseline, "after": ROOT}
     pairs: dict[str, list[dict]] = {}
     for env_name in args.envs:
-        if not args.no_warmup:
+        if not args.no_warmup and args.concurrent:
+            run_together(checkouts, ("before", "after"), env_name, args.quick, args.part)
+        elif not args.no_warmup:
             for side in ("before", "after"):
                 run_once(checkouts[side], env_name, args.quick, args.part)
         pairs[env_name] = []
         for k in range(args.pairs):
             order = pair_order(k)
-            pair = {"first": order[0]}
-            for side in order:
-                pair[side] = run_once(checkouts[side], env_name, args.quick, args.part)
+            if args.concurrent:
+                runs = run_together(checkouts, order, env_name, args.quick, args.part)
+            else:
+                runs = {
+                    side: run_once(checkouts[side], env_name, args.quick, args.part)
+                    for side in order
+                }
+            # "first": the side that ran first, or (concurrent) the one on CPU 0
+            pair = {"first": order[0], **{side: runs[side]["figure"] for side in order}}
+            pair["split"] = {side: {k: v for k, v in runs[side].items() if k != "figure"}
+                             for side in order}  # fmt: skip
             pairs[env_name].append(pair)
             print(json.dumps({"env": env_name, **pair}), flush=True)
     summary = {env_name: summarize(p) for env_name, p in pairs.items()}
@@ -181,8 +242,13 @@ def main(argv=None) -> None:
         what, unit, digits = "vectorized backend, the paper's schedule", "frames/s", 0
     lines = [
         f"Machine: {record['machine']}. Command: `{record['command']}` (before "
-        f"{record['before_commit']}, after {record['after_commit']}; one thread, {what}; pairs "
-        "alternate which side runs first).",
+        f"{record['before_commit']}, after {record['after_commit']}; one thread, {what}; "
+        + (
+            "each pair's two runs at once, one per CPU, the CPUs swapped between pairs; the "
+            "'first' columns are the pairs with that side on CPU 0)."
+            if args.concurrent
+            else "pairs alternate which side runs first)."
+        ),
         "",
         f"| env | pairs | median {unit} before | median {unit} after | median ratio "
         "(after / before) | before-first pairs | after-first pairs | within 5% |",
@@ -195,6 +261,22 @@ def main(argv=None) -> None:
             f"| {s['median_ratio']:.3f} | {s['median_ratio_before_first']:.3f} "
             f"| {s['median_ratio_after_first']:.3f} | {'yes' if s['within'] else 'no'} |"
         )
+    if args.part == "loop":
+        lines += ["", "Where the time goes (medians over the pairs: the update's ms each, sampling "
+                  "included, and the share of the loop spent collecting):", "",
+                  "| env | ms/update before | ms/update after | collect share before "
+                  "| collect share after |", "|---|---:|---:|---:|---:|"]  # fmt: skip
+        for env_name, env_pairs in pairs.items():
+            med = {
+                (side, key): _median_of(env_pairs, side, key)
+                for side in ("before", "after")
+                for key in ("ms_per_update", "collect_share")
+            }
+            lines.append(
+                f"| {env_name} | {med['before', 'ms_per_update']} "
+                f"| {med['after', 'ms_per_update']} "
+                f"| {med['before', 'collect_share']} | {med['after', 'collect_share']} |"
+            )
     with open(args.out + ".md", "w") as f:
         f.write("\n".join(lines) + "\n")
     print("\n".join(lines))

@@ -150,10 +150,40 @@ def test_train_pairs_times_the_update_alone_as_each_checkout_runs_it(tmp_path):
     cmd = train_pairs._command(str(old), "/x/update", "treasure_collection", False, "update")
     assert cmd[1] == str(old / "benchmarks" / "update.py")
     assert cmd[cmd.index("--normalizers") + 1] == "softmax" and "--no-explain" in cmd
-    assert train_pairs.run_once(str(old), "treasure_collection", False, "update") == 4.0
+    assert train_pairs.run_once(str(old), "treasure_collection", False, "update") == {"figure": 4.0}
     # a checkout whose benchmarks are a package runs them as modules
     new = train_pairs._command(str(ROOT), "/x/update", "rover_tower", False, "update")
     assert new[1:3] == ["-m", "benchmarks.update"]
     assert new[new.index("--configs") + 1] == "rover_tower"
     loop = train_pairs._command(str(ROOT), "/x/train", "rover_tower", True)
     assert loop[1:3] == ["-m", "benchmarks.train"] and "--quick" in loop
+
+
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs two CPUs")
+def test_train_pairs_concurrent_runs_both_sides_at_once_one_per_cpu(tmp_path):
+    """``--concurrent``: the pair's two runs are alive at the same time (each waits for the
+    other's mark, which a sequential pair would never give), each pinned to its own CPU, the
+    side named first on CPU 0; the figure and the collect/update split come from each JSON."""
+    from benchmarks import train_pairs
+
+    checkouts = {}
+    for side in ("before", "after"):
+        root = tmp_path / side
+        (root / "benchmarks").mkdir(parents=True)
+        other = "after" if side == "before" else "before"
+        (root / "benchmarks" / "train.py").write_text(
+            "import json, os, sys, time\n"
+            f"open({str(tmp_path / side)!r} + '.mark', 'w').close()\n"
+            "deadline = time.time() + 30\n"
+            f"while not os.path.exists({str(tmp_path / other)!r} + '.mark'):\n"
+            "    assert time.time() < deadline, 'the other side never started'\n"
+            "    time.sleep(0.01)\n"
+            "(cpu,) = os.sched_getaffinity(0)\n"
+            "out = sys.argv[sys.argv.index('--out') + 1]\n"
+            "row = {'frames_per_s': 10.0 + cpu, 'collect_share': 0.1, 'ms_per_update': 5.0}\n"
+            "json.dump({'results': [row]}, open(out + '.json', 'w'))\n"
+        )
+        checkouts[side] = str(root)
+    runs = train_pairs.run_together(checkouts, ("after", "before"), "rover_tower", True, "loop")
+    assert runs["after"] == {"figure": 10.0, "collect_share": 0.1, "ms_per_update": 5.0}
+    assert runs["before"]["figure"] == 11.0
