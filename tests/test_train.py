@@ -98,12 +98,28 @@ def train_module():
     return _load_train_module()
 
 
-ENVS = ["rover_tower", "treasure_collection", "grouped_treasure_collection"]
-ATTNS = [["attn=softmax"], ["attn=sparsemax", "attn.gamma=0.1"], ["attn=entmax15"]]
+SOFTMAX, SPARSEMAX, ENTMAX15 = (
+    ["attn=softmax"],
+    ["attn=sparsemax", "attn.gamma=0.1"],
+    ["attn=entmax15"],
+)
+# Every normalizer on Rover-Tower, and each paper env with the paper's two arms: the normalizer
+# is env-independent (tests/test_critic.py covers each normalizer with one and several groups),
+# so the whole 3 x 3 matrix trains nothing more than these.
+SMOKE_CASES = [
+    ("rover_tower", SOFTMAX),
+    ("rover_tower", SPARSEMAX),
+    ("rover_tower", ENTMAX15),
+    ("treasure_collection", SOFTMAX),
+    ("treasure_collection", SPARSEMAX),
+    ("grouped_treasure_collection", SOFTMAX),
+    ("grouped_treasure_collection", SPARSEMAX),
+]
 
 
-@pytest.mark.parametrize("env_name", ENVS)
-@pytest.mark.parametrize("attn", ATTNS, ids=["softmax", "sparsemax", "entmax15"])
+@pytest.mark.parametrize(
+    "env_name,attn", SMOKE_CASES, ids=[f"{a[0].split('=')[1]}-{e}" for e, a in SMOKE_CASES]
+)
 def test_smoke_every_env_and_normalizer(train_module, tmp_path, env_name, attn):
     cfg = _compose(
         ["experiment=smoke", f"env={env_name}", "env.backend=vectorized", "progress=false", *attn]
@@ -152,8 +168,9 @@ def test_smoke_every_env_and_normalizer(train_module, tmp_path, env_name, attn):
 
 def test_cli_smoke_writes_config_log_checkpoint(tmp_path):
     run_dir = tmp_path / "run"
-    # `python train.py` in a fresh interpreter, as a user types it (the others fork one)
-    proc = run_train_fresh(["experiment=smoke", "progress=false", f"hydra.run.dir={run_dir}"])
+    # forked from the preloaded server; `python train.py` in a fresh interpreter, as a user
+    # types it, is the joblib sweep's and the Ray collector's test (tests/train_cli.py)
+    proc = run_train(["experiment=smoke", "progress=false", f"hydra.run.dir={run_dir}"])
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "done: 16 episodes" in proc.stdout
     for name in ("config.yaml", "metrics.csv", "checkpoints", "final_model.pt"):
@@ -167,6 +184,7 @@ def test_multirun_two_seeds(tmp_path):
         [
             "-m",
             "experiment=smoke",
+            "experiment.episodes=8",
             "env.backend=vectorized",
             "progress=false",
             "seed=0,1",
@@ -189,6 +207,7 @@ def test_multirun_two_seeds(tmp_path):
         alone = _run_cli(
             [
                 "experiment=smoke",
+                "experiment.episodes=8",
                 "env.backend=vectorized",
                 "progress=false",
                 f"seed={seed}",

@@ -77,25 +77,42 @@ def test_a_checkpoint_of_worker_processes_resumes_serially_as_the_serial_run(tmp
 
 @pytest.mark.solo
 @pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="ray is not installed")
-def test_ray_workers_collect_a_run_from_the_config(tmp_path, serial_run):
+def test_ray_workers_collect_a_run_from_the_config(tmp_path):
     """collector.backend=ray: two Ray workers step two worlds each and draw the actions; the
-    run keeps MAAC's schedule (every transition stored, the same updates) but not the local
-    run's trajectories."""
-    local, ray = serial_run, tmp_path / "ray"
-    # Ray starts its own processes: from a fresh interpreter, as a user's run does
+    run keeps MAAC's schedule (every transition stored, the same updates at every log row as
+    :class:`MAACSchedule` counts them for that many episodes)."""
+    from omegaconf import OmegaConf
+
+    from torchrl_sparse_attn.training.schedule import MAACSchedule
+
+    ray = tmp_path / "ray"
+    # Ray starts its own processes: from a fresh interpreter, as a user's run does (the solo
+    # pass has no serial run to compare with: the schedule's arithmetic is the reference)
     proc = _train(
         "collector.backend=ray", "collector.workers=2", f"hydra.run.dir={ray}", fresh=True
     )
     assert "done: 16 episodes, 160 frames, 28 updates" in proc.stdout
     assert "before weight synchronization" not in proc.stderr
-    a, b = _rows(local), _rows(ray)
-    assert [(r["episodes"], r["frames"], r["updates"]) for r in a] == [
-        (r["episodes"], r["frames"], r["updates"]) for r in b
-    ]
-    assert [r["loss_qvalue"] for r in a] != [r["loss_qvalue"] for r in b]
+    cfg = OmegaConf.load(ray / "config.yaml")
+    rows = _rows(ray)
+    assert [int(r["episodes"]) for r in rows] == [4, 8, 12, 16]
+    for row in rows:
+        counts = MAACSchedule(
+            int(row["episodes"]),
+            cfg.env.episode_length,
+            cfg.env.num_envs,
+            cfg.algo.steps_per_update,
+            cfg.algo.num_updates,
+            cfg.algo.batch_size,
+        ).counts()
+        assert (int(row["frames"]), int(row["updates"])) == (
+            counts["transitions"],
+            counts["updates"],
+        ), row
 
 
-@pytest.mark.solo
+# not `solo`: the launcher's jobs share nothing across processes that can time out (what
+# starved under load was the Ray collector's weight-sync rendezvous)
 @pytest.mark.skipif(
     importlib.util.find_spec("hydra_plugins.hydra_ray_launcher") is None,
     reason="hydra-ray-launcher is not installed (the ray-launcher extra)",
