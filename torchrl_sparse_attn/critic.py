@@ -22,7 +22,7 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 from torch.nn import functional as F
 
-from torchrl_sparse_attn.fused import FUSED_OPTIONS, attention_chain, resolve_route
+from torchrl_sparse_attn.fused import FUSED_OPTIONS, attention_chain, products, resolve_route
 from torchrl_sparse_attn.fused._reference import NORMALIZERS as _FUSABLE
 from torchrl_sparse_attn.gamma import LearnedGamma
 from torchrl_sparse_attn.layers import (
@@ -371,7 +371,17 @@ class _AttentionCriticNet(nn.Module):
         def heads(t: torch.Tensor) -> torch.Tensor:  # [N, M, H*dh] -> [M, H, N, dh]
             return t.reshape(n_total, m, n_heads, head_dim).permute(1, 2, 0, 3)
 
-        logits = heads(q) @ heads(k).transpose(-1, -2)  # [M, H, N(query), N(key)], unscaled
+        # the C++ route at small N also takes both products on the agent-major tensors (not
+        # under autocast, where the matmul's dtype decides the route)
+        agent_major = (
+            not torch.is_autocast_enabled(q.device.type)
+            and self.attention_route(q.device, q.dtype) == "cpp"
+            and products.use_products(n_total, q)
+        )
+        if agent_major:
+            logits = products.pair_dots(q, k, n_heads)  # [M, H, N(query), N(key)], unscaled
+        else:
+            logits = heads(q) @ heads(k).transpose(-1, -2)
         route = self.attention_route(logits.device, logits.dtype)
         if route != "reference":
             weights, reg_rows = attention_chain(
@@ -394,6 +404,8 @@ class _AttentionCriticNet(nn.Module):
             n_valid = allowed_f.sum(-1).clamp_min(1.0)
             # MAAC's regularizer: per head, the mean squared raw logit over the attended agents.
             reg_all = ((logits_f.square() * allowed_f).sum(-1) / n_valid).sum(1)  # [M, N]
+        if agent_major:
+            return weights, products.weighted_sum(weights, v), reg_all
         x = weights @ heads(v)  # [M, H, N, dh]
         return weights, x.permute(2, 0, 1, 3).reshape(n_total, m, n_heads * head_dim), reg_all
 

@@ -1,6 +1,8 @@
 """The critic's attention chain fused: logits → scale, masks, normalizer, regularizer, in one
-call forward and backward, on a C++, ``torch.compile`` or Triton route (:mod:`.chain`)."""
+call forward and backward, on a C++, ``torch.compile`` or Triton route (:mod:`.chain`); and the
+attention's products on agent-major tensors at small agent counts (:mod:`.products`)."""
 
+from . import products
 from .chain import (
     FUSED_OPTIONS,
     NORMALIZERS,
@@ -16,5 +18,6 @@ __all__ = [
     "ROUTES",
     "attention_chain",
     "normalize_rows",
+    "products",
     "resolve_route",
 ]

@@ -1,6 +1,7 @@
 // The attention chain of MAAC's critic fused on CPU, a vector register's lanes of rows at a
 // time: the torch bindings of the block kernels in block_forward.h, block_backward.h and
-// row_backward.h (see ../_cpp.py, which compiles this file on first use).
+// row_backward.h, and of the small-N products in agent_products.h (see ../_cpp.py, which
+// compiles this file on first use).
 #include <ATen/ATen.h>
 #include <ATen/Parallel.h>
 #include <torch/python.h>
@@ -9,6 +10,7 @@
 #include <atomic>
 #include <vector>
 
+#include "agent_products.h"
 #include "block_backward.h"
 #include "block_forward.h"
 #include "row_backward.h"
@@ -153,10 +155,85 @@ std::vector<at::Tensor> chain_backward(at::Tensor logits, at::Tensor weights, at
   return {grad_z, ggam};
 }
 
+namespace {
+
+void check_agent_major(const at::Tensor& t, const char* what) {
+  TORCH_CHECK(t.dim() == 3 && t.is_contiguous() && t.device().is_cpu() &&
+                  (t.scalar_type() == at::kFloat || t.scalar_type() == at::kDouble),
+              "agent_products: ", what, " must be a contiguous float32/float64 CPU [N, M, C]");
+}
+
+// (m, h) pairs per task: about 16384 multiply-adds each.
+int64_t grain_mh(int64_t n_a, int64_t n_b, int64_t dh) {
+  return std::max<int64_t>(1, 16384 / std::max<int64_t>(1, n_a * n_b * dh));
+}
+
+}  // namespace
+
+// [M, H, N_a, N_b] of the per-head dot products of a [N_a, M, H * dh] and b [N_b, M, H * dh].
+at::Tensor pair_dots(at::Tensor a, at::Tensor b, int64_t heads) {
+  check_agent_major(a, "a");
+  check_agent_major(b, "b");
+  TORCH_CHECK(a.scalar_type() == b.scalar_type() && a.size(1) == b.size(1) &&
+                  a.size(2) == b.size(2) && heads >= 1 && a.size(2) % heads == 0,
+              "pair_dots: a and b must share M, C (a multiple of heads) and dtype");
+  const int64_t n_a = a.size(0), n_b = b.size(0), M = a.size(1), C = a.size(2);
+  const int64_t dh = C / heads;
+  auto out = at::empty({M, heads, n_a, n_b}, a.options());
+  AT_DISPATCH_FLOATING_TYPES(a.scalar_type(), "pair_dots", [&] {
+    const scalar_t* pa = a.data_ptr<scalar_t>();
+    const scalar_t* pb = b.data_ptr<scalar_t>();
+    scalar_t* po = out.data_ptr<scalar_t>();
+    at::parallel_for(0, M * heads, grain_mh(n_a, n_b, dh), [&](int64_t begin, int64_t end) {
+      for (int64_t mh = begin; mh < end; ++mh) {
+        const int64_t m = mh / heads, h = mh % heads;
+        const int64_t at_ = m * C + h * dh;
+        chain::pair_dots_mh<scalar_t>(pa + at_, pb + at_, n_a, n_b, M * C, dh,
+                                      po + mh * n_a * n_b);
+      }
+    });
+  });
+  return out;
+}
+
+// [N_out, M, H * dh]: per head, w [M, H, N_out, N_in] (transpose: [M, H, N_in, N_out], read as
+// its transpose) times x [N_in, M, H * dh].
+at::Tensor weighted_sum(at::Tensor w, at::Tensor x, bool transpose) {
+  check_agent_major(x, "x");
+  TORCH_CHECK(w.dim() == 4 && w.is_contiguous() && w.scalar_type() == x.scalar_type() &&
+                  w.size(0) == x.size(1) && x.size(2) % w.size(1) == 0 &&
+                  w.size(transpose ? 2 : 3) == x.size(0),
+              "weighted_sum: w must be a contiguous [M, H, N_out, N_in] matching x [N_in, M, C]");
+  const int64_t M = x.size(1), C = x.size(2), heads = w.size(1), n_in = x.size(0);
+  const int64_t n_out = w.size(transpose ? 3 : 2), dh = C / heads;
+  auto out = at::empty({n_out, M, C}, x.options());
+  AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "weighted_sum", [&] {
+    const scalar_t* pw = w.data_ptr<scalar_t>();
+    const scalar_t* px = x.data_ptr<scalar_t>();
+    scalar_t* po = out.data_ptr<scalar_t>();
+    at::parallel_for(0, M * heads, grain_mh(n_out, n_in, dh), [&](int64_t begin, int64_t end) {
+      std::vector<scalar_t> acc(transpose ? n_out * dh : 0);
+      for (int64_t mh = begin; mh < end; ++mh) {
+        const int64_t m = mh / heads, h = mh % heads;
+        const int64_t at_ = m * C + h * dh;
+        if (transpose)
+          chain::weighted_sum_t_mh<scalar_t>(pw + mh * n_out * n_in, px + at_, n_in, n_out,
+                                             M * C, dh, po + at_, acc.data());
+        else
+          chain::weighted_sum_mh<scalar_t>(pw + mh * n_out * n_in, px + at_, n_out, n_in, M * C,
+                                           dh, po + at_);
+      }
+    });
+  });
+  return out;
+}
+
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("chain_forward", &chain_forward, "fused attention chain, forward", pybind11::arg("logits"),
         pybind11::arg("present"), pybind11::arg("gamma"), pybind11::arg("sqrt_d"),
         pybind11::arg("kind"), pybind11::arg("want_reg"), pybind11::arg("self_mask"),
         pybind11::arg("entmax_evals") = static_cast<int64_t>(chain::kEntmaxMaxEvals));
   m.def("chain_backward", &chain_backward, "fused attention chain, backward");
+  m.def("pair_dots", &pair_dots, "per-head dot products of agent-major rows");
+  m.def("weighted_sum", &weighted_sum, "per-head weighted sums of agent-major rows");
 }
