@@ -111,8 +111,9 @@ def test_ray_workers_collect_a_run_from_the_config(tmp_path):
         ), row
 
 
-# not `solo`: the launcher's jobs share nothing across processes that can time out (what
-# starved under load was the Ray collector's weight-sync rendezvous)
+# `solo`: beside two training runs and the other pytest worker, its two Ray jobs (each a fresh
+# interpreter in a Ray worker) took past the 300 s limit (measured this session)
+@pytest.mark.solo
 @pytest.mark.skipif(
     importlib.util.find_spec("hydra_plugins.hydra_ray_launcher") is None,
     reason="hydra-ray-launcher is not installed (the ray-launcher extra)",
