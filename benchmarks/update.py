@@ -4,6 +4,7 @@ From the repository root::
 
     OMP_NUM_THREADS=2 .venv/bin/python -m benchmarks.update
     .venv/bin/python -m benchmarks.update --configs rover_tower --threads 1 --profile
+    .venv/bin/python -m benchmarks.update --configs rover_tower --threads 1 --profile --by-shape
 
 One update is ``MAACUpdater.update``, the very code ``MAACTrainer`` runs (what MAAC's
 ``update_critic`` + ``update_policies`` + ``update_all_targets`` do): ``MAACLoss.qvalue_loss``
@@ -331,22 +332,67 @@ def breakdown(
     return {k: round(v, 2) for k, v in pieces.items()}
 
 
+#: the matmul ops of an update and where their operands sit among the op's inputs
+_MATMUL_OPERANDS = {"aten::mm": 0, "aten::bmm": 0, "aten::addmm": 1, "aten::baddbmm": 1,
+                    "aten::baddbmm_": 1}  # fmt: skip
+
+
+def matmul_flops(op: str, shapes: list) -> int | None:
+    """Multiply-add FLOPs (2·m·k·n per matrix) of one call of a matmul ``op`` with the input
+    ``shapes`` torch.profiler records (``record_shapes=True``); ``None`` for other ops.
+
+    >>> matmul_flops("aten::bmm", [[4096, 8, 8], [4096, 8, 32]])
+    16777216
+    >>> matmul_flops("aten::addmm", [[128], [8192, 128], [128, 128], [], []])
+    268435456
+    """
+    if op not in _MATMUL_OPERANDS:
+        return None
+    a, b = shapes[_MATMUL_OPERANDS[op]], shapes[_MATMUL_OPERANDS[op] + 1]
+    batch = a[0] if len(a) == 3 else 1
+    return 2 * batch * a[-2] * a[-1] * b[-1]
+
+
 def profile(
-    name: str, normalizer: str, threads: int, batch: int, precision: str = "fp32", rows: int = 25
+    name: str,
+    normalizer: str,
+    threads: int,
+    batch: int,
+    precision: str = "fp32",
+    rows: int = 25,
+    by_shape: bool = False,
+    fused: str = "off",
 ) -> str:
+    """A torch.profiler table of 5 updates (after 3 warm-up ones), by self CPU time; with
+    ``by_shape`` the matmuls and copies by input shape instead: ms per update and the
+    matmuls' GFLOP/s, to see which small products fall below the matmul rate. ``fused``: the
+    critic's attention route (``attn.fused``)."""
     from torch.profiler import ProfilerActivity
     from torch.profiler import profile as torch_profile
 
     torch.set_num_threads(threads)
     groups = CONFIGS[name]
-    upd = Update(groups, normalizer, precision=precision)
+    upd = Update(groups, normalizer, precision=precision, fused=fused)
     data = make_batch(groups, batch, torch.Generator().manual_seed(1))
     for _ in range(3):
         upd(data)
-    with torch_profile(activities=[ProfilerActivity.CPU]) as prof:
-        for _ in range(5):
+    repeats = 5
+    with torch_profile(activities=[ProfilerActivity.CPU], record_shapes=by_shape) as prof:
+        for _ in range(repeats):
             upd(data)
-    return prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=rows)
+    if not by_shape:
+        return prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=rows)
+    kept = [*_MATMUL_OPERANDS, "aten::copy_", "aten::cat"]
+    events = [e for e in prof.key_averages(group_by_input_shape=True) if e.key in kept]
+    events.sort(key=lambda e: -e.self_cpu_time_total)
+    lines = [f"{'ms/update':>9}  {'op':<15} {'calls':>5} {'GFLOP/s':>8}  input shapes"]
+    for e in events[:rows]:
+        ms = e.self_cpu_time_total / repeats / 1e3
+        flops = matmul_flops(e.key, e.input_shapes)
+        rate = f"{flops * e.count / (e.self_cpu_time_total / 1e6) / 1e9:8.1f}" if flops else " " * 8
+        lines.append(f"{ms:9.2f}  {e.key:<15} {e.count // repeats:5d} {rate}  {e.input_shapes}")
+    lines.append(f"matmul rate here: {matmul_gflops(threads):.1f} GFLOP/s (a large torch.mm)")
+    return "\n".join(lines)
 
 
 def _goals(results: list[dict]) -> list[str]:
@@ -496,6 +542,17 @@ def main(argv=None) -> None:
         help="print a torch.profiler table for each config instead of timing",
     )
     parser.add_argument(
+        "--by-shape",
+        action="store_true",
+        help="with --profile: the matmuls and copies by input shape, ms/update and GFLOP/s",
+    )
+    parser.add_argument(
+        "--fused",
+        default="off",
+        choices=["off", "auto", "cpp", "compile", "triton"],
+        help="with --profile: the critic's attention route (attn.fused)",
+    )
+    parser.add_argument(
         "--breakdown",
         action="store_true",
         help="print CPU ms of the update's pieces (networks, normalizer) instead",
@@ -526,7 +583,8 @@ def main(argv=None) -> None:
                 for threads in args.threads:
                     for precision in args.precision:
                         print(f"== {name} {normalizer} {precision} threads={threads}")
-                        print(profile(name, normalizer, threads, args.batch, precision))
+                        print(profile(name, normalizer, threads, args.batch, precision,
+                                      by_shape=args.by_shape, fused=args.fused))  # fmt: skip
         return
 
     load = os.getloadavg() if hasattr(os, "getloadavg") else None

@@ -187,3 +187,32 @@ def test_train_pairs_concurrent_runs_both_sides_at_once_one_per_cpu(tmp_path):
     runs = train_pairs.run_together(checkouts, ("after", "before"), "rover_tower", True, "loop")
     assert runs["after"] == {"figure": 10.0, "collect_share": 0.1, "ms_per_update": 5.0}
     assert runs["before"]["figure"] == 11.0
+
+
+def test_matmul_flops_count_each_matmul_op_of_the_profile():
+    from benchmarks.update import matmul_flops
+
+    assert matmul_flops("aten::mm", [[8192, 128], [128, 128]]) == 2 * 8192 * 128 * 128
+    assert matmul_flops("aten::bmm", [[4096, 8, 32], [4096, 32, 8]]) == 2 * 4096 * 8 * 32 * 8
+    # the bias / accumulator comes first in addmm and baddbmm
+    assert matmul_flops("aten::addmm", [[5], [64, 7], [7, 5], [], []]) == 2 * 64 * 7 * 5
+    assert (
+        matmul_flops("aten::baddbmm", [[4, 1, 5], [4, 9, 3], [4, 3, 5], [], []])
+        == 2 * 4 * 9 * 3 * 5
+    )
+    assert matmul_flops("aten::copy_", [[8, 3], [8, 3], []]) is None
+
+
+def test_the_update_profile_by_shape_lists_the_small_products():
+    from benchmarks.update import profile
+
+    text = profile("rover_tower", "softmax", 1, 32, by_shape=True)
+    assert "aten::mm" in text or "aten::addmm" in text
+    assert "GFLOP/s" in text and "matmul rate here" in text
+    # the attention's logits: bmm in the heads layout today, the agent-major products on cpp
+    assert "[[128, 8, 8], [128, 8, 32]]" in text
+    from torchrl_sparse_attn.fused import products
+
+    if products.available():
+        fused = profile("rover_tower", "softmax", 1, 32, by_shape=True, fused="cpp")
+        assert "[[128, 8, 8], [128, 8, 32]]" not in fused
