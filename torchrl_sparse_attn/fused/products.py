@@ -5,8 +5,9 @@ per-agent layer). The logits ``q_i · k_j`` and the attended values ``Σ_j w_ij 
 sample and head, ``N × N × dh`` products: at MAAC's 8 agents, 4096 matrices of ``8 × 8 × 32``
 per batch of 1024. ``torch.bmm`` needs them in a ``[M·H, N, dh]`` layout (a copy of q, k and v,
 and of the result back) and pays a call per matrix (4-10 GFLOP/s measured at these shapes,
-``python -m benchmarks.agent_products``); :func:`pair_dots` and :func:`weighted_sum` read and
-write the agent-major tensors in place, one small loop nest per ``(m, h)``
+``python -m benchmarks.update --profile --by-shape``); :func:`pair_dots` and
+:func:`weighted_sum` read and write the agent-major tensors in place, one small loop nest per
+``(m, h)``
 (``csrc/agent_products.h``), forward and backward. Past :data:`MAX_AGENTS` the matrices are large
 enough for ``bmm`` to win, and the critic keeps it.
 

@@ -3,8 +3,8 @@
 //
 // At MAAC's 8 agents the logits q_i . k_j and the attended values sum_j w_ij v_j are 4096
 // matrices of 8 x 8 x 32 per batch of 1024: torch's bmm spends ~0.8 us of call overhead on
-// each (4-10 GFLOP/s measured by torch.profiler in the 8-agent update; benchmarks/results/agent_products.md) and the permute to the
-// heads layout copies q, k and v first. Here every (m, h) is one small loop nest over the rows
+// each (4-10 GFLOP/s, benchmarks/results/update_by_shape.md) and the permute to the heads
+// layout copies q, k and v first. Here every (m, h) is one small loop nest over the rows
 // of the agent-major [N, M, H * dh] inputs, in place.
 #pragma once
 
