@@ -205,14 +205,11 @@ def test_matmul_flops_count_each_matmul_op_of_the_profile():
 
 def test_the_update_profile_by_shape_lists_the_small_products():
     from benchmarks.update import profile
-
-    text = profile("rover_tower", "softmax", 1, 32, by_shape=True)
-    assert "aten::mm" in text or "aten::addmm" in text
-    assert "GFLOP/s" in text and "matmul rate here" in text
-    # the attention's logits: bmm in the heads layout today, the agent-major products on cpp
-    assert "[[128, 8, 8], [128, 8, 32]]" in text
     from torchrl_sparse_attn.fused import products
 
-    if products.available():
-        fused = profile("rover_tower", "softmax", 1, 32, by_shape=True, fused="cpp")
-        assert "[[128, 8, 8], [128, 8, 32]]" not in fused
+    # the attention's logits: bmm in the heads layout today, the agent-major products on cpp
+    fused = "cpp" if products.available() else "off"
+    text = profile("rover_tower", "softmax", 1, 32, by_shape=True, fused=fused)
+    assert "aten::mm" in text or "aten::addmm" in text
+    assert "GFLOP/s" in text and "matmul rate here" in text
+    assert ("[[128, 8, 8], [128, 8, 32]]" in text) == (fused == "off")
