@@ -87,9 +87,8 @@ def _finish(checkout: str, proc, cmd, out: str, part: str) -> dict:
     }
 
 
-def run_once(checkout: str, env_name: str, quick: bool, part: str = "loop",
-             cpu: int | None = None) -> dict:  # fmt: skip
-    """One run in a fresh process of ``checkout`` (pinned to ``cpu`` when given).
+def run_once(checkout: str, env_name: str, quick: bool, part: str = "loop") -> dict:
+    """One run in a fresh process of ``checkout``.
 
     Returns:
         ``figure``: frames/s of ``env_name``'s training loop (``part="loop"``, with its
@@ -98,7 +97,7 @@ def run_once(checkout: str, env_name: str, quick: bool, part: str = "loop",
     """
     with tempfile.TemporaryDirectory() as tmp:
         out = os.path.join(tmp, part)
-        proc, cmd = _start(checkout, env_name, quick, part, out, cpu)
+        proc, cmd = _start(checkout, env_name, quick, part, out, None)
         return _finish(checkout, proc, cmd, out, part)
 
 

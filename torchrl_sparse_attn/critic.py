@@ -373,16 +373,17 @@ class _AttentionCriticNet(nn.Module):
 
         # the C++ route at small N also takes both products on the agent-major tensors (not
         # under autocast, where the matmul's dtype decides the route)
+        route = self.attention_route(q.device, q.dtype)
         agent_major = (
-            not torch.is_autocast_enabled(q.device.type)
-            and self.attention_route(q.device, q.dtype) == "cpp"
-            and products.use_products(n_total, q)
+            route == "cpp"
+            and n_total <= products.MAX_AGENTS
+            and not torch.is_autocast_enabled(q.device.type)
         )
         if agent_major:
             logits = products.pair_dots(q, k, n_heads)  # [M, H, N(query), N(key)], unscaled
         else:
             logits = heads(q) @ heads(k).transpose(-1, -2)
-        route = self.attention_route(logits.device, logits.dtype)
+            route = self.attention_route(logits.device, logits.dtype)
         if route != "reference":
             weights, reg_rows = attention_chain(
                 logits,

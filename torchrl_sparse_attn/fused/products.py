@@ -7,9 +7,10 @@ per batch of 1024. ``torch.bmm`` needs them in a ``[M·H, N, dh]`` layout (a cop
 and of the result back) and pays a call per matrix (4-10 GFLOP/s measured at these shapes,
 ``python -m benchmarks.update --profile --by-shape``); :func:`pair_dots` and
 :func:`weighted_sum` read and write the agent-major tensors in place, one small loop nest per
-``(m, h)``
-(``csrc/agent_products.h``), forward and backward. Past :data:`MAX_AGENTS` the matrices are large
-enough for ``bmm`` to win, and the critic keeps it.
+``(m, h)`` (``csrc/agent_products.h``), forward and backward. Past :data:`MAX_AGENTS` the
+matrices are large enough for ``bmm`` to win, and the critic keeps it. The critic takes them
+where its attention chain takes the C++ route (:func:`~torchrl_sparse_attn.fused.resolve_route`:
+float32/float64 on CPU, the extension built, no functorch transform), up to that many agents.
 
 Example:
     >>> import torch
@@ -28,7 +29,7 @@ import torch
 
 from . import _cpp
 
-__all__ = ["MAX_AGENTS", "available", "pair_dots", "use_products", "weighted_sum"]
+__all__ = ["MAX_AGENTS", "available", "pair_dots", "weighted_sum"]
 
 #: the largest agent count for which the critic takes these products instead of ``bmm``
 #: (the crossover measured by ``python -m benchmarks.agent_products``: faster at 4 and 8 agents,
@@ -41,52 +42,47 @@ def available() -> bool:
     return _cpp.available()
 
 
-def use_products(n_agents: int, tensor: torch.Tensor) -> bool:
-    """Whether the critic's attention with ``n_agents`` takes these products for ``tensor``:
-    float32/float64 on CPU, outside functorch transforms, ``n_agents <= MAX_AGENTS``."""
-    return (
-        n_agents <= MAX_AGENTS
-        and tensor.device.type == "cpu"
-        and tensor.dtype in (torch.float32, torch.float64)
-        and not torch._C._are_functorch_transforms_active()
-        and available()
-    )
+class _AgentMajorProduct(torch.autograd.Function):
+    """The two products' shared plumbing: the inputs made contiguous and saved, a backward
+    (once differentiable) that takes only the gradients asked for. Subclasses give the
+    extension's forward call (``_product``) and the two input gradients (``_grads``), each of
+    which is the other product."""
 
+    @classmethod
+    def forward(cls, ctx, first, second, heads):
+        first, second = first.contiguous(), second.contiguous()
+        ctx.save_for_backward(first, second)
+        ctx.heads = heads
+        return cls._product(_cpp.load(), first, second, heads)
 
-class _PairDots(torch.autograd.Function):
-    @staticmethod
-    def forward(ctx, a, b, heads):
-        a, b = a.contiguous(), b.contiguous()
-        ctx.save_for_backward(a, b)
-        return _cpp.load().pair_dots(a, b, heads)
-
-    @staticmethod
+    @classmethod
     @torch.autograd.function.once_differentiable
-    def backward(ctx, grad):
-        a, b = ctx.saved_tensors
-        ext, grad = _cpp.load(), grad.contiguous()
+    def backward(cls, ctx, grad):
+        first, second = ctx.saved_tensors
+        grads = cls._grads(_cpp.load(), grad.contiguous(), first, second, ctx.heads)
+        return *(g() if need else None for g, need in zip(grads, ctx.needs_input_grad)), None
+
+
+class _PairDots(_AgentMajorProduct):
+    @staticmethod
+    def _product(ext, a, b, heads):
+        return ext.pair_dots(a, b, heads)
+
+    @staticmethod
+    def _grads(ext, grad, a, b, heads):
         # d/da_i = Σ_j g_ij b_j, d/db_j = Σ_i g_ij a_i
-        grad_a = ext.weighted_sum(grad, b, False) if ctx.needs_input_grad[0] else None
-        grad_b = ext.weighted_sum(grad, a, True) if ctx.needs_input_grad[1] else None
-        return grad_a, grad_b, None
+        return (lambda: ext.weighted_sum(grad, b, False), lambda: ext.weighted_sum(grad, a, True))
 
 
-class _WeightedSum(torch.autograd.Function):
+class _WeightedSum(_AgentMajorProduct):
     @staticmethod
-    def forward(ctx, w, x):
-        w, x = w.contiguous(), x.contiguous()
-        ctx.save_for_backward(w, x)
-        return _cpp.load().weighted_sum(w, x, False)
+    def _product(ext, w, x, heads):
+        return ext.weighted_sum(w, x, False)
 
     @staticmethod
-    @torch.autograd.function.once_differentiable
-    def backward(ctx, grad):
-        w, x = ctx.saved_tensors
-        ext, grad = _cpp.load(), grad.contiguous()
+    def _grads(ext, grad, w, x, heads):
         # d/dw_ij = g_i · x_j, d/dx_j = Σ_i w_ij g_i
-        grad_w = ext.pair_dots(grad, x, w.shape[1]) if ctx.needs_input_grad[0] else None
-        grad_x = ext.weighted_sum(w, grad, True) if ctx.needs_input_grad[1] else None
-        return grad_w, grad_x
+        return (lambda: ext.pair_dots(grad, x, heads), lambda: ext.weighted_sum(w, grad, True))
 
 
 def _check(name: str, t: torch.Tensor) -> None:
@@ -134,4 +130,4 @@ def weighted_sum(w: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
             f"weighted_sum: w {tuple(w.shape)} must be [M, H, N_out, N_in] for x "
             f"{tuple(x.shape)} = [N_in, M, H * dh]"
         )
-    return _WeightedSum.apply(w, x)
+    return _WeightedSum.apply(w, x, w.shape[1])
