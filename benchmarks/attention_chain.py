@@ -161,27 +161,57 @@ def build_section() -> list[dict]:
     return out
 
 
+def _timed_with_bound(upds: dict, data, bound, repeats: int) -> tuple[dict, float]:
+    """Median ms of each update and of the bound's per-agent layers at the update's shapes,
+    taken in turn in each repeat (update A, update B, bound, A, B, bound, ...): a drift of the
+    machine's rate over minutes moves the bound with the updates."""
+    times = {f: [] for f in upds}
+    layers = []
+    for u in upds.values():
+        u(data)  # warm-up
+    for _ in range(repeats):
+        for f, u in upds.items():
+            t = time.perf_counter()
+            u(data)
+            times[f].append(time.perf_counter() - t)
+        layers.append(bound.layers_ms())
+    ms = {f: round(statistics.median(v) * 1e3, 3) for f, v in times.items()}
+    return ms, statistics.median(layers)
+
+
 def update_section(repeats: int, threads_list, big: int) -> list[dict]:
+    from benchmarks.matmul_bound import UpdateBound
     from benchmarks.scaling import flop_ratio, groups_for
-    from benchmarks.update import CONFIGS, Update, make_batch, matmul_gflops, update_flops
+    from benchmarks.update import CONFIGS, HEADS, Update, make_batch, matmul_gflops
 
     out = []
     fused = ["off", "cpp"] if _cpp.available() else ["off"]
     for threads in threads_list:
         torch.set_num_threads(threads)
-        rate = matmul_gflops(threads)
         for name in ("rover_tower", "ctc"):
             for norm in ("softmax", "sparsemax"):
                 groups = CONFIGS[name]
                 data = make_batch(groups, 1024, torch.Generator().manual_seed(1))
                 upds = {f: Update(groups, norm, fused=f) for f in fused}
-                ms = interleaved({f: (lambda u=u, d=data: u(d)) for f, u in upds.items()}, repeats)
-                flops = update_flops(groups, 1024)["update"]
+                upds["off"](data)
+                bound = UpdateBound(lambda u=upds["off"], d=data: u(d), 1024, HEADS)
+                ms, layers_ms = _timed_with_bound(upds, data, bound, repeats)
+                rate = matmul_gflops(threads)
+                shape_ms = bound.ms(layers_ms, rate)
                 for f, v in ms.items():
                     out.append({"config": name, "agents": 8, "normalizer": norm, "fused": f,
-                                "threads": threads, "ms": v, "matmul_gflops": round(rate, 1),
-                                "matmul_bound_ms": round(flops / rate / 1e6, 1),
-                                "of_matmul_bound": round(flops / rate / 1e6 / v, 3)})  # fmt: skip
+                                "threads": threads, "ms": v,
+                                "matmul_gflop": round(bound.flops / 1e9, 3),
+                                "matmul_gflops": round(rate, 1),
+                                "matmul_bound_ms": round(bound.flops / rate / 1e6, 1),
+                                "of_matmul_bound": round(bound.flops / rate / 1e6 / v, 3),
+                                "shape_bound_ms": round(shape_ms, 1),
+                                "of_shape_bound": round(shape_ms / v, 3)})  # fmt: skip
+                if threads == threads_list[0] and norm == "softmax":
+                    at_peak = round(bound.product_flops / rate / 1e6, 2)
+                    out.append({"config": name, "threads": threads, "calls": bound.timer.rows(5),
+                                "products_ms_at_peak": at_peak})  # fmt: skip
+                del upds, bound
     torch.set_num_threads(1)
     for norm in ("softmax", "sparsemax"):
         per = {}
@@ -241,14 +271,26 @@ def markdown(result: dict) -> str:
         lines.append("")
     if result.get("update"):
         lines += ["## MAAC update (batch 1024)", "",
-                  "| config | normalizer | fused | threads | ms | matmul bound ms | of bound |",
-                  "|---|---|---|---:|---:|---:|---:|"]  # fmt: skip
-        scal, rss = [], None
+                  "Two bounds, both from the update's own matmul calls (recorded: FLOPs exact). "
+                  "*At the update's shapes*: every per-agent-layer matmul timed alone at its "
+                  "shapes and strides (best of 3), in turn with the updates in every repeat "
+                  "(medians), plus the attention's products at the large mm's rate. *At the "
+                  "large mm's rate*: those FLOPs at a 2048² mm's best rate, a rate no shape of "
+                  "the update reaches.", "",
+                  "| config | normalizer | fused | threads | ms | bound at the update's shapes "
+                  "ms | of it | bound at the large mm's rate ms | of it |",
+                  "|---|---|---|---:|---:|---:|---:|---:|---:|"]  # fmt: skip
+        scal, rss, calls = [], None, []
         for r in result["update"]:
             if "of_matmul_bound" in r:
+                shape = (f"{r['shape_bound_ms']} | {100 * r['of_shape_bound']:.0f}%"
+                         if "shape_bound_ms" in r else "– | –")  # fmt: skip
                 lines.append(f"| {r['config']} | {r['normalizer']} | {r['fused']} | "
-                             f"{r['threads']} | {r['ms']:.1f} | {r['matmul_bound_ms']} | "
+                             f"{r['threads']} | {r['ms']:.1f} | {shape} | "
+                             f"{r['matmul_bound_ms']} | "
                              f"{100 * r['of_matmul_bound']:.0f}% |")  # fmt: skip
+            elif "calls" in r:
+                calls.append(r)
             elif "ratio" in r:
                 scal.append(r)
             else:
@@ -265,6 +307,15 @@ def markdown(result: dict) -> str:
                 lines.append(f"| {r['config']} | {r['normalizer']} | {r['fused']} | "
                              f"{r['ms_8']:.0f} | {r[big]:.0f} | {r['ratio']}× | "
                              f"{r['flop_floor_ratio']}× |")  # fmt: skip
+        for r in calls:
+            lines += ["", f"The bound's calls, {r['config']}, {r['threads']} thread(s), largest "
+                      f"first (the attention's products at the large mm's rate: "
+                      f"{r['products_ms_at_peak']} ms):", "",
+                      "| matmul | calls | ms each, alone | ms | GFLOP/s |",
+                      "|---|---:|---:|---:|---:|"]  # fmt: skip
+            for c in r["calls"]:
+                lines.append(f"| `{c['call']}` | {c['count']} | {c['ms_each']} | {c['ms']} | "
+                             f"{c['gflops']} |")  # fmt: skip
         if rss is not None:
             lines += ["", f"Peak RSS of the process: {rss} MiB."]
         lines.append("")

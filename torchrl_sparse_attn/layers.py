@@ -58,6 +58,42 @@ def _uniform_(tensor: torch.Tensor, fan_in: int) -> None:
     nn.init.uniform_(tensor, -bound, bound)
 
 
+#: below this many output features a stacked layer on CPU computes its product transposed
+#: (``(wᵀ xᵀ)ᵀ``, :class:`_NarrowProduct`): measured on a Zen 5 at ``[4, 1024, 128] → 5``, the
+#: forward takes 0.18 instead of 0.89 ms and the weight gradient 0.17 instead of 0.95 ms (the
+#: library's kernel for a 5-wide output streams the input at ~2 GB/s); from 16 both agree
+NARROW_OUT = 16
+
+
+class _NarrowProduct(torch.autograd.Function):
+    """``x @ w (+ bias)`` for ``x [b, m, k]``, ``w [b, k, o]`` with a narrow ``o``, each product
+    in the orientation the CPU's matmul is fast in: the forward and the weight gradient as
+    ``o``-row products (``wᵀ xᵀ``, ``gᵀ x``), the input gradient as ``g wᵀ``. Exact up to
+    float rounding; its backward is made of differentiable ops (a vmap rule is generated)."""
+
+    generate_vmap_rule = True
+
+    @staticmethod
+    def forward(x, w, bias):
+        wt, xt = w.transpose(1, 2), x.transpose(1, 2)
+        out = torch.bmm(wt, xt) if bias is None else torch.baddbmm(bias.transpose(1, 2), wt, xt)
+        return out.transpose(1, 2).contiguous()
+
+    @staticmethod
+    def setup_context(ctx, inputs, output):
+        x, w, bias = inputs
+        ctx.save_for_backward(x, w)
+        ctx.has_bias = bias is not None
+
+    @staticmethod
+    def backward(ctx, g):
+        x, w = ctx.saved_tensors
+        gx = torch.bmm(g, w.transpose(1, 2)) if ctx.needs_input_grad[0] else None
+        gw = torch.bmm(g.transpose(1, 2), x).transpose(1, 2) if ctx.needs_input_grad[1] else None
+        gb = g.sum(1, keepdim=True) if ctx.has_bias and ctx.needs_input_grad[2] else None
+        return gx, gw, gb
+
+
 class StackedLinear(nn.Module):
     """One affine layer per agent (or one shared by all), applied to agent-major inputs.
 
@@ -105,6 +141,19 @@ class StackedLinear(nn.Module):
                 f"StackedLinear: inputs with {sizes} features (sum {sum(sizes)}), "
                 f"expected {self.in_features}"
             )
+        x = parts[0]
+        if (
+            len(parts) == 1
+            and self.out_features < NARROW_OUT
+            and x.device.type == "cpu"
+            and not torch.is_autocast_enabled("cpu")
+            and x.dtype == self.weight.dtype
+        ):
+            n, m, _ = x.shape
+            if self.shared:  # one product over agents x batch, as below
+                out = _NarrowProduct.apply(x.reshape(1, n * m, x.shape[-1]), self.weight, self.bias)
+                return out.reshape(n, m, self.out_features)
+            return _NarrowProduct.apply(x, self.weight, self.bias)
         weights = (self.weight,) if len(parts) == 1 else self.weight.split(sizes, dim=1)
         if self.shared:
             # One large GEMM over agents x batch beats a broadcast bmm.

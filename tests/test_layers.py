@@ -1,0 +1,64 @@
+"""torchrl_sparse_attn/layers.py: the stacked per-agent layers, and the narrow layers' products
+taken transposed (the critic's Q output, the policies' logits)."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from torchrl_sparse_attn.layers import NARROW_OUT, StackedLinear, _NarrowProduct
+
+
+def _reference(layer: StackedLinear, x: torch.Tensor) -> torch.Tensor:
+    """The layer as MAAC writes it: one ``nn.Linear``-style map per agent, in a loop."""
+    outs = []
+    for i in range(x.shape[0]):
+        w = layer.weight[0 if layer.shared else i]
+        b = 0 if layer.bias is None else layer.bias[0 if layer.shared else i, 0]
+        outs.append(x[i] @ w + b)
+    return torch.stack(outs)
+
+
+@pytest.mark.parametrize("shared", [False, True])
+@pytest.mark.parametrize("out", [1, 5, NARROW_OUT - 1, NARROW_OUT, 40])
+@pytest.mark.parametrize("bias", [True, False])
+def test_values_and_gradients_equal_a_per_agent_loop(shared, out, bias):
+    torch.manual_seed(out)
+    layer = StackedLinear(3, 7, out, shared=shared, bias=bias).double()
+    x = torch.randn(3, 11, 7, dtype=torch.float64, requires_grad=True)
+    y = layer(x)
+    assert y.shape == (3, 11, out) and y.is_contiguous()
+    cot = torch.randn_like(y)
+    grads = torch.autograd.grad(y, [x, *layer.parameters()], cot)
+    ref = _reference(layer, x)
+    ref_grads = torch.autograd.grad(ref, [x, *layer.parameters()], cot)
+    torch.testing.assert_close(y, ref, rtol=0, atol=1e-12)
+    for g, r in zip(grads, ref_grads):
+        torch.testing.assert_close(g, r, rtol=0, atol=1e-12)
+
+
+def test_the_narrow_product_passes_gradcheck_with_and_without_bias():
+    torch.manual_seed(0)
+    x = torch.randn(2, 6, 4, dtype=torch.float64, requires_grad=True)
+    w = torch.randn(2, 4, 3, dtype=torch.float64, requires_grad=True)
+    b = torch.randn(2, 1, 3, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(_NarrowProduct.apply, (x, w, b))
+    assert torch.autograd.gradcheck(_NarrowProduct.apply, (x, w, None))
+    # a strided input (a transposed view) and gradients asked for one input only
+    xt = torch.randn(2, 4, 6, dtype=torch.float64).transpose(1, 2).requires_grad_(True)
+    (gw,) = torch.autograd.grad(_NarrowProduct.apply(xt, w, b).sum(), [w])
+    torch.testing.assert_close(gw, torch.autograd.grad((xt @ w + b).sum(), [w])[0])
+
+
+def test_the_narrow_product_runs_under_vmap():
+    w = torch.randn(2, 7, 5, dtype=torch.float64)
+    xs = torch.randn(4, 2, 3, 7, dtype=torch.float64)
+    out = torch.vmap(lambda x: _NarrowProduct.apply(x, w, None))(xs)
+    torch.testing.assert_close(out, xs @ w, rtol=0, atol=1e-12)
+
+
+def test_under_autocast_a_narrow_layer_keeps_the_autocast_dtype():
+    layer = StackedLinear(2, 8, 5, shared=False)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        y = layer(torch.randn(2, 3, 8))
+    assert y.dtype == torch.bfloat16
