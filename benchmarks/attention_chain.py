@@ -161,12 +161,15 @@ def build_section() -> list[dict]:
     return out
 
 
-def _timed_with_bound(upds: dict, data, bound, repeats: int) -> tuple[dict, float]:
-    """Median ms of each update and of the bound's per-agent layers at the update's shapes,
-    taken in turn in each repeat (update A, update B, bound, A, B, bound, ...): a drift of the
-    machine's rate over minutes moves the bound with the updates."""
+def _timed_with_bound(upds: dict, data, bound, repeats: int) -> tuple[dict, float, float]:
+    """Median ms of each update, of the bound's per-agent layers at the update's shapes and
+    the large mm's GFLOP/s, taken in turn in each repeat (update A, update B, bound, rate, A,
+    B, ...): a drift of the machine's rate over minutes moves the bounds with the updates."""
+    from benchmarks.update import matmul_gflops
+
+    threads = torch.get_num_threads()
     times = {f: [] for f in upds}
-    layers = []
+    layers, rates = [], []
     for u in upds.values():
         u(data)  # warm-up
     for _ in range(repeats):
@@ -175,14 +178,15 @@ def _timed_with_bound(upds: dict, data, bound, repeats: int) -> tuple[dict, floa
             u(data)
             times[f].append(time.perf_counter() - t)
         layers.append(bound.layers_ms())
+        rates.append(matmul_gflops(threads, seconds=0.25))
     ms = {f: round(statistics.median(v) * 1e3, 3) for f, v in times.items()}
-    return ms, statistics.median(layers)
+    return ms, statistics.median(layers), statistics.median(rates)
 
 
 def update_section(repeats: int, threads_list, big: int) -> list[dict]:
     from benchmarks.matmul_bound import UpdateBound
     from benchmarks.scaling import flop_ratio, groups_for
-    from benchmarks.update import CONFIGS, HEADS, Update, make_batch, matmul_gflops
+    from benchmarks.update import CONFIGS, HEADS, Update, make_batch
 
     out = []
     fused = ["off", "cpp"] if _cpp.available() else ["off"]
@@ -195,8 +199,7 @@ def update_section(repeats: int, threads_list, big: int) -> list[dict]:
                 upds = {f: Update(groups, norm, fused=f) for f in fused}
                 upds["off"](data)
                 bound = UpdateBound(lambda u=upds["off"], d=data: u(d), 1024, HEADS)
-                ms, layers_ms = _timed_with_bound(upds, data, bound, repeats)
-                rate = matmul_gflops(threads)
+                ms, layers_ms, rate = _timed_with_bound(upds, data, bound, repeats)
                 shape_ms = bound.ms(layers_ms, rate)
                 for f, v in ms.items():
                     out.append({"config": name, "agents": 8, "normalizer": norm, "fused": f,
@@ -214,14 +217,18 @@ def update_section(repeats: int, threads_list, big: int) -> list[dict]:
                 del upds, bound
     torch.set_num_threads(1)
     for norm in ("softmax", "sparsemax"):
-        per = {}
+        # both sizes and both routes in turn (8 off, 8 cpp, N off, N cpp, ...): the ratio of
+        # two medians taken minutes apart would carry the machine's drift
+        fns = {}
         for n in (8, big):
             groups = groups_for(n)
             data = make_batch(groups, 1024, torch.Generator().manual_seed(1))
-            upds = {f: Update(groups, norm, share_params=True, fused=f) for f in fused}
-            reps = repeats if n == 8 else max(2, repeats // 3)
-            per[n] = interleaved({f: (lambda u=u, d=data: u(d)) for f, u in upds.items()}, reps)
-            del upds
+            for f in fused:
+                u = Update(groups, norm, share_params=True, fused=f)
+                fns[n, f] = lambda u=u, d=data: u(d)
+        both = interleaved(fns, max(2, repeats // 3))
+        per = {n: {f: both[n, f] for f in fused} for n in (8, big)}
+        del fns
         for f in fused:
             out.append({"config": f"shared {big} vs 8 agents", "normalizer": norm, "fused": f,
                         "threads": 1, "ms_8": per[8][f], f"ms_{big}": per[big][f],

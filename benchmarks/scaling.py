@@ -77,6 +77,10 @@ def profile_update(upd, data, n_agents: int, top: int = 6) -> dict:
     }
 
 
+#: the agent count every ratio is taken against
+BASE_AGENTS = 8
+
+
 def measure_one(
     n_agents: int,
     shared: bool,
@@ -87,7 +91,13 @@ def measure_one(
     fused: str = "off",
 ) -> dict:
     """In this process: median update, critic and policy step ms, and the peak RSS; with
-    ``profiled``, one more update under torch.profiler (:func:`profile_update`)."""
+    ``profiled``, one more update under torch.profiler (:func:`profile_update`).
+
+    Above ``BASE_AGENTS`` agents the same setting's 8-agent update is timed too, in turn with
+    this one (8, N, 8, N, ...; built after the peak RSS of N's update is read): the ratio of the
+    two medians is then taken under the same machine state, where this VM's rate drifts by up
+    to 2x over minutes (``base_update_ms``).
+    """
     import torch
 
     from benchmarks.update import Update, make_batch
@@ -97,7 +107,20 @@ def measure_one(
     upd = Update(groups, normalizer, share_params=shared, fused=fused)
     data = make_batch(groups, batch, torch.Generator().manual_seed(1))
     upd(data)  # warm-up
-    times = [upd(data) for _ in range(repeats)]
+    peak = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
+    base_times = None
+    if n_agents > BASE_AGENTS:
+        base_groups = groups_for(BASE_AGENTS)
+        base = Update(base_groups, normalizer, share_params=shared, fused=fused)
+        base_data = make_batch(base_groups, batch, torch.Generator().manual_seed(1))
+        base(base_data)
+        times, base_times = [], []
+        for _ in range(repeats):
+            base_times.append(base(base_data))
+            times.append(upd(data))
+        base_times.append(base(base_data))
+    else:
+        times = [upd(data) for _ in range(repeats)]
     row = {
         "agents": n_agents,
         "shared": shared,
@@ -107,9 +130,11 @@ def measure_one(
         "update_ms": round(statistics.median(t[3] for t in times) * 1e3, 1),
         "critic_step_ms": round(statistics.median(t[0] for t in times) * 1e3, 1),
         "policy_step_ms": round(statistics.median(t[1] for t in times) * 1e3, 1),
-        "peak_rss_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+        "peak_rss_mib": peak,
         "parameters": sum(p.numel() for p in upd.loss.parameters()),
     }
+    if base_times is not None:
+        row["base_update_ms"] = round(statistics.median(t[3] for t in base_times) * 1e3, 1)
     if profiled:  # after the peak RSS is read: the profiler's own memory stays out of it
         row["profile"] = profile_update(upd, data, n_agents)
     return row
@@ -193,14 +218,15 @@ def _goals(name: str, base: dict, rows: list[dict], batch: int) -> list[str]:
             continue
         kind, limit = GOALS[r["agents"]]
         floor = flop_ratio(r["agents"], batch)
-        ratio = r["update_ms"] / base["update_ms"]
+        base_ms = r.get("base_update_ms", base["update_ms"])
+        ratio = r["update_ms"] / base_ms
         if kind == "ratio":
             met, want = ratio <= limit, f"≤ {limit:g}× the 8-agent one"
         else:
             met, want = ratio <= limit * floor, f"within {limit:g}× of the FLOP floor's ratio"
         out.append(
             f"{name}: the {r['agents']}-agent update {want}: {ratio:.2f}× "
-            f"({r['update_ms']:,.0f} vs {base['update_ms']:,.0f} ms; FLOP floor {floor:.2f}×, "
+            f"({r['update_ms']:,.0f} vs {base_ms:,.0f} ms; FLOP floor {floor:.2f}×, "
             f"{ratio / floor:.2f}× of it; peak RSS {r['peak_rss_mib']:,.0f} MiB): "
             f"{'met' if met else 'missed'}"
         )
@@ -216,15 +242,15 @@ def markdown(result: dict) -> str:
         f"- Load average before / after: {result['load_before']} / {result['load_after']}.",
         "",
         "| agents | params | normalizer | fused | update ms | critic step ms | policy step ms "
-        "| peak RSS MiB | update / 8-agent | matmul FLOPs / 8-agent |",
-        "|---:|---|---|---|---:|---:|---:|---:|---:|---:|",
+        "| peak RSS MiB | 8-agent update in turn, ms | update / 8-agent | matmul FLOPs / 8-agent |",
+        "|---:|---|---|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in result["rows"]:
         lines.append(
             f"| {r['agents']} | {'shared' if r['shared'] else 'unshared'} | {r['normalizer']} "
             f"| {r.get('fused', 'off')} | {r['update_ms']:,.1f} | {r['critic_step_ms']:,.1f} "
             f"| {r['policy_step_ms']:,.1f} "
-            f"| {r['peak_rss_mib']:,.0f} | {r['ratio_to_8']:.2f}x "
+            f"| {r['peak_rss_mib']:,.0f} | {r.get('base_update_ms', '–')} | {r['ratio_to_8']:.2f}x "
             f"| {flop_ratio(r['agents'], r['batch']):.2f}x |"
         )
     lines += ["", "| setting | exponent k (update ms ∝ N^k) | critic step k |", "|---|---:|---:|"]
@@ -318,7 +344,8 @@ def main(argv=None) -> None:
         ]
         base = next((r for r in sel if r["agents"] == 8), sel[0])
         for r in sel:
-            r["ratio_to_8"] = r["update_ms"] / base["update_ms"]
+            # against the 8-agent update timed in turn with it where there is one
+            r["ratio_to_8"] = r["update_ms"] / r.get("base_update_ms", base["update_ms"])
         name = f"{norm}, {'shared' if shared else 'unshared'}, fused={fused}"
         if len(sel) > 1:
             fits[name] = {

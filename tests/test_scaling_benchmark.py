@@ -65,3 +65,15 @@ def test_the_goals_compare_each_size_with_its_own_flop_floor(scaling):
     assert "1.31× of it" in lines[1] and lines[1].endswith(": missed")
     assert "1.29× of it" in lines[2] and "peak RSS 9,000 MiB" in lines[2]
     assert lines[2].endswith(": met")
+
+
+def test_a_larger_update_is_timed_in_turn_with_the_8_agent_one_and_its_ratio_uses_it(scaling):
+    row = scaling.measure_one(12, True, "softmax", batch=8, repeats=2)
+    small = scaling.measure_one(8, True, "softmax", batch=8, repeats=1)
+    assert row["base_update_ms"] > 0 and "base_update_ms" not in small
+    # the goal's ratio: the big update over the 8-agent update of its own process, not over
+    # another process's base row (whose machine state may differ)
+    stale_base = {"agents": 8, "update_ms": 1e6, "peak_rss_mib": 1.0}
+    big = {**row, "agents": 64, "update_ms": 11 * row["base_update_ms"]}
+    (line,) = scaling._goals("softmax, shared, fused=off", stale_base, [big], 1024)
+    assert "11.00×" in line and line.endswith(": met")
