@@ -96,3 +96,40 @@ def test_the_timer_rebuilds_each_call_and_sums_the_counted_calls():
     rows = timer.rows(3)
     assert sorted(r["count"] for r in rows) == [1, 1, 3]
     assert rows == sorted(rows, key=lambda r: -r["ms"])
+
+
+def test_the_update_section_samples_bounds_in_turn_and_renders_both(monkeypatch):
+    from benchmarks import attention_chain
+    from benchmarks.matmul_bound import UpdateBound
+
+    order = []
+    lin = torch.nn.Linear(32, 32)
+    x = torch.randn(64, 32, requires_grad=True)
+
+    def work():
+        lin(x).sum().backward()
+
+    bound = UpdateBound(work, batch=64, heads=4)
+    sample = bound.layers_ms
+
+    def layers_ms():
+        order.append("bound")
+        return sample()
+
+    monkeypatch.setattr(bound, "layers_ms", layers_ms)
+    upds = {"off": lambda d: order.append("off"), "cpp": lambda d: order.append("cpp")}
+    ms, layers, rate = attention_chain._timed_with_bound(upds, None, bound, repeats=2)
+    # a warm-up of each, then update, update, bound in every repeat
+    assert order == ["off", "cpp", "off", "cpp", "bound", "off", "cpp", "bound"]
+    assert set(ms) == {"off", "cpp"} and layers > 0 and rate > 0
+    row = {"config": "rover_tower", "agents": 8, "normalizer": "softmax", "fused": "cpp",
+           "threads": 1, "ms": 200.0, "matmul_bound_ms": 100.0, "of_matmul_bound": 0.5,
+           "shape_bound_ms": 130.0, "of_shape_bound": 0.65}  # fmt: skip
+    calls = {"config": "rover_tower", "threads": 1, "calls": bound.timer.rows(1),
+             "products_ms_at_peak": 2.0}  # fmt: skip
+    text = attention_chain.markdown(
+        {"machine": "m", "command": "c", "date": "d", "note": "", "load_before": [0],
+         "load_after": [0], "update": [row, calls]}  # fmt: skip
+    )
+    assert "| rover_tower | softmax | cpp | 1 | 200.0 | 130.0 | 65% | 100.0 | 50% |" in text
+    assert "`addmm [64, 32]×[32, 32]`" in text and "products at the large mm's rate: 2.0" in text
