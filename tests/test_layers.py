@@ -62,3 +62,29 @@ def test_under_autocast_a_narrow_layer_keeps_the_autocast_dtype():
     with torch.autocast("cpu", dtype=torch.bfloat16):
         y = layer(torch.randn(2, 3, 8))
     assert y.dtype == torch.bfloat16
+
+
+@pytest.mark.parametrize("out", [5, 40])
+def test_a_shared_layer_with_the_agent_index_equals_the_concatenated_one_hot(out):
+    from torchrl_sparse_attn.layers import append_agent_id
+
+    torch.manual_seed(out)
+    with_id = StackedLinear(4, 6 + 4, out, shared=True, agent_id=True).double()
+    plain = StackedLinear(4, 6 + 4, out, shared=True).double()
+    plain.load_state_dict(with_id.state_dict())  # same parameters, same state dict keys
+    x = torch.randn(4, 9, 6, dtype=torch.float64, requires_grad=True)
+    y, ref = with_id(x), plain(append_agent_id(x))
+    torch.testing.assert_close(y, ref, rtol=0, atol=1e-12)
+    cot = torch.randn_like(y)
+    grads = torch.autograd.grad(y, [x, *with_id.parameters()], cot)
+    ref_grads = torch.autograd.grad(ref, [x, *plain.parameters()], cot)
+    for g, r in zip(grads, ref_grads):
+        torch.testing.assert_close(g, r, rtol=0, atol=1e-12)
+
+
+def test_the_agent_index_option_refuses_what_it_cannot_take():
+    with pytest.raises(ValueError, match="shared"):
+        StackedLinear(3, 8, 4, shared=False, agent_id=True)
+    layer = StackedLinear(3, 8, 4, shared=True, agent_id=True)
+    with pytest.raises(ValueError, match=r"expected 5 \(the agent index's 3 columns"):
+        layer(torch.randn(3, 2, 8))  # the index appended by the caller as well

@@ -23,7 +23,6 @@ from torchrl.modules import OneHotCategorical, ProbabilisticActor, TanhNormal
 
 from torchrl_sparse_attn.layers import (
     StackedLinear,
-    append_agent_id,
     encode_observations,
     encoder_features,
     make_input_norm,
@@ -85,7 +84,7 @@ class _MAACPolicyNet(nn.Module):
         id_dim = n_agents if shared else 0
         self.norm = make_input_norm(input_norm, n_agents, features, device=device, **norm_kwargs)
         self.fc1 = StackedLinear(
-            n_agents, features + id_dim, hidden_dim, shared=shared, device=device
+            n_agents, features + id_dim, hidden_dim, shared=shared, agent_id=shared, device=device
         )
         self.fc2 = StackedLinear(n_agents, hidden_dim, hidden_dim, shared=shared, device=device)
         out = 2 * n_actions if self.continuous else n_actions  # (loc, log std) per dimension
@@ -99,9 +98,7 @@ class _MAACPolicyNet(nn.Module):
             )
         lead = obs.shape[:-2]
         x = encode_observations(self.encoder, obs.reshape(-1, n, d).transpose(0, 1))
-        x = self.norm(x)  # agent-major [n, M, features]
-        if self.shared:
-            x = append_agent_id(x)
+        x = self.norm(x)  # agent-major [n, M, features]; a shared fc1 appends the agent index
         # In place: a matmul's backward does not need its output, only the activation does.
         x = F.leaky_relu_(self.fc1(x), self.negative_slope)
         x = F.leaky_relu_(self.fc2(x), self.negative_slope)

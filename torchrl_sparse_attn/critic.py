@@ -28,7 +28,6 @@ from torchrl_sparse_attn.gamma import LearnedGamma
 from torchrl_sparse_attn.layers import (
     StackedLinear,
     action_one_hot,
-    append_agent_id,
     encode_observations,
     encoder_features,
     make_input_norm,
@@ -137,16 +136,17 @@ class _GroupCriticNet(nn.Module):
         # index is appended to its (normalized) inputs.
         id_dim = n if shared else 0
         self.sa_norm = make_input_norm(input_norm, n, d + a, device=device, **norm_kwargs)
-        self.sa_encoder = StackedLinear(n, d + a + id_dim, hidden_dim, shared=shared, device=device)
+        self.sa_encoder = StackedLinear(
+            n, d + a + id_dim, hidden_dim, shared=shared, agent_id=shared, device=device
+        )
         self.s_norm = make_input_norm(input_norm, n, d, device=device, **norm_kwargs)
-        self.s_encoder = StackedLinear(n, d + id_dim, hidden_dim, shared=shared, device=device)
+        self.s_encoder = StackedLinear(
+            n, d + id_dim, hidden_dim, shared=shared, agent_id=shared, device=device
+        )
         self.q_hidden = StackedLinear(n, 2 * hidden_dim, hidden_dim, shared=shared, device=device)
         self.q_out = StackedLinear(
             n, hidden_dim, 1 if self.continuous else a, shared=shared, device=device
         )
-
-    def _with_agent_id(self, x: torch.Tensor) -> torch.Tensor:
-        return append_agent_id(x) if self.shared else x
 
     def encode(
         self,
@@ -177,8 +177,9 @@ class _GroupCriticNet(nn.Module):
         agent's own Q only, not the other agents' through their attention.
         """
         obs = encode_observations(self.encoder, obs)
-        sa = self._with_agent_id(self.sa_norm(torch.cat([obs, action], dim=-1), present))
-        s = self._with_agent_id(self.s_norm(obs, present))
+        # a shared encoder appends the agent's index itself (StackedLinear's agent_id)
+        sa = self.sa_norm(torch.cat([obs, action], dim=-1), present)
+        s = self.s_norm(obs, present)
         # In place: a matmul's backward does not need its output, only the activation does.
         e = F.leaky_relu_(self.sa_encoder(sa.detach() if split_own else sa), slope)
         s = F.leaky_relu_(self.s_encoder(s), slope)

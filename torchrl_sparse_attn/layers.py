@@ -109,13 +109,21 @@ class StackedLinear(nn.Module):
         *,
         shared: bool,
         bias: bool = True,
+        agent_id: bool = False,
         device: torch.device | str | None = None,
     ) -> None:
         super().__init__()
+        if agent_id and not shared:
+            raise ValueError("StackedLinear: agent_id=True is for a shared layer (shared=True)")
         self.n_agents = n_agents
         self.in_features = in_features
         self.out_features = out_features
         self.shared = shared
+        # the last n_agents input features are the agent's one-hot index (append_agent_id),
+        # never passed: [x, e_i] @ W = x @ W[:d] + W[d + i], a per-agent bias, without the
+        # concatenation or a matmul over the index columns (n_agents of them, so O(N²) FLOPs
+        # per layer at N agents); the weight keeps the index rows, state dicts are unchanged
+        self.agent_id = agent_id
         n_copies = 1 if shared else n_agents
         self.weight = nn.Parameter(torch.empty(n_copies, in_features, out_features, device=device))
         if bias:
@@ -136,25 +144,34 @@ class StackedLinear(nn.Module):
         part meets its block of rows of the weight, accumulated into one output in place.
         """
         sizes = [p.shape[-1] for p in parts]
-        if not parts or sum(sizes) != self.in_features:
+        ids = self.n_agents if self.agent_id else 0
+        if not parts or sum(sizes) != self.in_features - ids:
             raise ValueError(
                 f"StackedLinear: inputs with {sizes} features (sum {sum(sizes)}), "
-                f"expected {self.in_features}"
+                f"expected {self.in_features - ids}"
+                + (f" (the agent index's {ids} columns are the layer's own)" if ids else "")
             )
+        if not ids:
+            return self._affine(parts, sizes, self.weight)
+        d = self.in_features - ids
+        out = self._affine(parts, sizes, self.weight[:, :d])
+        return out.add_(self.weight[0, d:].unsqueeze(1).to(out.dtype))
+
+    def _affine(self, parts, sizes, weight: torch.Tensor) -> torch.Tensor:
         x = parts[0]
         if (
             len(parts) == 1
             and self.out_features < NARROW_OUT
             and x.device.type == "cpu"
             and not torch.is_autocast_enabled("cpu")
-            and x.dtype == self.weight.dtype
+            and x.dtype == weight.dtype
         ):
             n, m, _ = x.shape
             if self.shared:  # one product over agents x batch, as below
-                out = _NarrowProduct.apply(x.reshape(1, n * m, x.shape[-1]), self.weight, self.bias)
+                out = _NarrowProduct.apply(x.reshape(1, n * m, x.shape[-1]), weight, self.bias)
                 return out.reshape(n, m, self.out_features)
-            return _NarrowProduct.apply(x, self.weight, self.bias)
-        weights = (self.weight,) if len(parts) == 1 else self.weight.split(sizes, dim=1)
+            return _NarrowProduct.apply(x, weight, self.bias)
+        weights = (weight,) if len(parts) == 1 else weight.split(sizes, dim=1)
         if self.shared:
             # One large GEMM over agents x batch beats a broadcast bmm.
             n, m, _ = parts[0].shape
@@ -182,7 +199,7 @@ class StackedLinear(nn.Module):
         return (
             f"n_agents={self.n_agents}, in_features={self.in_features}, "
             f"out_features={self.out_features}, shared={self.shared}, "
-            f"bias={self.bias is not None}"
+            f"bias={self.bias is not None}" + (", agent_id=True" if self.agent_id else "")
         )
 
 
