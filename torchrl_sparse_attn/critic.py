@@ -104,6 +104,14 @@ def _check_mask(mask: torch.Tensor, obs: torch.Tensor, group: str) -> torch.Tens
     return mask.to(torch.bool)
 
 
+def _agent_major_linear(layer: nn.Linear, x: torch.Tensor) -> torch.Tensor:
+    """``layer(x)`` for ``x [N, M, in]`` through ``torch.matmul`` (one mm over N·M rows),
+    whose result is no view of it: an in-place activation on ``nn.Linear``'s 3-D output
+    costs a CopySlices (a clone and a copy of the gradient) in the backward."""
+    out = torch.matmul(x, layer.weight.t())
+    return out if layer.bias is None else out.add_(layer.bias)
+
+
 class _GroupCriticNet(nn.Module):
     """The per-agent parts of MAAC's critic for one group: input norms, encoders and Q head.
 
@@ -476,9 +484,9 @@ class _AttentionCriticNet(nn.Module):
         s_all = enc_s[0] if len(enc_s) == 1 else torch.cat(enc_s, dim=0)
         m = e_all.shape[1]
 
-        q = self.query(s_all)
-        k = self.key(e_all)
-        v = F.leaky_relu_(self.value(e_all), self.negative_slope)
+        q = _agent_major_linear(self.query, s_all)
+        k = _agent_major_linear(self.key, e_all)
+        v = F.leaky_relu_(_agent_major_linear(self.value, e_all), self.negative_slope)
         present = self._present(presence, m, e_all.device)
         weights, x, reg_all = self._attend(q, k, v, present)
 
