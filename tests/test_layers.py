@@ -88,3 +88,40 @@ def test_the_agent_index_option_refuses_what_it_cannot_take():
     layer = StackedLinear(3, 8, 4, shared=True, agent_id=True)
     with pytest.raises(ValueError, match=r"expected 5 \(the agent index's 3 columns"):
         layer(torch.randn(3, 2, 8))  # the index appended by the caller as well
+
+
+@pytest.mark.parametrize("tracked", [True, False])
+@pytest.mark.parametrize("layout", ["contiguous", "batch-major view"])
+def test_the_native_batch_norm_equals_the_op_by_op_statistics(tracked, layout):
+    from torchrl_sparse_attn.layers import AgentBatchNorm
+
+    torch.manual_seed(0)
+    native = AgentBatchNorm(3, 5, track_running_stats=tracked).double()
+    by_ops = AgentBatchNorm(3, 5, track_running_stats=tracked).double()
+    for step in range(3):
+        raw = torch.randn(17, 3, 5, dtype=torch.float64) * (step + 2) + 10 * step
+        x = raw.transpose(0, 1) if layout != "contiguous" else raw.transpose(0, 1).contiguous()
+        x.requires_grad_(True)
+        y = native(x)  # forward takes the native path outside functorch transforms
+        mean, var = by_ops._full_batch_stats(x)
+        ref = (x - mean) * torch.rsqrt(var + by_ops.eps)
+        torch.testing.assert_close(y, ref, rtol=0, atol=1e-10)
+        cot = torch.randn_like(y)
+        torch.testing.assert_close(
+            torch.autograd.grad(y, x, cot)[0], torch.autograd.grad(ref, x, cot)[0],
+            rtol=0, atol=1e-10,
+        )  # fmt: skip
+        if tracked:
+            torch.testing.assert_close(native.running_mean, by_ops.running_mean)
+            torch.testing.assert_close(native.running_var, by_ops.running_var)
+    native.eval()
+    x = torch.randn(3, 4, 5, dtype=torch.float64)
+    if tracked:
+        expected = (x - native.running_mean.unsqueeze(1)) * torch.rsqrt(
+            native.running_var.unsqueeze(1) + native.eps
+        )
+    else:  # no running statistics: the batch's own, in both modes
+        expected = (x - x.mean(1, keepdim=True)) * torch.rsqrt(
+            x.var(1, unbiased=False, keepdim=True) + native.eps
+        )
+    torch.testing.assert_close(native(x), expected, rtol=0, atol=1e-10)
