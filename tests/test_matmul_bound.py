@@ -128,8 +128,15 @@ def test_the_update_section_samples_bounds_in_turn_and_renders_both(monkeypatch)
     calls = {"config": "rover_tower", "threads": 1, "calls": bound.timer.rows(1),
              "products_ms_at_peak": 2.0}  # fmt: skip
     text = attention_chain.markdown(
-        {"machine": "m", "command": "c", "date": "d", "note": "", "load_before": [0],
-         "load_after": [0], "update": [row, calls]}  # fmt: skip
+        {
+            "machine": "m",
+            "command": "c",
+            "date": "d",
+            "note": "",
+            "load_before": [0],
+            "load_after": [0],
+            "update": [row, calls],
+        }  # fmt: skip
     )
     assert "| rover_tower | softmax | cpp | 1 | 200.0 | 130.0 | 65% | 100.0 | 50% |" in text
     assert "`addmm [64, 32]×[32, 32]`" in text and "products at the large mm's rate: 2.0" in text
