@@ -99,3 +99,28 @@ def test_the_critic_takes_them_up_to_max_agents_and_equals_bmm(monkeypatch):
     torch.testing.assert_close(a1, a0, rtol=0, atol=1e-12)
     for name in g0:
         torch.testing.assert_close(g1[name], g0[name], rtol=0, atol=1e-10, msg=name)
+
+
+@pytest.mark.parametrize("n_a,n_b,dh", [(8, 8, 32), (12, 12, 16), (5, 3, 48), (8, 8, 7)])
+def test_float32_kernels_equal_float64_bmm(n_a, n_b, dh):
+    # the float32 instantiation (the critic's) on shapes of whole and partial vectors over d,
+    # forward and every gradient, against bmm in float64
+    g = torch.Generator().manual_seed(n_a + 10 * dh)
+    m, h = 9, 2
+    a, b, x = (torch.randn(n, m, h * dh, generator=g) for n in (n_a, n_b, n_b))
+    w = torch.rand(m, h, n_a, n_b, generator=g)
+    for t in (a, b, x, w):
+        t.requires_grad_()
+    logits, out = products.pair_dots(a, b, h), products.weighted_sum(w, x)
+    a64, b64, x64, w64 = (t.detach().double().requires_grad_() for t in (a, b, x, w))
+    ref_logits = _heads(a64, h) @ _heads(b64, h).transpose(-1, -2)
+    ref_out = (w64 @ _heads(x64, h)).permute(2, 0, 1, 3).reshape(n_a, m, h * dh)
+    torch.testing.assert_close(logits.double(), ref_logits, rtol=0, atol=1e-4)
+    torch.testing.assert_close(out.double(), ref_out, rtol=0, atol=1e-4)
+    gl, go = torch.randn(logits.shape, generator=g), torch.randn(out.shape, generator=g)
+    got = torch.autograd.grad((logits * gl).sum() + (out * go).sum(), (a, b, x, w))
+    want = torch.autograd.grad(
+        (ref_logits * gl.double()).sum() + (ref_out * go.double()).sum(), (a64, b64, x64, w64)
+    )
+    for name, u, v in zip("abxw", got, want):
+        torch.testing.assert_close(u.double(), v, rtol=0, atol=1e-4, msg=name)
