@@ -90,38 +90,53 @@ def test_the_agent_index_option_refuses_what_it_cannot_take():
         layer(torch.randn(3, 2, 8))  # the index appended by the caller as well
 
 
-@pytest.mark.parametrize("tracked", [True, False])
 @pytest.mark.parametrize("layout", ["contiguous", "batch-major view"])
-def test_the_native_batch_norm_equals_the_op_by_op_statistics(tracked, layout):
+def test_batch_norm_statistics_and_gradients_equal_a_per_agent_reference(layout):
     from torchrl_sparse_attn.layers import AgentBatchNorm
 
     torch.manual_seed(0)
-    native = AgentBatchNorm(3, 5, track_running_stats=tracked).double()
-    by_ops = AgentBatchNorm(3, 5, track_running_stats=tracked).double()
+    bn = AgentBatchNorm(3, 5).double()
+    run_mean, run_var = (
+        torch.zeros(3, 5, dtype=torch.float64),
+        torch.ones(3, 5, dtype=torch.float64),
+    )
     for step in range(3):
-        raw = torch.randn(17, 3, 5, dtype=torch.float64) * (step + 2) + 10 * step
+        raw = torch.randn(17, 3, 5, dtype=torch.float64) * (step + 2) + 1e3 * step  # offsets
         x = raw.transpose(0, 1) if layout != "contiguous" else raw.transpose(0, 1).contiguous()
         x.requires_grad_(True)
-        y = native(x)  # forward takes the native path outside functorch transforms
-        mean, var = by_ops._full_batch_stats(x)
-        ref = (x - mean) * torch.rsqrt(var + by_ops.eps)
+        y = bn(x)
+        # the textbook batch norm per agent: Welford-free, biased variance, eps inside
+        mu = x.mean(1, keepdim=True)
+        sd = ((x - mu) ** 2).mean(1, keepdim=True).add(bn.eps).sqrt()
+        ref = (x - mu) / sd
         torch.testing.assert_close(y, ref, rtol=0, atol=1e-10)
         cot = torch.randn_like(y)
-        torch.testing.assert_close(
-            torch.autograd.grad(y, x, cot)[0], torch.autograd.grad(ref, x, cot)[0],
-            rtol=0, atol=1e-10,
-        )  # fmt: skip
-        if tracked:
-            torch.testing.assert_close(native.running_mean, by_ops.running_mean)
-            torch.testing.assert_close(native.running_var, by_ops.running_var)
-    native.eval()
-    x = torch.randn(3, 4, 5, dtype=torch.float64)
-    if tracked:
-        expected = (x - native.running_mean.unsqueeze(1)) * torch.rsqrt(
-            native.running_var.unsqueeze(1) + native.eps
-        )
-    else:  # no running statistics: the batch's own, in both modes
-        expected = (x - x.mean(1, keepdim=True)) * torch.rsqrt(
-            x.var(1, unbiased=False, keepdim=True) + native.eps
-        )
-    torch.testing.assert_close(native(x), expected, rtol=0, atol=1e-10)
+        (g,) = torch.autograd.grad(y, x, cot)
+        (g_ref,) = torch.autograd.grad(ref, x, cot)
+        torch.testing.assert_close(g, g_ref, rtol=0, atol=1e-9)
+        run_mean = 0.9 * run_mean + 0.1 * mu.squeeze(1).detach()
+        run_var = 0.9 * run_var + 0.1 * x.detach().var(1, unbiased=True)
+        torch.testing.assert_close(bn.running_mean, run_mean)
+        torch.testing.assert_close(bn.running_var, run_var)
+
+
+def test_batch_norm_results_do_not_depend_on_the_thread_count():
+    # a run resumed, or its collection moved to worker processes, with another thread count
+    # reproduces its networks bit for bit (torch's own batch norm does not: its statistics
+    # change with the thread count, measured with F.batch_norm at [1024, 516])
+    from torchrl_sparse_attn.layers import AgentBatchNorm
+
+    x = torch.randn(1024, 6, 86).transpose(0, 1).requires_grad_(True)
+    cot = torch.randn(6, 1024, 86)
+    before = torch.get_num_threads()
+    out = {}
+    try:
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            bn = AgentBatchNorm(6, 86)
+            y = bn(x)
+            out[threads] = (y, torch.autograd.grad(y, x, cot)[0], bn.running_mean, bn.running_var)
+    finally:
+        torch.set_num_threads(before)
+    for a, b in zip(out[1], out[2]):
+        assert torch.equal(a, b)

@@ -55,8 +55,14 @@ def _cpuinfo() -> dict[str, str]:
 
 
 def cpu_model() -> str:
-    """The CPU model name (``/proc/cpuinfo``), or the platform's processor string."""
-    return _cpuinfo().get("model name") or platform.processor() or platform.machine()
+    """The CPU model name (``/proc/cpuinfo``) with its family and model numbers where it gives
+    them (a virtual machine's name can be as bare as "AMD EPYC", the same for Zen 1 to Zen 5),
+    or the platform's processor string."""
+    info = _cpuinfo()
+    name = info.get("model name") or platform.processor() or platform.machine()
+    if "cpu family" in info and "model" in info:
+        name += f" (family {info['cpu family']}, model {info['model']})"
+    return name
 
 
 def cpu_flags() -> frozenset[str]:

@@ -19,7 +19,6 @@ import math
 from collections.abc import Mapping, Sequence
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 __all__ = [
@@ -250,51 +249,28 @@ class AgentBatchNorm(nn.Module):
             self.register_buffer("running_var", None)
 
     def forward(self, x: torch.Tensor, present: torch.Tensor | None = None) -> torch.Tensor:
-        if present is None and not torch._C._are_functorch_transforms_active():
-            return self._native(x)
-        if present is None:
-            mean, var = self._full_batch_stats(x)
-        else:
+        if present is not None:
             mean, var = self._masked_batch_stats(x, present)
-        return (x - mean) * torch.rsqrt(var + self.eps)
-
-    def _native(self, x: torch.Tensor) -> torch.Tensor:
-        """The unmasked case through torch's own batch norm, with the agents' features as its
-        channels: ``x [n, M, d]`` seen as ``[M, n·d]`` (a view where ``x`` is the transposed
-        batch-major observation, as the critic and the policies pass it), the result seen
-        back as ``[n, M, d]``. The same statistics and running-statistics rule as
-        :meth:`_full_batch_stats`; forward and backward in 1.5-1.9 instead of 6.4-6.6 ms at
-        ``[6, 1024, 86-91]`` (one thread, a Zen 5), whose var_mean and its backward are slow
-        over a middle dimension. Not under functorch transforms (then the op-by-op path)."""
-        n, m, d = x.shape
-        batch_stats = self.training and m > 1
-        if not (batch_stats or self.track_running_stats):
-            mean, var = self._full_batch_stats(x)  # one sample, no running statistics
             return (x - mean) * torch.rsqrt(var + self.eps)
-        tracked = self.track_running_stats
-        y = F.batch_norm(
-            x.transpose(0, 1).reshape(m, n * d),
-            self.running_mean.view(-1) if tracked else None,
-            self.running_var.view(-1) if tracked else None,
-            training=batch_stats,
-            momentum=self.momentum,
-            eps=self.eps,
-        )
-        return y.view(m, n, d).transpose(0, 1)
-
-    def _full_batch_stats(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         m = x.shape[1]
         if self.track_running_stats and not (self.training and m > 1):
-            return self.running_mean.unsqueeze(1), self.running_var.unsqueeze(1)
-        # One pass over x for both statistics instead of two.
-        var, mean = torch.var_mean(x, dim=1, unbiased=False, keepdim=True)
+            return (x - self.running_mean.unsqueeze(1)) * torch.rsqrt(
+                self.running_var.unsqueeze(1) + self.eps
+            )
+        # Two passes, the centred input kept for the output: forward and backward in 2.6
+        # instead of 6.5 ms with var_mean at [6, 1024, 86-91] (one thread, a Zen 5; its
+        # backward over a middle dimension is slow). torch's own batch norm is faster still
+        # (1.5-1.9 ms) but its statistics change with the thread count; these do not.
+        mean = x.mean(dim=1, keepdim=True)
+        centred = x - mean
+        var = centred.square().mean(dim=1, keepdim=True)
         if self.training and self.track_running_stats:
             with torch.no_grad():
                 # mul_/add_ rather than lerp_: they have vmap batching rules.
                 keep = 1.0 - self.momentum
                 self.running_mean.mul_(keep).add_(mean.squeeze(1), alpha=self.momentum)
                 self.running_var.mul_(keep).add_(var.squeeze(1), alpha=self.momentum * m / (m - 1))
-        return mean, var
+        return centred * torch.rsqrt(var + self.eps)
 
     def _masked_batch_stats(
         self, x: torch.Tensor, present: torch.Tensor
