@@ -22,7 +22,13 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 from torch.nn import functional as F
 
-from torchrl_sparse_attn.fused import FUSED_OPTIONS, attention_chain, products, resolve_route
+from torchrl_sparse_attn.fused import (
+    FUSED_OPTIONS,
+    attention_chain,
+    blocked,
+    products,
+    resolve_route,
+)
 from torchrl_sparse_attn.fused._reference import NORMALIZERS as _FUSABLE
 from torchrl_sparse_attn.gamma import LearnedGamma
 from torchrl_sparse_attn.layers import (
@@ -380,14 +386,23 @@ class _AttentionCriticNet(nn.Module):
         def heads(t: torch.Tensor) -> torch.Tensor:  # [N, M, H*dh] -> [M, H, N, dh]
             return t.reshape(n_total, m, n_heads, head_dim).permute(1, 2, 0, 3)
 
-        # the C++ route at small N also takes both products on the agent-major tensors (not
-        # under autocast, where the matmul's dtype decides the route)
+        # the C++ route at small N also takes both products on the agent-major tensors, and at
+        # large N the whole attention a few samples at a time (not under autocast, where the
+        # matmul's dtype decides the route)
         route = self.attention_route(q.device, q.dtype)
-        agent_major = (
-            route == "cpp"
-            and n_total <= products.MAX_AGENTS
-            and not torch.is_autocast_enabled(q.device.type)
-        )
+        own_products = route == "cpp" and not torch.is_autocast_enabled(q.device.type)
+        if own_products and n_total >= blocked.MIN_AGENTS:
+            weights, x, reg_rows = blocked.attention(
+                q,
+                k,
+                v,
+                heads=n_heads,
+                normalizer=self.fused_normalizer,
+                gamma=self._fused_gamma(q),
+                present=present,
+            )
+            return weights, x, reg_rows.sum(1)
+        agent_major = own_products and n_total <= products.MAX_AGENTS
         if agent_major:
             logits = products.pair_dots(q, k, n_heads)  # [M, H, N(query), N(key)], unscaled
         else:

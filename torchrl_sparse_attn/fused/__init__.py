@@ -1,8 +1,9 @@
 """The critic's attention chain fused: logits → scale, masks, normalizer, regularizer, in one
 call forward and backward, on a C++, ``torch.compile`` or Triton route (:mod:`.chain`); and the
-attention's products on agent-major tensors at small agent counts (:mod:`.products`)."""
+attention's products on agent-major tensors at small agent counts (:mod:`.products`), and the
+whole attention a few samples at a time at large ones (:mod:`.blocked`)."""
 
-from . import products
+from . import blocked, products
 from .chain import (
     FUSED_OPTIONS,
     NORMALIZERS,
@@ -17,6 +18,7 @@ __all__ = [
     "NORMALIZERS",
     "ROUTES",
     "attention_chain",
+    "blocked",
     "normalize_rows",
     "products",
     "resolve_route",
