@@ -5,7 +5,7 @@ From the repository root::
     OMP_NUM_THREADS=1 .venv/bin/python -m benchmarks.attention_chain
     .venv/bin/python -m benchmarks.attention_chain --sections rows chain --repeats 11
 
-Four sections, each route timed in the same process, interleaved (route A, B, C, A, B, C, ...),
+Five sections, each route timed in the same process, interleaved (route A, B, C, A, B, C, ...),
 medians, so that a load on the machine hits every route alike:
 
 - ``rows``: the normalizers alone, forward + backward over ``1024 · 4 · N`` rows of ``N - 1``
@@ -14,6 +14,10 @@ medians, so that a load on the machine hits every route alike:
 - ``chain``: the whole chain in the critic's layout (logits ``[1024, 4, N, N]`` → scale, self
   mask, normalizer, regularizer, and the backward of both): today's path, the C++ route and the
   ``torch.compile`` route.
+- ``blocks``: the whole attention, ``q, k, v`` ``[N, 1024, 4·32]`` to weights, attended values
+  and regularizer, forward + backward: op by op (``bmm``, the C++ chain, ``bmm``: the critic's
+  path below :data:`~torchrl_sparse_attn.fused.blocked.MIN_AGENTS`) and blocked
+  (:mod:`torchrl_sparse_attn.fused.blocked`) at three block budgets, from 32 to 256 agents.
 - ``build``: the first use of each route in a fresh process with an empty cache (the C++
   extension's build, inductor's compilation) and again with the cache filled.
 - ``update``: ``MAACUpdater.update`` (batch 1024) with ``fused=off`` and ``fused=cpp``:
@@ -41,7 +45,7 @@ from pathlib import Path
 
 import torch
 
-from torchrl_sparse_attn.fused import _cpp, attention_chain, normalize_rows
+from torchrl_sparse_attn.fused import _cpp, attention_chain, blocked, normalize_rows
 from torchrl_sparse_attn.hardware import machine_line
 from torchrl_sparse_attn.normalizers import entmax15, gamma_sparsemax, masked_softmax
 
@@ -126,6 +130,52 @@ def chain_section(repeats: int, threads: int, sizes=(8, 32, 64)) -> list[dict]:
             for route, v in ms.items():
                 out.append({"N": n, "threads": threads, "normalizer": norm, "route": route,
                             "ms": v, "vs_reference": round(v / ms["reference"], 3)})  # fmt: skip
+    return out
+
+
+def _op_by_op_attention(q, k, v, heads, normalizer, gamma):
+    n, m, c = q.shape
+
+    def hd(t):
+        return t.reshape(n, m, heads, c // heads).permute(1, 2, 0, 3)
+
+    logits = hd(q) @ hd(k).transpose(-1, -2)
+    w, reg = attention_chain(
+        logits, None, normalizer=normalizer, gamma=gamma, head_dim=c // heads, route="cpp"
+    )
+    return w, (w @ hd(v)).permute(2, 0, 1, 3).reshape(n, m, c), reg
+
+
+BLOCK_BUDGETS = (1 << 18, 1 << 20, 1 << 22)
+
+
+def blocks_section(repeats: int, threads: int, sizes=(32, 48, 64, 128, 256)) -> list[dict]:
+    torch.set_num_threads(threads)
+    gen = torch.Generator().manual_seed(2)
+    out = []
+    for n in sizes:
+        qkv = [torch.randn(n, 1024, 128, generator=gen) for _ in range(3)]
+        for norm in ("softmax", "sparsemax"):
+
+            def timed(fn):
+                def run():
+                    leaves = [t.detach().requires_grad_() for t in qkv]
+                    w, x, reg = fn(*leaves)
+                    (x.sum() + reg.sum()).backward()
+
+                return run
+
+            fns = {"op by op": timed(lambda q, k, v: _op_by_op_attention(q, k, v, 4, norm, 0.5))}
+            for b in BLOCK_BUDGETS:
+                fns[f"blocked {b >> 10} KiB"] = timed(
+                    lambda q, k, v, b=b: blocked.attention(
+                        q, k, v, heads=4, normalizer=norm, gamma=0.5, cache_bytes=b
+                    )
+                )
+            ms = interleaved(fns, repeats)
+            for route, v in ms.items():
+                out.append({"N": n, "threads": threads, "normalizer": norm, "route": route,
+                            "ms": v, "vs_op_by_op": round(v / ms["op by op"], 3)})  # fmt: skip
     return out
 
 
@@ -265,6 +315,16 @@ def markdown(result: dict) -> str:
             lines.append(f"| {r['N']} | {r['threads']} | {r['normalizer']} | {r['route']} | "
                          f"{r['ms']:.2f} | {r['vs_reference']:.2f}× |")  # fmt: skip
         lines.append("")
+    if result.get("blocks"):
+        lines += ["## The whole attention: q, k, v [N, 1024, 4 heads × 32], op by op vs blocked",
+                  "", f"The critic takes the blocked attention from {blocked.MIN_AGENTS} agents "
+                  f"with a {blocked.CACHE_BYTES >> 10} KiB budget (a block's logits).", "",
+                  "| N | threads | normalizer | route | ms | / op by op |",
+                  "|---:|---:|---|---|---:|---:|"]  # fmt: skip
+        for r in result["blocks"]:
+            lines.append(f"| {r['N']} | {r['threads']} | {r['normalizer']} | {r['route']} | "
+                         f"{r['ms']:.1f} | {r['vs_op_by_op']:.2f}× |")  # fmt: skip
+        lines.append("")
     if result.get("build"):
         lines += [
             "## First use: builds and caches",
@@ -331,8 +391,8 @@ def markdown(result: dict) -> str:
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--sections", nargs="+", default=["rows", "chain", "build", "update"],
-                        choices=["rows", "chain", "build", "update"])  # fmt: skip
+    sections = ["rows", "chain", "blocks", "build", "update"]
+    parser.add_argument("--sections", nargs="+", default=sections, choices=sections)
     parser.add_argument("--repeats", type=int, default=11)
     parser.add_argument("--update-repeats", type=int, default=6)
     parser.add_argument("--threads", nargs="+", type=int, default=[1, 2])
@@ -351,6 +411,8 @@ def main(argv=None) -> None:
         result["rows"] = rows_section(args.repeats)
     if "chain" in args.sections:
         result["chain"] = [r for t in args.threads for r in chain_section(args.repeats, t)]
+    if "blocks" in args.sections:
+        result["blocks"] = [r for t in args.threads for r in blocks_section(args.repeats, t)]
     if "build" in args.sections:
         result["build"] = build_section()
     if "update" in args.sections:

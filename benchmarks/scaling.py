@@ -45,13 +45,17 @@ KINDS = (
 def op_kind(name: str, shapes: list, n_agents: int) -> str:
     """Which of :data:`KINDS` an operator's self time belongs to.
 
-    The attention's batched matmuls run over ``batch × heads`` matrices of ``N`` rows; the
-    per-agent layers' batched matmuls over one matrix per agent (at most ``N``), their plain
-    matmuls over none: the leading size of the first input tells them apart.
+    The attention's batched matmuls run over ``batch × heads`` matrices of ``N`` rows (the
+    blocked attention's over a block's ``samples × heads``, which may be fewer than ``N``); the
+    per-agent layers' batched matmuls over one matrix per agent (at most ``N``) of ``batch``
+    rows, their plain matmuls over none: the first input's leading size, else its rows, tell
+    them apart.
     """
     if name in ("aten::bmm", "aten::baddbmm"):
-        lead = shapes[0][0] if shapes and shapes[0] else 0
-        return KINDS[0] if lead > n_agents else KINDS[1]
+        first = shapes[0] if shapes and shapes[0] else []
+        lead = first[0] if first else 0
+        rows_are_agents = len(first) == 3 and first[1] == n_agents
+        return KINDS[0] if lead > n_agents or rows_are_agents else KINDS[1]
     if name in ("aten::mm", "aten::addmm"):
         return KINDS[1]
     return KINDS[2]

@@ -190,3 +190,24 @@ def test_the_counterfactual_baseline_stays_independent_of_the_own_action(monkeyp
         q1 = critic.module.compute(obs, moved)[0]
         torch.testing.assert_close(q1[0][:, agent], q0[0][:, agent], rtol=0, atol=1e-12)
         assert not torch.allclose(q1[0][:, (agent + 1) % 4], q0[0][:, (agent + 1) % 4])
+
+
+def test_the_benchmark_times_both_routes_on_the_same_work_and_renders_them():
+    from benchmarks import attention_chain as bench
+
+    g = torch.Generator().manual_seed(5)
+    q, k, v = (torch.randn(6, 3, 8, generator=g, dtype=torch.float64) for _ in range(3))
+    want = bench._op_by_op_attention(q, k, v, 2, "sparsemax", 0.5)
+    got = blocked.attention(q, k, v, heads=2, normalizer="sparsemax", gamma=0.5)
+    for a, b in zip(got, want):
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
+    rows = bench.blocks_section(repeats=1, threads=1, sizes=(6,))
+    routes = ["op by op"] + [f"blocked {b >> 10} KiB" for b in bench.BLOCK_BUDGETS]
+    assert [(r["normalizer"], r["route"]) for r in rows] == [
+        (n, r) for n in ("softmax", "sparsemax") for r in routes
+    ]
+    assert all(r["ms"] > 0 for r in rows)
+    assert [r["vs_op_by_op"] for r in rows if r["route"] == "op by op"] == [1.0, 1.0]
+    text = bench.markdown({"machine": "m", "command": "c", "date": "d", "note": "",
+                           "load_before": [0], "load_after": [0], "blocks": rows})  # fmt: skip
+    assert "op by op vs blocked" in text and "| 6 | 1 | sparsemax | blocked 256 KiB |" in text

@@ -18,6 +18,9 @@ def test_operators_are_told_apart_by_their_shapes(scaling):
     # the attention: batch × heads matrices of N rows; a per-agent layer: one matrix per agent
     assert scaling.op_kind("aten::bmm", [[1024 * 4, n, 32], [1024 * 4, 32, n]], n) == attention
     assert scaling.op_kind("aten::bmm", [[n // 2, 1024, 128], [n // 2, 128, 128]], n) == layers
+    # the blocked attention at 256 agents: one sample (4 heads) a block, still the attention
+    assert scaling.op_kind("aten::bmm", [[4, 256, 32], [4, 32, 256]], 256) == attention
+    assert scaling.op_kind("aten::bmm", [[64, 256, 256], [64, 256, 32]], 256) == attention
     assert scaling.op_kind("aten::addmm", [[128], [1024, 41], [41, 128], [], []], n) == layers
     assert scaling.op_kind("aten::mul", [[1024, 4, n, n], [1024, 4, n, n]], n) == rest
     assert scaling.op_kind("aten::bmm", [], n) == layers  # no shapes recorded: not attention

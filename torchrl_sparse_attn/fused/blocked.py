@@ -45,7 +45,7 @@ MIN_AGENTS = 48
 
 #: the size of one block's logits: within a core's share of the last-level cache with room for
 #: its weights, gradients and head copies (a 2-core VM's slice of an EPYC's L3 measured best
-#: at 1-2 MiB blocks: ``python -m benchmarks.attention_blocks``)
+#: at 1-2 MiB blocks: ``python -m benchmarks.attention_chain --sections blocks``)
 CACHE_BYTES = 1 << 20
 
 
