@@ -293,6 +293,10 @@ def run(cfg: DictConfig, out_dir: str):
     from torchrl_sparse_attn.training.logger import make_loggers
 
     torch.set_num_threads(_threads(cfg))
+    if cfg.keep_freed_memory:
+        from torchrl_sparse_attn.allocator import keep_freed_memory
+
+        keep_freed_memory()
     # Subnormal floats (softmax attention weights that sharpen as training goes on) slow CPU
     # matmuls several-fold: a Rover-Tower softmax run slowed 4x after 2,500 episodes. Flushing
     # them to zero changes only values below 1.2e-38.

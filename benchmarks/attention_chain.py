@@ -45,6 +45,7 @@ from pathlib import Path
 
 import torch
 
+from benchmarks.update import add_allocator_argument, apply_allocator
 from torchrl_sparse_attn.fused import _cpp, attention_chain, blocked, normalize_rows
 from torchrl_sparse_attn.hardware import machine_line
 from torchrl_sparse_attn.normalizers import entmax15, gamma_sparsemax, masked_softmax
@@ -292,7 +293,8 @@ def markdown(result: dict) -> str:
     lines = ["# Fused attention chain", "", f"- machine: {result['machine']}",
              f"- command: `{result['command']}`", f"- date: {result['date']}",
              f"- conditions: {result['note'] or 'as found (see the load average)'}; load "
-             f"average before / after: {result['load_before']} / {result['load_after']}", "",
+             f"average before / after: {result['load_before']} / {result['load_after']}; "
+             f"allocator: {result.get('allocator', 'default')} (`--allocator`)", "",
              "Routes timed in one process, interleaved, medians (ms); forward + backward "
              "everywhere. The C++ route is `fused=cpp` (`attn.fused=cpp`), `compile` is "
              "torch.compile, `reference` / `off` today's path.", ""]  # fmt: skip
@@ -399,9 +401,12 @@ def main(argv=None) -> None:
     parser.add_argument("--big", type=int, default=64, help="agents of the large shared update")
     parser.add_argument("--note", default="")
     parser.add_argument("--out", default=str(HERE / "results" / "attention_chain"))
+    add_allocator_argument(parser)
     args = parser.parse_args(argv)
+    allocator = apply_allocator(args.allocator)
     result = {
         "machine": machine_line(),
+        "allocator": allocator,
         "command": "python -m benchmarks.attention_chain " + shlex.join(sys.argv[1:]),
         "date": datetime.datetime.now().isoformat(timespec="seconds"),
         "note": args.note,

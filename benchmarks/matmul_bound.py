@@ -191,7 +191,15 @@ class UpdateBound:
 
 
 def main(argv=None) -> None:
-    from benchmarks.update import CONFIGS, HEADS, Update, make_batch, matmul_gflops
+    from benchmarks.update import (
+        CONFIGS,
+        HEADS,
+        Update,
+        add_allocator_argument,
+        apply_allocator,
+        make_batch,
+        matmul_gflops,
+    )
     from torchrl_sparse_attn.hardware import machine_line
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -199,7 +207,9 @@ def main(argv=None) -> None:
     parser.add_argument("--normalizer", default="softmax")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--batch", type=int, default=1024)
+    add_allocator_argument(parser)
     args = parser.parse_args(argv)
+    allocator = apply_allocator(args.allocator)
     torch.set_num_threads(args.threads)
     groups = CONFIGS[args.config]
     data = make_batch(groups, args.batch, torch.Generator().manual_seed(1))
@@ -208,7 +218,7 @@ def main(argv=None) -> None:
     bound = UpdateBound(lambda: upd(data), args.batch, HEADS)
     rate = matmul_gflops(args.threads)
     layers = min(bound.layers_ms() for _ in range(5))
-    print(machine_line())
+    print(f"{machine_line()}, allocator {allocator}")
     at_rate = bound.flops / rate / 1e6
     print(f"{args.config} {args.normalizer}, batch {args.batch}, {args.threads} thread(s): "
           f"{bound.flops / 1e9:.3f} GFLOP in matmuls; bound at the update's shapes "

@@ -81,6 +81,9 @@ def profile_update(upd, data, n_agents: int, top: int = 6) -> dict:
     }
 
 
+#: ``--allocator``: as :data:`benchmarks.update.ALLOCATORS`
+ALLOCATORS = ("keep", "default")
+
 #: the agent count every ratio is taken against
 BASE_AGENTS = 8
 
@@ -93,9 +96,13 @@ def measure_one(
     repeats: int,
     profiled=False,
     fused: str = "off",
+    allocator: str = "keep",
 ) -> dict:
     """In this process: median update, critic and policy step ms, and the peak RSS; with
     ``profiled``, one more update under torch.profiler (:func:`profile_update`).
+
+    ``allocator="keep"`` first makes ``malloc`` keep freed memory, as ``train.py`` does
+    (:func:`~torchrl_sparse_attn.allocator.keep_freed_memory`); ``"default"`` leaves glibc's.
 
     Above ``BASE_AGENTS`` agents the same setting's 8-agent update is timed too, in turn with
     this one (8, N, 8, N, ...; built after the peak RSS of N's update is read): the ratio of the
@@ -104,8 +111,9 @@ def measure_one(
     """
     import torch
 
-    from benchmarks.update import Update, make_batch
+    from benchmarks.update import Update, apply_allocator, make_batch
 
+    ran_under = apply_allocator(allocator)
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
     groups = groups_for(n_agents)
     upd = Update(groups, normalizer, share_params=shared, fused=fused)
@@ -130,6 +138,7 @@ def measure_one(
         "shared": shared,
         "normalizer": normalizer,
         "fused": fused,
+        "allocator": ran_under,
         "batch": batch,
         "update_ms": round(statistics.median(t[3] for t in times) * 1e3, 1),
         "critic_step_ms": round(statistics.median(t[0] for t in times) * 1e3, 1),
@@ -142,6 +151,11 @@ def measure_one(
     if profiled:  # after the peak RSS is read: the profiler's own memory stays out of it
         row["profile"] = profile_update(upd, data, n_agents)
     return row
+
+
+def _allocator(row: dict) -> str:
+    """The allocator setting a row ran under (rows from before ``--allocator``: glibc's)."""
+    return "keep" if row.get("allocator") == "keep" else "default"
 
 
 def fit_exponent(points: list[tuple[float, float]]) -> float:
@@ -169,11 +183,11 @@ def _profile_lines(rows: list[dict]) -> list[str]:
     lines = []
 
     def setting(r):
-        return r["normalizer"], r["shared"], r.get("fused", "off")
+        return r["normalizer"], r["shared"], r.get("fused", "off"), _allocator(r)
 
-    for norm, shared, fused in dict.fromkeys(setting(r) for r in rows):
+    for norm, shared, fused, alloc in dict.fromkeys(setting(r) for r in rows):
         sel = sorted(
-            (r for r in rows if "profile" in r and setting(r) == (norm, shared, fused)),
+            (r for r in rows if "profile" in r and setting(r) == (norm, shared, fused, alloc)),
             key=lambda r: r["agents"],
         )
         if len(sel) < 2:
@@ -183,7 +197,7 @@ def _profile_lines(rows: list[dict]) -> list[str]:
         params = "shared" if shared else "unshared"
         lines += [
             "",
-            f"### {norm}, {params}, fused={fused}, {n0} vs {n1} agents",
+            f"### {norm}, {params}, fused={fused}, allocator={alloc}, {n0} vs {n1} agents",
             "",
             f"| kind of work | {n0} agents ms | {n1} agents ms | growth | share at {n1} |",
             "|---|---:|---:|---:|---:|",
@@ -245,14 +259,16 @@ def markdown(result: dict) -> str:
         f"- Command: `{result['command']}`",
         f"- Load average before / after: {result['load_before']} / {result['load_after']}.",
         "",
-        "| agents | params | normalizer | fused | update ms | critic step ms | policy step ms "
+        "| agents | params | normalizer | fused | allocator | update ms | critic step ms "
+        "| policy step ms "
         "| peak RSS MiB | 8-agent update in turn, ms | update / 8-agent | matmul FLOPs / 8-agent |",
-        "|---:|---|---|---|---:|---:|---:|---:|---:|---:|---:|",
+        "|---:|---|---|---|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in result["rows"]:
         lines.append(
             f"| {r['agents']} | {'shared' if r['shared'] else 'unshared'} | {r['normalizer']} "
-            f"| {r.get('fused', 'off')} | {r['update_ms']:,.1f} | {r['critic_step_ms']:,.1f} "
+            f"| {r.get('fused', 'off')} | {_allocator(r)} | {r['update_ms']:,.1f} "
+            f"| {r['critic_step_ms']:,.1f} "
             f"| {r['policy_step_ms']:,.1f} "
             f"| {r['peak_rss_mib']:,.0f} | {r.get('base_update_ms', '–')} | {r['ratio_to_8']:.2f}x "
             f"| {flop_ratio(r['agents'], r['batch']):.2f}x |"
@@ -280,6 +296,8 @@ def main(argv=None) -> None:
                         choices=["shared", "unshared"])  # fmt: skip
     parser.add_argument("--fused", nargs="+", default=["off"], choices=["off", "cpp"],
                         help="the attention chain's route (attn.fused)")  # fmt: skip
+    parser.add_argument("--allocator", nargs="+", default=["keep"], choices=list(ALLOCATORS),
+                        help="keep: malloc keeps freed memory, as train.py runs")  # fmt: skip
     parser.add_argument("--one", nargs=3, metavar=("AGENTS", "SHARED", "NORMALIZER"))
     parser.add_argument(
         "--profile",
@@ -296,7 +314,16 @@ def main(argv=None) -> None:
         return
     if args.one:
         n, shared, norm = int(args.one[0]), args.one[1] == "shared", args.one[2]
-        row = measure_one(n, shared, norm, args.batch, args.repeats, args.profile, args.fused[0])
+        row = measure_one(
+            n,
+            shared,
+            norm,
+            args.batch,
+            args.repeats,
+            args.profile,
+            args.fused[0],
+            args.allocator[0],
+        )
         print(json.dumps(row))
         return
     from torchrl_sparse_attn.hardware import machine_line
@@ -304,12 +331,13 @@ def main(argv=None) -> None:
     load_before = [round(x, 2) for x in os.getloadavg()]
     rows = []
     settings = [
-        (norm, params == "shared", fused)
+        (norm, params == "shared", fused, alloc)
         for norm in args.normalizers
         for params in args.params
         for fused in args.fused
+        for alloc in args.allocator
     ]
-    for norm, shared, fused in settings:
+    for norm, shared, fused, alloc in settings:
         for n in args.agents:
             cmd = [
                 sys.executable,
@@ -325,32 +353,41 @@ def main(argv=None) -> None:
                 str(args.repeats),
                 "--fused",
                 fused,
+                "--allocator",
+                alloc,
             ]
             if args.profile and n in (min(args.agents), max(args.agents)):
                 cmd.append("--profile")
             out = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True)
             if out.returncode != 0:
-                raise SystemExit(f"error: N={n} {norm} fused={fused} failed: {out.stderr[-2000:]}")
+                raise SystemExit(
+                    f"error: N={n} {norm} fused={fused} allocator={alloc} failed: "
+                    f"{out.stderr[-2000:]}"
+                )
             rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
             r = rows[-1]
             print(
                 f"N={n:3d} {'shared' if shared else 'unshared':8s} {norm:9s} fused={fused:3s} "
+                f"allocator={alloc:7s} "
                 f"update {r['update_ms']:9.1f} ms  critic {r['critic_step_ms']:9.1f} ms  "
                 f"peak {r['peak_rss_mib']:7.0f} MiB",
                 flush=True,
             )
     fits, goals = {}, []
-    for norm, shared, fused in settings:
+    for norm, shared, fused, alloc in settings:
         sel = [
             r
             for r in rows
-            if r["normalizer"] == norm and r["shared"] == shared and r.get("fused", "off") == fused
+            if r["normalizer"] == norm
+            and r["shared"] == shared
+            and r.get("fused", "off") == fused
+            and _allocator(r) == alloc
         ]
         base = next((r for r in sel if r["agents"] == 8), sel[0])
         for r in sel:
             # against the 8-agent update timed in turn with it where there is one
             r["ratio_to_8"] = r["update_ms"] / r.get("base_update_ms", base["update_ms"])
-        name = f"{norm}, {'shared' if shared else 'unshared'}, fused={fused}"
+        name = f"{norm}, {'shared' if shared else 'unshared'}, fused={fused}, allocator={alloc}"
         if len(sel) > 1:
             fits[name] = {
                 "update": fit_exponent([(r["agents"], r["update_ms"]) for r in sel]),

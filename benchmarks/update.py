@@ -38,6 +38,7 @@ import torch
 from tensordict import TensorDict
 
 from torchrl_sparse_attn.actor import MAACActorGroupSpec, make_maac_actor
+from torchrl_sparse_attn.allocator import keep_freed_memory
 from torchrl_sparse_attn.critic import AttentionCriticGroupSpec, SparseAttentionCritic
 from torchrl_sparse_attn.hardware import (
     PRECISIONS,
@@ -168,6 +169,25 @@ class Update:
         # CPU seconds of this process: with one thread, close to the wall time on an idle
         # machine, hence a check on wall times taken while other jobs share the cores.
         return (*self._times, total, time.process_time() - c0)
+
+
+#: ``--allocator``: freed memory kept for reuse, as ``train.py`` runs (``keep_freed_memory``,
+#: its default), or glibc's default (every large tensor page-faulted afresh)
+ALLOCATORS = ("keep", "default")
+
+
+def add_allocator_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--allocator", default="keep", choices=list(ALLOCATORS),
+                        help="keep: malloc keeps freed memory, as train.py runs")  # fmt: skip
+
+
+def apply_allocator(allocator: str) -> str:
+    """Sets this process's allocator as ``--allocator`` says; returns what it runs under."""
+    if allocator not in ALLOCATORS:
+        raise ValueError(f"allocator={allocator!r}: expected one of {list(ALLOCATORS)}")
+    if allocator == "keep" and not keep_freed_memory():
+        return "default (not glibc)"
+    return allocator
 
 
 def matmul_gflops(
@@ -468,7 +488,8 @@ def markdown(results: list[dict], meta: dict) -> str:
         f"- torch {meta['torch']}, torchrl {meta['torchrl']}, python {meta['python']}",
         f"- date: {meta['date']}; batch {meta['batch']}, {meta['repeats']} timed updates after "
         f"{meta['warmup']} warm-up ones",
-        f"- load average at start: {meta['load_average']}",
+        f"- load average at start: {meta['load_average']}; allocator: "
+        f"{meta.get('allocator', 'default')} (`--allocator`)",
         f"- note: {meta['note']}",
         f"- MAAC reference: the original code on {MAAC_REFERENCE_CPU}, same batch and threads",
         "",
@@ -555,6 +576,7 @@ def main(argv=None) -> None:
         action="store_false",
         help="skip the per-piece breakdown that the results file explains the goals with",
     )
+    add_allocator_argument(parser)
     parser.add_argument("--batch", type=int, default=1024)
     parser.add_argument("--repeats", type=int, default=10)
     parser.add_argument("--warmup", type=int, default=3)
@@ -586,6 +608,7 @@ def main(argv=None) -> None:
         help="print CPU ms of the update's pieces (networks, normalizer) instead",
     )
     args = parser.parse_args(argv)
+    allocator = apply_allocator(args.allocator)
     warnings.filterwarnings("ignore", category=UserWarning)
     if args.device.startswith("cuda") and not torch.cuda.is_available():
         parser.error(f"--device {args.device}: CUDA is not available on this machine")
@@ -684,6 +707,7 @@ def main(argv=None) -> None:
         "batch": args.batch,
         "repeats": args.repeats,
         "warmup": args.warmup,
+        "allocator": allocator,
         "load_average": [round(x, 2) for x in load] if load else None,
         "note": args.note or "",
         "breakdown": {tuple(k.split("|")): v for k, v in pieces.items()},

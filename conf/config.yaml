@@ -14,7 +14,7 @@ defaults:
   - task: null
   - override hydra/job_logging: default
 
-# The top-level keys (seed, device, num_threads, resume, loggers, progress, precision,
+# The top-level keys (seed, device, num_threads, keep_freed_memory, resume, loggers, progress, precision,
 # cuda_graph, plugins) and their defaults are TrainConfig's fields, with their comments there;
 # `python train.py --cfg job` prints the composed config.
 
@@ -47,6 +47,7 @@ hydra:
           - experiment
           - experiment.episodes
           - num_threads
+          - keep_freed_memory
           - env.workers
           - env.mp_start_method
           - progress

@@ -66,7 +66,9 @@ def test_values_and_gradients_equal_the_op_by_op_path(normalizer, cache_bytes):
     gamma = torch.tensor([0.05, 0.5, 1.0, 3.0], dtype=torch.float64)
     got, want = _both(q, k, v, heads, normalizer, gamma, present, cache_bytes)
     for name, a, b in zip(["weights", "x", "reg", "dq", "dk", "dv", "dgamma"], got, want):
-        torch.testing.assert_close(a, b, rtol=0, atol=1e-9, msg=name)
+        # float64 rounding, the products' summation order aside (dq reaches ~7e6 here)
+        scale = max(1.0, float(b.detach().abs().max()))
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-12 * scale, msg=name)
 
 
 @pytest.mark.parametrize("normalizer", ["softmax", "sparsemax", "entmax15"])

@@ -28,7 +28,9 @@ def test_operators_are_told_apart_by_their_shapes(scaling):
 
 def test_a_profiled_update_splits_all_its_time_and_renders(scaling):
     rows = [
-        scaling.measure_one(n, True, "sparsemax", batch=16, repeats=1, profiled=True)
+        scaling.measure_one(
+            n, True, "sparsemax", batch=16, repeats=1, profiled=True, allocator="default"
+        )
         for n in (4, 8)
     ]
     for r in rows:
@@ -41,7 +43,7 @@ def test_a_profiled_update_splits_all_its_time_and_renders(scaling):
     text = "\n".join(scaling._profile_lines(rows))
     assert (
         "## Where the time goes" in text
-        and "### sparsemax, shared, fused=off, 4 vs 8 agents" in text
+        and "### sparsemax, shared, fused=off, allocator=default, 4 vs 8 agents" in text
     )
     for kind in scaling.KINDS:
         assert kind in text
@@ -71,8 +73,8 @@ def test_the_goals_compare_each_size_with_its_own_flop_floor(scaling):
 
 
 def test_a_larger_update_is_timed_in_turn_with_the_8_agent_one_and_its_ratio_uses_it(scaling):
-    row = scaling.measure_one(12, True, "softmax", batch=8, repeats=2)
-    small = scaling.measure_one(8, True, "softmax", batch=8, repeats=1)
+    row = scaling.measure_one(12, True, "softmax", batch=8, repeats=2, allocator="default")
+    small = scaling.measure_one(8, True, "softmax", batch=8, repeats=1, allocator="default")
     assert row["base_update_ms"] > 0 and "base_update_ms" not in small
     # the goal's ratio: the big update over the 8-agent update of its own process, not over
     # another process's base row (whose machine state may differ)

@@ -661,6 +661,18 @@ def test_resume_refuses_changes_foreign_or_damaged_checkpoints_and_falls_back(tm
     assert not (tmp_path / "outputs").exists()  # resuming makes no new run directory
 
 
+@pytest.mark.parametrize("keep", [True, False])
+def test_a_run_keeps_freed_memory_unless_told_not_to(train_module, tmp_path, monkeypatch, keep):
+    from torchrl_sparse_attn import allocator
+
+    calls = []
+    monkeypatch.setattr(allocator, "keep_freed_memory", lambda: calls.append(1) or True)
+    cfg = _compose(["experiment=smoke", "experiment.episodes=4", "progress=false",
+                    f"keep_freed_memory={str(keep).lower()}"])  # fmt: skip
+    train_module.run(cfg, str(tmp_path))
+    assert calls == ([1] if keep else [])
+
+
 def test_threads_follow_the_number_of_parallel_jobs(train_module, monkeypatch):
     cfg = _compose(["experiment=smoke"])
     monkeypatch.setattr(os, "sched_getaffinity", lambda _pid: {0, 1, 2, 3}, raising=False)

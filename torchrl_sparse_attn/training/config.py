@@ -435,6 +435,10 @@ class TrainConfig:
     device: str = "cpu"
     # Torch threads of this job; 0 picks one from the cores and the number of jobs run at once.
     num_threads: int = 0
+    # Keep freed CPU memory in the process for reuse (glibc malloc without mmap or trimming):
+    # at large agent counts each update's GiBs of tensors are otherwise page-faulted afresh (a
+    # third of the 128-agent update); the process then holds its peak memory until it exits.
+    keep_freed_memory: bool = True
     # A previous run directory to continue from its last checkpoint; auto (for sweeps): the
     # job's own directory is skipped if finished, resumed if checkpointed, started otherwise.
     resume: Optional[str] = None
@@ -488,6 +492,8 @@ RUN_INDEPENDENT_KEYS = (
     "progress",
     "loggers",
     "num_threads",
+    # where memory comes from, not what is computed
+    "keep_freed_memory",
     # the worlds' worker processes: the same transitions as the serial env (tested)
     "env.workers",
     "env.mp_start_method",
