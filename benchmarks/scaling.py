@@ -1,4 +1,4 @@
-"""Critic and update cost against the number of agents: Rover-Tower layouts of 8 to 64 agents.
+"""Critic and update cost against the number of agents: Rover-Tower layouts of 8 to 256 agents.
 
     OMP_NUM_THREADS=1 .venv/bin/python -m benchmarks.scaling            # all, ~10 min
     OMP_NUM_THREADS=1 .venv/bin/python -m benchmarks.scaling --agents 8 16 --repeats 2
