@@ -405,7 +405,8 @@ def main(argv=None) -> None:
     args = parser.parse_args(argv)
     allocator = apply_allocator(args.allocator)
     result = {
-        "machine": machine_line(),
+        # the thread count where one is timed (each section sets it; rows name theirs)
+        "machine": machine_line(args.threads[0] if len(args.threads) == 1 else None),
         "allocator": allocator,
         "command": "python -m benchmarks.attention_chain " + shlex.join(sys.argv[1:]),
         "date": datetime.datetime.now().isoformat(timespec="seconds"),

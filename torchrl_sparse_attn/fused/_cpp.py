@@ -39,6 +39,30 @@ CFLAGS = (
     "-std=c++20",
     "-Wno-psabi",
 )
+
+
+@functools.lru_cache(maxsize=1)
+def openmp_flags() -> tuple[str, ...]:
+    """``-fopenmp`` where torch runs its ``at::parallel_for`` on OpenMP, on Linux.
+
+    The kernels split their rows with ``at::parallel_for``, whose OpenMP loop lives in torch's
+    headers: compiled without ``-fopenmp`` its pragma is dropped and every kernel runs on one
+    thread whatever ``torch.set_num_threads`` says (the 8-agent update's C++ products took as
+    long at 2 threads as at 1). With it, the extension's ``GOMP_*`` calls bind to the
+    ``libgomp.so.1`` torch has loaded, so both share one thread pool and its thread count.
+    Elsewhere (Apple's clang has no ``-fopenmp``) the kernels stay on one thread.
+    """
+    import sys
+
+    import torch
+
+    if not sys.platform.startswith("linux"):
+        return ()
+    if "parallel backend: OpenMP" not in torch.__config__.parallel_info():
+        return ()
+    return ("-fopenmp",)
+
+
 # Set to any value to refuse the build (as on a machine without a compiler): tests, benchmarks.
 DISABLE_ENV = "TORCHRL_SPARSE_ATTN_NO_CPP"
 
@@ -48,7 +72,7 @@ def extension_name() -> str:
     digest = hashlib.sha256()
     for path in (SOURCE, *HEADERS):
         digest.update(path.read_bytes())
-    digest.update(" ".join(CFLAGS).encode())
+    digest.update(" ".join(CFLAGS + openmp_flags()).encode())
     digest.update(cpu_model().encode())
     return f"torchrl_sparse_attn_chain_{digest.hexdigest()[:12]}"
 
@@ -68,7 +92,8 @@ def load() -> ModuleType | None:
         return cpp_extension.load(
             name=extension_name(),
             sources=[str(SOURCE)],
-            extra_cflags=list(CFLAGS),
+            extra_cflags=list(CFLAGS + openmp_flags()),
+            extra_ldflags=list(openmp_flags()),
             extra_include_paths=[str(CSRC)],
             verbose=False,
         )

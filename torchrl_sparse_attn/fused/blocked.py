@@ -38,14 +38,18 @@ from .chain import _KIND, NORMALIZERS, GammaLike, _gamma_tensor, _raise_flags
 __all__ = ["CACHE_BYTES", "MIN_AGENTS", "attention", "available", "block_size"]
 
 #: the smallest agent count for which the critic takes the blocked attention on the C++ route
-#: (measured, attention forward+backward at a batch of 1024, 4 heads of 32, one thread, Zen 3:
-#: 0.90x of the op-by-op time at 48 agents, 0.63x at 64, 0.53x at 128, 0.47x at 256, but
-#: 1.05x at 32, where the logits' recomputation outweighs what the cache saves)
+#: (measured, attention forward+backward at a batch of 1024, 4 heads of 32, one thread: on a Zen
+#: 3 with glibc's allocator 0.90x of the op-by-op time at 48 agents, 0.63x at 64, 0.47x at
+#: 256, but 1.05x at 32; on a Zen 5 with freed memory kept (train.py's default, which removes
+#: most of the page faults the op-by-op path's full-size tensors cost) 0.91-0.96x at 32 to 64
+#: agents, 0.79-1.01x at 128, 0.84-0.99x at 256: benchmarks/results/attention_chain_blocks.md;
+#: its peak memory stays lower at every size)
 MIN_AGENTS = 48
 
 #: the size of one block's logits: within a core's share of the last-level cache with room for
-#: its weights, gradients and head copies (a 2-core VM's slice of an EPYC's L3 measured best
-#: at 1-2 MiB blocks: ``python -m benchmarks.attention_chain --sections blocks``)
+#: its weights, gradients and head copies (on 2-core EPYC VMs 256 KiB and 1 MiB blocks measured
+#: within a few percent of each other, 4 MiB 5-15% slower:
+#: ``python -m benchmarks.attention_chain --sections blocks``)
 CACHE_BYTES = 1 << 20
 
 
