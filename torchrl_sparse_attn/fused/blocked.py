@@ -43,7 +43,8 @@ __all__ = ["CACHE_BYTES", "MIN_AGENTS", "attention", "available", "block_size"]
 #: 256, but 1.05x at 32; on a Zen 5 with freed memory kept (train.py's default, which removes
 #: most of the page faults the op-by-op path's full-size tensors cost) 0.91-0.96x at 32 to 64
 #: agents, 0.79-1.01x at 128, 0.84-0.99x at 256: benchmarks/results/attention_chain_blocks.md;
-#: its peak memory stays lower at every size)
+#: at two threads 0.97-1.07x at 48 to 128 agents, 0.72-1.01x at 256: ..._blocks_2threads.md;
+#: its peak memory stays lower at every size: 3.7 against 6.4 GiB for the 256-agent update)
 MIN_AGENTS = 48
 
 #: the size of one block's logits: within a core's share of the last-level cache with room for
