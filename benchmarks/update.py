@@ -226,10 +226,21 @@ def run_one(
     rate: float,
     precision: str = "fp32",
     device: str = "cpu",
+    original: str | None = None,
 ) -> dict:
+    """One configuration's row; with ``original`` (a checkout of shariqiqbal2810/MAAC, CPU
+    only) the original code's update is timed in turn with ours (:mod:`benchmarks.maac_original`)
+    and is the row's MAAC figure, else :data:`MAAC_REFERENCE_MS` (another CPU's)."""
     torch.set_num_threads(threads)
     groups = CONFIGS[name]
     upd = Update(groups, normalizer, precision=precision, device=device)
+    theirs = None
+    if original is not None and torch.device(device).type == "cpu":
+        from benchmarks.maac_original import OriginalUpdate
+
+        theirs = OriginalUpdate(original, groups, batch)
+        for _ in range(warmup):
+            theirs()
     gen = torch.Generator().manual_seed(1)
     data = make_batch(groups, batch, gen, device)
     for _ in range(warmup):
@@ -240,17 +251,23 @@ def run_one(
         from benchmarks.matmul_bound import UpdateBound
 
         bound = UpdateBound(lambda: upd(data), batch, HEADS)
-    times, layers = [], []
+    times, layers, their_times = [], [], []
     for _ in range(repeats):
         times.append(upd(data))
         if bound is not None:
             layers.append(bound.layers_ms())
+        if theirs is not None:
+            their_times.append(theirs())
     totals = [t[3] for t in times]
     ms = statistics.median(totals) * 1e3
     best = min(totals) * 1e3
     flops = update_flops(groups, batch)["update"]
     gflops = flops / (best / 1e3) / 1e9
-    ref = MAAC_REFERENCE_MS.get(name, {}).get(threads) if device == "cpu" else None
+    if theirs is not None:
+        ref, ref_source = round(min(their_times) * 1e3, 1), "this process"
+    else:
+        ref = MAAC_REFERENCE_MS.get(name, {}).get(threads) if device == "cpu" else None
+        ref_source = MAAC_REFERENCE_CPU if ref else None
     return {
         "config": name,
         "groups": {g: list(s) for g, s in groups.items()},
@@ -276,6 +293,8 @@ def run_one(
             round(bound.ms(min(layers), rate) / best, 3) if bound else None
         ),
         "maac_reference_ms": ref,
+        # where the original's figure comes from: timed here, or the constant's CPU
+        "maac_reference_source": ref_source,
         "speedup_vs_maac": round(ref / best, 2) if ref else None,
     }
 
@@ -491,7 +510,13 @@ def markdown(results: list[dict], meta: dict) -> str:
         f"- load average at start: {meta['load_average']}; allocator: "
         f"{meta.get('allocator', 'default')} (`--allocator`)",
         f"- note: {meta['note']}",
-        f"- MAAC reference: the original code on {MAAC_REFERENCE_CPU}, same batch and threads",
+        "- MAAC reference: "
+        + (
+            f"the original code (shariqiqbal2810/MAAC at {meta['original_commit']}) timed in "
+            "this process, in turn with ours, same batch and threads (its fastest update)"
+            if meta.get("original")
+            else f"the original code on {MAAC_REFERENCE_CPU}, same batch and threads"
+        ),
         "",
         "ms = fastest timed update of `MAACUpdater.update` (median in brackets); GFLOP/s from "
         "the fastest; limit = update FLOPs / matmul rate (float32 matmul for fp32 rows, bf16 "
@@ -577,6 +602,11 @@ def main(argv=None) -> None:
         help="skip the per-piece breakdown that the results file explains the goals with",
     )
     add_allocator_argument(parser)
+    parser.add_argument(
+        "--original",
+        metavar="CHECKOUT",
+        help="a checkout of shariqiqbal2810/MAAC: its update timed in turn with ours",
+    )
     parser.add_argument("--batch", type=int, default=1024)
     parser.add_argument("--repeats", type=int, default=10)
     parser.add_argument("--warmup", type=int, default=3)
@@ -610,6 +640,15 @@ def main(argv=None) -> None:
     args = parser.parse_args(argv)
     allocator = apply_allocator(args.allocator)
     warnings.filterwarnings("ignore", category=UserWarning)
+    original_commit = None
+    if args.original is not None:
+        from benchmarks.maac_original import checkout_commit, load_attention_sac
+
+        try:
+            load_attention_sac(args.original)
+        except (FileNotFoundError, ImportError) as exc:
+            parser.error(str(exc))
+        original_commit = checkout_commit(args.original) or "an unknown commit"
     if args.device.startswith("cuda") and not torch.cuda.is_available():
         parser.error(f"--device {args.device}: CUDA is not available on this machine")
     if args.precision is None:
@@ -665,6 +704,7 @@ def main(argv=None) -> None:
                         rates[precision],
                         precision=precision,
                         device=args.device,
+                        original=args.original,
                     )
                     results.append(r)
                     ref = f"{r['maac_reference_ms']:.0f}" if r["maac_reference_ms"] else "-"
@@ -708,6 +748,8 @@ def main(argv=None) -> None:
         "repeats": args.repeats,
         "warmup": args.warmup,
         "allocator": allocator,
+        "original": args.original,
+        "original_commit": original_commit,
         "load_average": [round(x, 2) for x in load] if load else None,
         "note": args.note or "",
         "breakdown": {tuple(k.split("|")): v for k, v in pieces.items()},
