@@ -51,9 +51,13 @@ def load_attention_sac(checkout: str | Path) -> type:
         )
     for name in ("algorithms", "utils"):
         mod = sys.modules.get(name)
-        if mod is not None and not str(getattr(mod, "__file__", "") or "").startswith(str(root)):
+        if mod is None:
+            continue
+        # the original's folders have no __init__.py: namespace packages, without a __file__
+        where = [str(p) for p in getattr(mod, "__path__", [])] or [str(mod.__file__)]
+        if not any(Path(p).resolve().is_relative_to(root) for p in where):
             raise ImportError(
-                f"--original {checkout}: a package {name!r} from {mod.__file__} is imported "
+                f"--original {checkout}: a package {name!r} from {where[0]} is imported "
                 "already; the original's would clash with it"
             )
     sys.path.insert(0, str(root))

@@ -41,8 +41,7 @@ class AttentionSAC:
 
 @pytest.fixture()
 def checkout(tmp_path, monkeypatch):
-    (tmp_path / "algorithms").mkdir()
-    (tmp_path / "algorithms" / "__init__.py").write_text("")
+    (tmp_path / "algorithms").mkdir()  # no __init__.py, as in the original: a namespace package
     (tmp_path / "algorithms" / "attention_sac.py").write_text(textwrap.dedent(STAND_IN))
     for name in [m for m in sys.modules if m == "algorithms" or m.startswith("algorithms.")]:
         monkeypatch.delitem(sys.modules, name)
@@ -53,6 +52,9 @@ def checkout(tmp_path, monkeypatch):
 
 def test_one_update_is_mains_three_calls_on_the_configs_agents(checkout):
     upd = maac_original.OriginalUpdate(checkout, CONFIGS["rover_tower"], batch=16)
+    # a second one (the next row of the benchmark) finds the original's packages imported
+    maac_original.OriginalUpdate(checkout, CONFIGS["ctc"], batch=16)
+    sys.modules["algorithms.attention_sac"].CALLS[2:] = []
     calls = sys.modules["algorithms.attention_sac"].CALLS
     (_, sizes, kw), prep = calls[0], calls[1]
     assert sizes == [(13, 5)] * 4 + [(8, 5)] * 4  # 4 rovers then 4 towers, as CONFIGS lists
@@ -86,7 +88,7 @@ def test_a_directory_that_is_not_a_checkout_is_refused_naming_it(tmp_path):
 def test_a_clashing_package_is_refused(checkout, monkeypatch, tmp_path_factory):
     other = tmp_path_factory.mktemp("other")
     fake = type(sys)("algorithms")
-    fake.__file__ = str(other / "algorithms" / "__init__.py")
+    fake.__path__ = [str(other / "algorithms")]
     monkeypatch.setitem(sys.modules, "algorithms", fake)
     with pytest.raises(ImportError, match="'algorithms' from .* is imported already"):
         maac_original.load_attention_sac(checkout)
