@@ -1,4 +1,5 @@
-"""The original MAAC code's update (shariqiqbal2810/MAAC), timed in this process beside ours.
+"""The original MAAC code's update (shariqiqbal2810/MAAC), timed in this process beside ours:
+the library of ``python -m benchmarks.update --original``.
 
     git clone https://github.com/shariqiqbal2810/MAAC /tmp/MAAC
     OMP_NUM_THREADS=1 .venv/bin/python -m benchmarks.update --original /tmp/MAAC --threads 1 2
@@ -14,9 +15,11 @@ machine state.
 
 from __future__ import annotations
 
+import importlib
 import subprocess
 import sys
 import time
+import types
 from pathlib import Path
 
 import torch
@@ -53,19 +56,22 @@ def load_attention_sac(checkout: str | Path) -> type:
         mod = sys.modules.get(name)
         if mod is None:
             continue
-        # the original's folders have no __init__.py: namespace packages, without a __file__
+        # a package of this checkout (an earlier call's) is no clash; the original's folders
+        # have no __init__.py, so a package is told by its __path__
         where = [str(p) for p in getattr(mod, "__path__", [])] or [str(mod.__file__)]
         if not any(Path(p).resolve().is_relative_to(root) for p in where):
             raise ImportError(
                 f"--original {checkout}: a package {name!r} from {where[0]} is imported "
                 "already; the original's would clash with it"
             )
-    sys.path.insert(0, str(root))
-    try:
-        from algorithms.attention_sac import AttentionSAC
-    finally:
-        sys.path.remove(str(root))
-    return AttentionSAC
+    for name in ("algorithms", "utils"):
+        if name not in sys.modules:
+            # the checkout's folders as packages, so that its own `from utils.misc import ...`
+            # resolves there, without putting the checkout on the import path
+            package = types.ModuleType(name)
+            package.__path__ = [str(root / name)]
+            sys.modules[name] = package
+    return importlib.import_module("algorithms.attention_sac").AttentionSAC
 
 
 def checkout_commit(checkout: str | Path) -> str | None:

@@ -79,7 +79,8 @@ def test_each_benchmark_module_imports(name):
     module = importlib.import_module(name)
     assert Path(module.__file__).resolve().is_relative_to(ROOT / "benchmarks")
     doc = module.__doc__ or ""
-    if name not in ("benchmarks.run_analysis",):  # a library of the analysis, not a command
+    # libraries of the analysis and of `benchmarks.update --original`, not commands
+    if name not in ("benchmarks.run_analysis", "benchmarks.maac_original"):
         # its usage shows the module form, and no script path
         assert f"python -m {name}" in doc, f"{name}'s docstring shows no `python -m {name}`"
     assert not re.search(r"python \S*benchmarks/\w+\.py", doc), name

@@ -39,14 +39,18 @@ class AttentionSAC:
 """
 
 
+def _imported():
+    return [m for m in sys.modules if m.split(".")[0] in ("algorithms", "utils")]
+
+
 @pytest.fixture()
 def checkout(tmp_path, monkeypatch):
     (tmp_path / "algorithms").mkdir()  # no __init__.py, as in the original: a namespace package
     (tmp_path / "algorithms" / "attention_sac.py").write_text(textwrap.dedent(STAND_IN))
-    for name in [m for m in sys.modules if m == "algorithms" or m.startswith("algorithms.")]:
+    for name in _imported():
         monkeypatch.delitem(sys.modules, name)
     yield tmp_path
-    for name in [m for m in sys.modules if m == "algorithms" or m.startswith("algorithms.")]:
+    for name in _imported():
         del sys.modules[name]
 
 
