@@ -81,9 +81,6 @@ def profile_update(upd, data, n_agents: int, top: int = 6) -> dict:
     }
 
 
-#: ``--allocator``: as :data:`benchmarks.update.ALLOCATORS`
-ALLOCATORS = ("keep", "default")
-
 #: the agent count every ratio is taken against
 BASE_AGENTS = 8
 
@@ -285,6 +282,8 @@ def markdown(result: dict) -> str:
 
 
 def main(argv=None) -> None:
+    from benchmarks.update import ALLOCATORS
+
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--agents", type=int, nargs="+", default=[8, 16, 32, 64])
     parser.add_argument("--normalizers", nargs="+", default=["softmax", "sparsemax"])

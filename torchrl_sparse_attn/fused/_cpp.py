@@ -15,6 +15,7 @@ from __future__ import annotations
 import functools
 import hashlib
 import os
+import sys
 import warnings
 from pathlib import Path
 from types import ModuleType
@@ -52,8 +53,6 @@ def openmp_flags() -> tuple[str, ...]:
     ``libgomp.so.1`` torch has loaded, so both share one thread pool and its thread count.
     Elsewhere (Apple's clang has no ``-fopenmp``) the kernels stay on one thread.
     """
-    import sys
-
     import torch
 
     if not sys.platform.startswith("linux"):
