@@ -16,6 +16,10 @@ their gradient ever exist at full size.
 Values and gradients equal the op-by-op path's (tests/test_blocked_attention.py): the same
 kernels on the same numbers, block by block.
 
+``torch.nn.functional.scaled_dot_product_attention`` blocks its softmax the same way but cannot
+serve: it has no γ-sparsemax or 1.5-entmax, returns no weights (MAAC's attention statistics
+read them) and no MAAC logit regularizer.
+
 Example:
     >>> import torch
     >>> from torchrl_sparse_attn.fused import blocked
