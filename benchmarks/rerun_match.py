@@ -1,11 +1,11 @@
 """Does a rerun reproduce a committed run's training log, and where do the two part?
 
 A run trained again with the same configuration and seed gives the same log only where every
-floating-point operation is the same: the same code and a CPU whose kernels round alike (a
-Zen 3 without AVX-512 and a Zen 5 with it take different paths through oneDNN and torch's
-vectorised loops, and a difference in the last bit grows through training). This compares two
-``metrics.csv`` files over the log rows both have (matched by their ``episodes``), column by
-column, as logged (6 significant digits), and says
+floating-point operation is the same: the same arithmetic in the code and kernels that round
+alike on both CPUs (two CPU kinds may take different vectorised paths, and a difference in the
+last bit grows through training). This compares two ``metrics.csv`` files over the log rows
+both have (matched by their ``episodes``), column by column, as logged (6 significant
+digits), and says
 
 * the schedule: whether ``frames`` and ``updates`` agree on every shared row (they must, or the
   two runs did not train the same budget and nothing else compares);
@@ -15,6 +15,14 @@ column, as logged (6 significant digits), and says
 
 Timing columns (wall time, frames per second, the collection's share of it) are machine facts
 and never compared.
+
+Where both arguments are run directories, the attention snapshots are compared too, snapshot
+by snapshot (matched by their ``episodes``): every statistic of
+:func:`torchrl_sparse_attn.analysis.snapshot_record` per group and head (entropy, support,
+exact zeros, largest weight, mass on the relevant agents) and agent 0's weight histogram,
+unrounded (in the float32 they are computed in). A committed run's come from its
+``attention_stats.json``, a live run's from its ``attention/`` snapshots (the export's own
+statistics, with the ground truth of the run's env).
 
 Usage:
     python -m benchmarks.rerun_match results/runs/grouped_treasure_collection/softmax/seed0 \\
@@ -143,7 +151,112 @@ def compare(committed: str, rerun: str, until: int | None = None) -> dict:
     }
 
 
-def report(result: dict, committed: str, rerun: str, until: int | None) -> str:
+def attention_records(path: str) -> dict[int, dict] | None:
+    """A run directory's attention statistics by snapshot episode (``None`` for a log file or a
+    run without snapshots): its ``attention_stats.json``, else computed from ``attention/``."""
+    if os.path.isfile(path):
+        return None
+    from torchrl_sparse_attn.analysis import load_attention_records
+
+    relevance_of = None
+    config = os.path.join(path, "config.yaml")
+    if os.path.exists(config):
+        from omegaconf import OmegaConf
+
+        from envs.ground_truth import run_ground_truth
+
+        env_cfg = OmegaConf.to_container(OmegaConf.load(config), resolve=True)["env"]
+
+        def relevance_of(snapshot):
+            return run_ground_truth(env_cfg, snapshot["observation"], snapshot["groups"])
+
+    records = load_attention_records(path, relevance_of)
+    by_episode: dict[int, dict] = {}
+    for record in records:
+        if record["episodes"] in by_episode:
+            raise ValueError(f"{path!r}: two attention snapshots at episode {record['episodes']}")
+        by_episode[record["episodes"]] = record
+    return by_episode or None
+
+
+def _record_values(record: dict) -> dict[str, list[float]]:
+    """A snapshot record flattened to ``{name: values}``: ``updates``, ``<group>/<statistic>``
+    (one value per head) and ``agent0_weights`` (zeros, then the histogram's counts)."""
+    values = {"updates": [float(record["updates"])]}
+    for group, stats in record["groups"].items():
+        for name, per_head in stats.items():
+            values[f"{group}/{name}"] = [float(x) for x in per_head]
+    hist = record.get("agent0_weights")
+    if hist is not None:
+        values["agent0_weights"] = [float(hist["zeros"]), *map(float, hist["bins"])]
+    return values
+
+
+def compare_attention(committed: str, rerun: str, until: int | None = None) -> dict | None:
+    """The attention snapshots of two run directories compared, as :func:`compare` does the logs.
+
+    Returns ``None`` when either side has no snapshots (or is a log file), else a dict with
+    ``snapshots`` (the episodes compared; empty when they share none), ``first`` (the earliest
+    differing statistic: ``episodes``, ``statistic``, both values; None when none) and
+    ``statistics``: per flattened name (:func:`_record_values`) its ``first_episodes`` and
+    ``max_relative`` difference over heads and snapshots. A statistic one side lacks counts as
+    a difference (infinite).
+    """
+    a, b = attention_records(committed), attention_records(rerun)
+    if a is None or b is None:
+        return None
+    shared = sorted(e for e in a if e in b and (until is None or e <= until))
+    per_stat: dict[str, dict] = {}
+    first = None
+    for e in shared:
+        va, vb = _record_values(a[e]), _record_values(b[e])
+        for name in list(va) + [n for n in vb if n not in va]:
+            xa, xb = va.get(name), vb.get(name)
+            if xa is None or xb is None or len(xa) != len(xb):
+                rel = math.inf
+            else:
+                rel = max((_relative(x, y) for x, y in zip(xa, xb)), default=0.0)
+            stat = per_stat.setdefault(name, {"first_episodes": None, "max_relative": 0.0})
+            stat["max_relative"] = max(stat["max_relative"], rel)
+            if rel > 0 and stat["first_episodes"] is None:
+                stat["first_episodes"] = e
+                if first is None:
+                    first = {"episodes": e, "statistic": name, "committed": xa, "rerun": xb}
+    return {"snapshots": shared, "first": first, "statistics": per_stat}
+
+
+def _attention_report(att: dict | None) -> list[str]:
+    if att is None:
+        return []
+    shots = att["snapshots"]
+    if not shots:
+        return ["", "Attention snapshots: none at the same episodes; not compared."]
+    lines = [
+        "",
+        f"Attention snapshots: {len(shots)} both have, episodes {shots[0]}-{shots[-1]}; "
+        f"{len(att['statistics'])} statistics each (per group and head, and agent 0's weight "
+        "histogram), unrounded (float32).",
+    ]
+    first = att["first"]
+    if first is None:
+        return lines + ["", "**Every attention statistic is equal on every shared snapshot.**"]
+    lines += [
+        "",
+        f"**The attention statistics part at episode {first['episodes']}**, first in "
+        f"`{first['statistic']}` (committed {first['committed']}, rerun {first['rerun']}).",
+        "",
+        "| statistic | first differing snapshot (episodes) | largest relative difference |",
+        "|---|---:|---:|",
+    ]
+    for name, stat in att["statistics"].items():
+        if stat["first_episodes"] is not None:
+            lines.append(f"| {name} | {stat['first_episodes']} | {stat['max_relative']:.3g} |")
+    return lines
+
+
+def report(
+    result: dict, committed: str, rerun: str, until: int | None, attention: dict | None = None
+) -> str:
     """The comparison as markdown: verdict, first difference, then a row per differing column."""
     rows = result["rows"]
     lines = [
@@ -169,7 +282,7 @@ def report(result: dict, committed: str, rerun: str, until: int | None) -> str:
     first = result["first"]
     if first is None:
         lines += ["", "**The rerun reproduces the committed log on every shared row.**"]
-        return "\n".join(lines) + "\n"
+        return "\n".join(lines + _attention_report(attention)) + "\n"
     lines += [
         "",
         f"**They part at episode {first['episodes']}**, first in `{first['column']}` "
@@ -185,7 +298,7 @@ def report(result: dict, committed: str, rerun: str, until: int | None) -> str:
             continue
         lines.append(f"| {c} | {stat['first_episodes']} | {stat['max_relative']:.3g} |")
     lines += ["", f"Equal on every shared row: {', '.join(same) if same else 'no column'}."]
-    return "\n".join(lines) + "\n"
+    return "\n".join(lines + _attention_report(attention)) + "\n"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -197,10 +310,11 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         result = compare(args.committed, args.rerun, args.until)
+        attention = compare_attention(args.committed, args.rerun, args.until)
     except (FileNotFoundError, ValueError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
-    text = report(result, args.committed, args.rerun, args.until)
+    text = report(result, args.committed, args.rerun, args.until, attention)
     print(text, end="")
     if args.out:
         os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)

@@ -4,17 +4,18 @@ one, on a committed log and copies of it changed in known places."""
 from __future__ import annotations
 
 import csv
+import json
 import math
 import os
+import shutil
 
 import pytest
 
 from benchmarks import rerun_match
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-COMMITTED = os.path.join(
-    ROOT, "results", "runs", "grouped_treasure_collection", "softmax", "seed0", "metrics.csv"
-)
+RUN = os.path.join(ROOT, "results", "runs", "grouped_treasure_collection", "softmax", "seed0")
+COMMITTED = os.path.join(RUN, "metrics.csv")
 
 
 def _rows(path):
@@ -114,3 +115,65 @@ def test_the_command_writes_its_report(tmp_path, capsys):
     assert rerun_match.main([COMMITTED, COMMITTED, "--until", "2004", "--out", str(out)]) == 0
     assert out.read_text() == capsys.readouterr().out
     assert "--until 2004" in out.read_text()
+
+
+def _copy_run(tmp_path, name, files=("metrics.csv", "attention_stats.json", "config.yaml")):
+    dst = tmp_path / name
+    dst.mkdir()
+    for file in files:
+        shutil.copy(os.path.join(RUN, file), dst / file)
+    return dst
+
+
+def test_attention_snapshots_are_compared_statistic_by_statistic(tmp_path):
+    same = _copy_run(tmp_path, "same")
+    att = rerun_match.compare_attention(RUN, str(same))
+    assert att["snapshots"][0] == 108 and att["snapshots"][-1] == 2004
+    assert att["first"] is None
+    # two groups x (entropy, support, zero_fraction, max_weight, mass_on_relevant), updates and
+    # agent 0's histogram
+    assert len(att["statistics"]) == 12
+    assert "Every attention statistic is equal" in rerun_match.report(
+        rerun_match.compare(RUN, str(same)), RUN, str(same), None, att
+    )
+
+    changed = _copy_run(tmp_path, "changed")
+    records = json.loads((changed / "attention_stats.json").read_text())
+    at = {r["episodes"]: r for r in records}
+    old = at[804]["groups"]["deposit"]["mass_on_relevant"][2]
+    at[804]["groups"]["deposit"]["mass_on_relevant"][2] = old * (1 + 1e-5)  # one head
+    at[1500]["agent0_weights"]["bins"][3] += 1
+    del at[1800]["groups"]["collector"]["entropy"]
+    (changed / "attention_stats.json").write_text(json.dumps(records))
+    att = rerun_match.compare_attention(RUN, str(changed))
+    assert att["first"]["episodes"] == 804
+    assert att["first"]["statistic"] == "deposit/mass_on_relevant"
+    stats = att["statistics"]
+    assert stats["deposit/mass_on_relevant"]["max_relative"] == pytest.approx(1e-5, rel=1e-2)
+    assert stats["agent0_weights"]["first_episodes"] == 1500
+    assert stats["collector/entropy"]["first_episodes"] == 1800
+    assert math.isinf(stats["collector/entropy"]["max_relative"])
+    assert stats["collector/support"]["first_episodes"] is None
+    text = rerun_match.report(rerun_match.compare(RUN, str(changed)), RUN, str(changed), None, att)
+    assert "attention statistics part at episode 804" in text
+    assert "| agent0_weights | 1500 |" in text
+    # up to 1000 episodes only the first change is inside
+    assert set(
+        k
+        for k, v in rerun_match.compare_attention(RUN, str(changed), 1000)["statistics"].items()
+        if v["first_episodes"] is not None
+    ) == {"deposit/mass_on_relevant"}
+
+
+def test_a_live_runs_statistics_come_from_its_snapshots(tmp_path):
+    """A run directory without attention_stats.json (a run still training): its records are
+    computed from the full snapshot with its env's ground truth, and equal the export's."""
+    live = _copy_run(tmp_path, "live", files=("metrics.csv", "config.yaml"))
+    (live / "attention").mkdir()
+    shutil.copy(os.path.join(RUN, "attention", "episode_0002004.pt"), live / "attention")
+    att = rerun_match.compare_attention(RUN, str(live))
+    assert att["snapshots"] == [2004] and att["first"] is None
+    # a log file, or a run without snapshots, compares no attention
+    assert rerun_match.compare_attention(RUN, COMMITTED) is None
+    bare = _copy_run(tmp_path, "bare", files=("metrics.csv", "config.yaml"))
+    assert rerun_match.compare_attention(RUN, str(bare)) is None
