@@ -93,6 +93,16 @@ def _relative(a: float, b: float) -> float:
     return abs(a - b) / scale if scale > 0 else math.inf
 
 
+def _note_difference(stat: dict, episodes: int, rel: float) -> bool:
+    """Adds one comparison to a column's (or statistic's) ``first_episodes`` and
+    ``max_relative``; True when it is that column's first difference."""
+    stat["max_relative"] = max(stat["max_relative"], rel)
+    if rel > 0 and stat["first_episodes"] is None:
+        stat["first_episodes"] = episodes
+        return True
+    return False
+
+
 def compare(committed: str, rerun: str, until: int | None = None) -> dict:
     """Compares two training logs over their shared rows up to ``until`` episodes (all if None).
 
@@ -128,12 +138,8 @@ def compare(committed: str, rerun: str, until: int | None = None) -> dict:
             if va is None and vb is None:
                 continue
             rel = math.inf if va is None or vb is None else _relative(va, vb)
-            stat = per_column[c]
-            stat["max_relative"] = max(stat["max_relative"], rel)
-            if rel > 0 and stat["first_episodes"] is None:
-                stat["first_episodes"] = e
-                if first is None:
-                    first = {"episodes": e, "column": c, "committed": a[e][c], "rerun": b[e][c]}
+            if _note_difference(per_column[c], e, rel) and first is None:
+                first = {"episodes": e, "column": c, "committed": a[e][c], "rerun": b[e][c]}
     schedule = [c for c in SCHEDULE_COLUMNS if c in per_column]
     return {
         "rows": shared,
@@ -159,13 +165,11 @@ def attention_records(path: str) -> dict[int, dict] | None:
     from torchrl_sparse_attn.analysis import load_attention_records
 
     relevance_of = None
-    config = os.path.join(path, "config.yaml")
-    if os.path.exists(config):
-        from omegaconf import OmegaConf
-
+    if os.path.exists(os.path.join(path, "config.yaml")):
+        from benchmarks.run_analysis.runs import read_config
         from envs.ground_truth import run_ground_truth
 
-        env_cfg = OmegaConf.to_container(OmegaConf.load(config), resolve=True)["env"]
+        env_cfg = read_config(path)["env"]
 
         def relevance_of(snapshot):
             return run_ground_truth(env_cfg, snapshot["observation"], snapshot["groups"])
@@ -217,11 +221,8 @@ def compare_attention(committed: str, rerun: str, until: int | None = None) -> d
             else:
                 rel = max((_relative(x, y) for x, y in zip(xa, xb)), default=0.0)
             stat = per_stat.setdefault(name, {"first_episodes": None, "max_relative": 0.0})
-            stat["max_relative"] = max(stat["max_relative"], rel)
-            if rel > 0 and stat["first_episodes"] is None:
-                stat["first_episodes"] = e
-                if first is None:
-                    first = {"episodes": e, "statistic": name, "committed": xa, "rerun": xb}
+            if _note_difference(stat, e, rel) and first is None:
+                first = {"episodes": e, "statistic": name, "committed": xa, "rerun": xb}
     return {"snapshots": shared, "first": first, "statistics": per_stat}
 
 
