@@ -177,3 +177,13 @@ def test_a_live_runs_statistics_come_from_its_snapshots(tmp_path):
     assert rerun_match.compare_attention(RUN, COMMITTED) is None
     bare = _copy_run(tmp_path, "bare", files=("metrics.csv", "config.yaml"))
     assert rerun_match.compare_attention(RUN, str(bare)) is None
+
+
+def test_a_snapshot_logged_twice_is_an_error(tmp_path, capsys):
+    twice = _copy_run(tmp_path, "twice")
+    records = json.loads((twice / "attention_stats.json").read_text())
+    (twice / "attention_stats.json").write_text(json.dumps(records + records[:1]))
+    with pytest.raises(ValueError, match="two attention snapshots at episode 108"):
+        rerun_match.compare_attention(RUN, str(twice))
+    assert rerun_match.main([RUN, str(twice)]) == 2
+    assert "two attention snapshots at episode 108" in capsys.readouterr().err
